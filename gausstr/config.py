@@ -1,0 +1,343 @@
+"""Typed configuration: dataclasses filled from YAML presets plus dotted overrides.
+
+``load_config("demo")`` reads ``gausstr/configs/demo.yaml`` (the repository's ``configs/``
+folder); ``load_config("path/to/run.yaml")`` reads any file. A YAML file may start from another
+with ``base: <preset or path>``. Overrides are ``"section.key=value"`` strings whose values are
+parsed as YAML (``model.num_queries=200``, ``train.lr_steps=[16]``, ``data.root=/data``).
+
+Every key is checked: an unknown key, a value of the wrong type or a missing file raises
+:class:`gausstr.errors.ConfigError` naming the key or the path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Union
+
+import yaml
+
+from .errors import ConfigError
+
+__all__ = [
+    "Config", "ModelConfig", "RenderConfig", "VocabConfig", "DataConfig", "TrainConfig",
+    "EvalConfig", "load_config", "config_from_dict", "config_to_dict", "save_config",
+    "preset_names", "PRESET_DIR",
+]
+
+PRESET_DIR = Path(__file__).resolve().parent / "configs"
+
+# Occ3D-nuScenes volume: x_min, y_min, z_min, x_max, y_max, z_max (metres).
+OCC3D_RANGE = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)
+
+
+@dataclass
+class ViTConfig:
+    """The DINOv2 ViT used as a frozen backbone (``model.feature_source: dinov2``)."""
+
+    embed_dim: int = 768
+    depth: int = 12
+    num_heads: int = 12
+    mlp_ratio: float = 4.0
+    patch_size: int = 14
+    num_registers: int = 4
+    pretrained_size: int = 518  # the image size the checkpoint's position embedding was made for
+    checkpoint: str = ""  # local state-dict file in facebookresearch/dinov2's key layout
+
+
+@dataclass
+class RenderConfig:
+    """Splatting of Gaussians into the cameras (``gausstr.render``)."""
+
+    backend: str = "auto"  # auto | torch | gsplat
+    near: float = 0.1  # metres
+    far: float = 100.0  # metres
+    tile_size: int = 16  # pixels
+    chunk_tiles: int = 0  # 0: the backend chooses
+    chunk_channels: int = 0  # 0: all channels at once
+
+
+@dataclass
+class ModelConfig:
+    """The GaussTR network (``gausstr.model``)."""
+
+    feature_source: str = "precomputed"  # precomputed | dinov2
+    feature_dim: int = 768  # width C of the VFM features (768 Talk2DINO, 512 FeatUp)
+    patch_size: int = 14  # pixels per feature-map cell
+    vit: ViTConfig = field(default_factory=ViTConfig)
+    embed_dim: int = 256
+    neck_channels: int = 256
+    num_layers: int = 3
+    num_queries: int = 300  # per view
+    num_heads: int = 8
+    num_levels: int = 4
+    num_points: int = 4
+    ffn_dim: int = 2048
+    dropout: float = 0.1
+    global_self_attention: bool = False  # False: self-attention within each view (published)
+    reapply_regression: bool = True  # official head quirk, see REFERENCE.md
+    depth_max: float = 51.2  # metres; depth maps are clamped to this
+    scale_range: float = 15.0  # scale = (1 + scale_range * sigmoid) * d * scale_factor / f_x
+    scale_factor: float = 7.5
+    pca_dim: int = 128  # 0 disables the PCA reduction of the feature loss
+    feat_loss_weight: float = 5.0
+    depth_loss_weight: float = 1.0
+    l1_loss_weight: float = 0.2
+    seg_classes: int = 0  # 0: no auxiliary segmentation head (FeatUp config: 26)
+    seg_loss_weight: float = 1.0
+    render: RenderConfig = field(default_factory=RenderConfig)
+
+
+@dataclass
+class VocabConfig:
+    """Open-vocabulary inference: prompts, text prototypes and the occupancy decision."""
+
+    prototypes: str = ""  # file of text prototypes [K, C] (.pt / .npy); "" -> the dataset's
+    groups: list = field(default_factory=list)  # [] -> REFERENCE.md's 16 groups
+    vol_range: list = field(default_factory=lambda: list(OCC3D_RANGE))
+    voxel_size: float = 0.4  # metres
+    density_threshold: float = 0.04
+    denoise: bool = True
+    denoise_threshold: float = 0.1
+    denoise_temperature: float = 100.0
+    filter_gaussians: bool = False  # Talk2DINO config: True
+    filter_opacity: float = 0.6
+    filter_scale: float = 1.5e-2
+    memory_cap_mb: int = 512
+
+
+@dataclass
+class DataConfig:
+    """Where the data lives and how images are augmented (``gausstr.data``)."""
+
+    index: str = "data/demo"  # index directory written by `gausstr synth` / `gausstr prepare`
+    dataroot: str = ""  # base of relative image paths ("" -> the index directory)
+    occ_root: str = ""  # Occ3D gts/ ("" -> paths as written in the index)
+    depth_dir: str = ""  # per-image depth .npy ("" -> the index's own)
+    feature_dir: str = ""  # per-image feature .npy ("" -> the index's own)
+    seg_dir: str = ""  # per-image auxiliary masks ("" -> none)
+    train_split: str = "train"
+    val_split: str = "val"
+    image_size: list = field(default_factory=lambda: [504, 896])  # network input (H, W), pixels
+    resize: float = 0.56  # resize factor of the original image before the crop
+    random_crop: bool = True  # random horizontal crop offset in training (centred at test)
+    flip: bool = False
+    batch_size: int = 1  # frames per process
+    num_workers: int = 0
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation (``gausstr.engine``)."""
+
+    epochs: int = 24
+    max_iters: int = 0  # > 0 stops after this many optimizer steps
+    lr: float = 2e-4
+    weight_decay: float = 5e-3
+    warmup_iters: int = 200
+    warmup_ratio: float = 1e-3
+    lr_steps: list = field(default_factory=lambda: [16])  # epochs where lr is multiplied by 0.1
+    grad_clip: float = 35.0
+    accumulate: int = 1
+    amp: bool = True  # mixed precision on CUDA (ignored on CPU)
+    log_interval: int = 10
+    checkpoint_interval: int = 500  # iterations
+    keep_checkpoints: int = 2
+
+
+@dataclass
+class EvalConfig:
+    """Evaluation (``gausstr.metrics``)."""
+
+    mask: str = "camera"  # camera | lidar | both | none
+    batch_size: int = 1
+
+
+@dataclass
+class Config:
+    name: str = "custom"
+    seed: int = 0
+    device: str = "auto"  # auto | cpu | cuda | cuda:N
+    model: ModelConfig = field(default_factory=ModelConfig)
+    vocab: VocabConfig = field(default_factory=VocabConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def preset_names() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
+
+
+def _resolve(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") or p.exists():
+        if not p.is_file():
+            raise ConfigError(f"config file not found: {p} (give a YAML path or one of the "
+                              f"presets: {', '.join(preset_names())})")
+        return p
+    preset = PRESET_DIR / f"{name_or_path}.yaml"
+    if not preset.is_file():
+        raise ConfigError(f"unknown config preset '{name_or_path}' (presets: "
+                          f"{', '.join(preset_names())}; or give a path to a YAML file)")
+    return preset
+
+
+def _read_yaml(path: Path, seen: tuple = ()) -> dict:
+    if path.resolve() in seen:
+        raise ConfigError(f"config {path}: 'base' chain loops back to itself")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config {path} is not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config {path} must be a mapping of sections, got {type(data).__name__}")
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    local = path.parent / str(base)
+    base_path = local if local.is_file() else _resolve(base)
+    merged = _read_yaml(base_path, seen + (path.resolve(),))
+    return _deep_merge(merged, data)
+
+
+def _deep_merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _check_type(value: Any, tp: Any, key: str) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _check_type(value, a, key)
+            except ConfigError:
+                pass
+        raise ConfigError(f"config key '{key}': expected {tp}, got {value!r}")
+    if tp is Any:
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"config key '{key}': expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"config key '{key}': expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"config key '{key}': expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"config key '{key}': expected a string, got {value!r}")
+        return value
+    if tp is list or origin is list:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"config key '{key}': expected a list, got {value!r}")
+        return list(value)
+    if tp is dict or origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"config key '{key}': expected a mapping, got {value!r}")
+        return dict(value)
+    return value
+
+
+def _build(cls: type, data: dict, prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"config key '{prefix.rstrip('.')}': expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for k in data:
+        if k not in names:
+            raise ConfigError(f"unknown config key '{prefix}{k}' (known keys of "
+                              f"'{prefix.rstrip('.') or 'config'}': {', '.join(sorted(names))})")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        tp = hints[f.name]
+        v = data[f.name]
+        if dataclasses.is_dataclass(tp):
+            kwargs[f.name] = _build(tp, v, f"{prefix}{f.name}.")
+        else:
+            kwargs[f.name] = _check_type(v, tp, f"{prefix}{f.name}")
+    return cls(**kwargs)
+
+
+def config_from_dict(data: dict) -> Config:
+    """Build a :class:`Config` from a nested dict, checking every key and type."""
+    return _build(Config, data, "")
+
+
+def config_to_dict(cfg: Config) -> dict:
+    """Plain nested dict (YAML / JSON / ``torch.save(weights_only=True)`` safe)."""
+    return dataclasses.asdict(cfg)
+
+
+def _apply_override(data: dict, item: str) -> None:
+    if "=" not in item:
+        raise ConfigError(f"override '{item}' must look like section.key=value")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    try:
+        value = yaml.safe_load(raw) if raw.strip() != "" else ""
+    except yaml.YAMLError:
+        value = raw
+    parts = key.split(".")
+    if not all(parts):
+        raise ConfigError(f"override '{item}': bad key '{key}'")
+    node = data
+    cls: Any = Config
+    for i, p in enumerate(parts):
+        names = {f.name: f for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else {}
+        if p not in names:
+            raise ConfigError(f"unknown config key '{key}' (no '{p}' in "
+                              f"'{'.'.join(parts[:i]) or 'config'}'; known: "
+                              f"{', '.join(sorted(names)) or 'none'})")
+        tp = typing.get_type_hints(cls)[p]
+        if i == len(parts) - 1:
+            if dataclasses.is_dataclass(tp):
+                raise ConfigError(f"override '{key}' names a whole section; set its keys instead")
+            node[p] = value
+        else:
+            if not dataclasses.is_dataclass(tp):
+                raise ConfigError(f"unknown config key '{key}' ('{'.'.join(parts[:i + 1])}' is "
+                                  "not a section)")
+            node = node.setdefault(p, {})
+            cls = tp
+
+
+def load_config(name_or_path: str | Path = "demo", overrides: typing.Iterable[str] = ()) -> Config:
+    """Load a preset (``"demo"``, ``"gausstr_talk2dino"``, ``"gausstr_featup"``) or a YAML file,
+    then apply ``"a.b=value"`` overrides. Raises :class:`ConfigError` naming any bad key."""
+    data = _read_yaml(_resolve(name_or_path))
+    for item in overrides:
+        _apply_override(data, item)
+    return config_from_dict(data)
+
+
+def save_config(cfg: Config, path: str | Path) -> None:
+    """Write ``cfg`` as YAML atomically (temporary file, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+    tmp.replace(path)

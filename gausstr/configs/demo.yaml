@@ -1,0 +1,38 @@
+# demo: the CPU default behind `gausstr demo`, on the built-in synthetic world (gausstr synth).
+# A small GaussTR (same architecture, fewer queries and channels) on precomputed simulated
+# language-aligned features. Tuned so the whole demo finishes in minutes on 2 CPU cores.
+name: demo
+seed: 0
+model:
+  feature_source: precomputed
+  feature_dim: 384
+  patch_size: 8
+  embed_dim: 64
+  num_layers: 2
+  num_queries: 100
+  num_heads: 4
+  num_levels: 4
+  num_points: 4
+  ffn_dim: 256
+  dropout: 0.0
+  pca_dim: 32
+  render:
+    backend: torch
+vocab:
+  prototypes: ""
+data:
+  index: data/demo
+  image_size: [96, 176]
+  resize: 0.11
+  batch_size: 1
+  num_workers: 0
+train:
+  epochs: 4
+  lr: 1.0e-3
+  warmup_iters: 20
+  lr_steps: [3]
+  amp: false
+  log_interval: 5
+  checkpoint_interval: 100
+eval:
+  mask: camera

@@ -1,0 +1,265 @@
+"""The Occ3D-nuScenes occupancy metric (REFERENCE.md, "Data and metric").
+
+A confusion matrix ``[18, 18]`` (rows: ground truth, columns: prediction, int64 voxel counts) is
+accumulated over the voxels selected by a visibility mask (camera by default). From it:
+
+- per-class IoU for the semantic classes 0..16: ``TP / (TP + FP + FN)``, NaN when a class is
+  neither present nor predicted;
+- ``miou``: NaN-mean over the 17 classes 0..16 -- the protocol of GaussTR's published numbers
+  (the always-zero "others" and "other flat" are in the mean);
+- ``miou_15``: NaN-mean over the 15 classes without "others" (0) and "other flat" (12) -- the
+  protocol of most self-supervised peers (SelfOcc, OccNeRF, GaussianOcc, GaussianFlowOcc);
+- ``iou``: geometric IoU, occupied (label != 17) vs free, over the same voxels.
+
+All reported values are percentages. ``OccupancyMetric.all_reduce()`` sums the confusion matrix
+over the ranks of a ``torch.distributed`` process group, so each rank can evaluate its shard.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .classes import FREE, NUM_CLASSES, OCC3D_CLASSES, OTHER_FLAT, OTHERS, PAPER_COLUMNS
+from .errors import GausstrError
+
+__all__ = [
+    "OccupancyMetric", "MASK_MODES", "SEMANTIC_CLASSES", "PEER_CLASSES", "metrics_from_confusion",
+    "format_table", "write_json",
+]
+
+MASK_MODES = ("camera", "lidar", "both", "none")
+SEMANTIC_CLASSES = list(range(FREE))  # 0..16
+PEER_CLASSES = [c for c in SEMANTIC_CLASSES if c not in (OTHERS, OTHER_FLAT)]  # 15 classes
+
+PROTOCOL_17 = "mIoU over 17 classes 0..16 (GaussTR protocol)"
+PROTOCOL_15 = "mIoU over 15 classes, without others/other_flat (SelfOcc/OccNeRF/GaussianOcc protocol)"
+
+
+def _to_tensor(x: Any, name: str) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu()
+    if isinstance(x, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(x))
+    raise GausstrError(f"metric: '{name}' must be a numpy array or a torch tensor, "
+                       f"got {type(x).__name__}")
+
+
+def metrics_from_confusion(conf: np.ndarray | torch.Tensor) -> dict:
+    """Metric dict (percent) from a ``[18, 18]`` confusion matrix (rows gt, columns pred).
+
+    Returns ``{"miou", "miou_15", "iou", "per_class": {name: iou}, "num_voxels"}``; values are
+    floats in [0, 100] or NaN (class never present nor predicted / no voxels at all).
+    """
+    h = np.asarray(conf.cpu().numpy() if isinstance(conf, torch.Tensor) else conf,
+                   dtype=np.float64)
+    if h.shape != (NUM_CLASSES, NUM_CLASSES):
+        raise GausstrError(f"metric: confusion matrix must be [{NUM_CLASSES}, {NUM_CLASSES}], "
+                           f"got {list(h.shape)}")
+    tp = np.diag(h)
+    union = h.sum(0) + h.sum(1) - tp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iou = np.where(union > 0, tp / np.where(union > 0, union, 1.0), np.nan)
+    sem = iou[SEMANTIC_CLASSES]
+    peer = iou[PEER_CLASSES]
+    # geometry: occupied = any class != free
+    occ_tp = h[:FREE, :FREE].sum()
+    occ_fp = h[FREE, :FREE].sum()  # free in gt, occupied predicted
+    occ_fn = h[:FREE, FREE].sum()
+    denom = occ_tp + occ_fp + occ_fn
+    geo = occ_tp / denom if denom > 0 else math.nan
+
+    def nanmean(v: np.ndarray) -> float:
+        return float(np.nanmean(v)) * 100.0 if np.isfinite(v).any() else math.nan
+
+    return {
+        "miou": nanmean(sem),
+        "miou_15": nanmean(peer),
+        "iou": float(geo) * 100.0 if not math.isnan(geo) else math.nan,
+        "per_class": {OCC3D_CLASSES[c]: float(iou[c]) * 100.0 for c in SEMANTIC_CLASSES},
+        "num_voxels": int(h.sum()),
+    }
+
+
+class OccupancyMetric:
+    """Accumulating Occ3D metric.
+
+    Args:
+        mask: which voxels count: ``"camera"`` (``mask_camera``, the standard), ``"lidar"``,
+            ``"both"`` (camera AND lidar) or ``"none"`` (every voxel).
+
+    ``update(pred, gt, mask_camera=None, mask_lidar=None)`` takes integer labels ``[B, X, Y, Z]``
+    or unbatched ``[X, Y, Z]`` (Occ3D: ``[200, 200, 16]``, values 0..17) as numpy arrays or
+    tensors, masks as bool arrays of the same shape. ``compute()`` returns percentages.
+    """
+
+    def __init__(self, mask: str = "camera"):
+        if mask not in MASK_MODES:
+            raise GausstrError(f"metric: unknown mask '{mask}' (choose one of "
+                               f"{', '.join(MASK_MODES)})")
+        self.mask = mask
+        self.confusion = torch.zeros(NUM_CLASSES, NUM_CLASSES, dtype=torch.int64)
+        self.num_samples = 0
+
+    def reset(self) -> None:
+        self.confusion.zero_()
+        self.num_samples = 0
+
+    def _select(self, shape: torch.Size, mask_camera, mask_lidar) -> torch.Tensor | None:
+        def get(m, name):
+            if m is None:
+                raise GausstrError(f"metric: mask '{self.mask}' needs '{name}' (pass it to "
+                                   f"update(), or use OccupancyMetric(mask='none'))")
+            m = _to_tensor(m, name)
+            if m.shape != shape:
+                raise GausstrError(f"metric: '{name}' has shape {list(m.shape)}, labels have "
+                                   f"{list(shape)}")
+            return m.bool()
+
+        if self.mask == "none":
+            return None
+        if self.mask == "camera":
+            return get(mask_camera, "mask_camera")
+        if self.mask == "lidar":
+            return get(mask_lidar, "mask_lidar")
+        return get(mask_camera, "mask_camera") & get(mask_lidar, "mask_lidar")
+
+    def update(self, pred, gt, mask_camera=None, mask_lidar=None) -> None:
+        """Add ``pred`` vs ``gt`` (integer labels ``[B, X, Y, Z]`` or ``[X, Y, Z]``, 0..17)."""
+        p = _to_tensor(pred, "pred")
+        g = _to_tensor(gt, "gt")
+        if p.shape != g.shape:
+            raise GausstrError(f"metric: prediction shape {list(p.shape)} differs from ground "
+                               f"truth shape {list(g.shape)}")
+        if p.dim() not in (3, 4):
+            raise GausstrError(f"metric: labels must be [B, X, Y, Z] or [X, Y, Z], got "
+                               f"{list(p.shape)}")
+        if p.is_floating_point() or g.is_floating_point() or p.dtype == torch.bool:
+            raise GausstrError("metric: labels must be integer class ids 0..17 (got "
+                               f"{p.dtype} / {g.dtype}); take the argmax first")
+        sel = self._select(p.shape, mask_camera, mask_lidar)
+        n = 1 if p.dim() == 3 else int(p.shape[0])
+        p = p.long()
+        g = g.long()
+        if sel is not None:
+            p, g = p[sel], g[sel]
+        else:
+            p, g = p.reshape(-1), g.reshape(-1)
+        if p.numel():
+            lo = min(int(p.min()), int(g.min()))
+            hi = max(int(p.max()), int(g.max()))
+            if lo < 0 or hi >= NUM_CLASSES:
+                raise GausstrError(f"metric: labels must lie in 0..{NUM_CLASSES - 1}, found "
+                                   f"values in [{lo}, {hi}]")
+            self.confusion += torch.bincount(g * NUM_CLASSES + p, minlength=NUM_CLASSES ** 2
+                                             ).view(NUM_CLASSES, NUM_CLASSES)
+        self.num_samples += n
+
+    def merge(self, other: OccupancyMetric) -> OccupancyMetric:
+        """Add another metric's counts into this one (same mask mode); returns self."""
+        if other.mask != self.mask:
+            raise GausstrError(f"metric: cannot merge mask '{other.mask}' into '{self.mask}'")
+        self.confusion += other.confusion
+        self.num_samples += other.num_samples
+        return self
+
+    def all_reduce(self) -> OccupancyMetric:
+        """Sum the counts over all ranks of the default ``torch.distributed`` group (no-op when
+        it is not initialised). Every rank ends with the global counts; returns self."""
+        import torch.distributed as dist
+
+        if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+            return self
+        backend = dist.get_backend()
+        dev = torch.device("cuda", torch.cuda.current_device()) if backend == "nccl" \
+            else torch.device("cpu")
+        buf = torch.cat([self.confusion.reshape(-1),
+                         torch.tensor([self.num_samples], dtype=torch.int64)]).to(dev)
+        dist.all_reduce(buf)
+        buf = buf.cpu()
+        self.confusion = buf[:-1].reshape(NUM_CLASSES, NUM_CLASSES).clone()
+        self.num_samples = int(buf[-1])
+        return self
+
+    def compute(self) -> dict:
+        """``{"miou", "miou_15", "iou", "per_class": {name: iou}, "num_voxels", "num_samples",
+        "mask", "protocols"}``; IoUs in percent (NaN for a class never seen nor predicted)."""
+        out = metrics_from_confusion(self.confusion)
+        out["num_samples"] = self.num_samples
+        out["mask"] = self.mask
+        out["protocols"] = {"miou": PROTOCOL_17, "miou_15": PROTOCOL_15,
+                            "iou": "geometric IoU, occupied vs free"}
+        return out
+
+    def state_dict(self) -> dict:
+        return {"mask": self.mask, "confusion": self.confusion.clone(),
+                "num_samples": self.num_samples}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.mask = state["mask"]
+        self.confusion = state["confusion"].clone().to(torch.int64)
+        self.num_samples = int(state["num_samples"])
+
+    def table(self, title: str | None = None) -> str:
+        return format_table(self.compute(), title=title)
+
+
+def _fmt(v: float) -> str:
+    return "  nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:5.2f}"
+
+
+def format_table(results: dict | list[tuple[str, dict]], title: str | None = None) -> str:
+    """A text table in the paper's column order: method, IoU, mIoU (17 classes, GaussTR's
+    protocol), mIoU (15 classes, peers' protocol), then per-class IoU of
+    ``gausstr.classes.PAPER_COLUMNS``. ``results`` is one ``compute()`` dict or a list of
+    ``(method name, dict)`` rows."""
+    rows = [("", results)] if isinstance(results, dict) else list(results)
+    short = {"construction_vehicle": "const_veh", "driveable_surface": "drv_surf",
+             "traffic_cone": "tr_cone", "motorcycle": "motorcyc", "pedestrian": "pedestr",
+             "vegetation": "vegetat"}
+    names = [short.get(OCC3D_CLASSES[c], OCC3D_CLASSES[c]) for c in PAPER_COLUMNS]
+    head = ["method", "IoU", "mIoU17", "mIoU15"] + names
+    mw = max([6] + [len(n) for n, _ in rows])
+    widths = [mw] + [max(5, len(h)) for h in head[1:]]
+    lines = []
+    if title:
+        lines.append(title)
+    lines.append(" | ".join(h.ljust(w) if i == 0 else h.rjust(w)
+                            for i, (h, w) in enumerate(zip(head, widths))))
+    lines.append("-+-".join("-" * w for w in widths))
+    for name, r in rows:
+        vals = [r["iou"], r["miou"], r["miou_15"]] + [r["per_class"][OCC3D_CLASSES[c]]
+                                                      for c in PAPER_COLUMNS]
+        lines.append(" | ".join([name.ljust(widths[0])] + [_fmt(v).rjust(w) for v, w in
+                                                           zip(vals, widths[1:])]))
+    mask = rows[0][1].get("mask") if rows else None
+    lines.append(f"mIoU17: {PROTOCOL_17}; mIoU15: {PROTOCOL_15}; IoU: occupied vs free"
+                 + (f"; voxels: mask_{mask}" if mask and mask != "none" else "; all voxels")
+                 + "; values in %")
+    return "\n".join(lines)
+
+
+def _jsonable(v):
+    if isinstance(v, float) and math.isnan(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    return v
+
+
+def write_json(path: str | os.PathLike, results: dict) -> Path:
+    """Write ``results`` as JSON atomically (NaN becomes null); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(_jsonable(results), indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+    return path

@@ -142,6 +142,9 @@ class TrainConfig:
     lr_steps: list = field(default_factory=lambda: [16])  # epochs where lr is multiplied by 0.1
     grad_clip: float = 35.0
     accumulate: int = 1
+    # frames per forward pass: 1 gives per-frame losses (the reference ran 1 frame per GPU) and
+    # makes results independent of how the global batch is split over processes; 0: whole batch
+    forward_batch: int = 1
     amp: bool = True  # mixed precision on CUDA (ignored on CPU)
     log_interval: int = 10
     checkpoint_interval: int = 500  # iterations

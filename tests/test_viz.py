@@ -1,0 +1,282 @@
+"""Visualisation: the drawing functions on hand-made arrays, and `gausstr viz` / `query` end to end."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from gausstr.classes import FREE, OCC3D_COLORS
+from gausstr.errors import GausstrError
+from gausstr.viz import (
+    NUSCENES_CAMERAS,
+    UNOBSERVED_COLOR,
+    bev_image,
+    bev_labels,
+    pca_colors,
+    plot_activation,
+    plot_bev,
+    plot_gaussians,
+    plot_images,
+    plot_renders,
+    plot_voxels_3d,
+    view_layout,
+)
+from gausstr.viz.draw import _surface
+
+V, H, W = 6, 24, 40
+
+
+def _rng(seed=0):
+    return np.random.default_rng(seed)
+
+
+def _scene(shape=(200, 200, 16)):
+    """Road everywhere at z=1, a few boxes on it."""
+    sem = np.full(shape, FREE, np.uint8)
+    sem[:, :, 1] = 11
+    sem[120:140, 90:100, 1:5] = 4
+    sem[10:30, 10:30, 1:12] = 16
+    return sem
+
+
+def _no_leftovers(folder, keep=()):
+    names = sorted(p.name for p in folder.iterdir())
+    assert names == sorted(keep), names
+
+
+CASES = {
+    "images": lambda p, **kw: plot_images(torch.rand(V, 3, H, W), p, **kw),
+    "images_uint8_hwc": lambda p, **kw: plot_images(
+        _rng().integers(0, 255, (V, H, W, 3), dtype=np.uint8), p, **kw),
+    "images_4views": lambda p, **kw: plot_images(torch.rand(4, 3, H, W), p, **kw),
+    "renders": lambda p, **kw: plot_renders(
+        torch.rand(V, H, W) * 30, torch.rand(V, H, W) * 30, torch.randn(V, 8, H, W),
+        torch.randn(V, 8, H // 8, W // 8), p, **kw),
+    "bev": lambda p, **kw: plot_bev(_scene(), _scene(), p, **kw),
+    "bev_pred_only_masked": lambda p, **kw: plot_bev(
+        torch.from_numpy(_scene()), None, p, mask=np.ones((200, 200, 16), bool), **kw),
+    "voxels_3d": lambda p, **kw: plot_voxels_3d(_scene(), _scene(), p, **kw),
+    "voxels_3d_empty": lambda p, **kw: plot_voxels_3d(
+        np.full((20, 20, 4), FREE, np.uint8), None, p, **kw),
+    "gaussians_labels": lambda p, **kw: plot_gaussians(
+        torch.rand(500, 3) * 80 - 40, torch.randint(0, 18, (500,)), p,
+        opacities=torch.rand(500), **kw),
+    "gaussians_colors": lambda p, **kw: plot_gaussians(
+        _rng().uniform(-40, 40, (300, 3)), _rng().uniform(0, 1, (300, 3)), p, **kw),
+    "activation": lambda p, **kw: plot_activation(
+        torch.rand(V, 3, H, W), torch.rand(V, H, W), torch.rand(200, 200), "car", p, **kw),
+    "activation_no_images": lambda p, **kw: plot_activation(
+        None, torch.rand(V, 6, 10), torch.rand(50, 50), "traffic light", p, **kw),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_writes_png_of_requested_size(name, tmp_path):
+    path = tmp_path / "sub" / f"{name}.png"
+    out = CASES[name](path, figsize=(6.0, 4.0), dpi=50)
+    assert out == path
+    with Image.open(path) as im:
+        assert im.format == "PNG"
+        assert im.size == (300, 200)
+        a = np.asarray(im.convert("RGB"))
+    assert a.std() > 1.0  # something was drawn
+    _no_leftovers(path.parent, [path.name])
+
+
+def test_default_sizes_are_reasonable(tmp_path):
+    p = plot_bev(_scene(), _scene(), tmp_path / "b.png")
+    with Image.open(p) as im:
+        w, h = im.size
+    assert 600 <= w <= 2000 and 300 <= h <= 1200
+
+
+def _bev_reference(sem, mask=None):
+    """Brute force: scan every column from the top."""
+    X, Y, Z = sem.shape
+    out = np.full((X, Y), FREE, np.int64)
+    for x in range(X):
+        for y in range(Y):
+            for z in range(Z - 1, -1, -1):
+                if sem[x, y, z] < FREE and (mask is None or mask[x, y, z]):
+                    out[x, y] = sem[x, y, z]
+                    break
+    return out
+
+
+def test_bev_labels_match_brute_force():
+    rng = _rng(1)
+    sem = rng.integers(0, 18, (13, 11, 7)).astype(np.uint8)
+    sem[rng.uniform(size=sem.shape) < 0.7] = FREE
+    sem[0, 0] = FREE  # an empty column
+    sem[1, 1, 3] = 255  # "ignore" counts as free
+    mask = rng.uniform(size=sem.shape) < 0.6
+    np.testing.assert_array_equal(bev_labels(sem), _bev_reference(np.minimum(sem, FREE)))
+    np.testing.assert_array_equal(bev_labels(sem, mask),
+                                  _bev_reference(np.minimum(sem, FREE), mask))
+    # oriented picture: row 0 = front (largest x), column 0 = left (largest y)
+    rgb = bev_image(sem)
+    lab = _bev_reference(np.minimum(sem, FREE))
+    cols = np.asarray(OCC3D_COLORS, np.uint8)
+    assert rgb.shape == (13, 11, 3)
+    np.testing.assert_array_equal(rgb[0, 0], cols[lab[-1, -1]])
+    np.testing.assert_array_equal(rgb[-1, 0], cols[lab[0, -1]])
+    np.testing.assert_array_equal(rgb, cols[lab][::-1, ::-1])
+
+
+def test_bev_mask_marks_unobserved_columns_grey():
+    sem = _scene((10, 10, 4))
+    mask = np.ones(sem.shape, bool)
+    mask[:, :3] = False  # y index 0..2 = the right-hand side
+    rgb = bev_image(sem, mask)
+    assert (rgb[:, -3:] == UNOBSERVED_COLOR).all()
+    assert (rgb[:, :-3] == OCC3D_COLORS[11]).all()
+
+
+def _color_pixels(a, rgb):
+    ys, xs = np.nonzero((a == np.asarray(rgb, np.uint8)).all(axis=2))
+    return ys, xs
+
+
+def test_bev_png_shows_topmost_class_in_the_right_place(tmp_path):
+    """Quadrants with different classes stacked: the PNG must show the top ones, front up,
+    left left, and none of the covered classes."""
+    sem = np.full((200, 200, 16), FREE, np.uint8)
+    sem[:, :, 0] = 11  # road under everything: covered
+    sem[:, :, 2] = 13  # sidewalk: covered too
+    front, left = slice(100, 200), slice(100, 200)
+    back, right = slice(0, 100), slice(0, 100)
+    top = {"front_left": 4, "front_right": 15, "back_left": 16, "back_right": 10}
+    sem[front, left, 5] = top["front_left"]
+    sem[front, right, 9] = top["front_right"]
+    sem[back, left, 3] = top["back_left"]
+    sem[back, right, 12] = top["back_right"]
+    sem[front, left, 4] = 7  # below the car: covered
+    path = plot_bev(sem, None, tmp_path / "bev.png", figsize=(6, 4), dpi=100)
+    a = np.asarray(Image.open(path).convert("RGB"))
+    med = {}
+    for k, c in top.items():
+        ys, xs = _color_pixels(a, OCC3D_COLORS[c])
+        assert len(ys) > 1500, (k, len(ys))  # a quadrant, not just a legend patch
+        med[k] = (np.median(ys), np.median(xs))
+    for c in (11, 13, 7):  # covered classes: neither drawn nor in the legend
+        assert len(_color_pixels(a, OCC3D_COLORS[c])[0]) == 0, c
+    assert med["front_left"][0] < med["back_left"][0]  # front is up
+    assert med["front_right"][0] < med["back_right"][0]
+    assert med["front_left"][1] < med["front_right"][1]  # left is left
+    assert med["back_left"][1] < med["back_right"][1]
+
+
+def test_view_layout_nuscenes():
+    rows, cols, pos = view_layout(6)
+    assert (rows, cols) == (2, 3)
+    placed = {NUSCENES_CAMERAS[i]: pos[i] for i in range(6)}
+    assert placed == {"CAM_FRONT_LEFT": (0, 0), "CAM_FRONT": (0, 1), "CAM_FRONT_RIGHT": (0, 2),
+                      "CAM_BACK_LEFT": (1, 0), "CAM_BACK": (1, 1), "CAM_BACK_RIGHT": (1, 2)}
+    names = ["back_right", "CAM_FRONT", "front_left", "BACK", "back_left", "CAM_FRONT_RIGHT"]
+    _, _, pos = view_layout(6, names)
+    assert pos == [(1, 2), (0, 1), (0, 0), (1, 1), (1, 0), (0, 2)]
+    assert view_layout(4)[:2] == (2, 3)
+    assert view_layout(2)[:2] == (1, 2)
+    with pytest.raises(GausstrError, match="names"):
+        view_layout(6, ["a"])
+
+
+def test_pca_colors_are_shared_between_target_and_render():
+    rng = _rng(2)
+    tf = rng.normal(size=(2, 16, 3, 5))
+    # rendered = the target upsampled x4 and scaled per pixel: same directions -> same colours
+    up = np.repeat(np.repeat(tf, 4, axis=2), 4, axis=3)
+    scale = rng.uniform(0.1, 3.0, size=(2, 1, 12, 20))
+    t_rgb, r_rgb = pca_colors(tf, [up * scale])
+    assert t_rgb.shape == (2, 3, 5, 3) and r_rgb.shape == (2, 12, 20, 3)
+    np.testing.assert_allclose(r_rgb, np.repeat(np.repeat(t_rgb, 4, axis=1), 4, axis=2),
+                               atol=1e-5)
+    assert 0.0 <= r_rgb.min() and r_rgb.max() <= 1.0
+    # zero vectors (nothing rendered) are black
+    z = up.copy()
+    z[:, :, :2] = 0
+    assert (pca_colors(tf, [z])[1][:, :2] == 0).all()
+    with pytest.raises(GausstrError, match="channels"):
+        pca_colors(tf, [rng.normal(size=(2, 15, 4, 4))])
+
+
+def test_pca_colors_first_component_follows_the_main_variation():
+    """Features varying along one direction: the red channel must order pixels by it."""
+    rng = _rng(3)
+    t = np.linspace(-1, 1, 30)
+    d = rng.normal(size=8)
+    d /= np.linalg.norm(d)
+    base = np.zeros(8)
+    base[0] = 3.0
+    feats = base[None] + t[:, None] * d[None] * 2 + 1e-3 * rng.normal(size=(30, 8))
+    tf = feats.T.reshape(1, 8, 5, 6)
+    rgb = pca_colors(tf, normalize=False, q=0.0)[0].reshape(-1, 3)
+    r = rgb[:, 0]
+    corr = np.corrcoef(r, t)[0, 1]
+    assert abs(corr) > 0.99
+
+
+def test_surface_voxels_match_brute_force():
+    rng = _rng(4)
+    sem = np.where(rng.uniform(size=(9, 8, 5)) < 0.6, 4, FREE).astype(np.int64)
+    idx, lab = _surface(sem)
+    occ = sem != FREE
+    ref = []
+    for x, y, z in np.argwhere(occ):
+        nb = [(x + 1, y, z), (x - 1, y, z), (x, y + 1, z), (x, y - 1, z), (x, y, z + 1)]
+        if any(not (0 <= a < 9 and 0 <= b < 8 and 0 <= c < 5) or not occ[a, b, c]
+               for a, b, c in nb):
+            ref.append((x, y, z))
+    assert sorted(map(tuple, idx.tolist())) == sorted(ref)
+    assert (lab == 4).all()
+
+
+def test_bad_shapes_raise_clear_errors_and_write_nothing(tmp_path):
+    p = tmp_path / "x.png"
+    with pytest.raises(GausstrError, match="pred"):
+        plot_bev(np.zeros((200, 200)), None, p)
+    with pytest.raises(GausstrError, match="gt"):
+        plot_bev(_scene(), _scene((10, 10, 4)), p)
+    with pytest.raises(GausstrError, match="means"):
+        plot_gaussians(np.zeros((5, 2)), np.zeros(5), p)
+    with pytest.raises(GausstrError, match="labels"):
+        plot_gaussians(np.zeros((5, 3)), np.zeros(4), p)
+    with pytest.raises(GausstrError, match="view counts"):
+        plot_renders(np.zeros((6, 4, 4)), np.zeros((5, 4, 4)), np.zeros((6, 3, 4, 4)),
+                     np.zeros((6, 3, 2, 2)), p)
+    with pytest.raises(GausstrError, match="images"):
+        plot_images(np.zeros((6, 4, 4)), p)
+    with pytest.raises(GausstrError, match="act_maps"):
+        plot_activation(None, np.zeros((6, 4)), np.zeros((4, 4)), "car", p)
+    _no_leftovers(tmp_path)
+
+
+def test_failed_write_leaves_no_partial_file(tmp_path, monkeypatch):
+    from matplotlib.figure import Figure
+
+    p = tmp_path / "bev.png"
+    plot_bev(_scene((20, 20, 4)), None, p, figsize=(3, 2), dpi=40)
+    good = p.read_bytes()
+
+    def broken(self, f, **kw):
+        f.write(b"\x89PNG half")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(Figure, "savefig", broken)
+    with pytest.raises(OSError, match="disk full"):
+        plot_bev(_scene((20, 20, 4)), None, p)
+    with pytest.raises(OSError, match="disk full"):
+        plot_images(np.zeros((6, 3, 4, 4)), tmp_path / "new.png")
+    assert p.read_bytes() == good  # the old picture is intact
+    _no_leftovers(tmp_path, ["bev.png"])
+
+
+def test_voxels_3d_full_grid(tmp_path):
+    """A realistic full-size scene (the demo's grid) goes through; speed is in the benchmark."""
+    sem = _scene()
+    sem[60:70, :, 1:6] = 15
+    p = plot_voxels_3d(sem, sem, tmp_path / "v.png", mask=np.ones(sem.shape, bool))
+    a = np.asarray(Image.open(p).convert("RGB"))
+    assert a.shape[0] > 100

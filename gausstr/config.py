@@ -46,6 +46,8 @@ class ViTConfig:
     num_registers: int = 4
     pretrained_size: int = 518  # the image size the checkpoint's position embedding was made for
     checkpoint: str = ""  # local state-dict file in facebookresearch/dinov2's key layout
+    interpolate_antialias: bool = True  # pos-embed interpolation of the _reg hub models
+    interpolate_offset: float = 0.0  # (older non-register models: False, 0.1)
 
 
 @dataclass
@@ -82,6 +84,7 @@ class ModelConfig:
     depth_max: float = 51.2  # metres; depth maps are clamped to this
     scale_range: float = 15.0  # scale = (1 + scale_range * sigmoid) * d * scale_factor / f_x
     scale_factor: float = 7.5
+    scale_focal: str = "original"  # f_x of the scale rule: original cam2img (authors) | augmented
     pca_dim: int = 128  # 0 disables the PCA reduction of the feature loss
     feat_loss_weight: float = 5.0
     depth_loss_weight: float = 1.0

@@ -95,6 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default=None)
     p.add_argument("--out", default="query_out")
     p.add_argument("--device", default=None)
+    p.add_argument("--prototypes", default=None,
+                   help="text prototypes file (.pt with 'prompts') holding the queried prompts")
 
     p = subs["viz"]
     p.add_argument("--checkpoint", "-k", default=None)

@@ -280,3 +280,58 @@ def test_voxels_3d_full_grid(tmp_path):
     p = plot_voxels_3d(sem, sem, tmp_path / "v.png", mask=np.ones(sem.shape, bool))
     a = np.asarray(Image.open(p).convert("RGB"))
     assert a.shape[0] > 100
+
+
+# --------------------------------------------------------------------------------- CLI helpers
+
+
+def test_resolve_sample():
+    from gausstr.viz.cli import resolve_sample
+
+    toks = ["a1", "b2", "7"]
+    assert resolve_sample(toks, "b2") == 1
+    assert resolve_sample(toks, "7") == 2  # a token wins over a position
+    assert resolve_sample(toks, "0") == 0
+    assert resolve_sample(toks, -1) == 2
+    with pytest.raises(GausstrError, match="3 samples"):
+        resolve_sample(toks, "5")
+    with pytest.raises(GausstrError, match="neither a sample token"):
+        resolve_sample(toks, "zz")
+
+
+def test_text_prototypes_known_new_and_unknown():
+    from gausstr.data.synth.text import FALLBACK_MODEL, fallback_embedding
+    from gausstr.viz.cli import text_prototypes
+
+    protos = torch.randn(3, 384)
+    prompts = ["car", "road", "Traffic Light"]
+    got = text_prototypes(["traffic light", "car"], protos, prompts, None)
+    torch.testing.assert_close(got, protos[[2, 0]])
+    # an unknown prompt with the synthetic world's (fallback) encoder: embedded
+    got = text_prototypes(["car", "fire hydrant"], protos, prompts, FALLBACK_MODEL)
+    torch.testing.assert_close(got[0], protos[0])
+    torch.testing.assert_close(got[1], torch.from_numpy(fallback_embedding("fire hydrant")))
+    # an unknown prompt and prototypes of some other model: a clear message naming the fix
+    with pytest.raises(GausstrError, match=r"'zebra crossing' not in the vocabulary.*--prototypes"):
+        text_prototypes(["zebra crossing"], protos, prompts, "openai/clip-vit-base-patch16")
+    with pytest.raises(GausstrError, match="--prototypes"):
+        text_prototypes(["zebra crossing"], protos, prompts, None)
+    with pytest.raises(GausstrError, match="384-d"):
+        text_prototypes(["zebra"], torch.randn(3, 16), prompts, FALLBACK_MODEL)
+
+
+def test_gaussian_classes_follow_groups():
+    from types import SimpleNamespace
+
+    from gausstr.viz.cli import gaussian_classes
+
+    vocab = SimpleNamespace(groups=[["car"], ["building", "pole"], ["sky"]],
+                            group_labels=[4, 15, FREE])
+    prompts = ["pole", "car", "sky", "building"]
+    protos = torch.eye(4) * 10
+    feats = torch.stack([protos[1], protos[0], protos[3], protos[2]])  # car, pole, building, sky
+    got = gaussian_classes(feats, protos, vocab, prompts)
+    assert got.tolist() == [4, 15, 15, FREE]
+    with pytest.raises(GausstrError, match="no prototype"):
+        gaussian_classes(feats, protos, SimpleNamespace(groups=[["tree"]], group_labels=[16]),
+                         prompts)

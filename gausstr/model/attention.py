@@ -1,0 +1,139 @@
+"""Multi-scale deformable attention (Deformable DETR), pure PyTorch.
+
+:func:`multi_scale_deformable_attention` is the sampling core with the signature shared by the
+common implementations (mmcv's ``multi_scale_deformable_attn_pytorch``, the CUDA kernels), so it
+can be checked against them. :class:`MSDeformAttn` is the attention module with the standard
+parameterisation and initialisation; its parameter names and shapes are those of mmcv's
+``MultiScaleDeformableAttention`` (``sampling_offsets``, ``attention_weights``, ``value_proj``,
+``output_proj``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["multi_scale_deformable_attention", "MSDeformAttn"]
+
+
+def multi_scale_deformable_attention(value: Tensor, spatial_shapes: Sequence[tuple[int, int]],
+                                     sampling_locations: Tensor,
+                                     attention_weights: Tensor) -> Tensor:
+    """Bilinearly sample every level at the given locations and sum with the given weights.
+
+    Args:
+        value: ``[B, S, heads, D]``: the levels' feature maps flattened row-major (``y`` major,
+            ``x`` minor) and concatenated, ``S = sum(h_l * w_l)``.
+        spatial_shapes: ``[(h_l, w_l), ...]`` of the ``L`` levels (cells), a sequence of int
+            pairs or an int tensor ``[L, 2]``.
+        sampling_locations: ``[B, Q, heads, L, P, 2]`` normalised ``(x, y)`` in ``[0, 1]`` of
+            each level's map (0 and 1 are the map's outer edges, cell centres sit at
+            ``(i + 0.5) / w``: ``align_corners=False``); outside the map the value is zero.
+        attention_weights: ``[B, Q, heads, L, P]`` weights of the samples.
+    Returns:
+        ``[B, Q, heads * D]``: per head, the weighted sum of the sampled values (heads major).
+    """
+    B, S, H, D = value.shape
+    _, Q, _, L, P, _ = sampling_locations.shape
+    shapes = [(int(h), int(w)) for h, w in spatial_shapes]
+    if len(shapes) != L:
+        raise ValueError(f"{len(shapes)} spatial shapes for {L} levels of sampling locations")
+    if sum(h * w for h, w in shapes) != S:
+        raise ValueError(f"value has {S} cells but the spatial shapes {shapes} make "
+                         f"{sum(h * w for h, w in shapes)}")
+    values = value.split([h * w for h, w in shapes], dim=1)
+    grids = 2 * sampling_locations - 1
+    sampled = []
+    for lvl, (h, w) in enumerate(shapes):
+        v = values[lvl].flatten(2).transpose(1, 2).reshape(B * H, D, h, w)
+        g = grids[:, :, :, lvl].transpose(1, 2).flatten(0, 1)  # [B*H, Q, P, 2]
+        sampled.append(F.grid_sample(v, g, mode="bilinear", padding_mode="zeros",
+                                     align_corners=False))  # [B*H, D, Q, P]
+    weights = attention_weights.transpose(1, 2).reshape(B * H, 1, Q, L * P)
+    out = (torch.stack(sampled, dim=-2).flatten(-2) * weights).sum(-1)  # [B*H, D, Q]
+    return out.view(B, H * D, Q).transpose(1, 2).contiguous()
+
+
+class MSDeformAttn(nn.Module):
+    """Multi-scale deformable attention with a residual connection.
+
+    ``out = query + dropout(output_proj(MSDA(value_proj(value), ...)))`` where the sampling
+    offsets and the attention weights (softmax over levels x points) are predicted from
+    ``query + query_pos``; every level is sampled around the same reference point, offsets are
+    in cells of each level (divided by the level's ``(w, h)``).
+
+    Args:
+        embed_dim: query width ``E``.
+        num_heads, num_levels, num_points: ``heads``, ``L``, ``P``.
+        value_dim: width of the value maps (default ``embed_dim``).
+        dropout: dropout on the output in training.
+    """
+
+    def __init__(self, embed_dim: int = 256, num_heads: int = 8, num_levels: int = 4,
+                 num_points: int = 4, value_dim: int | None = None, dropout: float = 0.1):
+        super().__init__()
+        if embed_dim % num_heads:
+            raise ValueError(f"embed_dim {embed_dim} is not divisible by num_heads {num_heads}")
+        self.embed_dim, self.num_heads = embed_dim, num_heads
+        self.num_levels, self.num_points = num_levels, num_points
+        self.sampling_offsets = nn.Linear(embed_dim, num_heads * num_levels * num_points * 2)
+        self.attention_weights = nn.Linear(embed_dim, num_heads * num_levels * num_points)
+        self.value_proj = nn.Linear(value_dim or embed_dim, embed_dim)
+        self.output_proj = nn.Linear(embed_dim, embed_dim)
+        self.dropout = nn.Dropout(dropout)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """Deformable DETR's initialisation: zero offset weights, offset biases on a ring of
+        ``num_heads`` directions growing with the point index, zero attention weights,
+        Xavier-uniform value / output projections."""
+        nn.init.zeros_(self.sampling_offsets.weight)
+        thetas = torch.arange(self.num_heads, dtype=torch.float32) * (2.0 * math.pi / self.num_heads)
+        grid = torch.stack([thetas.cos(), thetas.sin()], -1)
+        grid = (grid / grid.abs().max(-1, keepdim=True)[0]).view(self.num_heads, 1, 1, 2)
+        grid = grid.repeat(1, self.num_levels, self.num_points, 1)
+        for i in range(self.num_points):
+            grid[:, :, i, :] *= i + 1
+        with torch.no_grad():
+            self.sampling_offsets.bias.copy_(grid.view(-1))
+        nn.init.zeros_(self.attention_weights.weight)
+        nn.init.zeros_(self.attention_weights.bias)
+        for lin in (self.value_proj, self.output_proj):
+            nn.init.xavier_uniform_(lin.weight)
+            nn.init.zeros_(lin.bias)
+
+    def forward(self, query: Tensor, value: Tensor, reference_points: Tensor,
+                spatial_shapes: Sequence[tuple[int, int]], query_pos: Tensor | None = None) -> Tensor:
+        """
+        Args:
+            query: ``[B, Q, E]``.
+            value: ``[B, S, value_dim]``, the flattened levels (see
+                :func:`multi_scale_deformable_attention`).
+            reference_points: ``[B, Q, 2]`` normalised ``(x, y)`` in ``[0, 1]`` (same on every
+                level).
+            spatial_shapes: ``[(h_l, w_l), ...]``.
+            query_pos: ``[B, Q, E]`` position embedding added to the query for the offsets and
+                weights (not to the residual).
+        Returns:
+            ``[B, Q, E]``.
+        """
+        identity = query
+        if query_pos is not None:
+            query = query + query_pos
+        B, Q, _ = query.shape
+        H, L, P = self.num_heads, self.num_levels, self.num_points
+        v = self.value_proj(value).view(B, value.shape[1], H, -1)
+        offsets = self.sampling_offsets(query).view(B, Q, H, L, P, 2)
+        weights = self.attention_weights(query).view(B, Q, H, L * P).softmax(-1)
+        weights = weights.view(B, Q, H, L, P)
+        shapes = torch.as_tensor([[int(h), int(w)] for h, w in spatial_shapes],
+                                 dtype=offsets.dtype, device=offsets.device)
+        normalizer = shapes.flip(-1)  # (w, h) per level
+        loc = reference_points[:, :, None, None, None, :] + \
+            offsets / normalizer[None, None, None, :, None, :]
+        out = multi_scale_deformable_attention(v, spatial_shapes, loc.to(v.dtype), weights.to(v.dtype))
+        return identity + self.dropout(self.output_proj(out))

@@ -1,0 +1,326 @@
+"""GaussTR: VFM features -> simple FPN -> Gaussian Transformer decoder -> per-layer Gaussian
+heads -> (training) splatting + self-supervised losses / (inference) voxelised open-vocabulary
+occupancy.
+
+Module / parameter names follow the authors' model (``neck``, ``decoder``, ``query_embeds``,
+``gauss_heads``; see ``shared/official/state_dict_keys_*.tsv``) so their weights map 1:1; the
+frozen DINOv2 lives under ``backbone.vit`` (its own key layout is dinov2's).
+
+Loss names returned by ``model(batch)``: ``feat_i`` (5 x cosine feature loss), ``depth_i``
+(SILog + 0.2 L1) and, with ``model.seg_classes > 0``, ``seg_i`` (auxiliary cross-entropy), for
+every decoder layer ``i = 0 .. num_layers - 1``; the training objective is their sum.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from ..config import Config
+from ..data.batch import Batch
+from ..errors import GausstrError
+from . import losses as L
+from .backbone import DINOv2Backbone, DinoVisionTransformer, load_dinov2_weights
+from .decoder import GaussTRDecoder
+from .gaussians import Gaussians
+from .head import GaussianHead
+from .neck import SimpleFPN
+
+__all__ = ["GaussTR", "Prediction", "build_model", "count_parameters"]
+
+
+@dataclass
+class Prediction:
+    """Output of :meth:`GaussTR.predict`.
+
+    Attributes:
+        semantics: ``[B, X, Y, Z]`` uint8 Occ3D labels (17 = free).
+        density: ``[B, X, Y, Z]`` voxelised Gaussian density.
+        gaussians: the last layer's :class:`Gaussians`.
+    """
+
+    semantics: Tensor
+    density: Tensor
+    gaussians: Gaussians
+
+
+def count_parameters(module: nn.Module, trainable_only: bool = True) -> int:
+    """Number of (trainable) parameters of ``module``."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+class GaussTR(nn.Module):
+    """The GaussTR network, built from ``cfg.model`` (see :func:`build_model`).
+
+    Public API (``batch`` is a :class:`gausstr.data.Batch`):
+
+    * ``model(batch, ref_points=None) -> dict[str, Tensor]``: named scalar losses (see the
+      module docstring); the total is their sum.
+    * ``model.gaussians(batch, ref_points=None) -> list[Gaussians]``: one per decoder layer,
+      ``M = V * num_queries`` Gaussians per frame in the ego frame.
+    * ``model.render(batch, gaussians, features=None) -> RenderOutput``: splat into the views.
+    * ``model.predict(batch, prototypes, vocab=None) -> Prediction``.
+    * ``model.activations(batch, prototypes) -> [B, X, Y, Z, K]`` per-prompt activations.
+
+    ``ref_points``: the initial reference points ``[B, V, Q, 2]`` (normalised ``(x, y)`` in
+    [0, 1]); None draws them uniformly at random at every call, as the reference does in both
+    training and testing.
+    """
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        m = cfg.model
+        self.cfg = cfg
+        if m.num_levels != 4:
+            raise GausstrError(f"model.num_levels={m.num_levels}: the simple FPN makes exactly 4 "
+                               "levels; set model.num_levels=4")
+        if m.feature_source not in ("precomputed", "dinov2"):
+            raise GausstrError(f"model.feature_source={m.feature_source!r}: use 'precomputed' "
+                               "(features in the batch) or 'dinov2' (frozen ViT on the images)")
+        if m.embed_dim % m.num_heads:
+            raise GausstrError(f"model.embed_dim={m.embed_dim} is not divisible by "
+                               f"model.num_heads={m.num_heads}")
+        self.backbone = None
+        if m.feature_source == "dinov2":
+            v = m.vit
+            if v.embed_dim != m.feature_dim or v.patch_size != m.patch_size:
+                raise GausstrError(
+                    f"model.vit (embed_dim {v.embed_dim}, patch {v.patch_size}) does not match "
+                    f"model.feature_dim={m.feature_dim} / model.patch_size={m.patch_size}; "
+                    "make them equal")
+            vit = DinoVisionTransformer(v.embed_dim, v.depth, v.num_heads, v.mlp_ratio,
+                                        v.patch_size, v.num_registers, v.pretrained_size,
+                                        v.interpolate_antialias, v.interpolate_offset)
+            self.backbone = DINOv2Backbone(vit)
+        self.neck = SimpleFPN(m.feature_dim, m.neck_channels)
+        self.decoder = GaussTRDecoder(m.num_layers, m.embed_dim, m.num_heads, m.num_levels,
+                                      m.num_points, m.ffn_dim, m.dropout,
+                                      value_dim=m.neck_channels,
+                                      global_self_attention=m.global_self_attention)
+        self.query_embeds = nn.Embedding(m.num_queries, m.embed_dim)
+        seg_in = m.pca_dim if m.pca_dim > 0 else m.feature_dim
+        self.gauss_heads = nn.ModuleList(
+            GaussianHead(m.embed_dim, m.feature_dim, m.seg_classes, seg_in, m.depth_max,
+                         m.scale_range, m.scale_factor, m.reapply_regression, m.scale_focal)
+            for _ in range(m.num_layers))
+        # optional timing of the renderer calls (seconds), filled when a dict is set here
+        self.profile: dict | None = None
+
+    # ------------------------------------------------------------------ inputs
+
+    def extract_features(self, batch: Batch) -> Tensor:
+        """The VFM patch features ``[B*V, C, h, w]`` (float32): the batch's own
+        (``precomputed``) or the frozen DINOv2's on ``batch.images`` (``dinov2``)."""
+        m = self.cfg.model
+        B, V = batch.batch_size, batch.num_views
+        if self.backbone is not None:
+            if batch.images is None:
+                raise GausstrError("model.feature_source=dinov2 needs images in the batch "
+                                   "(batch.images is None)")
+            feats = self.backbone(batch.images.flatten(0, 1))
+        else:
+            if batch.features is None:
+                raise GausstrError("model.feature_source=precomputed needs batch.features "
+                                   "[B, V, C, h, w] (set data.feature_dir, or use "
+                                   "model.feature_source=dinov2 with images)")
+            feats = batch.features.flatten(0, 1).float()
+        if feats.shape[0] != B * V or feats.shape[1] != m.feature_dim:
+            raise GausstrError(f"features have {feats.shape[1]} channels, model.feature_dim is "
+                               f"{m.feature_dim}; make them agree")
+        H, W = batch.image_size
+        h, w = feats.shape[-2:]
+        if (h * m.patch_size, w * m.patch_size) != (H, W):
+            raise GausstrError(f"feature map {h}x{w} x patch {m.patch_size} != image size "
+                               f"{H}x{W}; set model.patch_size / data.image_size consistently")
+        return feats
+
+    def _ref_points(self, batch: Batch, ref_points: Tensor | None, device) -> Tensor:
+        B, V, Q = batch.batch_size, batch.num_views, self.cfg.model.num_queries
+        if ref_points is None:
+            return torch.rand(B * V, Q, 2, device=device)
+        ref_points = ref_points.to(device=device, dtype=torch.float32)
+        if ref_points.shape[-2:] != (Q, 2) or ref_points.numel() != B * V * Q * 2:
+            raise GausstrError(f"ref_points must be [B, V, {Q}, 2] = [{B}, {V}, {Q}, 2], got "
+                               f"{tuple(ref_points.shape)}")
+        return ref_points.reshape(B * V, Q, 2)
+
+    # ------------------------------------------------------------------ network
+
+    def _decode(self, batch: Batch, feats: Tensor, ref_points: Tensor | None) -> list[Gaussians]:
+        B, V = batch.batch_size, batch.num_views
+        if batch.depth is None:
+            raise GausstrError("GaussTR needs depth maps in the batch (batch.depth is None)")
+        levels = self.neck(feats)
+        shapes = [tuple(x.shape[-2:]) for x in levels]
+        value = torch.cat([x.flatten(2) for x in levels], dim=2).transpose(1, 2)
+        query = self.query_embeds.weight[None].expand(B * V, -1, -1)
+        ref = self._ref_points(batch, ref_points, feats.device)
+        hidden, refined, deltas = self.decoder(query, value, ref, shapes,
+                                               [h.regress_head for h in self.gauss_heads], V)
+        out = []
+        image_size = batch.image_size
+        with _no_autocast(feats.device):
+            for head, hd, rf, dl in zip(self.gauss_heads, hidden, refined, deltas):
+                Q = hd.shape[1]
+                g, _ = head(hd.float().view(B, V, Q, -1), rf.float().view(B, V, Q, 2),
+                            dl.float().view(B, V, Q, 3), batch.depth, batch.cam2img,
+                            batch.cam2ego, batch.img_aug_mat, image_size)
+                out.append(g)
+        return out
+
+    def gaussians(self, batch: Batch, ref_points: Tensor | None = None) -> list[Gaussians]:
+        """One :class:`Gaussians` per decoder layer (``[B, V*Q, ...]``, float32, ego frame)."""
+        return self._decode(batch, self.extract_features(batch), ref_points)
+
+    def render(self, batch: Batch, gaussians: Gaussians, features: Tensor | None = None):
+        """Splat ``gaussians`` into the batch's views at the input size.
+
+        Args:
+            features: ``[B, M, C']`` to render instead of ``gaussians.features``.
+        Returns:
+            ``RenderOutput(features [B, V, C', H, W], depth [B, V, H, W] (accumulated
+            ``sum w_i z_i``), alpha [B, V, H, W])``.
+        """
+        from ..render import rasterize
+
+        r = self.cfg.model.render
+        feats = gaussians.features if features is None else features
+        dev = gaussians.means.device
+        if self.profile is not None and dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        t0 = time.perf_counter()
+        with _no_autocast(dev):
+            out = rasterize(gaussians.means, gaussians.quats, gaussians.scales,
+                            gaussians.opacities, feats.float(), batch.cam2img, batch.cam2ego,
+                            image_size=batch.image_size, img_aug_mat=batch.img_aug_mat,
+                            near=r.near, far=r.far, backend=r.backend,
+                            covars=gaussians.covariances, tile_size=r.tile_size,
+                            **_render_extras(r))
+        if self.profile is not None:
+            if dev.type == "cuda":
+                torch.cuda.synchronize(dev)
+            self.profile["render_s"] = self.profile.get("render_s", 0.0) + time.perf_counter() - t0
+        return out
+
+    # ------------------------------------------------------------------ training
+
+    def forward(self, batch: Batch, ref_points: Tensor | None = None) -> dict[str, Tensor]:
+        """Self-supervised losses (named scalars, total = their sum) for ``batch``."""
+        m = self.cfg.model
+        feats = self.extract_features(batch)
+        gaussians = self._decode(batch, feats, ref_points)
+        B, V = batch.batch_size, batch.num_views
+        H, W = batch.image_size
+        if m.seg_classes and batch.seg is None:
+            raise GausstrError(f"model.seg_classes={m.seg_classes} needs auxiliary masks "
+                               "(batch.seg; set data.seg_dir) or set model.seg_classes=0")
+        losses = {}
+        with _no_autocast(feats.device):
+            basis = L.pca_basis(feats, m.pca_dim) if m.pca_dim > 0 else None
+            target = L.upsample_features(L.project_features(feats, basis, dim=1), (H, W))
+            depth = batch.depth.flatten(0, 1).float()
+            for i, (g, head) in enumerate(zip(gaussians, self.gauss_heads)):
+                out = self.render(batch, g, L.project_features(g.features, basis))
+                rendered = out.features.flatten(0, 1)  # [B*V, q, H, W]
+                losses[f"feat_{i}"] = L.feature_loss(rendered, target, m.feat_loss_weight)
+                losses[f"depth_{i}"] = L.depth_loss(out.depth.flatten(0, 1), depth, m.depth_max,
+                                                    m.depth_loss_weight, m.l1_loss_weight)
+                if head.segment_head is not None:
+                    logits = head.segment_head(rendered.movedim(1, -1)).movedim(-1, 1)
+                    losses[f"seg_{i}"] = m.seg_loss_weight * L.seg_loss(
+                        logits, batch.seg.flatten(0, 1))
+        del B, V
+        return losses
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.backbone is not None:
+            self.backbone.train(False)
+        return self
+
+    # ------------------------------------------------------------------ inference
+
+    @torch.no_grad()
+    def predict(self, batch: Batch, prototypes: Tensor, vocab=None,
+                ref_points: Tensor | None = None) -> Prediction:
+        """Open-vocabulary occupancy of the last layer's Gaussians.
+
+        Args:
+            prototypes: ``[K, C]`` text prototypes in the VFM space (one per prompt).
+            vocab: a :class:`gausstr.vocab.Vocabulary` (None: the default 16 groups).
+        Returns:
+            :class:`Prediction` (semantics ``[B, 200, 200, 16]`` uint8 with ``cfg.vocab``).
+        """
+        from .. import vocab as vocab_mod
+
+        g = self.gaussians(batch, ref_points)[-1]
+        if vocab is None:
+            vocab = vocab_mod.Vocabulary.default()
+        self._check_prototypes(prototypes)
+        labels, density = vocab_mod.predict_occupancy(g, prototypes.to(g.features), vocab,
+                                                      self.cfg.vocab)
+        return Prediction(semantics=labels, density=density, gaussians=g)
+
+    @torch.no_grad()
+    def activations(self, batch: Batch, prototypes: Tensor,
+                    ref_points: Tensor | None = None) -> Tensor:
+        """Per-prompt activation grid ``[B, X, Y, Z, K]`` of the last layer's Gaussians."""
+        from .. import vocab as vocab_mod
+
+        g = self.gaussians(batch, ref_points)[-1]
+        self._check_prototypes(prototypes)
+        return vocab_mod.prompt_activations(g, prototypes.to(g.features), self.cfg.vocab)
+
+    def _check_prototypes(self, prototypes: Tensor) -> None:
+        C = self.cfg.model.feature_dim
+        if prototypes.ndim != 2 or prototypes.shape[1] != C:
+            raise GausstrError(f"text prototypes must be [K, {C}] (model.feature_dim), got "
+                               f"{tuple(prototypes.shape)}; use prototypes made for this VFM")
+
+
+def _render_extras(r) -> dict:
+    """Optional renderer arguments, passed only when the renderer accepts them."""
+    import inspect
+
+    from ..render import rasterize
+
+    params = inspect.signature(rasterize).parameters
+    extras = {"chunk_tiles": r.chunk_tiles, "chunk_channels": r.chunk_channels}
+    return {k: v for k, v in extras.items() if k in params}
+
+
+class _no_autocast:
+    """Disable autocast on ``device`` for the geometry / losses (run in float32)."""
+
+    def __init__(self, device):
+        self.ctx = torch.autocast(device_type=torch.device(device).type, enabled=False)
+
+    def __enter__(self):
+        self.ctx.__enter__()
+
+    def __exit__(self, *exc):
+        return self.ctx.__exit__(*exc)
+
+
+def build_model(cfg: Config, load_backbone: bool = True) -> GaussTR:
+    """Build the GaussTR network described by ``cfg.model`` (random init, Deformable DETR /
+    PyTorch default initialisations).
+
+    With ``model.feature_source=dinov2`` and ``model.vit.checkpoint`` set, the DINOv2 weights
+    are loaded from that file now if it exists, else at the first forward pass (a missing file
+    then raises :class:`GausstrError`); an empty ``checkpoint`` keeps a random ViT (tests).
+    ``load_backbone=False`` never loads it (the weights come from a GaussTR checkpoint).
+    """
+    from pathlib import Path
+
+    model = GaussTR(cfg)
+    ckpt = cfg.model.vit.checkpoint
+    if model.backbone is not None and ckpt and load_backbone:
+        if Path(ckpt).is_file():
+            load_dinov2_weights(model.backbone.vit, ckpt)
+        else:
+            model.backbone.pending_checkpoint = ckpt
+    return model

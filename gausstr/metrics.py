@@ -211,7 +211,7 @@ class OccupancyMetric:
 
 
 def _fmt(v: float) -> str:
-    return "  nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:5.2f}"
+    return "   nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:6.2f}"
 
 
 def format_table(results: dict | list[tuple[str, dict]], title: str | None = None) -> str:
@@ -226,7 +226,7 @@ def format_table(results: dict | list[tuple[str, dict]], title: str | None = Non
     names = [short.get(OCC3D_CLASSES[c], OCC3D_CLASSES[c]) for c in PAPER_COLUMNS]
     head = ["method", "IoU", "mIoU17", "mIoU15"] + names
     mw = max([6] + [len(n) for n, _ in rows])
-    widths = [mw] + [max(5, len(h)) for h in head[1:]]
+    widths = [mw] + [max(6, len(h)) for h in head[1:]]
     lines = []
     if title:
         lines.append(title)

@@ -1,0 +1,131 @@
+"""Input-only baselines: what the inputs give without any learning.
+
+- ``free``: every voxel free (label 17). Scores 0 mIoU and 0 IoU; the floor.
+- ``unproject``: every pixel of every view is lifted with its depth into the ego frame and
+  votes, in the voxel it lands in, for the class of its nearest prompt (cosine similarity of the
+  pixel's VFM feature, bilinearly upsampled by the patch size, with the text prototypes; the
+  prompt's group gives the Occ3D label). Each voxel takes its majority label; voxels no pixel
+  reaches, sky pixels and depths at or beyond ``depth_max`` stay free. Vectorised: one
+  ``torch.unique`` over (voxel, label) keys per frame.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .classes import DEFAULT_GROUP_LABELS, DEFAULT_GROUPS, FREE, NUM_CLASSES, OCC3D_RANGE
+from .errors import GausstrError
+from .geometry import unproject
+
+__all__ = ["free_baseline", "unproject_baseline", "prompt_labels", "BASELINES"]
+
+BASELINES = ("free", "unproject")
+
+
+def free_baseline(batch, shape=(200, 200, 16)) -> Tensor:
+    """``[B, X, Y, Z]`` uint8, all 17 (free)."""
+    return torch.full((batch.batch_size, *shape), FREE, dtype=torch.uint8)
+
+
+def prompt_labels(prompts: list[str] | None, num_prompts: int, cfg=None) -> Tensor:
+    """Occ3D label ``[K]`` (int64) of each prompt, from the vocabulary's groups.
+
+    ``prompts`` None means the prototypes are in the order of the default 21 prompts."""
+    try:  # the configured vocabulary, when gausstr.vocab offers a per-prompt label map
+        from .vocab import Vocabulary
+
+        vocab = Vocabulary.from_config(cfg.vocab) if cfg is not None and hasattr(
+            Vocabulary, "from_config") else Vocabulary.default()
+        groups, labels = vocab.groups, vocab.group_labels
+    except Exception:
+        groups, labels = DEFAULT_GROUPS, DEFAULT_GROUP_LABELS
+    lookup = {}
+    for g, lab in zip(groups, labels):
+        for p in g:
+            lookup.setdefault(p.strip().lower(), int(lab))
+    if prompts is None:
+        order = [p for g in groups for p in g]
+        if len(order) != num_prompts:
+            raise GausstrError(f"the text prototypes have {num_prompts} rows but no prompt list, "
+                               f"and the vocabulary has {len(order)} prompts; save the "
+                               "prototypes with their prompts")
+        prompts = order
+    out = []
+    for p in prompts:
+        lab = lookup.get(p.strip().lower())
+        if lab is None:
+            raise GausstrError(f"prompt '{p}' of the text prototypes is in no vocabulary group "
+                               "(config vocab.groups); add it to a group")
+        out.append(lab)
+    return torch.tensor(out, dtype=torch.int64)
+
+
+@torch.no_grad()
+def unproject_baseline(batch, prototypes: Tensor, labels: Tensor,
+                       vol_range=OCC3D_RANGE, voxel_size: float = 0.4,
+                       shape=(200, 200, 16), depth_max: float = 51.2) -> Tensor:
+    """Lift every pixel's depth and nearest-prompt class into the grid.
+
+    Args:
+        batch: a :class:`gausstr.data.Batch` with ``depth [B, V, H, W]`` (metres),
+            ``features [B, V, C, h, w]`` (VFM patch features), ``cam2img``, ``cam2ego``,
+            ``img_aug_mat`` ``[B, V, 4, 4]``.
+        prototypes: ``[K, C]`` text prototypes; labels: ``[K]`` Occ3D label of each prompt.
+        vol_range: ``(x0, y0, z0, x1, y1, z1)`` metres; voxel_size: metres; shape: ``(X, Y, Z)``.
+        depth_max: metres; pixels with depth ``<= 0`` or ``>= depth_max`` are skipped.
+    Returns:
+        ``[B, X, Y, Z]`` uint8 labels (17 = free).
+    """
+    if batch.depth is None or batch.features is None:
+        raise GausstrError("the 'unproject' baseline needs depth maps and precomputed features "
+                           "in the data (model.feature_source: precomputed)")
+    depth = batch.depth.float()
+    feats = batch.features.float()
+    B, V, H, W = depth.shape
+    C = feats.shape[2]
+    protos = prototypes.to(feats.device, torch.float32)
+    if protos.shape[-1] != C:
+        raise GausstrError(f"text prototypes are {protos.shape[-1]}-d but the features are "
+                           f"{C}-d; use the prototypes made for this feature space")
+    labels = labels.to(feats.device)
+    pn = F.normalize(protos, dim=-1)
+    X, Y, Z = shape
+    lo = torch.tensor(vol_range[:3], dtype=torch.float64, device=feats.device)
+    dims = torch.tensor([X, Y, Z], device=feats.device)
+    vv, uu = torch.meshgrid(torch.arange(H, device=feats.device, dtype=torch.float32) + 0.5,
+                            torch.arange(W, device=feats.device, dtype=torch.float32) + 0.5,
+                            indexing="ij")
+    out = torch.full((B, X * Y * Z), FREE, dtype=torch.uint8, device=feats.device)
+    for b in range(B):
+        keys = []
+        for v in range(V):
+            logits = torch.einsum("chw,kc->khw", F.normalize(feats[b, v], dim=0), pn)
+            logits = F.interpolate(logits[None], size=(H, W), mode="bilinear",
+                                   align_corners=False)[0]
+            lab = labels[logits.argmax(0)]  # [H, W]
+            d = depth[b, v]
+            ok = (d > 0) & (d < depth_max) & (lab != FREE)
+            if not ok.any():
+                continue
+            uvd = torch.stack([uu[ok], vv[ok], d[ok]], -1)
+            pts = unproject(uvd.double(), batch.cam2img[b, v].double(),
+                            batch.cam2ego[b, v].double(), batch.img_aug_mat[b, v].double())
+            ijk = torch.floor((pts - lo) / voxel_size).long()
+            inside = ((ijk >= 0) & (ijk < dims)).all(-1)
+            ijk = ijk[inside]
+            flat = (ijk[:, 0] * Y + ijk[:, 1]) * Z + ijk[:, 2]
+            keys.append(flat * NUM_CLASSES + lab[ok][inside])
+        if not keys:
+            continue
+        uniq, counts = torch.unique(torch.cat(keys), return_counts=True)
+        vox, lab = uniq // NUM_CLASSES, uniq % NUM_CLASSES
+        # majority label per voxel (ties: the smaller label): sort by (voxel, score), take last
+        score = counts * NUM_CLASSES + (NUM_CLASSES - 1 - lab)
+        order = torch.argsort(vox * (int(score.max()) + 1) + score)
+        vox, lab = vox[order], lab[order]
+        last = torch.ones_like(vox, dtype=torch.bool)
+        last[:-1] = vox[1:] != vox[:-1]
+        out[b, vox[last]] = lab[last].to(torch.uint8)
+    return out.view(B, X, Y, Z).cpu()

@@ -1,0 +1,29 @@
+"""Training, evaluation and prediction (``gausstr train`` / ``eval`` / ``predict``).
+
+Plain functions (for scripts and ``gausstr demo``):
+
+- ``train(cfg, out_dir=None, resume=False, device=None) -> Path`` of the final ``model.pt``;
+- ``evaluate(cfg=None, checkpoint=None, *, baseline=None, pred_dir=None, gt_root=None,
+  index=None, split=None, save_pred=None, mask=None, out=None, device=None) -> dict``;
+- ``predict(checkpoint, index, split="val", out="predictions", device=None) -> Path``;
+- ``score_predictions(pred_dir, gt_root=None, index=None, split=None, mask="camera") -> dict``;
+- ``load_model(path, cfg=None) -> (model, cfg, prototypes, prompts)``.
+
+CLI handlers: ``cli_train``, ``cli_eval``, ``cli_predict``.
+"""
+
+from .evaluate import (
+    cli_eval,
+    cli_predict,
+    evaluate,
+    load_model,
+    predict,
+    save_prediction,
+    score_predictions,
+)
+from .train import cli_train, final_checkpoint_path, lr_factor, train
+
+__all__ = [
+    "train", "evaluate", "predict", "score_predictions", "load_model", "save_prediction",
+    "final_checkpoint_path", "lr_factor", "cli_train", "cli_eval", "cli_predict",
+]

@@ -1,0 +1,253 @@
+import math
+
+import pytest
+import torch
+
+from gausstr.errors import GausstrError
+from gausstr.geometry import covariance
+from gausstr.voxelize import (
+    filter_gaussians,
+    gaussian_boxes,
+    grid_shape,
+    pair_bytes,
+    plan_chunks,
+    voxel_centers,
+    voxelize,
+)
+
+SMALL = (-2.0, -1.6, -0.8, 2.0, 2.4, 1.2)  # 10 x 10 x 5 voxels of 0.4 m
+S = 0.4
+
+
+def reference(means, covs, opac, feats, vol_range, s, eps=1e-6):
+    """Written from the equations, one Gaussian at a time, float64, independent of the code
+    under test: box per axis from clamp(mu -/+ 3 sigma), upper index clipped to n - 1, a box
+    missing [lo, hi) contributes nothing; Sigma^-1 by matrix inverse."""
+    lo = [float(v) for v in vol_range[:3]]
+    hi = [float(v) for v in vol_range[3:]]
+    n = [int(round((hi[a] - lo[a]) / s)) for a in range(3)]
+    B, N = means.shape[:2]
+    C = 0 if feats is None else feats.shape[-1]
+    dens = torch.zeros(B, *n, dtype=torch.float64)
+    num = torch.zeros(B, *n, C, dtype=torch.float64)
+    for b in range(B):
+        for g in range(N):
+            mu = means[b, g].double()
+            sig = covs[b, g].double()
+            sig = 0.5 * (sig + sig.T)
+            rng, miss = [], False
+            for a in range(3):
+                sd = math.sqrt(float(sig[a, a]))
+                x0, x1 = float(mu[a]) - 3 * sd, float(mu[a]) + 3 * sd
+                miss |= x1 < lo[a] or x0 >= hi[a]
+                x0, x1 = min(max(x0, lo[a]), hi[a]), min(max(x1, lo[a]), hi[a])
+                i0 = min(math.floor((x0 - lo[a]) / s), n[a] - 1)
+                i1 = min(math.floor((x1 - lo[a]) / s), n[a] - 1)
+                rng.append(torch.arange(i0, i1 + 1, dtype=torch.float64))
+            if miss:
+                continue
+            ii = torch.stack(torch.meshgrid(*rng, indexing="ij"), -1)
+            x = torch.tensor(lo, dtype=torch.float64) + (ii + 0.5) * s
+            d = x - mu
+            maha = torch.einsum("...i,ij,...j->...", d, torch.linalg.inv(sig), d)
+            v = float(opac[b, g]) * torch.exp(-0.5 * maha)
+            sl = tuple(slice(int(r[0]), int(r[-1]) + 1) for r in rng)
+            dens[(b, *sl)] += v
+            if C:
+                num[(b, *sl)] += v[..., None] * feats[b, g].double()
+    if not C:
+        return dens, None
+    ok = dens >= eps
+    return dens, torch.where(ok[..., None], num / dens.clamp_min(eps)[..., None], 0.0)
+
+
+def random_gaussians(B, N, C, vol_range, seed, scale=(0.05, 1.2), margin=1.5):
+    """Centres spread over the volume and up to ``margin`` metres beyond its faces; random
+    sizes and rotations. A few centres sit exactly on the faces."""
+    g = torch.Generator().manual_seed(seed)
+    lo = torch.tensor(vol_range[:3], dtype=torch.float64)
+    hi = torch.tensor(vol_range[3:], dtype=torch.float64)
+    means = lo - margin + torch.rand(B, N, 3, generator=g, dtype=torch.float64) * (
+        hi - lo + 2 * margin)
+    means[:, 0, 0] = lo[0]
+    means[:, 1, 1] = hi[1]
+    means[:, 2, 2] = hi[2]
+    means[:, 3] = hi + 0.2  # beyond the max corner but its box reaches in
+    scales = scale[0] + torch.rand(B, N, 3, generator=g, dtype=torch.float64) * (
+        scale[1] - scale[0])
+    q = torch.randn(B, N, 4, generator=g, dtype=torch.float64)
+    covs = covariance(scales, q / q.norm(dim=-1, keepdim=True))
+    opac = torch.rand(B, N, generator=g, dtype=torch.float64)
+    feats = torch.randn(B, N, C, generator=g, dtype=torch.float64)
+    return means, covs, opac, feats
+
+
+def _assert_close(out, ref, rtol):
+    scale = ref.abs().max().clamp_min(1e-30)
+    err = (out.double() - ref).abs()
+    assert float((err - rtol * ref.abs()).max()) <= rtol * float(scale), float(err.max())
+
+
+@pytest.mark.parametrize("backend", ["sparse", "index"])
+@pytest.mark.parametrize("dtype,rtol", [(torch.float32, 1e-5), (torch.float64, 1e-10)])
+def test_matches_reference_random(backend, dtype, rtol):
+    means, covs, opac, feats = random_gaussians(2, 40, 3, SMALL, seed=1)
+    ref_d, ref_f = reference(means, covs, opac, feats, SMALL, S)
+    assert ref_d.abs().sum() > 0
+    for cap in (512, 0.05):  # one chunk / many chunks (Gaussians split across chunks)
+        d, f = voxelize(means.to(dtype), covs.to(dtype), opac.to(dtype), feats.to(dtype),
+                        SMALL, S, memory_cap_mb=cap, backend=backend)
+        assert d.dtype == dtype and d.shape == (2, 10, 10, 5) and f.shape == (2, 10, 10, 5, 3)
+        _assert_close(d, ref_d, rtol)
+        # weighted means are ratios of small numbers where the density is tiny: compare the
+        # numerators everywhere and the features where the density is not negligible
+        _assert_close(d.double()[..., None] * f.double(), ref_d[..., None] * ref_f, rtol)
+        big = ref_d > 1e-3 * ref_d.max()
+        _assert_close(f.double()[big], ref_f[big], 10 * rtol)
+        assert (f[ref_d < 1e-6] == 0).all()
+
+
+def test_matches_reference_occ3d_grid():
+    rng = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)
+    means, covs, opac, feats = random_gaussians(1, 12, 4, rng, seed=2, scale=(0.1, 2.0))
+    means[0, 4] = torch.tensor([39.9, -39.9, 5.39], dtype=torch.float64)  # at a corner
+    ref_d, ref_f = reference(means, covs, opac, feats, rng, 0.4)
+    d, f = voxelize(means.float(), covs.float(), opac.float(), feats.float(), rng, 0.4)
+    assert d.shape == (1, 200, 200, 16) and f.shape == (1, 200, 200, 16, 4)
+    _assert_close(d, ref_d, 1e-5)
+    _assert_close(d.double()[..., None] * f.double(), ref_d[..., None] * ref_f, 1e-5)
+    d64, f64 = voxelize(means, covs, opac, feats, rng, 0.4)
+    _assert_close(d64, ref_d, 1e-10)
+    _assert_close(f64, ref_f, 1e-10)
+
+
+def test_isotropic_gaussian_at_centre_and_one_sigma():
+    # centre on a voxel centre, sigma = one voxel: the neighbours' centres are 1 sigma away
+    mu = torch.tensor([[[0.2, -0.2, 0.2]]], dtype=torch.float64)  # voxel (5, 3, 2) of SMALL
+    cov = (S ** 2 * torch.eye(3, dtype=torch.float64))[None, None]
+    opac = torch.tensor([[0.7]], dtype=torch.float64)
+    d, _ = voxelize(mu, cov, opac, None, SMALL, S)
+    i, j, k = 5, 3, 2
+    assert torch.allclose(voxel_centers(SMALL, S, dtype=torch.float64)[i, j, k], mu[0, 0])
+    assert d[0, i, j, k].item() == pytest.approx(0.7, rel=1e-12)
+    for di, dj, dk in [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, 0, -1)]:
+        assert d[0, i + di, j + dj, k + dk].item() == pytest.approx(0.7 * math.exp(-0.5), 1e-12)
+    assert d[0, i + 1, j + 1, k].item() == pytest.approx(0.7 * math.exp(-1.0), rel=1e-12)
+    # the 3-sigma box is exactly 7 voxels wide around the centre (indices 2..8 on x)
+    assert d[0, 2:9, 3, 2].gt(0).all() and d[0, :2, 3, 2].eq(0).all() and d[0, 9:, 3, 2].eq(0).all()
+
+
+def test_gaussian_outside_gives_zero_grid():
+    cov = (0.3 ** 2 * torch.eye(3))[None, None].repeat(1, 3, 1, 1)
+    # boxes end just short of the volume (3 sigma = 0.9 m) or start just past its max faces
+    means = torch.tensor([[[-2.0 - 0.91, 0.0, 0.0], [0.0, 2.4 + 0.91, 0.0], [0.0, 0.0, 1.2 + 0.91]]])
+    d, f = voxelize(means, cov, torch.ones(1, 3), torch.ones(1, 3, 2), SMALL, S)
+    assert (d == 0).all() and (f == 0).all()
+    _, _, valid = gaussian_boxes(means, cov, SMALL, S)
+    assert not valid.any()
+
+
+def test_box_upper_index_clipped_at_max_face():
+    # a Gaussian beyond the max x face whose box reaches in: it covers exactly the last voxels
+    mu = torch.tensor([[[2.5, 0.2, 0.2]]], dtype=torch.float64)
+    cov = (0.3 ** 2 * torch.eye(3, dtype=torch.float64))[None, None]
+    i_lo, i_hi, valid = gaussian_boxes(mu, cov, SMALL, S)
+    assert valid.item()
+    assert i_lo[0, 0].tolist() == [math.floor((2.5 - 0.9 + 2.0) / S), 2, 0]
+    assert i_hi[0, 0].tolist() == [9, 6, 4]  # x clipped from floor(4.0 / 0.4) = 10 to 9
+    d, _ = voxelize(mu, cov, torch.ones(1, 1, dtype=torch.float64), None, SMALL, S)
+    nz = d[0].nonzero()
+    assert nz[:, 0].min() == 9 - 0 and nz[:, 0].max() == 9
+
+
+def test_gradcheck_small_grid():
+    g = torch.Generator().manual_seed(3)
+    vr = (-1.0, -1.0, -0.5, 1.0, 1.0, 0.5)
+    means = (torch.rand(1, 3, 3, generator=g, dtype=torch.float64) * 2 - 1) * 0.8
+    q = torch.randn(1, 3, 4, generator=g, dtype=torch.float64)
+    covs = covariance(0.25 + 0.2 * torch.rand(1, 3, 3, generator=g, dtype=torch.float64),
+                      q / q.norm(dim=-1, keepdim=True))
+    opac = torch.rand(1, 3, generator=g, dtype=torch.float64)
+    feats = torch.randn(1, 3, 2, generator=g, dtype=torch.float64)
+    inputs = [t.clone().requires_grad_() for t in (means, covs, opac, feats)]
+    for backend in ("sparse", "index"):
+        def fn(m, c, o, f, backend=backend):
+            return voxelize(m, c, o, f, vr, 0.5, memory_cap_mb=0.02, backend=backend)
+
+        assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-7, rtol=1e-5)
+
+
+def test_planner_respects_cap_and_covers_all_pairs():
+    counts = torch.tensor([5, 100000, 1, 3, 640000, 7])
+    bpp = pair_bytes(21, 4, backward=True)
+    cap = 1 << 20
+    chunks = plan_chunks(counts, bpp, cap)
+    assert chunks[0][0] == 0 and chunks[-1][1] == int(counts.sum())
+    assert all(a < b for a, b in chunks)
+    assert all(chunks[i][1] == chunks[i + 1][0] for i in range(len(chunks) - 1))
+    assert max((b - a) * bpp for a, b in chunks) <= cap
+    assert plan_chunks(torch.zeros(0, dtype=torch.long), bpp, cap) == []
+    with pytest.raises(GausstrError, match="memory_cap_mb"):
+        plan_chunks(counts, bpp, bpp - 1)
+
+
+def test_huge_gaussian_with_tiny_cap_is_exact():
+    # one Gaussian covering the whole grid, cap far below its pairs' working memory
+    mu = torch.tensor([[[0.0, 0.4, 0.2], [1.0, 1.0, 0.0]]], dtype=torch.float64)
+    covs = torch.stack([torch.diag(torch.tensor([9.0, 4.0, 2.0])), 0.1 * torch.eye(3)])
+    covs = covs.double()[None]
+    opac = torch.tensor([[0.5, 0.9]], dtype=torch.float64)
+    feats = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]], dtype=torch.float64)
+    ref_d, ref_f = reference(mu, covs, opac, feats, SMALL, S)
+    n_pairs = 500
+    cap_mb = 20 * pair_bytes(2, 8) / 2**20  # 20 pairs per chunk: 25+ chunks for the big one
+    d, f = voxelize(mu, covs, opac, feats, SMALL, S, memory_cap_mb=cap_mb)
+    assert (ref_d > 0).sum() == n_pairs
+    _assert_close(d, ref_d, 1e-10)
+    _assert_close(f, ref_f, 1e-10)
+
+
+def test_mask_and_filter():
+    means = torch.tensor([[[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [3.0, 0.0, 0.0],
+                           [0.5, 0.5, 0.5]]])
+    covs = torch.eye(3).repeat(1, 5, 1, 1) * 0.04
+    covs[0, 2] = torch.diag(torch.tensor([0.04, 0.04, 0.002]))  # 6 * 0.002 = 0.012 < 0.015
+    opac = torch.tensor([[0.9, 0.5, 0.9, 0.9, 0.61]])
+    keep = filter_gaussians(means, covs, opac, SMALL)
+    assert keep.tolist() == [[True, False, False, False, True]]
+    keep2 = filter_gaussians(means, covs, opac, SMALL, min_opacity=0.4, min_scale=0.01)
+    assert keep2.tolist() == [[True, True, True, False, True]]
+    feats = torch.randn(1, 5, 2)
+    d_f, f_f = voxelize(means, covs, opac, feats, SMALL, S, filter=True)
+    d_m, f_m = voxelize(means, covs, opac, feats, SMALL, S, mask=keep)
+    d_s, f_s = voxelize(means[:, keep[0]], covs[:, keep[0]], opac[:, keep[0]],
+                        feats[:, keep[0]], SMALL, S)
+    assert torch.equal(d_f, d_m) and torch.equal(f_f, f_m)
+    assert torch.allclose(d_f, d_s) and torch.allclose(f_f, f_s)
+
+
+def test_batch_frames_are_independent():
+    means, covs, opac, feats = random_gaussians(3, 10, 2, SMALL, seed=4)
+    d, f = voxelize(means, covs, opac, feats, SMALL, S)
+    for b in range(3):
+        d1, f1 = voxelize(means[b:b + 1], covs[b:b + 1], opac[b:b + 1], feats[b:b + 1], SMALL, S)
+        assert torch.allclose(d[b:b + 1], d1, atol=1e-12)
+        assert torch.allclose(f[b:b + 1], f1, atol=1e-12)
+
+
+def test_errors_and_shapes():
+    assert grid_shape() == (200, 200, 16)
+    assert grid_shape(SMALL, S) == (10, 10, 5)
+    m = torch.zeros(1, 2, 3)
+    c = torch.eye(3).repeat(1, 2, 1, 1)
+    with pytest.raises(GausstrError, match="covariances"):
+        voxelize(m, c[:, :1], torch.ones(1, 2), None, SMALL, S)
+    with pytest.raises(GausstrError, match="opacities"):
+        voxelize(m, c, torch.ones(2), None, SMALL, S)
+    with pytest.raises(GausstrError, match="positive definite"):
+        voxelize(m, -c, torch.ones(1, 2), None, SMALL, S)
+    with pytest.raises(GausstrError, match="vol_range"):
+        grid_shape((0, 0, 0, 1, 1), 0.4)
+    d, f = voxelize(torch.zeros(1, 0, 3), torch.zeros(1, 0, 3, 3), torch.zeros(1, 0),
+                    torch.zeros(1, 0, 4), SMALL, S)
+    assert d.shape == (1, 10, 10, 5) and (d == 0).all() and f.shape == (1, 10, 10, 5, 4)

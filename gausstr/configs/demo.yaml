@@ -8,6 +8,7 @@ model:
   feature_dim: 384
   patch_size: 8
   embed_dim: 64
+  neck_channels: 64
   num_layers: 2
   num_queries: 100
   num_heads: 4

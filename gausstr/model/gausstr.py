@@ -198,7 +198,7 @@ class GaussTR(nn.Module):
                             image_size=batch.image_size, img_aug_mat=batch.img_aug_mat,
                             near=r.near, far=r.far, backend=r.backend,
                             covars=gaussians.covariances, tile_size=r.tile_size,
-                            **_render_extras(r))
+                            chunk_tiles=r.chunk_tiles, chunk_channels=r.chunk_channels)
         if self.profile is not None:
             if dev.type == "cuda":
                 torch.cuda.synchronize(dev)
@@ -279,17 +279,6 @@ class GaussTR(nn.Module):
         if prototypes.ndim != 2 or prototypes.shape[1] != C:
             raise GausstrError(f"text prototypes must be [K, {C}] (model.feature_dim), got "
                                f"{tuple(prototypes.shape)}; use prototypes made for this VFM")
-
-
-def _render_extras(r) -> dict:
-    """Optional renderer arguments, passed only when the renderer accepts them."""
-    import inspect
-
-    from ..render import rasterize
-
-    params = inspect.signature(rasterize).parameters
-    extras = {"chunk_tiles": r.chunk_tiles, "chunk_channels": r.chunk_channels}
-    return {k: v for k, v in extras.items() if k in params}
 
 
 class _no_autocast:

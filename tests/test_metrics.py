@@ -167,3 +167,56 @@ def test_table_and_json(tmp_path):
     assert d["per_class"]["bus"] is None
     assert d["miou"] == pytest.approx(r["miou"])
     assert not list(tmp_path.glob("*.tmp*"))
+
+
+# ---------------------------------------------------------------------------------------------
+# `gausstr eval --pred-dir P --gt-root G`: scoring any method's saved predictions
+
+
+def _write_gt_and_preds(root, rng, n=3):
+    from gausstr.engine import save_prediction
+
+    gt_root, pred_dir = root / "gts", root / "pred"
+    preds, gts, cams = _random(rng, n)[:3]
+    for i in range(n):
+        d = gt_root / f"scene-{i % 2}" / f"tok{i}"
+        d.mkdir(parents=True)
+        np.savez_compressed(d / "labels.npz", semantics=gts[i], mask_camera=cams[i],
+                            mask_lidar=np.ones(SHAPE, bool))
+        save_prediction(pred_dir, f"tok{i}", preds[i])
+    return gt_root, pred_dir, preds, gts, cams
+
+
+def test_eval_scores_saved_predictions(tmp_path, capsys):
+    from gausstr.cli import main
+
+    gt_root, pred_dir, preds, gts, cams = _write_gt_and_preds(tmp_path, np.random.default_rng(5))
+    rc = main(["eval", "--pred-dir", str(pred_dir), "--gt-root", str(gt_root),
+               "--out", str(tmp_path / "m.json")])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "mIoU17" in printed and "barrier" in printed
+    got = json.loads((tmp_path / "m.json").read_text())
+    _, miou, miou15, geo = reference(preds, gts, cams)
+    assert got["miou"] == pytest.approx(miou) and got["miou_15"] == pytest.approx(miou15)
+    assert got["iou"] == pytest.approx(geo) and got["num_samples"] == 3
+
+
+def test_eval_pred_dir_bad_inputs(tmp_path, capsys):
+    from gausstr.cli import main
+
+    gt_root, pred_dir, *_ = _write_gt_and_preds(tmp_path, np.random.default_rng(6))
+    (pred_dir / "tok1.npz").write_bytes(b"PK\x03\x04 truncated")
+    rc = main(["eval", "--pred-dir", str(pred_dir), "--gt-root", str(gt_root),
+               "--out", str(tmp_path / "m.json")])
+    err = capsys.readouterr().err
+    msg = [line for line in err.splitlines() if line.startswith("gausstr eval: error")]
+    assert rc == 2 and len(msg) == 1 and "tok1.npz" in msg[0] and "corrupt" in msg[0]
+    assert not (tmp_path / "m.json").exists()
+    (pred_dir / "tok1.npz").unlink()
+    np.savez(pred_dir / "stray.npz", semantics=np.zeros(SHAPE, np.uint8))
+    rc = main(["eval", "--pred-dir", str(pred_dir), "--gt-root", str(gt_root)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "stray" in err and "ground truth" in err
+    assert main(["eval", "--pred-dir", str(tmp_path / "nope"), "--gt-root", str(gt_root)]) == 2
+    assert "not found" in capsys.readouterr().err

@@ -24,9 +24,9 @@ import torch
 from torch.utils.data import DataLoader
 
 from .. import distributed as D
-from ..checkpointing import FORMAT, derive_seed, load_train_state, seed_everything
+from ..checkpointing import derive_seed, seed_everything
 from ..classes import OCC3D_SHAPE
-from ..config import Config, config_from_dict, load_config
+from ..config import Config, load_config
 from ..errors import GausstrError
 from ..metrics import OccupancyMetric, format_table, write_json
 from .common import (
@@ -57,34 +57,21 @@ def load_model(path: str | os.PathLike, cfg: Config | None = None,
 
     When ``cfg`` is given, its model section must describe the same network as the
     checkpoint's; otherwise a :class:`GausstrError` names the differing keys."""
+    from ..model.checkpoint import load_checkpoint
+
     path = Path(path)
     if not path.is_file():
         raise GausstrError(f"checkpoint '{path}' not found")
     try:
-        raw = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise GausstrError(f"checkpoint '{path}' is corrupt or not a gausstr checkpoint "
-                           f"({type(e).__name__}); retrain or copy it again") from None
-    if isinstance(raw, dict) and raw.get("format") == FORMAT:
-        state = load_train_state(path)
-        ckpt_cfg = config_from_dict(state["config"])
-        from ..model import build_model
-
-        model = build_model(ckpt_cfg)
-        model.load_state_dict(state["model"])
+        model, ckpt_cfg, protos, prompts = load_checkpoint(path, map_location=map_location)
+    except GausstrError:
+        raise
+    except Exception as e:  # anything the loader did not anticipate: still one clear line
+        raise GausstrError(f"checkpoint '{path}' cannot be loaded as a gausstr model "
+                           f"({type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''})"
+                           ) from None
+    if protos is None:  # a training state: the prototypes of its config / dataset
         protos, prompts, _ = find_prototypes(ckpt_cfg)
-    else:
-        del raw
-        from ..model.checkpoint import load_checkpoint
-
-        try:
-            model, ckpt_cfg, protos, prompts = load_checkpoint(path, map_location=map_location)
-        except GausstrError:
-            raise
-        except Exception as e:
-            raise GausstrError(f"checkpoint '{path}' cannot be loaded as a gausstr model "
-                               f"({type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''})"
-                               ) from None
     if cfg is not None:
         diff = model_config_diff(ckpt_cfg, cfg)
         if diff:

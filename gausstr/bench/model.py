@@ -31,9 +31,11 @@ _YAWS = (0.0, -55.0, 55.0, 180.0, 110.0, -110.0)
 
 
 def nuscenes_rig(batch_size: int = 1, num_views: int = 6, height: float = 1.5,
-                 focal: float = 1260.0, size=(900, 1600)) -> tuple[torch.Tensor, torch.Tensor]:
-    """Level cameras at ``height`` m above the ground plane ``z = 0``, yawed like nuScenes:
-    ``cam2img [B, V, 4, 4]`` (original ``size`` = (900, 1600) px), ``cam2ego [B, V, 4, 4]``."""
+                 focal: float = 1260.0, size=(900, 1600),
+                 pitch_deg: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cameras at ``height`` m above the ground plane ``z = 0``, yawed like nuScenes and
+    pitched down by ``pitch_deg``: ``cam2img [B, V, 4, 4]`` (original ``size`` = (900, 1600)
+    px), ``cam2ego [B, V, 4, 4]``."""
     H0, W0 = size
     K = torch.eye(4)
     K[0, 0] = K[1, 1] = focal
@@ -42,9 +44,10 @@ def nuscenes_rig(batch_size: int = 1, num_views: int = 6, height: float = 1.5,
     for i in range(num_views):
         yaw = math.radians(_YAWS[i % 6] + 360.0 * (i // 6) / max(1, num_views))
         c, s = math.cos(yaw), math.sin(yaw)
-        fwd = torch.tensor([c, s, 0.0])
+        cp, sp = math.cos(math.radians(pitch_deg)), math.sin(math.radians(pitch_deg))
+        fwd = torch.tensor([c * cp, s * cp, -sp])
         right = torch.tensor([s, -c, 0.0])
-        down = torch.tensor([0.0, 0.0, -1.0])
+        down = torch.tensor([-c * sp, -s * sp, -cp])
         T = torch.eye(4)
         T[:3, 0], T[:3, 1], T[:3, 2] = right, down, fwd
         T[:3, 3] = torch.tensor([1.0 * c, 1.0 * s, height])
@@ -55,7 +58,7 @@ def nuscenes_rig(batch_size: int = 1, num_views: int = 6, height: float = 1.5,
 
 def synthetic_batch(cfg: Config, batch_size: int = 1, num_views: int = 6, image_size=None,
                     seed: int = 0, images: bool | None = None, seg: bool | None = None,
-                    device: str = "cpu") -> Batch:
+                    device: str = "cpu", pitch_deg: float = 0.0) -> Batch:
     """A frame for ``cfg.model``: the :func:`nuscenes_rig` over a flat ground plane.
 
     Depth = the plane's z-depth per pixel (sky: 80 m, beyond the 51.2 m limit); features
@@ -64,13 +67,13 @@ def synthetic_batch(cfg: Config, batch_size: int = 1, num_views: int = 6, image_
     (when the model runs DINOv2, or ``images=True``) random in [0, 1]; seg (when
     ``model.seg_classes``) a label per ground cell. ``image_size`` defaults to
     ``cfg.data.image_size``; the augmentation resizes the 1600 x 900 original to the input
-    width and crops the bottom.
+    width and crops the bottom. ``pitch_deg`` tilts the cameras down (25: no sky).
     """
     m = cfg.model
     H, W = image_size or cfg.data.image_size
     p, C = m.patch_size, m.feature_dim
     g = torch.Generator().manual_seed(seed)
-    cam2img, cam2ego = nuscenes_rig(batch_size, num_views)
+    cam2img, cam2ego = nuscenes_rig(batch_size, num_views, pitch_deg=pitch_deg)
     s = W / 1600.0
     A = torch.eye(4).expand(batch_size, num_views, 4, 4).clone()
     A[..., 0, 0] = A[..., 1, 1] = s
@@ -87,7 +90,7 @@ def synthetic_batch(cfg: Config, batch_size: int = 1, num_views: int = 6, image_
     xy = org[..., :2] + (pts[..., :2] - org[..., :2]) * depth[..., None]
     depth = depth.float().reshape(batch_size, num_views, H, W)
     # smooth scene "semantics": 8 sinusoids of the ground position, sky gets its own code
-    freqs = torch.randn(8, 2, generator=g, dtype=torch.float64) * 0.15
+    freqs = torch.randn(8, 2, generator=g, dtype=torch.float64) * 0.5
     phase = torch.rand(8, generator=g, dtype=torch.float64) * 6.28
     code = torch.sin(xy @ freqs.T + phase)  # [B, V, HW, 8]
     code = torch.where(ground[..., None], code, torch.zeros_like(code))

@@ -20,12 +20,16 @@ def pca_basis(features: Tensor, q: int = 128, niter: int = 4) -> Tensor:
         q: number of components (clipped to ``min(C, N*h*w)``).
         niter: subspace iterations of ``torch.pca_lowrank`` (which centres the data).
     Returns:
-        ``[C, q]`` orthonormal columns, in ``features``' dtype (computed in float64).
+        ``[C, q]`` orthonormal columns, in ``features``' dtype (computed in float64). With
+        fewer than ``q`` samples or channels the missing columns are zero (the projected width
+        stays ``q``; zero channels do not change cosines).
     """
     C = features.shape[1]
     x = features.detach().transpose(0, 1).reshape(C, -1).T.double()
-    q = min(q, C, x.shape[0])
-    _, _, v = torch.pca_lowrank(x, q=q, niter=niter)
+    k = min(q, C, x.shape[0])
+    _, _, v = torch.pca_lowrank(x, q=k, niter=niter)
+    if k < q:
+        v = torch.cat([v, v.new_zeros(C, q - k)], dim=1)
     return v.to(features.dtype)
 
 

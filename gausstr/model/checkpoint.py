@@ -1,0 +1,176 @@
+"""Model checkpoints: one file with the weights, the full config and the prompt vocabulary.
+
+Format (``torch.save`` of a plain dict, readable with ``torch.load(weights_only=True)``)::
+
+    {"format": "gausstr-model-v1",
+     "config": config_to_dict(cfg),          # the whole Config, nested plain dict
+     "state_dict": {name: Tensor},           # model.state_dict() on CPU
+     "includes_backbone": bool,              # DINOv2 weights inside (``backbone.vit.*``)?
+     "prototypes": Tensor [K, C] | None,     # text prototypes (float32)
+     "prompts": list[str] | None,            # one per prototype row
+     "extra": dict}                          # anything else weights_only-safe (step, metrics)
+
+A checkpoint alone rebuilds the model (:func:`load_checkpoint`); without the backbone weights
+the DINOv2 file named by ``model.vit.checkpoint`` is loaded instead. ``load_checkpoint`` also
+reads the engine's training-state files (``gausstr-train-state-v1``: ``model`` + ``config``).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from ..config import Config, config_from_dict, config_to_dict
+from ..errors import GausstrError
+
+__all__ = ["FORMAT", "save_checkpoint", "load_checkpoint", "load_weights", "read_checkpoint"]
+
+FORMAT = "gausstr-model-v1"
+_TRAIN_FORMAT = "gausstr-train-state-v1"
+_SAFE_SCALARS = (str, int, float, bool, type(None))
+
+
+def _check_safe(obj, where: str) -> None:
+    if isinstance(obj, _SAFE_SCALARS) or isinstance(obj, Tensor):
+        return
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            if not isinstance(k, (str, int)):
+                raise GausstrError(f"checkpoint {where}: key {k!r} is not a str / int")
+            _check_safe(v, f"{where}.{k}")
+        return
+    if isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            _check_safe(v, f"{where}[{i}]")
+        return
+    raise GausstrError(f"checkpoint {where}: a {type(obj).__name__} cannot be stored (only "
+                       "tensors, numbers, strings, lists and dicts load with weights_only=True)")
+
+
+def save_checkpoint(path: str | os.PathLike, model, cfg: Config | None = None,
+                    prototypes: Tensor | None = None, prompts: list[str] | None = None,
+                    extra: dict | None = None, include_backbone: bool = True) -> Path:
+    """Write ``model``'s weights, ``cfg`` (default ``model.cfg``) and the vocabulary to
+    ``path`` atomically (temporary file + rename). Returns the path.
+
+    Args:
+        prototypes: ``[K, C]`` text prototypes (stored float32 on CPU), or None.
+        prompts: ``K`` prompt strings, or None.
+        extra: more weights_only-safe data (dicts / lists / numbers / strings / tensors).
+        include_backbone: store the frozen DINOv2 weights too (~330 MB for ViT-B); False
+            keeps the file small and reloads them from ``model.vit.checkpoint``.
+    """
+    cfg = cfg if cfg is not None else model.cfg
+    sd = {k: v.detach().cpu() for k, v in model.state_dict().items()
+          if include_backbone or not k.startswith("backbone.")}
+    has_backbone = getattr(model, "backbone", None) is not None
+    if prototypes is not None:
+        prototypes = torch.as_tensor(prototypes).detach().float().cpu()
+        if prototypes.ndim != 2:
+            raise GausstrError(f"prototypes must be [K, C], got {tuple(prototypes.shape)}")
+        if prompts is not None and len(prompts) != prototypes.shape[0]:
+            raise GausstrError(f"{len(prompts)} prompts for {prototypes.shape[0]} prototypes")
+    if prompts is not None:
+        prompts = [str(p) for p in prompts]
+    extra = dict(extra or {})
+    _check_safe(extra, "extra")
+    obj = {"format": FORMAT, "config": config_to_dict(cfg), "state_dict": sd,
+           "includes_backbone": bool(include_backbone and has_backbone),
+           "prototypes": prototypes, "prompts": prompts, "extra": extra}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
+    """The checkpoint's dict (model or training-state format, normalised to the model format's
+    keys). A missing, corrupt or foreign file raises :class:`GausstrError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise GausstrError(f"checkpoint not found: {path}")
+    try:
+        obj = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - truncated / corrupt / not a torch file
+        raise GausstrError(f"cannot read checkpoint {path} (corrupt or not a gausstr "
+                           f"checkpoint): {str(e).splitlines()[0][:200]}") from None
+    if not isinstance(obj, dict) or obj.get("format") not in (FORMAT, _TRAIN_FORMAT):
+        fmt = obj.get("format") if isinstance(obj, dict) else type(obj).__name__
+        raise GausstrError(f"{path} is not a gausstr model checkpoint (format {fmt!r}, expected "
+                           f"{FORMAT!r})")
+    if obj["format"] == _TRAIN_FORMAT:
+        obj = {"format": FORMAT, "config": obj.get("config"), "state_dict": obj.get("model"),
+               "includes_backbone": any(k.startswith("backbone.") for k in obj.get("model", {})),
+               "prototypes": None, "prompts": None, "extra": {"step": obj.get("step")}}
+    for k in ("config", "state_dict"):
+        if not isinstance(obj.get(k), dict):
+            raise GausstrError(f"checkpoint {path} has no '{k}' dict (corrupt file?)")
+    return obj
+
+
+def load_weights(model, state_dict: dict, where: str = "checkpoint",
+                 allow_missing_backbone: bool = False) -> None:
+    """Load ``state_dict`` into ``model`` strictly; a missing / unexpected key or a shape
+    mismatch raises :class:`GausstrError` naming the key (a checkpoint made with another
+    config / preset)."""
+    own = model.state_dict()
+    for k, v in own.items():
+        if k not in state_dict:
+            if allow_missing_backbone and k.startswith("backbone."):
+                continue
+            raise GausstrError(f"{where} has no weight '{k}': it was made with a different "
+                               "model config (another preset?)")
+        if tuple(state_dict[k].shape) != tuple(v.shape):
+            raise GausstrError(f"{where}: weight '{k}' has shape {tuple(state_dict[k].shape)}, "
+                               f"this model expects {tuple(v.shape)}: the checkpoint was made "
+                               "with a different model config (another preset?)")
+    extra = [k for k in state_dict if k not in own]
+    if extra:
+        raise GausstrError(f"{where} has unexpected weight '{extra[0]}' ({len(extra)} in all): "
+                           "it was made with a different model config (another preset?)")
+    model.load_state_dict({k: v for k, v in state_dict.items()}, strict=False)
+
+
+def load_checkpoint(path: str | os.PathLike, map_location="cpu", cfg: Config | None = None):
+    """Rebuild the model from a checkpoint file.
+
+    Args:
+        path: a file written by :func:`save_checkpoint` (or an engine training state).
+        map_location: device for the tensors.
+        cfg: if given, the run's config: the model is built from it instead of the stored
+            config and must match the stored weights, else :class:`GausstrError` (e.g. a
+            checkpoint of another preset). None: the stored config.
+    Returns:
+        ``(model, cfg, prototypes [K, C] | None, prompts | None)``; the model is in eval mode
+        on ``map_location``.
+    """
+    from .gausstr import build_model
+
+    obj = read_checkpoint(path, map_location)
+    try:
+        stored = config_from_dict(obj["config"])
+    except GausstrError as e:
+        raise GausstrError(f"checkpoint {path}: its config does not load: {e}") from None
+    use = cfg if cfg is not None else stored
+    where = f"checkpoint {path} (config '{stored.name}')"
+    if cfg is not None and cfg.model.feature_source != stored.model.feature_source:
+        raise GausstrError(f"{where} uses model.feature_source={stored.model.feature_source}, "
+                           f"this run ('{cfg.name}') {cfg.model.feature_source}: another preset")
+    inc = bool(obj.get("includes_backbone", True))
+    model = build_model(use, load_backbone=not inc)
+    load_weights(model, obj["state_dict"], where, allow_missing_backbone=not inc)
+    model = model.to(map_location).eval()
+    protos = obj.get("prototypes")
+    return model, use, protos, obj.get("prompts")

@@ -23,6 +23,15 @@ TINY = ["model.feature_dim=64", "model.neck_channels=32", "model.embed_dim=32",
         "data.image_size=[32,64]"]
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread: on the shared 2-core box, 2 threads contend and run ~10x slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _official_shapes(name: str) -> dict:
     tsv = Path(__file__).resolve().parents[1].parent / "shared" / "official" / \
         f"state_dict_keys_{name.split('_', 1)[1]}.tsv"
@@ -181,6 +190,7 @@ def test_user_errors_are_gausstr_errors():
 
 _CHILD = r"""
 import sys, torch
+torch.set_num_threads(1)
 from gausstr.model.checkpoint import load_checkpoint
 from gausstr.data.batch import Batch
 model, cfg, protos, prompts = load_checkpoint(sys.argv[1])

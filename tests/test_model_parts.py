@@ -20,6 +20,15 @@ from gausstr.model.neck import SimpleFPN
 from tests.helpers import random_cameras
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread: on the shared 2-core box, 2 threads contend and run ~10x slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def brute_msda(value, shapes, loc, weights):
     """Loop-free of grid_sample: explicit bilinear interpolation with zero padding."""
     B, S, Hh, D = value.shape

@@ -241,9 +241,15 @@ class DINOv2Backbone(nn.Module):
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.pending_checkpoint: str | None = None  # a checkpoint to load before first use
+        self._register_load_state_dict_pre_hook(self._weights_arrive)
         for p in self.vit.parameters():
             p.requires_grad_(False)
         self.vit.eval()
+
+    def _weights_arrive(self, state_dict, prefix, *args) -> None:
+        # loading ViT weights through the parent's state dict supersedes the pending file
+        if any(k.startswith(prefix + "vit.") for k in state_dict):
+            self.pending_checkpoint = None
 
     def train(self, mode: bool = True):
         super().train(mode)

@@ -52,12 +52,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = subs["synth"]
     p.add_argument("--out", required=True, help="dataset directory to write")
-    p.add_argument("--scenes", type=int, default=4)
-    p.add_argument("--frames", type=int, default=4, help="frames per scene")
+    p.add_argument("--scenes", type=int, default=8)
+    p.add_argument("--frames", type=int, default=5, help="frames per scene")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--image-size", type=int, nargs=2, default=[99, 176], metavar=("H", "W"))
     p.add_argument("--patch", type=int, default=8, help="feature-map patch size (pixels)")
-    p.add_argument("--val-scenes", type=int, default=None, help="scenes held out as 'val'")
+    p.add_argument("--val-scenes", type=int, default=None,
+                   help="scenes held out as 'val' (default: a quarter of them, at least 1)")
 
     p = subs["train"]
     _add_config(p, required=True)

@@ -22,9 +22,11 @@ model:
 vocab:
   prototypes: ""
 data:
+  # `gausstr synth --out data/demo` writes 99 x 176 images (1600 x 900 scaled by 0.11) with
+  # 8-pixel feature cells aligned to the bottom: the bottom-aligned 96 x 176 crop is exact.
   index: data/demo
   image_size: [96, 176]
-  resize: 0.11
+  resize: 1.0
   batch_size: 1
   num_workers: 0
 train:

@@ -1,0 +1,342 @@
+"""The dataset: sample index -> per-sample dicts -> :class:`gausstr.data.Batch`.
+
+``OccDataset(cfg, split, train)`` reads ``cfg.data.index`` (:func:`gausstr.data.load_index`)
+and loads, per sample and camera: the RGB image (PIL), the depth map the model trains on (the
+index's ``depth_path``, e.g. the simulated estimate or Metric3D's; float ``.npy`` ``[H0, W0]``,
+metres), the precomputed VFM features (``feature_path``, ``.npy`` ``[C, h0, w0]``), and the
+Occ3D labels of the sample.
+
+Image augmentation (REFERENCE.md): resize by ``cfg.data.resize`` (PIL bilinear, to
+``round(W0 * r) x round(H0 * r)``), crop the bottom-aligned window of ``cfg.data.image_size``
+(horizontally centred; a uniformly random horizontal offset when ``train`` and
+``cfg.data.random_crop``), then an optional horizontal flip (``train`` and ``cfg.data.flip``,
+probability 0.5). Each view draws its own crop offset and flip from torch's global RNG (seeded
+per worker by the DataLoader, see :func:`build_dataloader`). The map is recorded as
+``img_aug_mat`` (4x4; ``uv_aug = A[:2, :2] @ uv + A[:2, 3]``, pixel centres at +0.5).
+
+* depth (and ``seg``) maps are resampled with *nearest* neighbour through the same map
+  (values are never blended across depth edges; pixels outside the original image get 0);
+* features stay at patch resolution: the output grid is ``(H // p) x (W // p)`` with
+  ``p = cfg.model.patch_size``; each output cell takes the feature at its centre mapped back
+  through ``img_aug_mat`` into the stored grid (whose cell size and origin in original pixels
+  are the camera's ``feature_stride`` / ``feature_origin``, default: the grid spans the image).
+  When the cell centres land exactly on stored cell centres (the synthetic data's default:
+  resize 1, bottom-aligned crop of a whole number of patches) the values are copied exactly;
+  otherwise they are interpolated bilinearly (border values outside);
+* ``cam2img`` is padded to 4x4; it stays the intrinsics of the *original* image.
+
+Item dict keys: ``images [V, 3, H, W]`` float32 in [0, 1], ``depth [V, H, W]`` float32 (m),
+``features [V, C, h, w]`` float32 or None, ``seg [V, H, W]`` int64 or None, ``cam2img``,
+``cam2ego``, ``img_aug_mat`` ``[V, 4, 4]`` float32, ``occ [200, 200, 16]`` uint8,
+``mask_camera`` / ``mask_lidar`` ``[200, 200, 16]`` bool (or None), ``token``, ``meta``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import GausstrError
+from .batch import Batch
+from .index import load_index, read_index_meta, resolve
+
+__all__ = ["OccDataset", "collate", "build_dataloader", "augmentation_matrix"]
+
+
+def augmentation_matrix(orig_size: tuple[int, int], resize: float, out_size: tuple[int, int],
+                        crop_x: int | None = None, flip: bool = False):
+    """The image augmentation as a 4x4 ``img_aug_mat`` plus its parameters.
+
+    Args:
+        orig_size: ``(H0, W0)`` original image; resize: scale factor; out_size: ``(H, W)``.
+        crop_x: horizontal crop offset in resized pixels (None: centred); the crop is
+            bottom-aligned.
+        flip: horizontal flip after the crop.
+    Returns:
+        ``(A [4, 4] float64, (newW, newH), (x0, y0))``.
+    """
+    H0, W0 = orig_size
+    H, W = out_size
+    newW, newH = max(1, int(round(W0 * resize))), max(1, int(round(H0 * resize)))
+    sx, sy = newW / W0, newH / H0
+    x0 = (newW - W) // 2 if crop_x is None else int(crop_x)
+    y0 = newH - H
+    A = np.eye(4)
+    A[0, 0], A[1, 1], A[0, 3], A[1, 3] = sx, sy, -x0, -y0
+    if flip:
+        F = np.eye(4)
+        F[0, 0], F[0, 3] = -1.0, W
+        A = F @ A
+    return A, (newW, newH), (x0, y0)
+
+
+def _nearest(arr: np.ndarray, A: np.ndarray, out_size: tuple[int, int]) -> np.ndarray:
+    """Resample ``arr [H0, W0]`` through the pixel map ``A`` with nearest neighbour (0 outside)."""
+    H, W = out_size
+    M = A[:2, :2]
+    t = A[:2, 3]
+    v, u = np.meshgrid(np.arange(H) + 0.5, np.arange(W) + 0.5, indexing="ij")
+    src = np.linalg.solve(M, np.stack([u.ravel() - t[0], v.ravel() - t[1]]))
+    ui, vi = np.floor(src[0] + 1e-9).astype(np.int64), np.floor(src[1] + 1e-9).astype(np.int64)
+    ok = (ui >= 0) & (ui < arr.shape[1]) & (vi >= 0) & (vi < arr.shape[0])
+    out = np.zeros(H * W, dtype=arr.dtype)
+    out[ok] = arr[vi[ok], ui[ok]]
+    return out.reshape(H, W)
+
+
+def _resample_features(feat: np.ndarray, A: np.ndarray, out_grid: tuple[int, int], patch: int,
+                       stride: tuple[float, float], origin: tuple[float, float]) -> np.ndarray:
+    """Stored features ``[C, h0, w0]`` -> ``[C, h, w]`` of the augmented image's patch grid."""
+    h, w = out_grid
+    C, h0, w0 = feat.shape
+    v, u = np.meshgrid((np.arange(h) + 0.5) * patch, (np.arange(w) + 0.5) * patch, indexing="ij")
+    src = np.linalg.solve(A[:2, :2], np.stack([u.ravel() - A[0, 3], v.ravel() - A[1, 3]]))
+    gx = (src[0] - origin[0]) / stride[0] - 0.5
+    gy = (src[1] - origin[1]) / stride[1] - 0.5
+    rx, ry = np.round(gx), np.round(gy)
+    exact = (np.abs(gx - rx).max() < 1e-6 and np.abs(gy - ry).max() < 1e-6 and rx.min() >= 0
+             and ry.min() >= 0 and rx.max() < w0 and ry.max() < h0)
+    if exact:
+        return feat[:, ry.astype(np.int64), rx.astype(np.int64)].reshape(C, h, w)
+    grid = torch.tensor(np.stack([(2 * gx + 1) / w0 - 1, (2 * gy + 1) / h0 - 1], -1),
+                        dtype=torch.float32).reshape(1, h, w, 2)
+    out = torch.nn.functional.grid_sample(torch.as_tensor(feat, dtype=torch.float32)[None], grid,
+                                          mode="bilinear", padding_mode="border",
+                                          align_corners=False)
+    return out[0].numpy()
+
+
+def _missing(kind: str, path: Path, hint: str) -> GausstrError:
+    return GausstrError(f"{kind} file {path} is missing; {hint}")
+
+
+class OccDataset(torch.utils.data.Dataset):
+    """Samples of ``split`` of the index in ``cfg.data.index`` (see the module docstring).
+
+    Args:
+        cfg: the :class:`gausstr.config.Config` (``data`` section, ``model.patch_size``,
+            ``model.feature_source``).
+        split: index split (e.g. ``cfg.data.train_split``).
+        train: random crop / flip (when enabled in ``cfg.data``) instead of the centred crop.
+        require_occ: raise when a sample's ``labels.npz`` is missing (default: ``not train``;
+            otherwise a missing file gives ``occ = None``).
+        load_images: read the RGB images (default True).
+    """
+
+    def __init__(self, cfg, split: str, train: bool = False, require_occ: bool | None = None,
+                 load_images: bool = True):
+        self.cfg = cfg
+        d = cfg.data
+        self.index_dir = Path(d.index)
+        self.samples = load_index(self.index_dir, split)
+        if not self.samples:
+            raise GausstrError(f"split '{split}' of the sample index {self.index_dir} is empty; "
+                               f"write more scenes (gausstr synth --scenes/--val-scenes)")
+        self.meta = read_index_meta(self.index_dir)
+        self.split = split
+        self.train = bool(train)
+        self.require_occ = (not train) if require_occ is None else bool(require_occ)
+        self.load_images = load_images
+        self.root = Path(d.dataroot) if d.dataroot else self.index_dir
+        self.out_size = (int(d.image_size[0]), int(d.image_size[1]))
+        self.patch = int(cfg.model.patch_size)
+        self.load_features = cfg.model.feature_source == "precomputed"
+        self._hint = (f"re-create the dataset (gausstr synth --out {self.index_dir}) or fix "
+                      f"data.index / data.depth_dir / data.feature_dir")
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    # paths ---------------------------------------------------------------------------------
+    def _image_path(self, cam) -> Path:
+        return resolve(self.root, cam["image_path"])
+
+    def _stem(self, cam) -> str:
+        return Path(cam["image_path"]).stem
+
+    def _depth_path(self, cam) -> Path:
+        d = self.cfg.data
+        if d.depth_dir:
+            return Path(d.depth_dir) / f"{self._stem(cam)}.npy"
+        if not cam.get("depth_path"):
+            raise GausstrError(f"the sample index {self.index_dir} has no depth_path for camera "
+                               f"{cam.get('name')}; set data.depth_dir")
+        return resolve(self.index_dir, cam["depth_path"])
+
+    def _feature_path(self, cam) -> Path:
+        d = self.cfg.data
+        if d.feature_dir:
+            return Path(d.feature_dir) / f"{self._stem(cam)}.npy"
+        if not cam.get("feature_path"):
+            raise GausstrError(f"the sample index {self.index_dir} has no feature_path for "
+                               f"camera {cam.get('name')}; set data.feature_dir or "
+                               f"model.feature_source: dinov2")
+        return resolve(self.index_dir, cam["feature_path"])
+
+    def _occ_path(self, s) -> Path:
+        d = self.cfg.data
+        if d.occ_root:
+            return Path(d.occ_root) / s["scene_name"] / s["token"] / "labels.npz"
+        return resolve(self.index_dir, s["occ_path"])
+
+    # loading -------------------------------------------------------------------------------
+    def _view(self, cam):
+        from PIL import Image
+
+        d = self.cfg.data
+        ipath = self._image_path(cam)
+        img = None
+        if self.load_images or "image_size" not in cam:
+            if not ipath.is_file():
+                raise _missing("image", ipath, self._hint)
+            img = Image.open(ipath)
+            W0, H0 = img.size
+        else:
+            H0, W0 = cam["image_size"]
+        H, W = self.out_size
+        newW = max(1, int(round(W0 * d.resize)))
+        if self.train and d.random_crop and newW > W:
+            crop_x = int(torch.randint(0, newW - W + 1, ()).item())
+        else:
+            crop_x = None
+        flip = bool(self.train and d.flip and torch.rand(()).item() < 0.5)
+        A, (newW, newH), (x0, y0) = augmentation_matrix((H0, W0), d.resize, (H, W), crop_x, flip)
+        out = {"img_aug_mat": A}
+        if self.load_images:
+            im = img.convert("RGB")
+            if (newW, newH) != (W0, H0):
+                im = im.resize((newW, newH), Image.BILINEAR)
+            im = im.crop((x0, y0, x0 + W, y0 + H))
+            if flip:
+                im = im.transpose(Image.FLIP_LEFT_RIGHT)
+            out["image"] = np.asarray(im, dtype=np.float32).transpose(2, 0, 1) / 255.0
+        dpath = self._depth_path(cam)
+        if not dpath.is_file():
+            raise _missing("depth", dpath, self._hint)
+        depth = np.load(dpath).astype(np.float32)
+        if depth.ndim == 3:
+            depth = depth[0]
+        if depth.shape != (H0, W0):
+            raise GausstrError(f"depth map {dpath} is {depth.shape[0]}x{depth.shape[1]} but its "
+                               f"image is {H0}x{W0}")
+        out["depth"] = _nearest(depth, A, (H, W))
+        if self.load_features:
+            fpath = self._feature_path(cam)
+            if not fpath.is_file():
+                raise _missing("feature", fpath, self._hint)
+            feat = np.load(fpath)
+            if feat.ndim != 3:
+                raise GausstrError(f"feature map {fpath} must be [C, h, w], got {feat.shape}")
+            _, h0, w0 = feat.shape
+            stride = tuple(cam.get("feature_stride") or (W0 / w0, H0 / h0))
+            origin = tuple(cam.get("feature_origin") or (0.0, 0.0))
+            out["features"] = _resample_features(feat.astype(np.float32), A,
+                                                 (H // self.patch, W // self.patch), self.patch,
+                                                 stride, origin)
+        if d.seg_dir:
+            stem = self._stem(cam)
+            cands = [Path(d.seg_dir) / f"{stem}.png", Path(d.seg_dir) / f"{stem}.npy"]
+            spath = next((p for p in cands if p.is_file()), None)
+            if spath is None:
+                raise _missing("segmentation", cands[0], "fix data.seg_dir or set it to ''")
+            seg = (np.load(spath) if spath.suffix == ".npy"
+                   else np.asarray(Image.open(spath))).astype(np.int64)
+            out["seg"] = _nearest(seg, A, (H, W))
+        return out
+
+    def __getitem__(self, i: int) -> dict:
+        s = self.samples[i]
+        views = [self._view(c) for c in s["cams"]]
+        K = np.zeros((len(views), 4, 4))
+        for v, c in enumerate(s["cams"]):
+            K[v, :3, :3] = c["cam2img"]
+            K[v, 3, 3] = 1.0
+        item = {
+            "cam2img": torch.as_tensor(K, dtype=torch.float32),
+            "cam2ego": torch.as_tensor(np.stack([c["cam2ego"] for c in s["cams"]]),
+                                       dtype=torch.float32),
+            "img_aug_mat": torch.as_tensor(np.stack([v["img_aug_mat"] for v in views]),
+                                           dtype=torch.float32),
+            "depth": torch.as_tensor(np.stack([v["depth"] for v in views])),
+            "images": (torch.as_tensor(np.stack([v["image"] for v in views]))
+                       if self.load_images else None),
+            "features": (torch.as_tensor(np.stack([v["features"] for v in views]))
+                         if self.load_features else None),
+            "seg": (torch.as_tensor(np.stack([v["seg"] for v in views]))
+                    if self.cfg.data.seg_dir else None),
+            "occ": None, "mask_camera": None, "mask_lidar": None,
+            "token": s["token"],
+            "meta": {"scene_name": s["scene_name"], "scene_token": s["scene_token"],
+                     "timestamp": s["timestamp"], "frame": s["frame"], "index": i,
+                     "split": self.split, "ego2global": s.get("ego2global"),
+                     "lidar2ego": s.get("lidar2ego"),
+                     "lidar_ego2global": s.get("lidar_ego2global"),
+                     "cam_names": [c.get("name", "") for c in s["cams"]]},
+        }
+        opath = self._occ_path(s)
+        if opath.is_file():
+            with np.load(opath) as z:
+                item["occ"] = torch.as_tensor(z["semantics"].astype(np.uint8))
+                if "mask_camera" in z.files:
+                    item["mask_camera"] = torch.as_tensor(z["mask_camera"].astype(bool))
+                if "mask_lidar" in z.files:
+                    item["mask_lidar"] = torch.as_tensor(z["mask_lidar"].astype(bool))
+        elif self.require_occ:
+            raise _missing("Occ3D labels", opath, "fix data.occ_root or the index's occ_path")
+        return item
+
+
+def collate(items: list[dict]) -> Batch:
+    """Stack item dicts of :class:`OccDataset` into a :class:`Batch` (a field is None when any
+    item lacks it)."""
+    if not items:
+        raise ValueError("collate() needs at least one item")
+
+    def stack(key):
+        vals = [it.get(key) for it in items]
+        if any(v is None for v in vals):
+            return None
+        return torch.stack(vals)
+
+    return Batch(cam2img=stack("cam2img"), cam2ego=stack("cam2ego"),
+                 img_aug_mat=stack("img_aug_mat"), depth=stack("depth"),
+                 features=stack("features"), images=stack("images"), seg=stack("seg"),
+                 occ=stack("occ"), mask_camera=stack("mask_camera"),
+                 mask_lidar=stack("mask_lidar"), tokens=[it["token"] for it in items],
+                 meta=[it["meta"] for it in items])
+
+
+def _worker_init(worker_id: int) -> None:
+    seed = torch.initial_seed() % 2**32  # differs per worker and epoch, derived from the loader
+    np.random.seed(seed)
+    import random
+    random.seed(seed)
+
+
+def build_dataloader(cfg, split: str, train: bool, distributed: bool = False,
+                     batch_size: int | None = None, **dataset_kw):
+    """DataLoader of :class:`OccDataset` batches (:class:`Batch` via :func:`collate`).
+
+    Training shuffles (seeded by ``cfg.seed``); evaluation keeps the index order. With
+    ``distributed`` a :class:`torch.utils.data.DistributedSampler` (seed ``cfg.seed``) splits
+    the samples over the processes; call ``loader.sampler.set_epoch(epoch)`` every epoch. The
+    random augmentation draws from torch's RNG, which the DataLoader seeds per worker from its
+    own generator (seeded by ``cfg.seed``), so runs are reproducible for a fixed worker count.
+    Batch size: ``batch_size`` or ``cfg.data.batch_size`` (training) / ``cfg.eval.batch_size``.
+    """
+    ds = OccDataset(cfg, split, train, **dataset_kw)
+    bs = batch_size or (cfg.data.batch_size if train else cfg.eval.batch_size)
+    sampler = None
+    if distributed:
+        sampler = torch.utils.data.DistributedSampler(ds, shuffle=train, seed=cfg.seed)
+    gen = torch.Generator()
+    gen.manual_seed(int(cfg.seed) + (0 if train else 1))
+    workers = int(cfg.data.num_workers)
+    return torch.utils.data.DataLoader(
+        ds, batch_size=bs, shuffle=(train and sampler is None), sampler=sampler,
+        num_workers=workers, collate_fn=collate, worker_init_fn=_worker_init,
+        generator=gen, drop_last=False, persistent_workers=False)
+
+

@@ -1,0 +1,615 @@
+"""Procedural driving scenes: roads, sidewalks, verges, buildings, vegetation and objects.
+
+A scene lives in its own *global* frame (metres, z up, the ground is the plane z = 0). It holds
+
+* a road network: roads made of straight :class:`Seg` and circular :class:`Arc` pieces, each
+  with a half width (driveable surface) and a sidewalk width; everything else on the ground is
+  terrain (patches of it carry the prompt "grass");
+* solids: yaw-oriented boxes (centre, half size, yaw, Occ3D label, prompt index into
+  :data:`~gausstr.data.synth.text.ALL_PROMPTS`, instance id, colour). Objects made of several
+  boxes (a car's body and cabin, a tree's trunk and crown, a traffic light's pole and head)
+  share one instance id per part that has its own prompt;
+* the ego trajectory: frame ``k`` of the scene puts the ego on the main road's right lane,
+  ``speed`` metres further along it than frame ``k - 1`` (2 Hz key frames as in nuScenes).
+
+Instance ids: 0 sky / no hit, 1 road, 2 sidewalk, 3 terrain, 4 grass, boxes from
+:data:`FIRST_BOX_INSTANCE` on. Sizes are realistic (a car ~4.5 x 1.9 x 1.6 m, a bus ~12 x 2.6 x
+3.2 m, a pedestrian 0.5 x 0.4 x 1.75 m); every Occ3D class that occurs in nuScenes (1..11 and
+13..16) is placed near the ego's path in every scene.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ...classes import OCC3D_COLORS
+from .text import ALL_PROMPTS
+
+__all__ = ["Seg", "Arc", "Scene", "generate_scene", "GROUND_INSTANCES", "FIRST_BOX_INSTANCE",
+           "PROMPT_INDEX", "SKY_PROMPT"]
+
+PROMPT_INDEX = {p: i for i, p in enumerate(ALL_PROMPTS)}
+SKY_PROMPT = PROMPT_INDEX["sky"]
+# instance id -> (Occ3D label, prompt) for the ground surfaces; 0 is the sky.
+GROUND_INSTANCES = {0: (17, "sky"), 1: (11, "road"), 2: (13, "sidewalk"), 3: (14, "terrain"),
+                    4: (14, "grass")}
+FIRST_BOX_INSTANCE = 5
+
+BARRIER, BICYCLE, BUS, CAR, CONSTRUCTION, MOTORCYCLE, PEDESTRIAN, CONE, TRAILER, TRUCK = range(
+    1, 11)
+MANMADE, VEGETATION = 15, 16
+
+
+# ------------------------------------------------------------------------------------------
+# road pieces
+
+
+@dataclass
+class Seg:
+    """Straight road piece from ``p0`` to ``p1`` (global xy, m)."""
+
+    p0: tuple
+    p1: tuple
+    hw: float  # half width of the driveable surface (m)
+    sw: float  # sidewalk width on each side (m)
+
+    @property
+    def length(self) -> float:
+        return float(math.hypot(self.p1[0] - self.p0[0], self.p1[1] - self.p0[1]))
+
+    def frame(self, s):
+        """Point ``[..., 2]`` and heading (rad) at arc length ``s`` (m)."""
+        s = np.asarray(s, dtype=np.float64)
+        d = (np.asarray(self.p1) - np.asarray(self.p0)) / self.length
+        p = np.asarray(self.p0) + s[..., None] * d
+        return p, np.full(s.shape, math.atan2(d[1], d[0]))
+
+    def distance(self, pts: np.ndarray) -> np.ndarray:
+        """Distance ``[N]`` of points ``[N, 2]`` to the centreline (m)."""
+        a = np.asarray(self.p0)
+        ab = np.asarray(self.p1) - a
+        t = np.clip(((pts - a) @ ab) / (ab @ ab), 0.0, 1.0)
+        return np.linalg.norm(pts - (a + t[:, None] * ab), axis=1)
+
+
+@dataclass
+class Arc:
+    """Circular road piece: centre, radius, start angle and signed sweep (rad, + = left turn)."""
+
+    centre: tuple
+    radius: float
+    a0: float
+    sweep: float
+    hw: float
+    sw: float
+
+    @property
+    def length(self) -> float:
+        return abs(self.sweep) * self.radius
+
+    def frame(self, s):
+        s = np.asarray(s, dtype=np.float64)
+        sgn = 1.0 if self.sweep >= 0 else -1.0
+        a = self.a0 + sgn * s / self.radius
+        p = np.asarray(self.centre) + self.radius * np.stack([np.cos(a), np.sin(a)], -1)
+        return p, a + sgn * math.pi / 2
+
+    def distance(self, pts: np.ndarray) -> np.ndarray:
+        rel = pts - np.asarray(self.centre)
+        r = np.linalg.norm(rel, axis=1)
+        ang = np.arctan2(rel[:, 1], rel[:, 0])
+        lo, hi = sorted((self.a0, self.a0 + self.sweep))
+        inside = np.mod(ang - lo, 2 * math.pi) <= (hi - lo)
+        ends = [self.frame(0.0)[0], self.frame(self.length)[0]]
+        dend = np.minimum(*[np.linalg.norm(pts - e, axis=1) for e in ends])
+        return np.where(inside, np.abs(r - self.radius), dend)
+
+
+def _pieces_frame(pieces, s):
+    """Point and heading at arc length ``s`` along a chain of pieces (clamped to its ends)."""
+    s = float(s)
+    for i, pc in enumerate(pieces):
+        if s <= pc.length or i == len(pieces) - 1:
+            p, h = pc.frame(min(max(s, 0.0), pc.length))
+            return p, float(h)
+        s -= pc.length
+    raise AssertionError
+
+
+# ------------------------------------------------------------------------------------------
+# scene
+
+
+@dataclass
+class Scene:
+    """One procedural scene (see the module docstring). Box arrays have ``M`` rows."""
+
+    name: str
+    roads: list  # list of roads; a road is a list of pieces; roads[0] is the ego's
+    centre: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # [M, 3] m
+    half: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # [M, 3] m
+    yaw: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [M] rad
+    label: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint8))  # [M] Occ3D
+    prompt: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # [M]
+    instance: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # [M]
+    color: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # [M, 3] in [0, 1]
+    ego_s0: float = 0.0  # arc length of frame 0 along roads[0] (m)
+    speed: float = 5.0  # metres per frame
+    lane_offset: float = -3.5  # lateral offset of the ego lane (m, + = left)
+    grass_phase: tuple = (0.0, 0.0, 0.0, 0.0)
+    num_instances: int = FIRST_BOX_INSTANCE
+    instance_label: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint8))
+    instance_prompt: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    @property
+    def pieces(self) -> list:
+        return [pc for road in self.roads for pc in road]
+
+    def ego_pose(self, frame: int) -> np.ndarray:
+        """``[4, 4]`` ego-to-global pose of frame ``frame`` (the ego on its lane, level)."""
+        s = self.ego_s0 + frame * self.speed
+        p, h = _pieces_frame(self.roads[0], s)
+        n = np.array([-math.sin(h), math.cos(h)])
+        xy = p + self.lane_offset * n
+        T = np.eye(4)
+        T[:2, :2] = [[math.cos(h), -math.sin(h)], [math.sin(h), math.cos(h)]]
+        T[:2, 3] = xy
+        return T
+
+    def ground(self, xy: np.ndarray) -> np.ndarray:
+        """Ground instance id ``[N]`` int64 (1 road, 2 sidewalk, 3 terrain, 4 grass) of global
+        points ``xy [N, 2]`` (m)."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        out = np.full(len(xy), 3, np.int64)
+        walk = np.full(len(xy), np.inf)
+        road = np.zeros(len(xy), bool)
+        for pc in self.pieces:
+            d = pc.distance(xy)
+            road |= d < pc.hw
+            walk = np.minimum(walk, d - pc.hw - pc.sw)
+        a, b, c, d = self.grass_phase
+        g = (np.sin(0.11 * xy[:, 0] + 0.07 * xy[:, 1] + a) + np.sin(-0.05 * xy[:, 0]
+             + 0.13 * xy[:, 1] + b) + 0.5 * np.sin(0.31 * xy[:, 0] + c)
+             * np.sin(0.29 * xy[:, 1] + d))
+        out[g > 0.2] = 4
+        out[walk < 0] = 2
+        out[road] = 1
+        return out
+
+    def lane_mark(self, xy: np.ndarray) -> np.ndarray:
+        """Bool ``[N]``: on a painted centre line (for the pictures only)."""
+        m = np.zeros(len(xy), bool)
+        for pc in self.pieces:
+            m |= pc.distance(xy) < 0.12
+        return m
+
+
+class _Builder:
+    """Accumulates boxes with collision / placement checks."""
+
+    def __init__(self, scene: Scene, rng: np.random.Generator, ego_path: np.ndarray):
+        self.sc = scene
+        self.rng = rng
+        self.boxes: list[tuple] = []
+        self.discs = np.zeros((0, 3))
+        self.ego_path = ego_path  # [P, 2] global points the ego passes
+        self.next_instance = FIRST_BOX_INSTANCE
+        self.inst_label: list[int] = []
+        self.inst_prompt: list[int] = []
+
+    # -- checks
+    @staticmethod
+    def footprint(x, y, yaw, hx, hy) -> np.ndarray:
+        c, s = math.cos(yaw), math.sin(yaw)
+        u = np.array([[i, j] for i in (-1, 0, 1) for j in (-1, 0, 1)], dtype=np.float64)
+        loc = u * [hx, hy]
+        return np.stack([x + c * loc[:, 0] - s * loc[:, 1], y + s * loc[:, 0] + c * loc[:, 1]], 1)
+
+    def road_margin(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per point: min over pieces of (distance - hw) and of (distance - hw - sw)."""
+        a = np.full(len(pts), np.inf)
+        b = np.full(len(pts), np.inf)
+        for pc in self.sc.pieces:
+            d = pc.distance(pts)
+            a = np.minimum(a, d - pc.hw)
+            b = np.minimum(b, d - pc.hw - pc.sw)
+        return a, b
+
+    def free(self, x, y, r) -> bool:
+        if len(self.discs) == 0:
+            return True
+        d = np.hypot(self.discs[:, 0] - x, self.discs[:, 1] - y)
+        return bool(np.all(d >= self.discs[:, 2] + r))
+
+    def clear_of_ego(self, pts: np.ndarray, margin: float = 1.8) -> bool:
+        d = np.linalg.norm(pts[:, None, :] - self.ego_path[None], axis=-1)
+        return bool(d.min() > margin)
+
+    # -- adding
+    def new_instance(self, label: int, prompt: str) -> int:
+        i = self.next_instance
+        self.next_instance += 1
+        self.inst_label.append(label)
+        self.inst_prompt.append(PROMPT_INDEX[prompt])
+        return i
+
+    def box(self, inst: int, x, y, yaw, size, z0=0.0, color=None, forward=0.0, side=0.0):
+        """Box of ``size = (length, width, height)`` with its base at ``z0``, shifted
+        ``forward`` / ``side`` metres in its own frame."""
+        L, W, H = size
+        c, s = math.cos(yaw), math.sin(yaw)
+        cx = x + c * forward - s * side
+        cy = y + s * forward + c * side
+        label = self.inst_label[inst - FIRST_BOX_INSTANCE]
+        if color is None:
+            base = np.array(OCC3D_COLORS[label], dtype=np.float64) / 255.0
+            color = np.clip(base * self.rng.uniform(0.75, 1.15) + self.rng.normal(0, 0.04, 3),
+                            0, 1)
+        self.boxes.append((cx, cy, z0 + H / 2, L / 2, W / 2, H / 2, yaw, label,
+                           self.inst_prompt[inst - FIRST_BOX_INSTANCE], inst, *color))
+
+    def claim(self, x, y, r):
+        self.discs = np.concatenate([self.discs, [[x, y, r]]])
+
+    def finish(self):
+        sc = self.sc
+        a = np.array(self.boxes, dtype=np.float64).reshape(-1, 13)
+        order = np.argsort(-(a[:, 3] * a[:, 4] * a[:, 5]), kind="stable")  # big first
+        a = a[order]
+        sc.centre, sc.half, sc.yaw = a[:, 0:3], a[:, 3:6], a[:, 6]
+        sc.label = a[:, 7].astype(np.uint8)
+        sc.prompt = a[:, 8].astype(np.int64)
+        sc.instance = a[:, 9].astype(np.int64)
+        sc.color = a[:, 10:13]
+        sc.num_instances = self.next_instance
+        gl = [GROUND_INSTANCES[i][0] for i in range(FIRST_BOX_INSTANCE)]
+        gp = [PROMPT_INDEX[GROUND_INSTANCES[i][1]] for i in range(FIRST_BOX_INSTANCE)]
+        sc.instance_label = np.array(gl + self.inst_label, np.uint8)
+        sc.instance_prompt = np.array(gp + self.inst_prompt, np.int64)
+
+
+# ------------------------------------------------------------------------------------------
+# object templates: each tries to place one object at (x, y, yaw); returns True on success
+
+
+def _vehicle(b: _Builder, kind: int, x, y, yaw) -> bool:
+    rng = b.rng
+    if kind == CAR:
+        L, W, H = rng.uniform(4.0, 4.9), rng.uniform(1.75, 2.0), rng.uniform(1.45, 1.75)
+    elif kind == TRUCK:
+        L, W, H = rng.uniform(6.5, 9.0), rng.uniform(2.4, 2.6), rng.uniform(3.0, 3.6)
+    elif kind == BUS:
+        L, W, H = rng.uniform(10.5, 12.5), rng.uniform(2.5, 2.6), rng.uniform(3.0, 3.4)
+    elif kind == TRAILER:
+        L, W, H = rng.uniform(7.5, 12.0), rng.uniform(2.4, 2.6), rng.uniform(3.4, 3.9)
+    elif kind == CONSTRUCTION:
+        L, W, H = rng.uniform(5.5, 7.5), rng.uniform(2.5, 3.0), rng.uniform(2.8, 3.4)
+    else:
+        raise ValueError(kind)
+    r = math.hypot(L, W) / 2
+    fp = b.footprint(x, y, yaw, L / 2 + 0.3, W / 2 + 0.3)
+    if not (b.free(x, y, r) and b.clear_of_ego(fp)):
+        return False
+    inner, _ = b.road_margin(fp)
+    if np.any(inner > 0.3):  # must stay on the driveable surface
+        return False
+    b.claim(x, y, r)
+    names = {CAR: "car", TRUCK: "truck", BUS: "bus", TRAILER: "trailer",
+             CONSTRUCTION: "construction vehicle"}
+    inst = b.new_instance(kind, names[kind])
+    if kind == CAR:
+        b.box(inst, x, y, yaw, (L, W, 0.55 * H), z0=0.15)
+        b.box(inst, x, y, yaw, (0.55 * L, 0.92 * W, 0.45 * H), z0=0.15 + 0.55 * H,
+              forward=-0.06 * L)
+    elif kind == TRUCK:
+        cab = 2.2
+        b.box(inst, x, y, yaw, (cab, W, 0.85 * H), z0=0.3, forward=L / 2 - cab / 2)
+        b.box(inst, x, y, yaw, (L - cab - 0.2, W, H - 0.5), z0=0.5, forward=-(cab + 0.2) / 2)
+    elif kind == BUS:
+        b.box(inst, x, y, yaw, (L, W, H - 0.3), z0=0.3)
+    elif kind == TRAILER:
+        b.box(inst, x, y, yaw, (L, W, H - 1.0), z0=1.0)
+        b.box(inst, x, y, yaw, (0.8, W - 0.4, 1.0), z0=0.0, forward=-L / 2 + 1.5)
+    else:  # construction vehicle: body, cab, boom
+        b.box(inst, x, y, yaw, (L, W, 0.5 * H), z0=0.2)
+        b.box(inst, x, y, yaw, (0.4 * L, 0.8 * W, 0.5 * H), z0=0.2 + 0.5 * H,
+              forward=-0.15 * L)
+        b.box(inst, x, y, yaw, (0.7 * L, 0.35, 0.35), z0=H - 0.1, forward=0.35 * L)
+    return True
+
+
+def _small(b: _Builder, kind: int, x, y, yaw, need_sidewalk: bool = False) -> bool:
+    rng = b.rng
+    size = {
+        PEDESTRIAN: (rng.uniform(0.4, 0.6), rng.uniform(0.35, 0.5), rng.uniform(1.55, 1.9)),
+        BICYCLE: (rng.uniform(1.6, 1.8), 0.55, rng.uniform(1.0, 1.15)),
+        MOTORCYCLE: (rng.uniform(1.9, 2.2), 0.8, rng.uniform(1.15, 1.4)),
+        BARRIER: (rng.uniform(1.8, 2.5), 0.55, rng.uniform(0.9, 1.1)),
+        CONE: (0.4, 0.4, rng.uniform(0.6, 0.8)),
+    }[kind]
+    L, W, H = size
+    r = max(math.hypot(L, W) / 2, 0.3)
+    fp = b.footprint(x, y, yaw, L / 2, W / 2)
+    if not (b.free(x, y, r) and b.clear_of_ego(fp, 1.6)):
+        return False
+    if need_sidewalk:
+        inner, _ = b.road_margin(fp)
+        if np.any(inner < 0.1):
+            return False
+    b.claim(x, y, r)
+    names = {PEDESTRIAN: "person", BICYCLE: "bicycle", MOTORCYCLE: "motorcycle",
+             BARRIER: "barrier", CONE: "cone"}
+    inst = b.new_instance(kind, names[kind])
+    if kind == PEDESTRIAN:
+        shirt = tuple(rng.uniform(0.1, 0.9, 3))
+        b.box(inst, x, y, yaw, (0.7 * L, 0.8 * W, 0.5 * H), z0=0.0)  # legs
+        b.box(inst, x, y, yaw, (L, W, 0.36 * H), z0=0.5 * H, color=shirt)  # torso
+        b.box(inst, x, y, yaw, (0.22, 0.2, 0.14 * H), z0=0.86 * H)  # head
+    elif kind in (BICYCLE, MOTORCYCLE):
+        b.box(inst, x, y, yaw, (L, 0.12 if kind == BICYCLE else 0.35, 0.75 * H), z0=0.0)
+        b.box(inst, x, y, yaw, (0.5, W, 0.25 * H), z0=0.75 * H, forward=-0.1 * L)
+    elif kind == BARRIER:
+        b.box(inst, x, y, yaw, (L, W, 0.35 * H), z0=0.0)
+        b.box(inst, x, y, yaw, (L, 0.4 * W, 0.65 * H), z0=0.35 * H)
+    else:
+        b.box(inst, x, y, yaw, (0.4, 0.4, 0.06), z0=0.0)
+        b.box(inst, x, y, yaw, (0.22, 0.22, H - 0.06), z0=0.06)
+    return True
+
+
+def _static(b: _Builder, kind: str, x, y, yaw, size=None) -> bool:
+    """Buildings, walls, fences, hedges, trees, poles, traffic lights, street signs, hydrants."""
+    rng = b.rng
+    if kind == "building":
+        L, W, H = size
+    elif kind in ("wall", "fence", "hedge"):
+        L = size[0]
+        W = {"wall": 0.35, "fence": 0.12, "hedge": rng.uniform(0.8, 1.3)}[kind]
+        H = {"wall": rng.uniform(1.6, 3.0), "fence": rng.uniform(1.1, 1.6),
+             "hedge": rng.uniform(1.0, 1.8)}[kind]
+    elif kind == "tree":
+        L = W = rng.uniform(2.5, 5.0)
+        H = rng.uniform(4.5, 8.5)
+    else:
+        L = W = 0.6
+        H = 3.0
+    r = {"tree": 0.35 * L, "pole": 0.3, "traffic light": 0.3, "street sign": 0.3,
+         "fire hydrant": 0.3}.get(kind, math.hypot(L, W) / 2)
+    fp = b.footprint(x, y, yaw, L / 2, W / 2) if kind in ("building", "wall", "fence",
+                                                           "hedge") else np.array([[x, y]])
+    inner, outer = b.road_margin(fp)
+    if kind in ("building", "wall", "fence", "hedge") and np.any(outer < 0.2):
+        return False
+    if kind == "tree" and np.any(inner < 0.8):
+        return False
+    if kind in ("pole", "traffic light", "street sign", "fire hydrant") and np.any(inner < 0.2):
+        return False
+    if not (b.free(x, y, r) and b.clear_of_ego(fp, 1.6)):
+        return False
+    if kind in ("building", "tree"):  # crowns and roofs must not hang over the road
+        big = b.footprint(x, y, yaw, L / 2, W / 2)
+        if np.any(b.road_margin(big)[0] < 0.3) or not b.clear_of_ego(big, 2.0):
+            return False
+    b.claim(x, y, r)
+    if kind == "building":
+        inst = b.new_instance(MANMADE, "building")
+        tint = np.clip(np.array(OCC3D_COLORS[MANMADE]) / 255.0 * rng.uniform(0.55, 1.1)
+                       + rng.normal(0, 0.06, 3), 0, 1)
+        b.box(inst, x, y, yaw, (L, W, H), color=tint)
+    elif kind in ("wall", "fence"):
+        inst = b.new_instance(MANMADE, kind)
+        b.box(inst, x, y, yaw, (L, W, H))
+    elif kind == "hedge":
+        inst = b.new_instance(VEGETATION, "vegetation")
+        b.box(inst, x, y, yaw, (L, W, H))
+    elif kind == "tree":
+        inst = b.new_instance(VEGETATION, "vegetation")
+        trunk = rng.uniform(1.8, 3.0)
+        b.box(inst, x, y, yaw, (0.35, 0.35, trunk + 0.3), color=(0.35, 0.25, 0.15))
+        b.box(inst, x, y, yaw, (L, W, H - trunk), z0=trunk)
+        b.box(inst, x, y, yaw + 0.6, (0.7 * L, 0.7 * W, 0.8), z0=H - 0.2)
+    elif kind == "pole":
+        inst = b.new_instance(MANMADE, "pole")
+        h = rng.uniform(5.0, 8.0)
+        b.box(inst, x, y, yaw, (0.22, 0.22, h), color=(0.45, 0.45, 0.48))
+        b.box(inst, x, y, yaw, (0.25, 1.4, 0.18), z0=h - 0.2, side=-0.6,
+              color=(0.5, 0.5, 0.5))
+    elif kind == "traffic light":
+        pole = b.new_instance(MANMADE, "pole")
+        h = rng.uniform(2.6, 3.4)
+        b.box(pole, x, y, yaw, (0.18, 0.18, h), color=(0.3, 0.3, 0.32))
+        head = b.new_instance(MANMADE, "traffic light")
+        b.box(head, x, y, yaw, (0.35, 0.4, 1.0), z0=h, color=(0.12, 0.12, 0.1))
+    elif kind == "street sign":
+        pole = b.new_instance(MANMADE, "pole")
+        b.box(pole, x, y, yaw, (0.1, 0.1, 2.0), color=(0.6, 0.6, 0.62))
+        plate = b.new_instance(MANMADE, "street sign")
+        b.box(plate, x, y, yaw, (0.08, 0.8, 0.7), z0=2.0,
+              color=rng.choice([(0.8, 0.1, 0.1), (0.1, 0.3, 0.8), (0.9, 0.8, 0.1)]))
+    elif kind == "fire hydrant":
+        inst = b.new_instance(MANMADE, "fire hydrant")
+        b.box(inst, x, y, yaw, (0.35, 0.35, 0.75), color=(0.85, 0.1, 0.08))
+    else:
+        raise ValueError(kind)
+    return True
+
+
+# ------------------------------------------------------------------------------------------
+
+
+def _place_along(b: _Builder, piece, s, offset, fn, *args, yaw_extra=0.0, **kw) -> bool:
+    p, h = piece.frame(s)
+    n = np.array([-math.sin(h), math.cos(h)])
+    xy = p + offset * n
+    return fn(b, *args, float(xy[0]), float(xy[1]), float(h) + yaw_extra, **kw)
+
+
+def generate_scene(seed: int, index: int, frames: int) -> Scene:
+    """Build scene ``index`` of a dataset seeded by ``seed`` (deterministic).
+
+    The ego's ``frames`` poses (:meth:`Scene.ego_pose`) start on the main road at least 60 m
+    from its ends; objects are placed along all roads within ~70 m of the ego's path.
+    """
+    rng = np.random.default_rng([int(seed), int(index), 0x5EED])
+    hw = float(rng.choice([6.5, 7.0, 8.0]))
+    sw = float(rng.uniform(2.5, 4.0))
+    kind = ["straight", "bend", "intersection", "junction"][(index + int(rng.integers(4))) % 4]
+    main: list = []
+    extra: list = []
+    if kind == "bend":
+        L1 = float(rng.uniform(80, 100))
+        R = float(rng.uniform(30, 55))
+        sweep = float(rng.choice([-1, 1]) * rng.uniform(math.radians(40), math.radians(90)))
+        main.append(Seg((-L1, 0.0), (rng.uniform(0, 10), 0.0), hw, sw))
+        end = main[0].p1
+        sgn = 1.0 if sweep > 0 else -1.0
+        centre = (end[0], end[1] + sgn * R)
+        arc = Arc(centre, R, -sgn * math.pi / 2, sweep, hw, sw)
+        main.append(arc)
+        p, h = arc.frame(arc.length)
+        main.append(Seg(tuple(p), tuple(p + 100 * np.array([math.cos(h), math.sin(h)])), hw, sw))
+    else:
+        main.append(Seg((-100.0, 0.0), (140.0, 0.0), hw, sw))
+        if kind in ("intersection", "junction"):
+            x0 = float(rng.uniform(18, 40))
+            hw2 = float(rng.choice([5.0, 6.0, 7.0]))
+            y1 = -90.0 if kind == "intersection" else 0.0
+            if kind == "junction" and rng.random() < 0.5:
+                extra.append(Seg((x0, 0.0), (x0, -90.0), hw2, sw))
+            else:
+                extra.append(Seg((x0, y1), (x0, 90.0), hw2, sw))
+    ph = tuple(float(v) for v in rng.uniform(0, 2 * math.pi, 4))
+    scene = Scene(name=f"scene-{seed:03d}-{index:04d}", roads=[main] + [[e] for e in extra],
+                  ego_s0=100.0 if kind != "bend" else float(main[0].length - rng.uniform(15, 40)),
+                  speed=float(rng.uniform(3.5, 6.0)), lane_offset=-hw / 2, grass_phase=ph)
+    if kind == "bend":
+        scene.ego_s0 = max(scene.ego_s0, 60.0)
+    else:
+        scene.ego_s0 = 100.0 - float(rng.uniform(0, 10))
+    poses = [scene.ego_pose(f) for f in range(frames)]
+    s_lo = scene.ego_s0 - 10
+    s_hi = scene.ego_s0 + (frames - 1) * scene.speed + 10
+    path = np.array([_pieces_frame(main, s)[0] + scene.lane_offset * np.array(
+        [-math.sin(_pieces_frame(main, s)[1]), math.cos(_pieces_frame(main, s)[1])])
+        for s in np.arange(s_lo, s_hi + 0.5, 0.75)])
+    b = _Builder(scene, rng, path)
+    ego_xy = np.array([T[:2, 3] for T in poses])
+
+    def near_ego(piece, s, reach=75.0):
+        p, _ = piece.frame(s)
+        return float(np.min(np.linalg.norm(ego_xy - p, axis=1))) < reach
+
+    def piece_samples(step_lo, step_hi):
+        """(piece, s) pairs along all pieces within reach of the ego, random spacing."""
+        for pc in scene.pieces:
+            s = float(rng.uniform(0, step_hi))
+            while s < pc.length:
+                if near_ego(pc, s):
+                    yield pc, s
+                s += float(rng.uniform(step_lo, step_hi))
+
+    # 1. guaranteed objects of every class near the start of the ego path
+    start_piece_s = scene.ego_s0
+    road0 = main
+    req = [CAR, CAR, TRUCK, BUS, TRAILER, CONSTRUCTION, PEDESTRIAN, PEDESTRIAN, BICYCLE,
+           MOTORCYCLE, BARRIER, BARRIER, CONE, CONE]
+    for kind_ in req:
+        for _ in range(60):
+            s = start_piece_s + float(rng.uniform(-15, 35))
+            pc, s_loc = _locate(road0, s)
+            if kind_ in (CAR, TRUCK, BUS, TRAILER, CONSTRUCTION):
+                off = float(rng.choice([hw / 2, -(hw - 1.4), hw - 1.4]))
+                flip = math.pi if off > 0 and rng.random() < 0.8 else 0.0
+                if _place_along(b, pc, s_loc, off, _vehicle, kind_, yaw_extra=flip):
+                    break
+            elif kind_ in (BARRIER, CONE):
+                off = float(rng.choice([-1, 1])) * (hw - float(rng.uniform(0.3, 1.0)))
+                if _place_along(b, pc, s_loc, off, _small, kind_,
+                                yaw_extra=float(rng.normal(0, 0.1))):
+                    break
+            else:
+                off = float(rng.choice([-1, 1])) * (hw + float(rng.uniform(0.4, sw - 0.3)))
+                y_ex = float(rng.uniform(-math.pi, math.pi)) if kind_ == PEDESTRIAN else 0.0
+                if _place_along(b, pc, s_loc, off, _small, kind_, yaw_extra=y_ex,
+                                need_sidewalk=True):
+                    break
+    # 2. roadside: buildings / walls / hedges / parks, both sides of every piece
+    for pc in scene.pieces:
+        for side in (-1.0, 1.0):
+            s = float(rng.uniform(0, 10))
+            while s < pc.length:
+                if not near_ego(pc, s, 90.0):
+                    s += 10.0
+                    continue
+                style = rng.choice(["building", "building", "building", "wall", "hedge",
+                                    "fence", "park"])
+                L = float(rng.uniform(8, 26)) if style == "building" else float(
+                    rng.uniform(5, 15))
+                verge = float(rng.uniform(0.5, 5.0))
+                if style == "building":
+                    W = float(rng.uniform(8, 16))
+                    H = float(rng.uniform(5, 22))
+                    off = side * (pc.hw + pc.sw + verge + W / 2)
+                    _place_along(b, pc, s + L / 2, off, _static, "building", size=(L, W, H))
+                elif style == "park":
+                    for _ in range(int(rng.integers(2, 6))):
+                        off = side * (pc.hw + pc.sw + float(rng.uniform(2.5, 12)))
+                        _place_along(b, pc, s + float(rng.uniform(0, L)), off, _static, "tree")
+                else:
+                    off = side * (pc.hw + pc.sw + verge)
+                    _place_along(b, pc, s + L / 2, off, _static, style, size=(L,))
+                s += L + float(rng.uniform(0.5, 6.0))
+    # 3. street furniture and trees on the sidewalks
+    for pc, s in piece_samples(6.0, 16.0):
+        side = float(rng.choice([-1.0, 1.0]))
+        what = rng.choice(["tree", "tree", "pole", "street sign", "fire hydrant",
+                           "traffic light"], p=[0.3, 0.2, 0.2, 0.12, 0.1, 0.08])
+        if what == "tree":
+            off = side * (pc.hw + pc.sw - 0.2 + float(rng.uniform(0.0, 3.0)))
+        else:
+            off = side * (pc.hw + float(rng.uniform(0.3, 0.7)))
+        yaw_ex = 0.0 if side > 0 else math.pi
+        _place_along(b, pc, s, off, _static, str(what), yaw_extra=yaw_ex)
+    # traffic lights at the corners of junctions
+    for road in scene.roads[1:]:
+        pc = road[0]
+        for s in (pc.hw + main[0].hw + 1.0, pc.length - pc.hw - main[0].hw - 1.0):
+            for side in (-1.0, 1.0):
+                _place_along(b, pc, min(max(s, 0.5), pc.length - 0.5),
+                             side * (pc.hw + 0.5), _static, "traffic light")
+    # 4. more traffic and people
+    for pc, s in piece_samples(5.0, 14.0):
+        r = rng.random()
+        if r < 0.55:
+            kind_ = int(rng.choice([CAR, CAR, CAR, CAR, TRUCK, BUS, TRAILER, CONSTRUCTION]))
+            off = float(rng.choice([pc.hw / 2, -pc.hw / 2, pc.hw - 1.4, -(pc.hw - 1.4)]))
+            flip = math.pi if off > 0 else 0.0
+            _place_along(b, pc, s, off, _vehicle, kind_,
+                         yaw_extra=flip + float(rng.normal(0, 0.03)))
+        elif r < 0.85:
+            kind_ = int(rng.choice([PEDESTRIAN, PEDESTRIAN, PEDESTRIAN, BICYCLE, MOTORCYCLE]))
+            side = float(rng.choice([-1.0, 1.0]))
+            off = side * (pc.hw + float(rng.uniform(0.4, pc.sw - 0.3)))
+            y_ex = float(rng.uniform(-math.pi, math.pi)) if kind_ == PEDESTRIAN else 0.0
+            _place_along(b, pc, s, off, _small, kind_, yaw_extra=y_ex, need_sidewalk=True)
+        else:
+            side = float(rng.choice([-1.0, 1.0]))
+            kind_ = int(rng.choice([BARRIER, CONE]))
+            for k in range(int(rng.integers(2, 5))):
+                off = side * (pc.hw - 0.6)
+                _place_along(b, pc, s + k * (2.6 if kind_ == BARRIER else 1.5), off, _small,
+                             kind_)
+    b.finish()
+    return scene
+
+
+def _locate(pieces, s):
+    """(piece, local arc length) of arc length ``s`` along a chain of pieces."""
+    for i, pc in enumerate(pieces):
+        if s <= pc.length or i == len(pieces) - 1:
+            return pc, min(max(s, 0.0), pc.length)
+        s -= pc.length
+    raise AssertionError

@@ -16,13 +16,13 @@ Python slice ``i_lo:i_hi + 1`` does implicitly). A Gaussian whose box misses the
 ``[lo, hi)`` on any axis (``mu + 3 sigma < lo`` or ``mu - 3 sigma >= hi``) contributes nothing.
 Each Gaussian covers its *whole* box with the full anisotropic Gaussian (no fixed neighbourhood).
 
-Implementation: all (Gaussian, voxel) pairs are enumerated implicitly (a Gaussian's box is a
-``nx x ny x nz`` block, its pairs are numbered in C order), the pair range is cut into chunks whose
-working memory stays under ``memory_cap_mb`` (:func:`plan_chunks`; a huge Gaussian simply spans
-several chunks), and each chunk is evaluated vectorised and scattered into the flat grid
-(``index_add_`` for the density; a CSR sparse product on CPU / ``index_add_`` on CUDA for the
-features). A custom autograd function recomputes the chunks in the backward pass, so gradients
-to means, covariances, opacities and features cost no stored per-pair memory either.
+Implementation (details above ``_Plan``): a Gaussian's box is enumerated as ``nx * ny``
+z-columns, along which the exponent is a quadratic in the z offset; the columns are cut into
+chunks whose working memory stays under ``memory_cap_mb`` (:func:`plan_chunks`; a huge Gaussian
+simply spans several chunks); each chunk is evaluated vectorised, its densities scattered
+row-wise and its features accumulated per grid row with batched matrix products. Same code on CPU and CUDA. A custom autograd function recomputes the
+chunks in the backward pass (analytic gradients), so gradients to means, covariances,
+opacities and features cost no stored per-pair memory either.
 Per-Gaussian set-up (box, Cholesky factor of ``Sigma``) runs in float64; the per-pair work runs
 in the input's dtype, with offsets taken relative to each box's first voxel so that float32
 keeps its precision far from the origin.
@@ -40,7 +40,7 @@ from .errors import GausstrError
 
 __all__ = [
     "voxelize", "filter_gaussians", "grid_shape", "voxel_centers", "gaussian_boxes",
-    "plan_chunks", "pair_bytes", "DENSITY_EPS",
+    "plan_chunks", "column_bytes", "DENSITY_EPS",
 ]
 
 DENSITY_EPS = 1e-6  # voxels with a density below this get feature 0
@@ -125,139 +125,154 @@ def filter_gaussians(means: Tensor, covariances: Tensor, opacities: Tensor,
 # ------------------------------------------------------------------------------ chunk planning
 
 
-def pair_bytes(num_channels: int, element_size: int = 4, backward: bool = False) -> int:
-    """Upper bound of the working memory (bytes) one (Gaussian, voxel) pair needs in a chunk:
-    int64 index temporaries, the gathered per-Gaussian parameters, the per-pair offsets and
-    densities, and the ``[P, C]`` feature rows (gathered features and their products, or the
-    sparse-matrix buffers). The backward pass also gathers the features' gradient rows."""
-    idx = 8 * 10  # pair id, gaussian id, local id, 3 axis ids, flat id, quotients, temporaries
-    params = element_size * (12 + 12)  # gathered [P, 12] params + offsets/whitened/q/exp/density
-    feats = element_size * 3 * num_channels + 16  # gathered rows, products, sparse buffers
-    b = idx + params + feats
+def column_bytes(Z: int, num_channels: int, element_size: int = 4, backward: bool = False) -> int:
+    """Upper bound of the working memory (bytes) one z-column (one Gaussian at one (x, y) of
+    its box, padded to the grid's ``Z`` voxels) needs in a chunk: index temporaries, the
+    gathered parameters, ``[Z]`` exponents / densities / masks, the padded per-row blocks of
+    the batched products (at most 2x the columns, ``[Z]`` + ``[C]`` each) and, at worst one
+    grid row per column, the ``[Z, C]`` product block. The backward pass adds the gathered
+    gradient blocks and the per-column gradient terms."""
+    e, C = element_size, num_channels
+    b = 8 * 14 + e * (24 + 6 * Z + 2 * (Z + C) + Z * C)
     if backward:
-        b += element_size * (3 * num_channels + 16)  # grad rows, dot products, per-pair grads
+        b += 8 * 2 + e * (24 + 5 * Z + 2 * Z * C + 2 * (Z + C))
     return int(b)
 
 
-def plan_chunks(counts: Tensor, bytes_per_pair: int, memory_cap_bytes: int
+def plan_chunks(counts: Tensor, bytes_per_unit: int, memory_cap_bytes: int
                 ) -> list[tuple[int, int]]:
-    """Cut the pairs of all Gaussians (``counts [M]`` voxels each, enumerated one Gaussian after
-    the other) into consecutive ranges ``[start, end)`` of at most
-    ``memory_cap_bytes // bytes_per_pair`` pairs; a Gaussian with more pairs than that spans
-    several ranges. Returns ``[]`` when there are no pairs.
+    """Cut the work units of all Gaussians (``counts [M]`` units each -- here z-columns --
+    enumerated one Gaussian after the other) into consecutive ranges ``[start, end)`` of at most
+    ``memory_cap_bytes // bytes_per_unit`` units; a Gaussian with more units than that spans
+    several ranges. Returns ``[]`` when there is nothing to do.
 
-    Raises :class:`GausstrError` when the cap cannot hold a single pair.
+    Raises :class:`GausstrError` when the cap cannot hold a single unit.
     """
-    per_chunk = int(memory_cap_bytes) // int(bytes_per_pair)
+    per_chunk = int(memory_cap_bytes) // int(bytes_per_unit)
     if per_chunk < 1:
-        raise GausstrError(f"memory_cap_mb={memory_cap_bytes / 2**20:g} is too small: one "
-                           f"Gaussian-voxel pair needs {bytes_per_pair} bytes; raise the cap")
+        raise GausstrError(f"memory_cap_mb={memory_cap_bytes / 2**20:g} is too small: one unit "
+                           f"of work needs {bytes_per_unit} bytes; raise the cap")
     total = int(counts.sum()) if counts.numel() else 0
     return [(s, min(s + per_chunk, total)) for s in range(0, total, per_chunk)]
 
 
 # ------------------------------------------------------------------------------ the kernel
+#
+# A Gaussian's box is nx x ny x nz voxels; with Sigma^-1 = W^T W (W lower triangular, the
+# inverse Cholesky factor) and delta = x - mu, the exponent is |W delta|^2. Along a z-column
+# (fixed x, y) only the last component of W delta changes, linearly in the voxel's z offset k:
+#     |W delta|^2 = A + (a + b k)^2,  A = u0^2 + u1^2,  u0 = w00 dx,  u1 = w10 dx + w11 dy,
+#     a = w20 dx + w21 dy + w22 cz,  b = w22 s,
+# with dx, dy, cz the offsets of the box's first voxel centre (in x, y: the column's) from the
+# mean. The work is organised in columns: a Gaussian has nx * ny of them, each evaluated over
+# the grid's whole Z and masked to the box's [z0, z0 + nz). The columns are cut into chunks;
+# in a chunk the density is scattered row-wise ([Z] values per index), and the features of
+# each grid row (b, x, y) are gathered as a batched product: the row's columns' densities
+# [Z, n] times their features [n, C] (rows bucketed by n, padded to a power of two), added
+# with one index_add_ of [Z, C] blocks. This writes each row once instead of materialising a
+# [pairs, C] product.
 
 
 class _Plan:
-    """Everything about the pair enumeration that does not need gradients."""
-
-    def __init__(self, counts: Tensor, starts: Tensor, dims: Tensor, base: Tensor,
-                 chunks: list, voxel_size: float, num_voxels: int, backend: str):
-        self.counts = counts  # [M] int64 pairs per Gaussian
-        self.starts = starts  # [M] int64 first pair of each Gaussian
-        self.ends = starts + counts  # [M]
-        self.dims = dims  # [M, 3] int64 box size per axis
-        self.base = base  # [M] int64 flat index of the box's first voxel
+    def __init__(self, starts: Tensor, ncols: Tensor, ny: Tensor, rowbase: Tensor, z0: Tensor,
+                 nz: Tensor, chunks: list, voxel_size: float, rows: int, Y: int, Z: int):
+        self.starts = starts  # [M] first column of each Gaussian
+        self.ends = starts + ncols  # [M]
+        self.ny = ny  # [M]
+        self.rowbase = rowbase  # [M] grid row (b, x, y) of the box's first column
+        self.z0, self.nz = z0, nz  # [M] first z index and height of the box
         self.chunks = chunks
         self.voxel_size = voxel_size
-        self.num_voxels = num_voxels  # B * X * Y * Z
-        self.backend = backend  # "sparse" | "index"
-        self.strides = None  # (Y * Z, Z)
-
-    def enumerate(self, start: int, end: int):
-        """Pairs ``[start, end)``: (gaussian id [P], local axis ids ix, iy, iz [P], flat [P],
-        first Gaussian id, per-Gaussian pair counts of the chunk)."""
-        g0 = int(torch.searchsorted(self.ends, torch.tensor(start, device=self.ends.device),
-                                    right=True))
-        g1 = int(torch.searchsorted(self.ends, torch.tensor(end - 1, device=self.ends.device),
-                                    right=True))
-        s = self.starts[g0:g1 + 1].clamp_min(start)
-        e = self.ends[g0:g1 + 1].clamp_max(end)
-        cnt = e - s
-        ids = torch.arange(g0, g1 + 1, device=cnt.device)
-        g = torch.repeat_interleave(ids, cnt, output_size=end - start)
-        local = torch.arange(start, end, device=cnt.device) - self.starts[g]
-        dims = self.dims[g]
-        nz, ny = dims[:, 2], dims[:, 1]
-        iz = local % nz
-        t = local // nz
-        iy = t % ny
-        ix = t // ny
-        syz, sz = self.strides
-        flat = self.base[g] + ix * syz + iy * sz + iz
-        return g, ix, iy, iz, flat, g0, cnt
+        self.rows = rows  # B * X * Y
+        self.Y, self.Z = Y, Z
 
 
-def _pair_density(params: Tensor, g: Tensor, ix: Tensor, iy: Tensor, iz: Tensor, s: float):
-    """Per-pair density. ``params [M, 10]`` = W (lower-triangular inverse Cholesky factor:
-    w00, w10, w11, w20, w21, w22), c (offset of the box's first voxel centre from the mean,
-    3), opacity. Returns (density [P], exp term [P], delta [P, 3], whitened u [P, 3], p [P, 10])."""
+def _enumerate(plan: _Plan, start: int, end: int):
+    """Columns ``[start, end)``: (Gaussian [Q], jx [Q], jy [Q], grid row [Q])."""
+    dev = plan.ends.device
+    g0 = int(torch.searchsorted(plan.ends, torch.tensor(start, device=dev), right=True))
+    g1 = int(torch.searchsorted(plan.ends, torch.tensor(end - 1, device=dev), right=True))
+    cnt = plan.ends[g0:g1 + 1].clamp_max(end) - plan.starts[g0:g1 + 1].clamp_min(start)
+    g = torch.repeat_interleave(torch.arange(g0, g1 + 1, device=dev), cnt,
+                                output_size=end - start)
+    local = torch.arange(start, end, device=dev) - plan.starts[g]
+    ny = plan.ny[g]
+    jx = local // ny
+    jy = local - jx * ny
+    row = plan.rowbase[g] + jx * plan.Y + jy
+    return g, jx, jy, row
+
+
+def _columns(plan: _Plan, params: Tensor, g: Tensor, jx: Tensor, jy: Tensor):
+    """Per-column terms from params ``[M, 10]`` (w00, w10, w11, w20, w21, w22, cx, cy, cz,
+    opacity): p [Q, 10], dx, dy, u0, u1 [Q], t, k [Q, Z], masked exp(-0.5 |W delta|^2) [Q, Z]."""
     p = params[g]
-    dt = params.dtype
-    d0 = ix.to(dt) * s + p[:, 6]
-    d1 = iy.to(dt) * s + p[:, 7]
-    d2 = iz.to(dt) * s + p[:, 8]
-    u0 = p[:, 0] * d0
-    u1 = p[:, 1] * d0 + p[:, 2] * d1
-    u2 = p[:, 3] * d0 + p[:, 4] * d1 + p[:, 5] * d2
-    e = torch.exp(-0.5 * (u0 * u0 + u1 * u1 + u2 * u2))
-    dens = p[:, 9] * e
-    return dens, e, (d0, d1, d2), (u0, u1, u2), p
+    dt, s = p.dtype, plan.voxel_size
+    dx = jx.to(dt) * s + p[:, 6]
+    dy = jy.to(dt) * s + p[:, 7]
+    u0 = p[:, 0] * dx
+    u1 = p[:, 1] * dx + p[:, 2] * dy
+    a = p[:, 3] * dx + p[:, 4] * dy + p[:, 5] * p[:, 8]
+    b = p[:, 5] * s
+    zi = torch.arange(plan.Z, device=p.device)
+    z0, nz = plan.z0[g][:, None], plan.nz[g][:, None]
+    inside = (zi >= z0) & (zi < z0 + nz)
+    k = (zi - z0).to(dt)
+    t = a[:, None] + b[:, None] * k
+    ez = torch.exp(-0.5 * (t * t + (u0 * u0 + u1 * u1)[:, None]))
+    ez = torch.where(inside, ez, torch.zeros((), dtype=dt, device=p.device))
+    return p, dx, dy, u0, u1, t, k, ez
 
 
-def _accumulate_features(out: Tensor, plan: _Plan, dens: Tensor, flat: Tensor, g: Tensor,
-                         feats: Tensor, g0: int, cnt: Tensor) -> None:
-    """``out[flat] += dens * feats[g]`` (``out [V, C]``)."""
-    if plan.backend == "sparse":
-        crow = torch.zeros(cnt.numel() + 1, dtype=torch.int64, device=cnt.device)
-        torch.cumsum(cnt, 0, out=crow[1:])
-        mat = torch.sparse_csr_tensor(crow, flat, dens, size=(cnt.numel(), plan.num_voxels),
-                                      check_invariants=False)
-        out.add_(mat.t() @ feats[g0:g0 + cnt.numel()])
-    else:
-        out.index_add_(0, flat, dens[:, None] * feats[g])
+def _row_buckets(row: Tensor):
+    """Group the chunk's columns by grid row: for each bucket of rows with ``n`` columns in
+    ``(m / 2, m]`` (``m`` a power of two): (m, the rows [U], column ids [Qb], the column's row
+    slot in the bucket [Qb], its rank in its row [Qb])."""
+    Q = row.numel()
+    dev = row.device
+    order = torch.argsort(row)
+    uniq, counts = torch.unique_consecutive(row[order], return_counts=True)
+    U = uniq.numel()
+    ur = torch.repeat_interleave(torch.arange(U, device=dev), counts, output_size=Q)
+    rank = torch.arange(Q, device=dev) - (torch.cumsum(counts, 0) - counts)[ur]
+    width = torch.exp2(torch.ceil(torch.log2(counts.double()))).long().clamp_min(1)
+    width = torch.maximum(width, counts)
+    out = []
+    for m in torch.unique(width).tolist():
+        usel = (width == m).nonzero().squeeze(1)
+        slot_of = torch.full((U,), -1, dtype=torch.long, device=dev)
+        slot_of[usel] = torch.arange(usel.numel(), device=dev)
+        csel = (width[ur] == m).nonzero().squeeze(1)
+        out.append((int(m), uniq[usel], order[csel], slot_of[ur[csel]], rank[csel]))
+    return out
 
 
-def _segment_sum(vals: Tensor, g: Tensor, g0: int, cnt: Tensor, out: Tensor,
-                 backend: str) -> None:
-    """``out[g] += vals`` for pairs sorted by Gaussian (``vals [P, K]``, ``out [M, K]``)."""
-    if backend == "sparse":
-        crow = torch.zeros(cnt.numel() + 1, dtype=torch.int64, device=cnt.device)
-        torch.cumsum(cnt, 0, out=crow[1:])
-        ones = torch.ones(vals.shape[0], dtype=vals.dtype, device=vals.device)
-        cols = torch.arange(vals.shape[0], device=vals.device)
-        mat = torch.sparse_csr_tensor(crow, cols, ones, size=(cnt.numel(), vals.shape[0]),
-                                      check_invariants=False)
-        out[g0:g0 + cnt.numel()] += mat @ vals
-    else:
-        out.index_add_(0, g, vals)
+def _padded(vals: Tensor, n_rows: int, m: int, slot: Tensor, rank: Tensor) -> Tensor:
+    """Scatter per-column vectors ``vals [Qb, K]`` into a zero ``[n_rows, m, K]`` block."""
+    out = vals.new_zeros(n_rows, m, vals.shape[1])
+    out[slot, rank] = vals
+    return out
 
 
 class _VoxelizeFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, params: Tensor, feats: Tensor, plan: _Plan):
         dt, dev = params.dtype, params.device
-        density = torch.zeros(plan.num_voxels, dtype=dt, device=dev)
         C = feats.shape[1]
-        fnum = torch.zeros(plan.num_voxels, C, dtype=dt, device=dev)
-        s = plan.voxel_size
+        density = torch.zeros(plan.rows, plan.Z, dtype=dt, device=dev)
+        fnum = torch.zeros(plan.rows, plan.Z, C, dtype=dt, device=dev)
         for start, end in plan.chunks:
-            g, ix, iy, iz, flat, g0, cnt = plan.enumerate(start, end)
-            dens = _pair_density(params, g, ix, iy, iz, s)[0]
-            density.index_add_(0, flat, dens)
-            if C:
-                _accumulate_features(fnum, plan, dens, flat, g, feats, g0, cnt)
+            g, jx, jy, row = _enumerate(plan, start, end)
+            p, *_, ez = _columns(plan, params, g, jx, jy)
+            dens = ez * p[:, 9:10]  # [Q, Z]
+            density.index_add_(0, row, dens)
+            if not C:
+                continue
+            for m, urows, cols, slot, rank in _row_buckets(row):
+                n = urows.numel()
+                dp = _padded(dens[cols], n, m, slot, rank)  # [U, m, Z]
+                fp = _padded(feats[g[cols]], n, m, slot, rank)  # [U, m, C]
+                fnum.index_add_(0, urows, torch.bmm(dp.transpose(1, 2), fp))
         ctx.plan = plan
         ctx.save_for_backward(params, feats)
         return density, fnum
@@ -272,39 +287,42 @@ class _VoxelizeFn(torch.autograd.Function):
         need_p, need_f = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         g_params = torch.zeros_like(params) if need_p else None
         g_feats = torch.zeros_like(feats) if need_f else None
-        if g_density is None:
-            g_density = torch.zeros(plan.num_voxels, dtype=params.dtype, device=params.device)
-        if g_fnum is None:
-            g_fnum = torch.zeros(plan.num_voxels, C, dtype=params.dtype, device=params.device)
+        use_f = C and g_fnum is not None
         for start, end in plan.chunks:
-            g, ix, iy, iz, flat, g0, cnt = plan.enumerate(start, end)
-            dens, e, (d0, d1, d2), (u0, u1, u2), p = _pair_density(params, g, ix, iy, iz, s)
-            if need_f and C:
-                # d fnum[v] / d feats[g] = dens (summed over the pairs of g)
-                if plan.backend == "sparse":
-                    crow = torch.zeros(cnt.numel() + 1, dtype=torch.int64, device=cnt.device)
-                    torch.cumsum(cnt, 0, out=crow[1:])
-                    mat = torch.sparse_csr_tensor(crow, flat, dens,
-                                                  size=(cnt.numel(), plan.num_voxels),
-                                                  check_invariants=False)
-                    g_feats[g0:g0 + cnt.numel()] += mat @ g_fnum
-                else:
-                    g_feats.index_add_(0, g, dens[:, None] * g_fnum[flat])
+            g, jx, jy, row = _enumerate(plan, start, end)
+            p, dx, dy, u0, u1, t, k, ez = _columns(plan, params, g, jx, jy)
+            dens = ez * p[:, 9:10]
+            if g_density is not None:
+                gd = g_density[row]
+            else:
+                gd = torch.zeros_like(dens)
+            if use_f and (need_p or need_f):
+                for m, urows, cols, slot, rank in _row_buckets(row):
+                    n = urows.numel()
+                    gf = g_fnum[urows]  # [U, Z, C]
+                    if need_p:  # d dens: sum_c g_fnum[v, c] * feats[g, c]
+                        fp = _padded(feats[g[cols]], n, m, slot, rank)  # [U, m, C]
+                        gdf = torch.bmm(fp, gf.transpose(1, 2))  # [U, m, Z]
+                        gd.index_add_(0, cols, gdf[slot, rank])
+                    if need_f:  # d feats[g]: sum_z dens[z] * g_fnum[v, z]
+                        dp = _padded(dens[cols], n, m, slot, rank)  # [U, m, Z]
+                        g_feats.index_add_(0, g[cols], torch.bmm(dp, gf)[slot, rank])
             if not need_p:
                 continue
-            gd = g_density[flat]
-            if C:
-                gd = gd + (g_fnum[flat] * feats[g]).sum(-1)
-            # dens = o * exp(-0.5 |u|^2), u = W delta, delta = i * s + c
-            ge = gd * dens  # d/d(-0.5|u|^2)
-            gu0, gu1, gu2 = -ge * u0, -ge * u1, -ge * u2
-            w = p
-            gdel0 = w[:, 0] * gu0 + w[:, 1] * gu1 + w[:, 3] * gu2
-            gdel1 = w[:, 2] * gu1 + w[:, 4] * gu2
-            gdel2 = w[:, 5] * gu2
-            vals = torch.stack([gu0 * d0, gu1 * d0, gu1 * d1, gu2 * d0, gu2 * d1, gu2 * d2,
-                                gdel0, gdel1, gdel2, gd * e], 1)
-            _segment_sum(vals, g, g0, cnt, g_params, plan.backend)
+            # dens = o * exp(-0.5 (A + t^2)), t = a + b k  ->  per-column sums
+            gq = gd * dens
+            g_o = (gd * ez).sum(1)
+            g_A = -0.5 * gq.sum(1)
+            gt = -(gq * t)
+            g_a = gt.sum(1)
+            g_b = (gt * k).sum(1)
+            gu0, gu1 = 2 * u0 * g_A, 2 * u1 * g_A
+            vals = torch.stack([
+                gu0 * dx, gu1 * dx, gu1 * dy, g_a * dx, g_a * dy, g_a * p[:, 8] + g_b * s,
+                gu0 * p[:, 0] + gu1 * p[:, 1] + g_a * p[:, 3],
+                gu1 * p[:, 2] + g_a * p[:, 4],
+                g_a * p[:, 5], g_o], 1)
+            g_params.index_add_(0, g, vals)
         return g_params, g_feats, None
 
 
@@ -333,7 +351,7 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
              vol_range: Sequence[float] = OCC3D_RANGE, voxel_size: float = 0.4,
              memory_cap_mb: float = 512, *, mask: Tensor | None = None, filter: bool = False,
              filter_opacity: float = 0.6, filter_scale: float = 1.5e-2,
-             eps: float = DENSITY_EPS, backend: str = "auto") -> tuple[Tensor, Tensor | None]:
+             eps: float = DENSITY_EPS) -> tuple[Tensor, Tensor | None]:
     """Splat Gaussians into a dense voxel grid: density and density-weighted mean features.
 
     Args:
@@ -349,7 +367,6 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
         mask: optional ``[B, N]`` bool; False Gaussians are left out.
         filter: also apply :func:`filter_gaussians` with ``filter_opacity`` / ``filter_scale``.
         eps: voxels with density below this get feature 0.
-        backend: "auto" (CSR sparse products on CPU, ``index_add_`` on CUDA), "sparse", "index".
 
     Returns:
         ``density [B, X, Y, Z]`` and ``features [B, X, Y, Z, C]`` (None when ``features`` is
@@ -357,16 +374,11 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
         covariances, opacities and features (first order; the boxes are piecewise constant).
     """
     _check_inputs(means, covariances, opacities, features)
-    if backend not in ("auto", "sparse", "index"):
-        raise GausstrError(f"voxelize: backend must be auto, sparse or index, got '{backend}'")
     B, N = means.shape[:2]
     X, Y, Z = grid_shape(vol_range, voxel_size)
-    V = X * Y * Z
     dev, dt = means.device, means.dtype
     if dt not in (torch.float32, torch.float64):
         dt = torch.float32
-    if backend == "auto":
-        backend = "sparse" if dev.type == "cpu" else "index"
     C = 0 if features is None else features.shape[-1]
 
     keep_mask = torch.ones(B, N, dtype=torch.bool, device=dev) if mask is None else mask.to(dev)
@@ -384,10 +396,8 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
     cov = 0.5 * (cov + cov.transpose(-1, -2))
     i_lo, i_hi = i_lo.reshape(-1, 3)[idx], i_hi.reshape(-1, 3)[idx]
     dims = i_hi - i_lo + 1
-    counts = dims.prod(-1)
-    starts = torch.cumsum(counts, 0) - counts
     bidx = idx // N
-    base = bidx * V + i_lo[:, 0] * (Y * Z) + i_lo[:, 1] * Z + i_lo[:, 2]
+    rowbase = bidx * (X * Y) + i_lo[:, 0] * Y + i_lo[:, 1]
 
     chol, info = torch.linalg.cholesky_ex(cov)
     if M and bool((info != 0).any()):
@@ -407,10 +417,11 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
         feats = torch.zeros(M, 0, dtype=dt, device=dev)
 
     needs_grad = torch.is_grad_enabled() and (params.requires_grad or feats.requires_grad)
-    bpp = pair_bytes(C, torch.finfo(dt).bits // 8, backward=needs_grad)
-    chunks = plan_chunks(counts, bpp, int(memory_cap_mb * 2**20))
-    plan = _Plan(counts, starts, dims, base, chunks, float(voxel_size), B * V, backend)
-    plan.strides = (Y * Z, Z)
+    ncols = dims[:, 0] * dims[:, 1]
+    chunks = plan_chunks(ncols, column_bytes(Z, C, torch.finfo(dt).bits // 8, needs_grad),
+                         int(memory_cap_mb * 2**20))
+    plan = _Plan(torch.cumsum(ncols, 0) - ncols, ncols, dims[:, 1], rowbase, i_lo[:, 2],
+                 dims[:, 2], chunks, float(voxel_size), B * X * Y, Y, Z)
 
     density, fnum = _VoxelizeFn.apply(params, feats, plan)
     density = density.view(B, X, Y, Z)
@@ -418,6 +429,6 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
         return density, None
     fnum = fnum.view(B, X, Y, Z, C)
     ok = density >= eps
-    out = torch.where(ok[..., None], fnum / torch.where(ok, density, 1.0)[..., None],
-                      torch.zeros((), dtype=dt, device=dev))
-    return density, out
+    inv = torch.where(ok, 1.0 / torch.where(ok, density, 1.0), torch.zeros((), dtype=dt,
+                                                                             device=dev))
+    return density, fnum * inv[..., None]

@@ -6,10 +6,10 @@ import torch
 from gausstr.errors import GausstrError
 from gausstr.geometry import covariance
 from gausstr.voxelize import (
+    column_bytes,
     filter_gaussians,
     gaussian_boxes,
     grid_shape,
-    pair_bytes,
     plan_chunks,
     voxel_centers,
     voxelize,
@@ -88,15 +88,14 @@ def _assert_close(out, ref, rtol):
     assert float((err - rtol * ref.abs()).max()) <= rtol * float(scale), float(err.max())
 
 
-@pytest.mark.parametrize("backend", ["sparse", "index"])
 @pytest.mark.parametrize("dtype,rtol", [(torch.float32, 1e-5), (torch.float64, 1e-10)])
-def test_matches_reference_random(backend, dtype, rtol):
+def test_matches_reference_random(dtype, rtol):
     means, covs, opac, feats = random_gaussians(2, 40, 3, SMALL, seed=1)
     ref_d, ref_f = reference(means, covs, opac, feats, SMALL, S)
     assert ref_d.abs().sum() > 0
     for cap in (512, 0.05):  # one chunk / many chunks (Gaussians split across chunks)
         d, f = voxelize(means.to(dtype), covs.to(dtype), opac.to(dtype), feats.to(dtype),
-                        SMALL, S, memory_cap_mb=cap, backend=backend)
+                        SMALL, S, memory_cap_mb=cap)
         assert d.dtype == dtype and d.shape == (2, 10, 10, 5) and f.shape == (2, 10, 10, 5, 3)
         _assert_close(d, ref_d, rtol)
         # weighted means are ratios of small numbers where the density is tiny: compare the
@@ -170,16 +169,17 @@ def test_gradcheck_small_grid():
     opac = torch.rand(1, 3, generator=g, dtype=torch.float64)
     feats = torch.randn(1, 3, 2, generator=g, dtype=torch.float64)
     inputs = [t.clone().requires_grad_() for t in (means, covs, opac, feats)]
-    for backend in ("sparse", "index"):
-        def fn(m, c, o, f, backend=backend):
-            return voxelize(m, c, o, f, vr, 0.5, memory_cap_mb=0.02, backend=backend)
+    for cap, fast in ((512, False), (0.01, True)):  # one chunk / a few columns per chunk
+        def fn(m, c, o, f, cap=cap):
+            return voxelize(m, c, o, f, vr, 0.5, memory_cap_mb=cap)
 
-        assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-7, rtol=1e-5)
+        assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-7, rtol=1e-5,
+                                        fast_mode=fast)
 
 
 def test_planner_respects_cap_and_covers_all_pairs():
     counts = torch.tensor([5, 100000, 1, 3, 640000, 7])
-    bpp = pair_bytes(21, 4, backward=True)
+    bpp = column_bytes(16, 21, 4, backward=True)
     cap = 1 << 20
     chunks = plan_chunks(counts, bpp, cap)
     assert chunks[0][0] == 0 and chunks[-1][1] == int(counts.sum())
@@ -200,7 +200,7 @@ def test_huge_gaussian_with_tiny_cap_is_exact():
     feats = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]], dtype=torch.float64)
     ref_d, ref_f = reference(mu, covs, opac, feats, SMALL, S)
     n_pairs = 500
-    cap_mb = 20 * pair_bytes(2, 8) / 2**20  # 20 pairs per chunk: 25+ chunks for the big one
+    cap_mb = 3 * column_bytes(5, 2, 8) / 2**20  # 3 columns per chunk: 34 chunks
     d, f = voxelize(mu, covs, opac, feats, SMALL, S, memory_cap_mb=cap_mb)
     assert (ref_d > 0).sum() == n_pairs
     _assert_close(d, ref_d, 1e-10)

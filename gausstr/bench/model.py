@@ -126,7 +126,38 @@ def _step(model, batch, device: str, backward: bool) -> tuple[float, float]:
         torch.cuda.synchronize()
     dt = time.perf_counter() - t0
     model.zero_grad(set_to_none=True)
-    return dt, model.profile.get("render_s", 0.0)
+    render_s = model.profile.get("render_s", 0.0)
+    model.profile = None
+    return dt, render_s
+
+
+def _render_alone(model, batch, device: str, reps: int) -> dict:
+    """The renderer by itself on the step's Gaussians: one call per decoder layer with
+    ``pca_dim``-wide features, forward and forward + backward (gradients to every input)."""
+    from dataclasses import fields, replace
+
+    with torch.no_grad():
+        g = model.gaussians(batch)[-1]
+    q = model.cfg.model.pca_dim or model.cfg.model.feature_dim
+    g = replace(g, **{f.name: getattr(g, f.name).detach().float().requires_grad_(True)
+                      for f in fields(g)})
+    feats = torch.randn(*g.means.shape[:2], q, device=g.means.device, requires_grad=True)
+    out = {}
+    for key, bw in (("render_forward_s", False), ("render_forward_backward_s", True)):
+        ts = []
+        for _ in range(reps):
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            for _ in range(model.cfg.model.num_layers):
+                r = model.render(batch, g, feats)
+                if bw:
+                    (r.features.sum() + r.depth.sum()).backward()
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            ts.append(time.perf_counter() - t0)
+        out[key] = round(min(ts), 4)
+    return out
 
 
 def _case(name: str, device: str, reps: int, overrides=()) -> dict:
@@ -149,6 +180,7 @@ def _case(name: str, device: str, reps: int, overrides=()) -> dict:
             ts, rs = zip(*[_step(model, batch, device, bw) for _ in range(reps)])
             res[f"{key}_s"] = round(min(ts), 4)
             res[f"{key}_render_s"] = round(min(rs), 4)
+        res.update(_render_alone(model, batch, device, reps))
     if device.startswith("cuda"):
         res["peak_mem_mb"] = round(torch.cuda.max_memory_allocated() / 2**20, 1)
     else:
@@ -164,5 +196,9 @@ def run(args) -> dict:
         for name in ("gausstr_talk2dino", "gausstr_featup"):
             cases.append(_case(name, device, reps))
     return {"cases": cases,
-            "note": "seconds per training step (min over repetitions); *_render_s is the part "
-                    "spent in gausstr.render.rasterize (3 calls, one per layer)"}
+            "note": "seconds per training step (min over repetitions). forward_render_s / "
+                    "forward_backward_render_s: time inside gausstr.render.rasterize's forward "
+                    "calls during the step (one per decoder layer); render_forward_s / "
+                    "render_forward_backward_s: the renderer alone on the step's Gaussians "
+                    "(same number of calls, pca_dim channels, backward included). CPU threads: "
+                    "machine.threads (OMP_NUM_THREADS=1 is steadier on a loaded box)"}

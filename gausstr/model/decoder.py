@@ -150,6 +150,17 @@ class GaussTRDecoder(nn.Module):
         self.ref_point_head = MLP(2 * self.pos_feats, embed_dim, embed_dim, 2)
         self.norm = nn.LayerNorm(embed_dim)
         self.global_self_attention = global_self_attention
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """Deformable DETR's initialisation: Xavier-uniform for every weight matrix of the
+        decoder, then the deformable attentions' own scheme."""
+        for p in self.parameters():
+            if p.dim() > 1:
+                nn.init.xavier_uniform_(p)
+        for m in self.modules():
+            if isinstance(m, MSDeformAttn):
+                m.reset_parameters()
 
     def forward(self, query: Tensor, value: Tensor, reference_points: Tensor,
                 spatial_shapes: Sequence[tuple[int, int]], reg_branches: Sequence[nn.Module],

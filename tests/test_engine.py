@@ -174,3 +174,274 @@ def test_gradient_accumulation_equals_a_bigger_batch(tmp_path):
     a = run_toy(toy_cfg("data.batch_size=2", "train.accumulate=2"), tmp_path / "a")
     b = run_toy(toy_cfg("data.batch_size=4", "train.accumulate=1"), tmp_path / "b")
     assert same(a, b, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# the real pipeline on a tiny "plane world" written in the sample-index format of
+# gausstr.data.index (a flat ground seen by the nuScenes rig: a road along x, terrain beside it,
+# sky above; features = the text prototype of each pixel's prompt, averaged per patch, + noise).
+# Written directly (about a second) because `gausstr synth` takes seconds per frame on the
+# shared test machine; `gausstr demo` runs the same engine on real synthetic-world data.
+
+H_IMG, W_IMG, PATCH, FEAT_DIM = 32, 64, 8, 32
+ROAD, TERRAIN = 11, 14
+
+
+def write_plane_world(root, scenes=(("scene-a", 2), ("scene-b", 2), ("scene-v", 2)),
+                      val=("scene-v",)):
+    import numpy as np
+    from PIL import Image
+
+    from gausstr.classes import DEFAULT_PROMPTS, FREE
+    from gausstr.data.synth import rig
+
+    rng = np.random.default_rng(0)
+    protos = rng.standard_normal((len(DEFAULT_PROMPTS), FEAT_DIM))
+    protos /= np.linalg.norm(protos, axis=1, keepdims=True)
+    torch.save({"prototypes": torch.tensor(protos, dtype=torch.float32),
+                "prompts": list(DEFAULT_PROMPTS), "model": "test-random"},
+               root / "prototypes.pt")
+    p_road, p_terrain, p_sky = (DEFAULT_PROMPTS.index(p) for p in ("road", "terrain", "sky"))
+    K3 = rig.scaled_intrinsics((H_IMG, W_IMG))
+    c2e = rig.cam2ego_matrices()
+    origins, dirs = rig.camera_rays(K3, c2e, (H_IMG, W_IMG))
+    # ground truth: z-layer 2 (z in [-0.2, 0.2) m) is road for |y| < 4 m, else terrain
+    xs = (np.arange(200) + 0.5) * 0.4 - 40.0
+    ys = xs.copy()
+    sem = np.full((200, 200, 16), FREE, np.uint8)
+    sem[:, :, 2] = np.where(np.abs(ys)[None, :] < 4.0, ROAD, TERRAIN)
+    eye = np.eye(4).tolist()
+    splits = {"train": [], "val": []}
+    for scene, frames in scenes:
+        for f in range(frames):
+            token = f"{scene}-{f}"
+            cams = []
+            for v, name in enumerate(rig.CAMERA_NAMES):
+                dz = dirs[v, ..., 2]
+                ground = dz < -1e-6
+                t = np.where(ground, -origins[v, 2] / np.where(ground, dz, -1.0), 100.0)
+                pts = origins[v] + dirs[v] * t[..., None]
+                ground &= (np.abs(pts[..., 0]) < 40) & (np.abs(pts[..., 1]) < 40)
+                depth = np.where(ground, t, 100.0)
+                prompt = np.where(~ground, p_sky, np.where(np.abs(pts[..., 1]) < 4.0, p_road,
+                                                             p_terrain))
+                pix = protos[prompt] + 0.3 * rng.standard_normal((H_IMG, W_IMG, FEAT_DIM))
+                feat = pix.reshape(H_IMG // PATCH, PATCH, W_IMG // PATCH, PATCH, FEAT_DIM)
+                feat = feat.mean((1, 3)).transpose(2, 0, 1)
+                stem = f"{token}__{name}"
+                for sub in ("samples", "depth", "features"):
+                    (root / sub).mkdir(exist_ok=True)
+                np.save(root / "depth" / f"{stem}.npy", depth.astype(np.float16))
+                np.save(root / "features" / f"{stem}.npy", feat.astype(np.float16))
+                img = (np.where(ground[..., None], 90, 200) + 0 * pix[..., :3]).astype(np.uint8)
+                Image.fromarray(img).save(root / "samples" / f"{stem}.png")
+                cams.append({"name": name, "image_path": f"samples/{stem}.png",
+                             "depth_path": f"depth/{stem}.npy",
+                             "feature_path": f"features/{stem}.npy", "image_size": [H_IMG, W_IMG],
+                             "cam2img": K3[v].tolist(), "cam2ego": c2e[v].tolist(),
+                             "ego2global": eye, "feature_stride": [PATCH, PATCH],
+                             "feature_origin": [0, 0]})
+            occ = root / "gts" / scene / token
+            occ.mkdir(parents=True)
+            np.savez_compressed(occ / "labels.npz", semantics=sem,
+                                mask_camera=np.ones(sem.shape, bool),
+                                mask_lidar=np.ones(sem.shape, bool))
+            splits["val" if scene in val else "train"].append({
+                "token": token, "scene_token": scene, "scene_name": scene,
+                "timestamp": 1000 * f, "frame": f, "occ_path": f"gts/{scene}/{token}/labels.npz",
+                "ego2global": eye, "lidar2ego": eye, "lidar_ego2global": eye, "cams": cams})
+    (root / "index.json").write_text(json.dumps({
+        "format": "gausstr-index", "version": 1, "dataset": "test-plane-world",
+        "camera_names": rig.CAMERA_NAMES, "image_size": [H_IMG, W_IMG],
+        "prototypes": "prototypes.pt", "splits": splits}))
+    return root
+
+
+def tiny_overrides(index):
+    return [f"data.index={index}", f"data.image_size=[{H_IMG}, {W_IMG}]", "data.resize=1.0",
+            f"model.patch_size={PATCH}", f"model.feature_dim={FEAT_DIM}", "model.pca_dim=8",
+            "model.num_queries=8", "model.num_layers=1", "model.embed_dim=32",
+            "model.neck_channels=32", "model.ffn_dim=64", "train.max_iters=3",
+            "train.log_interval=1", "train.checkpoint_interval=2", "train.warmup_iters=1"]
+
+
+@pytest.fixture(scope="session")
+def plane_world(tmp_path_factory):
+    return write_plane_world(tmp_path_factory.mktemp("plane_world"))
+
+
+@pytest.fixture(scope="session")
+def trained(plane_world, tmp_path_factory):
+    """A tiny demo-architecture model trained for 3 steps via the CLI."""
+    from gausstr.cli import main
+
+    run = tmp_path_factory.mktemp("run") / "r"
+    args = ["train", "--config", "demo", "--out", str(run), "--device", "cpu"]
+    for o in tiny_overrides(plane_world):
+        args += ["--set", o]
+    assert main(args) == 0
+    return run
+
+
+def test_train_cli_writes_checkpoints_log_and_final_model(trained):
+    from gausstr.model.checkpoint import read_checkpoint
+
+    assert [s for s, _ in list_checkpoints(trained)] == [3, 2]
+    recs = [json.loads(x) for x in (trained / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in recs] == [1, 2, 3]
+    assert all(math.isfinite(r["loss"]) and "feat_0" in r and "depth_0" in r for r in recs)
+    ck = read_checkpoint(trained / "model.pt")
+    assert ck["prompts"] is not None and tuple(ck["prototypes"].shape) == (21, FEAT_DIM)
+    assert ck["config"]["model"]["num_queries"] == 8
+    st = load_train_state(trained / "checkpoints" / "step_00000003.pt")
+    assert set(st["model"]) == set(ck["state_dict"])
+    assert all(torch.equal(st["model"][k], ck["state_dict"][k]) for k in st["model"])
+
+
+def test_eval_predict_and_scoring_agree(trained, plane_world, tmp_path, capsys):
+    import numpy as np
+
+    from gausstr.cli import main
+    from gausstr.engine import evaluate
+
+    ck = trained / "model.pt"
+    rc = main(["eval", "--checkpoint", str(ck), "--index", str(plane_world),
+               "--save-pred", str(tmp_path / "pred"), "--device", "cpu"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "mIoU17" in out and "GaussTR" in out
+    res = json.loads((trained / "eval_val.json").read_text())  # default: next to the checkpoint
+    assert res["num_samples"] == 2 and 0 <= res["iou"] <= 100
+    files = sorted((tmp_path / "pred").glob("*.npz"))
+    assert [f.stem for f in files] == ["scene-v-0", "scene-v-1"]
+    with np.load(files[0]) as z:
+        assert z["semantics"].dtype == np.uint8 and z["semantics"].shape == (200, 200, 16)
+    # scoring the saved predictions gives the same numbers (also via the index)
+    again = evaluate(pred_dir=tmp_path / "pred", gt_root=plane_world / "gts", progress=False)
+    via_index = evaluate(pred_dir=tmp_path / "pred", index=str(plane_world), split="val",
+                         progress=False)
+    for r in (again, via_index):
+        assert r["iou"] == pytest.approx(res["iou"]) and r["num_voxels"] == res["num_voxels"]
+        assert r["miou"] == pytest.approx(res["miou"], nan_ok=True)
+    # predict writes the same predictions (per-frame seeds), ground truth not needed
+    rc = main(["predict", "--checkpoint", str(ck), "--index", str(plane_world), "--split", "val",
+               "--out", str(tmp_path / "p2"), "--device", "cpu"])
+    assert rc == 0
+    for f in files:
+        with np.load(f) as a, np.load(tmp_path / "p2" / f.name) as b:
+            assert np.array_equal(a["semantics"], b["semantics"])
+    assert json.loads((tmp_path / "p2" / "predictions.json").read_text())["tokens"] == [
+        "scene-v-0", "scene-v-1"]
+    # a training-state checkpoint is accepted too
+    r_state = evaluate(checkpoint=trained / "checkpoints" / "step_00000003.pt",
+                       index=str(plane_world), device="cpu", progress=False)
+    assert r_state["iou"] == pytest.approx(res["iou"])
+
+
+def test_baselines(plane_world):
+    from gausstr.engine import evaluate
+
+    cfg = load_config("demo", tiny_overrides(plane_world))
+    free = evaluate(cfg, baseline="free", device="cpu", progress=False)
+    unp = evaluate(cfg, baseline="unproject", device="cpu", progress=False)
+    assert free["iou"] == 0 and free["miou"] == 0
+    # the ground is seen: road and terrain voxels are hit, and what is hit is mostly right
+    assert unp["iou"] > 3 and unp["per_class"]["driveable_surface"] > 5
+    assert unp["per_class"]["terrain"] > 2 and unp["miou"] > free["miou"]
+
+
+def test_unproject_baseline_against_a_brute_force_lift(plane_world):
+    import numpy as np
+
+    from gausstr.baselines import prompt_labels, unproject_baseline
+    from gausstr.engine.common import data_api, find_prototypes, open_dataset
+    from gausstr.geometry import unproject
+
+    cfg = load_config("demo", tiny_overrides(plane_world))
+    b = data_api()[1]([open_dataset(cfg, "val", False)[0]])
+    P, prompts, _ = find_prototypes(cfg)
+    labels = prompt_labels(prompts, P.shape[0], cfg)
+    got = unproject_baseline(b, P, labels)[0].numpy()
+    # reference: pixel by pixel, nearest prompt of the bilinearly upsampled feature, vote
+    votes = {}
+    Pn = torch.nn.functional.normalize(P.double(), dim=1)
+    for v in range(6):
+        f = torch.nn.functional.normalize(b.features[0, v].double(), dim=0)
+        up = torch.nn.functional.interpolate((Pn @ f.flatten(1)).reshape(1, -1, *f.shape[1:]),
+                                             size=(H_IMG, W_IMG), mode="bilinear")[0]
+        for y in range(H_IMG):
+            for x in range(W_IMG):
+                d = float(b.depth[0, v, y, x])
+                lab = int(labels[int(up[:, y, x].argmax())])
+                if not (0 < d < 51.2) or lab == 17:
+                    continue
+                p = unproject(torch.tensor([[x + 0.5, y + 0.5, d]], dtype=torch.float64),
+                              b.cam2img[0, v].double(), b.cam2ego[0, v].double(),
+                              b.img_aug_mat[0, v].double())[0].numpy()
+                ijk = tuple(np.floor((p - np.array([-40, -40, -1.0])) / 0.4).astype(int))
+                if all(0 <= i < n for i, n in zip(ijk, (200, 200, 16))):
+                    votes.setdefault(ijk, {}).setdefault(lab, 0)
+                    votes[ijk][lab] += 1
+    ref = np.full((200, 200, 16), 17, np.uint8)
+    for ijk, c in votes.items():
+        ref[ijk] = max(sorted(c), key=lambda k: c[k])
+    assert len(votes) > 100
+    assert np.array_equal(got, ref)
+
+
+def test_bad_inputs_end_in_one_clear_message(trained, plane_world, tmp_path, capsys):
+    from gausstr.cli import main
+
+    def err_of(args):
+        rc = main(args)
+        lines = [x for x in capsys.readouterr().err.splitlines() if ": error: " in x]
+        assert rc == 2 and len(lines) == 1, lines
+        return lines[0]
+
+    # a config pointing at a missing dataset: named, with the fix; no run directory made
+    msg = err_of(["train", "--config", "demo", "--set", "data.index=/nonexistent/ds",
+                  "--out", str(tmp_path / "run")])
+    assert "/nonexistent/ds" in msg and "gausstr synth" in msg and "data.index" in msg
+    assert not (tmp_path / "run").exists()
+    # a checkpoint from another preset
+    msg = err_of(["eval", "--config", "demo", "--checkpoint", str(trained / "model.pt"),
+                  "--index", str(plane_world)])
+    assert "different network" in msg and "model.embed_dim: 32 vs 64" in msg
+    # a corrupt checkpoint
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes((trained / "model.pt").read_bytes()[:1000])
+    msg = err_of(["eval", "--checkpoint", str(bad), "--index", str(plane_world)])
+    assert "bad.pt" in msg and "corrupt" in msg
+    msg = err_of(["eval", "--checkpoint", str(tmp_path / "nope.pt")])
+    assert "not found" in msg
+    # an interrupted prediction run: scoring its incomplete output names what is missing
+    (tmp_path / "pred").mkdir()
+    from gausstr.engine import save_prediction
+
+    save_prediction(tmp_path / "pred", "scene-v-0", torch.zeros(200, 200, 16, dtype=torch.uint8))
+    msg = err_of(["eval", "--pred-dir", str(tmp_path / "pred"), "--index", str(plane_world)])
+    assert "1 of 2" in msg and "scene-v-1" in msg and "interrupted" in msg
+
+
+def test_interrupted_evaluation_writes_no_metric(plane_world, tmp_path, monkeypatch, capsys):
+    import gausstr.baselines as B
+    from gausstr.cli import main
+
+    calls = []
+
+    def stop_on_second(batch, shape=(200, 200, 16)):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return torch.full((batch.batch_size, *shape), 17, dtype=torch.uint8)
+
+    monkeypatch.setattr(B, "free_baseline", stop_on_second)
+    args = ["eval", "--baseline", "free", "--config", "demo", "--out", str(tmp_path / "m.json"),
+            "--save-pred", str(tmp_path / "pred")]
+    for o in tiny_overrides(plane_world):
+        args += ["--set", o]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "interrupted after 1 of 2 frames" in err and "no metric" in err
+    assert not (tmp_path / "m.json").exists()
+    assert [p.name for p in (tmp_path / "pred").iterdir()] == ["scene-v-0.npz"]  # complete only

@@ -13,12 +13,28 @@ from ..config import Config, config_to_dict
 from ..errors import GausstrError
 
 __all__ = [
-    "resolve_device", "SeededDataset", "list_items", "model_config_diff", "check_index",
+    "data_api", "open_dataset", "resolve_device", "SeededDataset", "list_items", "model_config_diff", "check_index",
     "find_prototypes",
 ]
 
 # model keys that may differ between a checkpoint and the config used to run it
 _MODEL_KEYS_FREE = {"render", "dropout", "vit.checkpoint"}
+
+
+def data_api():
+    """``(OccDataset, collate)`` of ``gausstr.data``."""
+    try:
+        from ..data import OccDataset, collate
+    except ImportError:  # older package layout
+        from ..data.dataset import OccDataset, collate
+    return OccDataset, collate
+
+
+def open_dataset(cfg: Config, split: str, train: bool, require_occ: bool | None = None):
+    """``OccDataset`` of ``split`` (images only loaded when a backbone needs them)."""
+    OccDataset, _ = data_api()
+    return OccDataset(cfg, split, train=train, require_occ=require_occ,
+                      load_images=cfg.model.feature_source == "dinov2")
 
 
 def resolve_device(name: str | None, cfg: Config | None = None) -> torch.device:
@@ -119,11 +135,27 @@ def find_prototypes(cfg: Config, index: str | Path | None = None):
     candidates.append(idx / "prototypes.pt")
     for p in candidates:
         if p.is_file():
-            from ..vocab import load_prototypes
-
-            protos, prompts = load_prototypes(p)
+            protos, prompts = _load_prototypes(p)
             return torch.as_tensor(protos, dtype=torch.float32), prompts, p
     return None, None, None
+
+
+def _load_prototypes(path: Path):
+    try:
+        from ..vocab import load_prototypes
+    except ImportError:  # gausstr.vocab not available: read the agreed file format directly
+        import numpy as np
+
+        try:
+            obj = (np.load(path) if path.suffix == ".npy"
+                   else torch.load(path, map_location="cpu", weights_only=True))
+        except Exception as e:
+            raise GausstrError(f"text prototypes {path} cannot be read ({type(e).__name__})"
+                               ) from None
+        if isinstance(obj, dict):
+            return torch.as_tensor(obj["prototypes"]), obj.get("prompts")
+        return torch.as_tensor(obj), None
+    return load_prototypes(path)
 
 
 def replace_section(cfg: Config, section: str, **changes) -> Config:

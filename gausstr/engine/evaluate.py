@@ -32,9 +32,11 @@ from ..metrics import OccupancyMetric, format_table, write_json
 from .common import (
     SeededDataset,
     check_index,
+    data_api,
     find_prototypes,
     list_items,
     model_config_diff,
+    open_dataset,
     replace_section,
     resolve_device,
 )
@@ -75,10 +77,14 @@ def load_model(path: str | os.PathLike, cfg: Config | None = None,
     if cfg is not None:
         diff = model_config_diff(ckpt_cfg, cfg)
         if diff:
-            raise GausstrError(f"checkpoint '{path}' was trained with config '{ckpt_cfg.name}', "
-                               f"which is a different network than config '{cfg.name}' "
-                               f"({'; '.join(diff[:3])}); pass --config {ckpt_cfg.name} or "
-                               "leave --config out to use the checkpoint's own")
+            other = (f"config '{ckpt_cfg.name}'" if ckpt_cfg.name != cfg.name
+                     else "other settings")
+            more = f"; {len(diff) - 3} more" if len(diff) > 3 else ""
+            raise GausstrError(f"checkpoint '{path}' is a different network than config "
+                               f"'{cfg.name}' (it was trained with {other}: checkpoint vs "
+                               f"config {'; '.join(diff[:3])}{more}); leave --config out to "
+                               "use the checkpoint's own, or pass the config it was trained "
+                               "with")
     model.eval()
     return model, ckpt_cfg, protos, prompts
 
@@ -125,10 +131,9 @@ def _run_split(cfg: Config, split: str, method, dev: torch.device, metric: Occup
                save_pred: str | None, progress: bool, desc: str, need_gt: bool) -> int:
     """Run ``method(batch) -> [B, X, Y, Z]`` over this rank's share of ``split``; returns the
     number of frames done by this rank."""
-    from ..data import OccDataset, collate
-
     check_index(cfg)
-    ds = OccDataset(cfg, split, train=False)
+    ds = open_dataset(cfg, split, train=False, require_occ=need_gt)
+    collate = data_api()[1]
     di = D.info()
     mine = list(range(di.rank, len(ds), di.world_size))
     bs = max(1, cfg.eval.batch_size)

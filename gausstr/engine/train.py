@@ -41,9 +41,11 @@ from ..errors import GausstrError
 from .common import (
     SeededDataset,
     check_index,
+    data_api,
     find_prototypes,
     list_items,
     model_config_diff,
+    open_dataset,
     resolve_device,
 )
 
@@ -148,9 +150,7 @@ def _amp_dtype(device: torch.device, enabled: bool):
 
 def _build_dataset(cfg: Config):
     check_index(cfg)
-    from ..data import OccDataset, collate
-
-    return OccDataset(cfg, cfg.data.train_split, train=True), collate
+    return open_dataset(cfg, cfg.data.train_split, train=True), data_api()[1]
 
 
 def _collate_to(collate_fn, items, device):
@@ -212,7 +212,7 @@ def _train(cfg, out, resume, dev, di, model, dataset, collate_fn, progress, fina
         dataset, default_collate = _build_dataset(cfg)
         collate_fn = collate_fn or default_collate
     if collate_fn is None:
-        from ..data import collate as collate_fn
+        collate_fn = data_api()[1]
     n = len(dataset)
     per_rank = cfg.data.batch_size * tc.accumulate
     global_batch = di.world_size * per_rank

@@ -1,27 +1,35 @@
 """Pure-PyTorch tile-based rasterizer (CPU and CUDA) with an analytic backward.
 
-Pipeline, for projected Gaussians (see :mod:`gausstr.render.projection`):
+Compositing rules, per pixel (centre ``p = (i + 0.5, j + 0.5)``) and Gaussian ``k`` in front-to-back
+order of the centres' camera depth: ``d = mean2d - p``,
+``sigma = 0.5 (a dx^2 + c dy^2) + b dx dy`` (conic ``(a, b, c)``),
+``alpha = min(0.999, opacity * exp(-sigma))``; the pair is skipped when the pixel lies outside
+the Gaussian's box ``|dx| <= r, |dy| <= r`` (``r`` its integer radius) or ``alpha < 1/255``;
+the pixel stops (exclusive) at the first Gaussian that would bring its transmittance to
+<= 1e-4. Outputs: ``F = sum w_k f_k``, ``D = sum w_k z_k``, ``A = 1 - prod (1 - alpha_k)`` with
+``w_k = alpha_k prod_{j<k} (1 - alpha_j)``. (For PD conics ``sigma >= 0``, so gsplat's
+``sigma < 0`` skip never fires; with opacities <= 1 the box test never fires either, since
+``alpha < 1/255`` beyond 3.33 sigma.)
 
-1. **Binning.** Every Gaussian with ``radius > 0`` is assigned to each ``tile_size`` x
-   ``tile_size`` screen tile its pixel box ``|u - px| <= r, |v - py| <= r`` touches (one
-   intersection per (Gaussian, tile)); intersections are sorted by (camera, tile, centre depth)
-   with a stable sort, so ties keep Gaussian order.
-2. **Forward.** Tiles are processed in chunks (``chunk_tiles`` tiles; tiles are ordered by
-   list length so a chunk's padding is small) and each tile's depth-sorted list in steps of
-   ``chunk_gaussians``, carrying every pixel's transmittance between steps; channels are
-   composited ``chunk_channels`` at a time. Peak working memory is
-   ``O(chunk_tiles * tile_size^2 * (chunk_gaussians + chunk_channels))`` elements, independent
-   of the number of Gaussians and of the image size (outputs aside).
-3. **Backward** (:class:`_RasterizeFn`): re-walks the same tile lists front to back. With the
-   forward's final transmittance ``T_N`` and output ``F`` it needs no per-pixel history:
-   ``dL/da_i = T_i g.c_i - (g.F - sum_{k<=i} w_k g.c_k) / (1 - a_i) + gA T_N / (1 - a_i)``.
+Pipeline:
 
-Per pixel (centre ``p = (i + 0.5, j + 0.5)``) and Gaussian ``k`` in front-to-back order:
-``d = mean2d - p``, ``sigma = 0.5 (a dx^2 + c dy^2) + b dx dy``,
-``alpha = min(0.999, opacity * exp(-sigma))``; the pair is skipped when the pixel is outside the
-Gaussian's radius box, ``sigma < 0`` or ``alpha < 1/255``; the pixel stops (exclusive) at the
-first Gaussian that would bring its transmittance to <= 1e-4. Outputs: ``F = sum w_k f_k``,
-``D = sum w_k z_k``, ``A = 1 - prod (1 - alpha_k)`` with ``w_k = alpha_k prod_{j<k} (1 - alpha_j)``.
+1. **Binning** (:func:`bin_gaussians`). Each Gaussian is listed in every ``tile_size`` x
+   ``tile_size`` tile that its possible footprint touches: the radius box intersected with the
+   opacity-aware ellipse bounding box ``|dx| <= sqrt(2 ln(255 o) Sigma_xx)`` (outside it
+   ``alpha < 1/255``, so this only removes pairs that are skipped anyway). Intersections are
+   sorted by (camera, tile, depth) with a stable sort (ties keep Gaussian order).
+2. **Forward.** Tiles are processed in chunks (``chunk_tiles``; tiles ordered by list length so
+   the padding is small), each tile's list in steps of ``chunk_gaussians`` with every pixel's
+   transmittance carried between steps, features ``chunk_channels`` at a time. ``sigma`` of a
+   whole step is one matmul of a fixed per-tile pixel basis ``(x^2, xy, y^2, x, y, 1)`` (tile-
+   local coordinates) with per-Gaussian coefficients. Working memory is
+   ``O(chunk_tiles * tile_size^2 * (chunk_gaussians + channels))`` elements, independent of
+   the number of Gaussians and of the image size (outputs aside).
+3. **Backward** (:class:`_RasterizeFn`): re-walks the same tile lists front to back; with the
+   forward's output ``F`` and final transmittance ``T_N`` it needs no per-pixel history:
+   ``dL/da_i = T_i g.c_i - (g.F - sum_{k<=i} w_k g.c_k) / (1 - a_i) + gA T_N / (1 - a_i)``;
+   the gradients of the centres and conics come from the pixel moments
+   ``sum_p (1, x, y, x^2, xy, y^2) dL/dsigma`` (one matmul per step).
 """
 
 from __future__ import annotations
@@ -35,15 +43,15 @@ from .projection import ALPHA_MAX, ALPHA_MIN, T_MIN
 
 __all__ = ["bin_gaussians", "rasterize_projected"]
 
-# default working-set budget: elements of one [tiles, pixels, gaussians] step
-_PAIR_BUDGET = 1 << 20
-# default working-set budget: elements of one [tiles, pixels, channels] block
-_CHAN_BUDGET = 1 << 22
-_DEFAULT_DEPTH = 256
+# default working-set budgets (elements)
+_PAIR_BUDGET = 1 << 20  # of one [tiles, pixels, gaussians] step
+_CHAN_BUDGET = 1 << 22  # of one [tiles, pixels, channels] block
+_DEFAULT_DEPTH = 256  # Gaussians of a tile's list per step
+_LN255 = math.log(255.0)
 
 
 def bin_gaussians(means2d: Tensor, radii: Tensor, depths: Tensor, image_size: tuple[int, int],
-                  tile_size: int = 16):
+                  tile_size: int = 16, extent: Tensor | None = None):
     """Bin projected Gaussians into screen tiles.
 
     Args:
@@ -51,6 +59,8 @@ def bin_gaussians(means2d: Tensor, radii: Tensor, depths: Tensor, image_size: tu
         radii: ``[S, N]`` int radii in pixels (0 = culled).
         depths: ``[S, N]`` camera depth (sort key).
         image_size: ``(H, W)``; tile_size: pixels.
+        extent: optional ``[S, N, 2]`` half extents (pixels) of the footprint that can reach
+            ``alpha >= 1/255`` (negative: none); the box used is ``min(radius, extent)``.
     Returns:
         ``(flat_ids [M] int64, tile_start [S*ty*tx] int64, tile_count [S*ty*tx] int64)``:
         ``flat_ids`` holds ``s * N + n`` of every intersection, grouped by tile (tile id
@@ -62,25 +72,28 @@ def bin_gaussians(means2d: Tensor, radii: Tensor, depths: Tensor, image_size: tu
     ntx, nty = math.ceil(W / tile_size), math.ceil(H / tile_size)
     n_tiles = S * ntx * nty
     with torch.no_grad():
-        r = radii.to(means2d.dtype)
         m = means2d.detach()
-        valid = radii > 0
+        r = radii.to(m.dtype)
+        rx = r if extent is None else torch.minimum(r, extent[..., 0].detach())
+        ry = r if extent is None else torch.minimum(r, extent[..., 1].detach())
+        valid = (radii > 0) & (rx >= 0) & (ry >= 0)
         # a conservative pixel range (one pixel wider than the exact box test)
-        x0 = torch.floor(m[..., 0] - r - 0.5).clamp(0, W - 1)
-        x1 = torch.ceil(m[..., 0] + r - 0.5).clamp(0, W - 1)
-        y0 = torch.floor(m[..., 1] - r - 0.5).clamp(0, H - 1)
-        y1 = torch.ceil(m[..., 1] + r - 0.5).clamp(0, H - 1)
-        bad = ~(torch.isfinite(x0) & torch.isfinite(x1) & torch.isfinite(y0) & torch.isfinite(y1))
-        valid = valid & ~bad
+        x0 = torch.floor(m[..., 0] - rx - 0.5)
+        x1 = torch.ceil(m[..., 0] + rx - 0.5)
+        y0 = torch.floor(m[..., 1] - ry - 0.5)
+        y1 = torch.ceil(m[..., 1] + ry - 0.5)
+        valid = valid & torch.isfinite(x0 + x1 + y0 + y1)
+        valid = valid & (x1 >= 0) & (x0 <= W - 1) & (y1 >= 0) & (y0 <= H - 1)
         zero = torch.zeros_like(x0)
-        tx0 = (torch.where(valid, x0, zero).long() // tile_size)
-        tx1 = (torch.where(valid, x1, zero).long() // tile_size)
-        ty0 = (torch.where(valid, y0, zero).long() // tile_size)
-        ty1 = (torch.where(valid, y1, zero).long() // tile_size)
+        tx0 = torch.where(valid, x0.clamp(0, W - 1), zero).long() // tile_size
+        tx1 = torch.where(valid, x1.clamp(0, W - 1), zero).long() // tile_size
+        ty0 = torch.where(valid, y0.clamp(0, H - 1), zero).long() // tile_size
+        ty1 = torch.where(valid, y1.clamp(0, H - 1), zero).long() // tile_size
         wx = tx1 - tx0 + 1
         cnt = torch.where(valid, wx * (ty1 - ty0 + 1), torch.zeros_like(wx))
         # per-camera depth order (stable), then flatten camera-major
-        zkey = torch.where(valid, depths.detach(), torch.full_like(depths.detach(), math.inf))
+        zd = depths.detach()
+        zkey = torch.where(valid, zd, torch.full_like(zd, math.inf))
         order = torch.sort(zkey, dim=-1, stable=True).indices  # [S, N]
         ids = (order + torch.arange(S, device=dev)[:, None] * N).reshape(-1)
         cnt_o = cnt.reshape(-1)[ids]
@@ -97,8 +110,7 @@ def bin_gaussians(means2d: Tensor, radii: Tensor, depths: Tensor, image_size: tu
         wxg = wx.reshape(-1)[gid]
         col = tx0.reshape(-1)[gid] + local % wxg
         row = ty0.reshape(-1)[gid] + local // wxg
-        cam = gid // N
-        key = cam * (ntx * nty) + row * ntx + col
+        key = (gid // N) * (ntx * nty) + row * ntx + col
         key, perm = torch.sort(key, stable=True)
         flat_ids = gid[perm]
         tile_count = torch.bincount(key, minlength=n_tiles)
@@ -107,21 +119,19 @@ def bin_gaussians(means2d: Tensor, radii: Tensor, depths: Tensor, image_size: tu
 
 
 def _plan_chunks(tile_count: Tensor, tile_size: int, n_channels: int, chunk_tiles: int,
-                 chunk_gaussians: int) -> list[tuple[Tensor, int]]:
-    """Group non-empty tiles (longest lists first) into chunks: ``[(tile_ids, depth_step)]``."""
+                 chunk_gaussians: int) -> list[tuple[Tensor, int, int]]:
+    """Group non-empty tiles (longest lists first): ``[(tile_ids, depth_step, max_len)]``."""
     P = tile_size * tile_size
     counts = tile_count.cpu()
     nz = torch.nonzero(counts > 0).squeeze(1)
     if nz.numel() == 0:
         return []
-    c = counts[nz]
-    c_sorted, o = torch.sort(c, descending=True, stable=True)
+    c_sorted, o = torch.sort(counts[nz], descending=True, stable=True)
     tiles = nz[o]
     c_list = c_sorted.tolist()
     step_cap = chunk_gaussians if chunk_gaussians > 0 else _DEFAULT_DEPTH
     chunks = []
-    i = 0
-    n = len(c_list)
+    i, n = 0, len(c_list)
     while i < n:
         kc = max(1, min(c_list[i], step_cap))
         if chunk_tiles > 0:
@@ -130,17 +140,17 @@ def _plan_chunks(tile_count: Tensor, tile_size: int, n_channels: int, chunk_tile
             nt = max(1, _PAIR_BUDGET // (P * kc))
             if n_channels > 0:
                 nt = min(nt, max(1, _CHAN_BUDGET // (P * n_channels)))
-        chunks.append((tiles[i:i + nt].to(tile_count.device), kc))
+        chunks.append((tiles[i:i + nt].to(tile_count.device), kc, c_list[i]))
         i += nt
     return chunks
 
 
 class _Scene:
-    """Flattened inputs and the tile lists of one rasterization (shared by fwd and bwd)."""
+    """Tile lists and chunk plan of one rasterization (shared by forward and backward)."""
 
-    def __init__(self, S, N, V, H, W, ts, flat_ids, tile_start, tile_count, chunks,
+    def __init__(self, S, N, H, W, ts, flat_ids, tile_start, tile_count, chunks,
                  chunk_channels):
-        self.S, self.N, self.V, self.H, self.W, self.ts = S, N, V, H, W, ts
+        self.S, self.N, self.H, self.W, self.ts = S, N, H, W, ts
         self.flat_ids, self.tile_start, self.tile_count = flat_ids, tile_start, tile_count
         self.chunks = chunks
         self.chunk_channels = chunk_channels
@@ -148,165 +158,220 @@ class _Scene:
         self.nty = math.ceil(H / ts)
 
 
-def _chunk_pixels(sc: _Scene, tiles: Tensor, dtype):
-    """Pixel centres ``[T, P]`` x2, validity ``[T, P]`` and output rows ``[T, P]``."""
-    ts = sc.ts
-    dev = tiles.device
-    per_cam = sc.ntx * sc.nty
-    cam = tiles // per_cam
-    rem = tiles % per_cam
-    trow = rem // sc.ntx
-    tcol = rem % sc.ntx
-    lp = torch.arange(ts * ts, device=dev)
-    ix = tcol[:, None] * ts + lp[None] % ts
-    iy = trow[:, None] * ts + lp[None] // ts
-    pvalid = (ix < sc.W) & (iy < sc.H)
-    rows = cam[:, None] * (sc.H * sc.W) + iy * sc.W + ix
-    rows = torch.where(pvalid, rows, torch.zeros_like(rows))
-    return (ix.to(dtype) + 0.5, iy.to(dtype) + 0.5, pvalid, rows)
+def _pack_params(m2d, con, opa, rad, z):
+    """Per-Gaussian parameter table ``[S*N, 8]``: mx, my, a, b, c, -log(o), r, z."""
+    tiny = torch.finfo(m2d.dtype).tiny
+    nlo = torch.where(opa > 0, -torch.log(opa.clamp_min(tiny)), torch.full_like(opa, math.inf))
+    return torch.cat([m2d, con, nlo[:, None], rad[:, None], z[:, None]], dim=1)
 
 
-def _alpha_step(sc, tiles, k0, kc, m2d, con, opa, rad, px, py, pvalid):
-    """Alphas of one ``[T, P, kc]`` step. Returns gidx, valid list mask, dx, dy, e, raw, a, cover."""
-    start = sc.tile_start[tiles]
-    count = sc.tile_count[tiles]
-    pos = k0 + torch.arange(kc, device=tiles.device)
+_PENALTY = 1e4  # added to sigma outside a Gaussian's box: exp(-1e4) == 0 in float32 / 64
+
+
+class _Chunk:
+    """Pixel geometry of a chunk of tiles (tile-local coordinates about each tile's centre)."""
+
+    def __init__(self, sc: _Scene, tiles: Tensor, dtype):
+        ts = sc.ts
+        dev = tiles.device
+        per_cam = sc.ntx * sc.nty
+        cam = tiles // per_cam
+        rem = tiles % per_cam
+        trow = rem // sc.ntx
+        tcol = rem % sc.ntx
+        self.T = tiles.numel()
+        self.tiles = tiles
+        half = 0.5 * ts
+        self.ox = (tcol * ts).to(dtype) + half  # [T]
+        self.oy = (trow * ts).to(dtype) + half
+        li = torch.arange(ts, device=dev)
+        self.loc = li.to(dtype) + 0.5 - half  # [ts] pixel-centre offsets
+        ix = tcol[:, None] * ts + li[None]  # [T, ts]
+        iy = trow[:, None] * ts + li[None]
+        self.colv = ix < sc.W
+        self.rowv = iy < sc.H
+        pv = self.rowv[:, :, None] & self.colv[:, None, :]
+        rows = cam[:, None, None] * (sc.H * sc.W) + iy[:, :, None] * sc.W + ix[:, None, :]
+        self.dummy = sc.S * sc.H * sc.W  # an extra buffer row takes the pixels off the image
+        self.rows = torch.where(pv, rows, self.dummy).reshape(self.T, ts * ts)
+        self.pvalid = pv.reshape(self.T, ts * ts)
+        yy, xx = torch.meshgrid(self.loc, self.loc, indexing="ij")
+        x, y = xx.reshape(-1), yy.reshape(-1)
+        eye = torch.eye(ts, dtype=dtype, device=dev)
+        # basis [P, 6 + 2 ts]: (x^2, xy, y^2, x, y, 1, onehot(column), onehot(row))
+        self.basis = torch.cat([torch.stack([x * x, x * y, y * y, x, y, torch.ones_like(x)], -1),
+                                eye.repeat(ts, 1), eye.repeat_interleave(ts, 0)], dim=1)
+        self.moment_basis = self.basis[:, :6].transpose(0, 1).contiguous()  # [6, P]
+
+
+def _step(sc: _Scene, ch: _Chunk, params: Tensor, k0: int, kc: int):
+    """Alphas of one ``[T, P, kc]`` step of a chunk's lists.
+
+    Returns ``(gidx [T, kc], g [T, kc, 8] gathered params, mx, my (tile-local) [T, kc],
+    raw [T, P, kc] = o exp(-sigma) (0 outside the box), a [T, P, kc] = alpha used (0 where
+    skipped))``.
+    """
+    start = sc.tile_start[ch.tiles]
+    count = sc.tile_count[ch.tiles]
+    pos = k0 + torch.arange(kc, device=params.device)
     lmask = pos[None] < count[:, None]  # [T, kc]
     M = sc.flat_ids.numel()
     gidx = sc.flat_ids[(start[:, None] + pos[None]).clamp(max=M - 1)]
-    gidx = torch.where(lmask, gidx, torch.zeros_like(gidx))
-    mx = m2d[gidx, 0][:, None, :]
-    my = m2d[gidx, 1][:, None, :]
-    dx = mx - px[:, :, None]
-    dy = my - py[:, :, None]
-    ca = con[gidx, 0][:, None, :]
-    cb = con[gidx, 1][:, None, :]
-    cc = con[gidx, 2][:, None, :]
-    sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-    e = torch.exp(-sigma)
-    raw = opa[gidx][:, None, :] * e
-    alpha = torch.clamp(raw, max=ALPHA_MAX)
-    r = rad[gidx][:, None, :]
-    cover = (lmask[:, None, :] & pvalid[:, :, None] & (dx.abs() <= r) & (dy.abs() <= r)
-             & (sigma >= 0) & (alpha >= ALPHA_MIN))
-    a = torch.where(cover, alpha, torch.zeros_like(alpha))
-    return gidx, dx, dy, ca, cb, cc, e, raw, a, cover
+    gidx = torch.where(lmask, gidx, 0)
+    g = params[gidx]  # [T, kc, 8]
+    mx = g[..., 0] - ch.ox[:, None]
+    my = g[..., 1] - ch.oy[:, None]
+    ca, cb, cc, nlo, r = g[..., 2], g[..., 3], g[..., 4], g[..., 5], g[..., 6]
+    const = 0.5 * ca * mx * mx + cb * mx * my + 0.5 * cc * my * my + nlo
+    const = torch.where(lmask & torch.isfinite(const), const, _PENALTY)
+    # the box test |dx| <= r, |dy| <= r (and the image border) as separable penalties
+    outx = ((mx[:, None, :] - ch.loc[None, :, None]).abs() > r[:, None, :]) | ~ch.colv[..., None]
+    outy = ((my[:, None, :] - ch.loc[None, :, None]).abs() > r[:, None, :]) | ~ch.rowv[..., None]
+    coef = torch.cat([torch.stack([0.5 * ca, cb, 0.5 * cc, -(ca * mx + cb * my),
+                                   -(cb * mx + cc * my), const], dim=1),
+                      outx.to(params.dtype) * _PENALTY, outy.to(params.dtype) * _PENALTY], dim=1)
+    # sigma - log(o) (+ penalty) for every pixel of every tile: [P, 6 + 2 ts] @ [T, ., kc]
+    raw = torch.matmul(ch.basis, coef).neg_().exp_()  # = o * exp(-sigma)
+    a = torch.where(raw >= ALPHA_MIN, raw, 0.0).clamp_(max=ALPHA_MAX)
+    return gidx, g, mx, my, raw, a
 
 
-def _composite_step(a, Tc, done):
-    """Front-to-back compositing of one step given the carried transmittance ``Tc [T, P]``."""
-    one_m = 1.0 - a
-    Pl = torch.cumprod(one_m, dim=-1)
-    P_incl = Tc[..., None] * Pl
+def _composite(a: Tensor, Tc: Tensor):
+    """Front-to-back compositing of one step; ``Tc [T, P]`` carried transmittance, 0 = done.
+
+    Returns ``(w, inc, T_excl, Tc_new, newly_done, T_at_stop)``.
+    """
+    Pl = torch.cumprod(1.0 - a, dim=-1)
+    P_incl = Pl.mul_(Tc[..., None])
+    inc = P_incl > T_MIN
     T_excl = torch.cat([Tc[..., None], P_incl[..., :-1]], dim=-1)
-    inc = (P_incl > T_MIN) & ~done[..., None]
-    w = torch.where(inc, a * T_excl, torch.zeros_like(a))
-    done_new = done | (P_incl[..., -1] <= T_MIN)
-    Tc_new = torch.where(inc, P_incl, Tc[..., None]).amin(dim=-1)
-    Tc_new = torch.where(done, Tc, Tc_new)
-    return w, inc, T_excl, Tc_new, done_new
+    w = (a * T_excl).mul_(inc)
+    n_inc = inc.sum(-1, keepdim=True)
+    last = torch.gather(P_incl, -1, (n_inc - 1).clamp_min(0))[..., 0]
+    last = torch.where(n_inc[..., 0] > 0, last, Tc)
+    newly_done = (Tc > 0) & (P_incl[..., -1] <= T_MIN)
+    Tc_new = torch.where(newly_done, 0.0, last)
+    return w, inc, T_excl, Tc_new, newly_done, last
 
 
-def _forward(sc: _Scene, m2d, con, opa, rad, z, feat, fmap):
-    """Render into flat buffers: features ``[S*H*W, C]``, depth ``[S*H*W]``, alpha ``[S*H*W]``."""
-    dtype, dev = m2d.dtype, m2d.device
+def _forward(sc: _Scene, params, feat, fmap):
+    """Render into flat buffers (one extra dummy row each): features ``[S*H*W+1, C]``,
+    depth ``[S*H*W+1]``, alpha ``[S*H*W+1]``."""
+    dtype, dev = params.dtype, params.device
     C = feat.shape[-1]
-    HW = sc.H * sc.W
-    Fb = torch.zeros(sc.S * HW, C, dtype=dtype, device=dev)
-    Db = torch.zeros(sc.S * HW, dtype=dtype, device=dev)
-    Tb = torch.ones(sc.S * HW, dtype=dtype, device=dev)
+    R = sc.S * sc.H * sc.W + 1
+    Fb = torch.zeros(R, C, dtype=dtype, device=dev)
+    Db = torch.zeros(R, dtype=dtype, device=dev)
+    Tb = torch.ones(R, dtype=dtype, device=dev)
     cch = sc.chunk_channels if sc.chunk_channels > 0 else max(C, 1)
-    for tiles, kc in sc.chunks:
-        px, py, pvalid, rows = _chunk_pixels(sc, tiles, dtype)
-        T_, P_ = rows.shape
-        Tc = torch.ones(T_, P_, dtype=dtype, device=dev)
-        done = torch.zeros(T_, P_, dtype=torch.bool, device=dev)
-        kmax = int(sc.tile_count[tiles].max().item())
-        rflat = rows.reshape(-1)
+    for tiles, kc, kmax in sc.chunks:
+        ch = _Chunk(sc, tiles, dtype)
+        P = ch.rows.shape[1]
+        Tc = torch.ones(ch.T, P, dtype=dtype, device=dev)
+        Tfin = torch.ones(ch.T, P, dtype=dtype, device=dev)
+        Fl = torch.zeros(ch.T, P, C, dtype=dtype, device=dev)
+        Dl = torch.zeros(ch.T, 1, P, dtype=dtype, device=dev)
         for k0 in range(0, kmax, kc):
-            gidx, _, _, _, _, _, _, _, a, _ = _alpha_step(sc, tiles, k0, kc, m2d, con, opa, rad,
-                                                          px, py, pvalid)
-            w, _, _, Tc, done = _composite_step(a, Tc, done)
-            Db.index_add_(0, rflat, (w * z[gidx][:, None, :]).sum(-1).reshape(-1))
+            gidx, g, _, _, _, a = _step(sc, ch, params, k0, kc)
+            w, _, _, Tc, newly, last = _composite(a, Tc)
+            Tfin = torch.where(newly, last, Tfin)
+            Dl.baddbmm_(g[..., 7][:, None, :], w.transpose(1, 2))
             fid = fmap[gidx]
-            for c0 in range(0, C, cch):
-                c1 = min(C, c0 + cch)
-                cols = feat[fid, c0:c1]  # [T, kc, cc]
-                contrib = torch.bmm(w, cols).reshape(-1, c1 - c0)
-                if c0 == 0 and c1 == C:
-                    Fb.index_add_(0, rflat, contrib)
-                else:
-                    Fb[:, c0:c1].index_add_(0, rflat, contrib)
-            if bool(done.all()):
+            if cch >= C:
+                Fl.baddbmm_(w, feat[fid])
+            else:
+                for c0 in range(0, C, cch):
+                    c1 = min(C, c0 + cch)
+                    Fl[..., c0:c1].baddbmm_(w, feat[fid, c0:c1])
+            if not bool((Tc > 0).any()):
                 break
-        sel = pvalid.reshape(-1)
-        Tb[rflat[sel]] = Tc.reshape(-1)[sel]
+        Tfin = torch.where(Tc > 0, Tc, Tfin)
+        rows = ch.rows.reshape(-1)
+        Fb.index_copy_(0, rows, Fl.reshape(-1, C))
+        Db.index_copy_(0, rows, Dl.reshape(-1))
+        Tb.index_copy_(0, rows, Tfin.reshape(-1))
+    Fb[-1] = 0
+    Db[-1] = 0
+    Tb[-1] = 1
     return Fb, Db, 1.0 - Tb
 
 
-def _backward(sc: _Scene, m2d, con, opa, rad, z, feat, fmap, Fb, Db, Ab, gF, gD, gA,
-              need_feat: bool):
-    dtype, dev = m2d.dtype, m2d.device
+def _rows_of(g: Tensor, rows: Tensor, pvalid: Tensor) -> Tensor:
+    """``g[rows]`` with the off-image (dummy) rows read as zeros; ``g`` has no dummy row."""
+    r = rows.clamp(max=g.shape[0] - 1)
+    x = g[r]
+    m = pvalid if x.dim() == 2 else pvalid[..., None]
+    return x * m
+
+
+def _backward(sc: _Scene, params, feat, fmap, Fb, Db, Ab, gF, gD, gA, need_feat: bool):
+    """Gradients w.r.t. the packed parameters' sources and the features (``gF, gD, gA`` are
+    the output gradients without the dummy row)."""
+    dtype, dev = params.dtype, params.device
     C = feat.shape[-1]
-    g_m2d = torch.zeros_like(m2d)
-    g_con = torch.zeros_like(con)
-    g_opa = torch.zeros_like(opa)
-    g_z = torch.zeros_like(z)
+    n = params.shape[0]
+    g_m2d = torch.zeros(n, 2, dtype=dtype, device=dev)
+    g_con = torch.zeros(n, 3, dtype=dtype, device=dev)
+    g_opa = torch.zeros(n, dtype=dtype, device=dev)
+    g_z = torch.zeros(n, dtype=dtype, device=dev)
     g_feat = torch.zeros_like(feat) if need_feat else None
     cch = sc.chunk_channels if sc.chunk_channels > 0 else max(C, 1)
-    Tfin = 1.0 - Ab
-    for tiles, kc in sc.chunks:
-        px, py, pvalid, rows = _chunk_pixels(sc, tiles, dtype)
-        T_, P_ = rows.shape
-        gD_r = torch.where(pvalid, gD[rows], torch.zeros((), dtype=dtype, device=dev))
-        gA_r = torch.where(pvalid, gA[rows], torch.zeros((), dtype=dtype, device=dev))
-        Tf_r = Tfin[rows]
-        total = gD_r * Db[rows]
-        for c0 in range(0, C, cch):
-            c1 = min(C, c0 + cch)
-            total = total + (gF[rows, c0:c1] * Fb[rows, c0:c1]).sum(-1) * pvalid
-        Tc = torch.ones(T_, P_, dtype=dtype, device=dev)
-        done = torch.zeros(T_, P_, dtype=torch.bool, device=dev)
-        Sp = torch.zeros(T_, P_, dtype=dtype, device=dev)
-        kmax = int(sc.tile_count[tiles].max().item())
+    opa = torch.exp(-params[:, 5])
+    tiny = torch.finfo(dtype).tiny
+    for tiles, kc, kmax in sc.chunks:
+        ch = _Chunk(sc, tiles, dtype)
+        P = ch.rows.shape[1]
+        rows = ch.rows  # [T, P]
+        gD_r = _rows_of(gD, rows, ch.pvalid)
+        gA_r = _rows_of(gA, rows, ch.pvalid)
+        gF_r = _rows_of(gF, rows, ch.pvalid)  # [T, P, C]
+        Tf_r = 1.0 - Ab[rows]
+        total = gD_r * Db[rows] + (gF_r * Fb[rows]).sum(-1)
+        tail = gA_r * Tf_r - total  # [T, P]
+        Tc = torch.ones(ch.T, P, dtype=dtype, device=dev)
+        Sp = torch.zeros(ch.T, P, dtype=dtype, device=dev)
         for k0 in range(0, kmax, kc):
-            gidx, dx, dy, ca, cb, cc, e, raw, a, cover = _alpha_step(
-                sc, tiles, k0, kc, m2d, con, opa, rad, px, py, pvalid)
-            w, inc, T_excl, Tc, done_new = _composite_step(a, Tc, done)
+            gidx, g, mx, my, raw, a = _step(sc, ch, params, k0, kc)
+            w, inc, T_excl, Tc_new, _, _ = _composite(a, Tc)
             fid = fmap[gidx]
-            zg = z[gidx]
-            gc = gD_r[..., None] * zg[:, None, :]
+            flat = gidx.reshape(-1)
+            # g . c_k for every pixel: [T, P, kc]
+            gc = gD_r[..., None] * g[..., 7][:, None, :]
             for c0 in range(0, C, cch):
                 c1 = min(C, c0 + cch)
-                gF_r = gF[rows, c0:c1] * pvalid[..., None]  # [T, P, cc]
-                cols = feat[fid, c0:c1]  # [T, kc, cc]
-                gc = gc + torch.bmm(gF_r, cols.transpose(1, 2))
+                cols = feat[fid, c0:c1] if cch < C else feat[fid]  # [T, kc, cc]
+                gFc = gF_r[..., c0:c1] if cch < C else gF_r
+                gc.baddbmm_(gFc, cols.transpose(1, 2))
                 if need_feat:
-                    gcol = torch.bmm(w.transpose(1, 2), gF_r).reshape(-1, c1 - c0)
-                    if c0 == 0 and c1 == C:
+                    gcol = torch.bmm(w.transpose(1, 2), gFc).reshape(-1, c1 - c0)
+                    if cch >= C:
                         g_feat.index_add_(0, fid.reshape(-1), gcol)
                     else:
                         g_feat[:, c0:c1].index_add_(0, fid.reshape(-1), gcol)
-            g_z.index_add_(0, gidx.reshape(-1), (w * gD_r[..., None]).sum(1).reshape(-1))
-            v = w * gc
-            cum = Sp[..., None] + torch.cumsum(v, dim=-1)
-            after = total[..., None] - cum
-            ga = T_excl * gc + (gA_r * Tf_r)[..., None] / (1.0 - a) - after / (1.0 - a)
-            live = inc & cover & (raw <= ALPHA_MAX)
-            gsig = torch.where(live, -ga * a, torch.zeros_like(a))
-            go = torch.where(live, ga * e, torch.zeros_like(a))
-            flat = gidx.reshape(-1)
-            g_opa.index_add_(0, flat, go.sum(1).reshape(-1))
-            gmx = ((ca * dx + cb * dy) * gsig).sum(1)
-            gmy = ((cb * dx + cc * dy) * gsig).sum(1)
-            g_m2d.index_add_(0, flat, torch.stack([gmx, gmy], -1).reshape(-1, 2))
-            gca = (0.5 * dx * dx * gsig).sum(1)
-            gcb = (dx * dy * gsig).sum(1)
-            gcc = (0.5 * dy * dy * gsig).sum(1)
-            g_con.index_add_(0, flat, torch.stack([gca, gcb, gcc], -1).reshape(-1, 3))
-            Sp = cum[..., -1]
-            done = done_new
-            if bool(done.all()):
+            g_z.index_add_(0, flat, torch.bmm(gD_r[:, None, :], w)[:, 0].reshape(-1))
+            cum = torch.cumsum(w * gc, dim=-1).add_(Sp[..., None])
+            Sp = cum[..., -1].clone()
+            # dL/da = T_excl g.c + (gA T_N - (g.F - cum)) / (1 - a)
+            ga = cum.add_(tail[..., None]).div_(1.0 - a).addcmul_(T_excl, gc)
+            live = inc & (a > 0) & (raw <= ALPHA_MAX)
+            gsig = ga.mul_(a).neg_().mul_(live)  # dL/dsigma
+            mom = torch.matmul(ch.moment_basis, gsig)  # [T, 6, kc]
+            s_xx, s_xy, s_yy, s_x, s_y, s_1 = mom.unbind(1)
+            ca, cb, cc = g[..., 2], g[..., 3], g[..., 4]
+            sdx = mx * s_1 - s_x  # sum_p dx dL/dsigma
+            sdy = my * s_1 - s_y
+            sdxx = mx * mx * s_1 - 2 * mx * s_x + s_xx
+            sdxy = mx * my * s_1 - mx * s_y - my * s_x + s_xy
+            sdyy = my * my * s_1 - 2 * my * s_y + s_yy
+            g_m2d.index_add_(0, flat, torch.stack([ca * sdx + cb * sdy, cb * sdx + cc * sdy],
+                                                  -1).reshape(-1, 2))
+            g_con.index_add_(0, flat, torch.stack([0.5 * sdxx, sdxy, 0.5 * sdyy],
+                                                  -1).reshape(-1, 3))
+            og = opa[gidx]
+            go = torch.where(og > 0, -s_1 / og.clamp_min(tiny), 0.0)
+            g_opa.index_add_(0, flat, go.reshape(-1))
+            Tc = Tc_new
+            if not bool((Tc > 0).any()):
                 break
     return g_m2d, g_con, g_opa, g_z, g_feat
 
@@ -315,46 +380,57 @@ class _RasterizeFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, m2d, con, opa, z, feat, rad, fmap, sc):
         with torch.no_grad():
-            Fb, Db, Ab = _forward(sc, m2d, con, opa, rad, z, feat, fmap)
+            params = _pack_params(m2d, con, opa, rad, z)
+            Fb, Db, Ab = _forward(sc, params, feat, fmap)
         ctx.sc = sc
-        ctx.save_for_backward(m2d, con, opa, z, feat, rad, fmap, Fb, Db, Ab)
-        return Fb, Db, Ab
+        ctx.save_for_backward(params, feat, fmap, Fb, Db, Ab)
+        return Fb[:-1], Db[:-1], Ab[:-1]
 
     @staticmethod
     def backward(ctx, gF, gD, gA):
-        m2d, con, opa, z, feat, rad, fmap, Fb, Db, Ab = ctx.saved_tensors
-        sc = ctx.sc
-        dtype = m2d.dtype
-        if gF is None:
-            gF = torch.zeros_like(Fb)
-        if gD is None:
-            gD = torch.zeros_like(Db)
-        if gA is None:
-            gA = torch.zeros_like(Ab)
+        params, feat, fmap, Fb, Db, Ab = ctx.saved_tensors
+        dtype = params.dtype
+        gF = torch.zeros_like(Fb[:-1]) if gF is None else gF.to(dtype)
+        gD = torch.zeros_like(Db[:-1]) if gD is None else gD.to(dtype)
+        gA = torch.zeros_like(Ab[:-1]) if gA is None else gA.to(dtype)
         with torch.no_grad():
-            g = _backward(sc, m2d, con, opa, rad, z, feat, fmap, Fb, Db, Ab,
-                          gF.to(dtype), gD.to(dtype), gA.to(dtype),
-                          need_feat=ctx.needs_input_grad[4])
-        g_m2d, g_con, g_opa, g_z, g_feat = g
+            out = _backward(ctx.sc, params, feat, fmap, Fb, Db, Ab, gF, gD, gA,
+                            need_feat=ctx.needs_input_grad[4])
+        g_m2d, g_con, g_opa, g_z, g_feat = out
         return g_m2d, g_con, g_opa, g_z, g_feat, None, None, None
+
+
+def footprint_extent(conics: Tensor, opacities: Tensor) -> Tensor:
+    """Half extents ``[..., 2]`` (pixels) of the region where ``opacity * exp(-sigma) >= 1/255``
+    (``-1`` where not even the centre reaches it), slightly widened against rounding.
+
+    Args: conics ``[..., 3]`` (a, b, c), opacities ``[...]``.
+    """
+    with torch.no_grad():
+        a, b, c = conics.detach().unbind(-1)
+        det = (a * c - b * b).clamp_min(torch.finfo(conics.dtype).tiny)
+        o = opacities.detach()
+        lvl = 2.0 * (torch.log(o.clamp_min(torch.finfo(o.dtype).tiny)) + _LN255)
+        ex = torch.sqrt(lvl.clamp_min(0) * (c / det))
+        ey = torch.sqrt(lvl.clamp_min(0) * (a / det))
+        ext = torch.stack([ex, ey], -1) * (1 + 1e-4) + 1e-2
+        return torch.where((lvl >= 0)[..., None], ext, torch.full_like(ext, -1.0))
 
 
 def rasterize_projected(means2d: Tensor, conics: Tensor, opacities: Tensor, depths: Tensor,
                         radii: Tensor, features: Tensor, image_size: tuple[int, int],
                         tile_size: int = 16, chunk_tiles: int = 0, chunk_channels: int = 0,
-                        chunk_gaussians: int = 0, analytic_backward: bool = True):
+                        chunk_gaussians: int = 0):
     """Composite projected Gaussians into ``S = B * V`` cameras.
 
     Args:
-        means2d: ``[B, V, N, 2]`` pixels; conics ``[B, V, N, 3]``; depths ``[B, V, N]`` metres;
-        radii: ``[B, V, N]`` int pixels (0 = culled).
+        means2d: ``[B, V, N, 2]`` pixels; conics ``[B, V, N, 3]`` (1/px^2); depths
+            ``[B, V, N]`` metres; radii ``[B, V, N]`` int pixels (0 = culled).
         opacities: ``[B, N]`` (or ``[B, V, N]``); features ``[B, N, C]``.
         image_size: ``(H, W)``; tile_size: pixels per tile side.
         chunk_tiles / chunk_channels / chunk_gaussians: working-set sizes (0 = automatic).
-        analytic_backward: use the custom autograd Function (else plain autograd, memory-hungry;
-            for testing).
     Returns:
-        ``(features [B, V, C, H, W] (channels-last memory), depth [B, V, H, W],
+        ``(features [B, V, C, H, W] (a channels-last view), depth [B, V, H, W],
         alpha [B, V, H, W])``; depth is the accumulated ``sum w_k z_k``.
     """
     B, V, N = radii.shape
@@ -365,24 +441,22 @@ def rasterize_projected(means2d: Tensor, conics: Tensor, opacities: Tensor, dept
     dev = means2d.device
     if opacities.dim() == 2:
         opacities = opacities[:, None, :].expand(B, V, N)
+    opacities = opacities.to(dtype)
     m2d = means2d.reshape(S * N, 2)
     con = conics.reshape(S * N, 3)
-    opa = opacities.reshape(S * N).to(dtype)
+    opa = opacities.reshape(S * N)
     z = depths.reshape(S * N)
     rad = radii.reshape(S * N).to(dtype)
     feat = features.reshape(B * N, C).to(dtype)
     cam = torch.arange(S, device=dev)
     fmap = ((cam // V)[:, None] * N + torch.arange(N, device=dev)[None]).reshape(-1)
+    ext = footprint_extent(conics.reshape(S, N, 3), opacities.reshape(S, N))
     flat_ids, tile_start, tile_count = bin_gaussians(means2d.reshape(S, N, 2),
                                                      radii.reshape(S, N), depths.reshape(S, N),
-                                                     (H, W), tile_size)
+                                                     (H, W), tile_size, ext)
     chunks = _plan_chunks(tile_count, tile_size, C if chunk_channels <= 0 else chunk_channels,
                           chunk_tiles, chunk_gaussians)
-    sc = _Scene(S, N, V, H, W, tile_size, flat_ids, tile_start, tile_count, chunks,
-                chunk_channels)
-    if analytic_backward:
-        Fb, Db, Ab = _RasterizeFn.apply(m2d, con, opa, z, feat, rad, fmap, sc)
-    else:
-        Fb, Db, Ab = _forward(sc, m2d, con, opa, rad, z, feat, fmap)
+    sc = _Scene(S, N, H, W, tile_size, flat_ids, tile_start, tile_count, chunks, chunk_channels)
+    Fb, Db, Ab = _RasterizeFn.apply(m2d, con, opa, z, feat, rad, fmap, sc)
     feats = Fb.view(B, V, H, W, C).permute(0, 1, 4, 2, 3)
     return feats, Db.view(B, V, H, W), Ab.view(B, V, H, W)

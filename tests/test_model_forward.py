@@ -297,3 +297,16 @@ def test_checkpoint_with_dinov2_backbone(tmp_path):
         p = save_checkpoint(tmp_path / f"m{inc}.pt", model, include_backbone=inc)
         m2, _, _, _ = load_checkpoint(p)
         assert torch.equal(m2.gaussians(batch, ref)[-1].means, g.means)
+
+
+@pytest.mark.cuda
+def test_forward_backward_cuda_amp():
+    cfg = gausstr.load_config("gausstr_featup", ["data.image_size=[64,128]"])
+    torch.manual_seed(0)
+    model = build_model(cfg).cuda().train()
+    batch = synthetic_batch(cfg, num_views=2, device="cuda")
+    with torch.autocast("cuda", dtype=torch.float16):
+        losses = model(batch)
+    assert all(torch.isfinite(v) and v.dtype == torch.float32 for v in losses.values())
+    sum(losses.values()).backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)

@@ -25,7 +25,7 @@ CAMERA_NAMES = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "C
 NUSCENES_IMAGE_SIZE = (900, 1600)  # (H, W) pixels
 
 # name: (x, y, z) mount in the ego frame (m), yaw (deg), fx, fy, cx, cy at 1600 x 900 (pixels).
-# Horizontal fields of view: 2 * atan(800 / fx): ~64 deg for the five narrow cameras, ~110 deg
+# Horizontal fields of view: 2 * atan(800 / fx): ~64 deg for the five narrow cameras, ~89 deg
 # for CAM_BACK.
 CAMERAS = {
     "CAM_FRONT": ((1.70, 0.016, 1.51), 0.0, 1266.4, 1266.4, 816.3, 491.5),

@@ -536,6 +536,14 @@ def generate_scene(seed: int, index: int, frames: int) -> Scene:
                 if _place_along(b, pc, s_loc, off, _small, kind_, yaw_extra=y_ex,
                                 need_sidewalk=True):
                     break
+    for what in ("traffic light", "street sign", "fire hydrant", "pole", "tree"):
+        for _ in range(60):
+            pc, s_loc = _locate(road0, start_piece_s + float(rng.uniform(-15, 35)))
+            side = float(rng.choice([-1.0, 1.0]))
+            off = side * (hw + (float(rng.uniform(0.3, 0.7)) if what != "tree" else sw))
+            if _place_along(b, pc, s_loc, off, _static, what,
+                            yaw_extra=0.0 if side > 0 else math.pi):
+                break
     # 2. roadside: buildings / walls / hedges / parks, both sides of every piece
     for pc in scene.pieces:
         for side in (-1.0, 1.0):

@@ -99,7 +99,9 @@ class VocabConfig:
     """Open-vocabulary inference: prompts, text prototypes and the occupancy decision."""
 
     prototypes: str = ""  # file of text prototypes [K, C] (.pt / .npy); "" -> the dataset's
-    groups: list = field(default_factory=list)  # [] -> REFERENCE.md's 16 groups
+    # [] -> REFERENCE.md's 16 groups; else a list of {label, prompts} mappings or "a|b=label"
+    # strings, or one YAML path (see gausstr.vocab.Vocabulary.from_config)
+    groups: list = field(default_factory=list)
     vol_range: list = field(default_factory=lambda: list(OCC3D_RANGE))
     voxel_size: float = 0.4  # metres
     density_threshold: float = 0.04

@@ -1,0 +1,432 @@
+"""Open-vocabulary semantics: prompt groups, text prototypes and the occupancy decision.
+
+Pipeline of :func:`predict_occupancy` (REFERENCE.md, "Open-vocabulary inference"), per frame:
+
+1. every Gaussian's prompt probabilities ``softmax(f_G . T^T)`` over the ``K`` prompts;
+2. optional Talk2DINO pre-filter (``cfg.filter_gaussians``: opacity > ``filter_opacity``,
+   centre inside the volume, ``6 * min(diag Sigma) > filter_scale``);
+3. :func:`gausstr.voxelize.voxelize`: density and density-weighted mean probabilities ``P``;
+4. prompt denoising (``cfg.denoise``): prompt ``k`` is zeroed in the whole frame when
+   ``max over voxels of softmax(denoise_temperature * P)_k < denoise_threshold`` (100, 0.1). The
+   reference applies one more softmax to ``P`` before zeroing; it changes no decision (softmax
+   is monotonic per voxel), so it is left out;
+5. groups merge by max over their prompts, argmax over groups (ties: the first group);
+6. group -> Occ3D label via ``group_labels`` (default: 1..11, 13..16, sky -> 17 free);
+7. voxels with ``density <= density_threshold`` (0.04) are free (17).
+
+Text prototype files (agreed format): a ``.pt`` holding ``{"prototypes": float32 [K, C],
+"prompts": list[str], "model": str}`` (``torch.load(weights_only=True)``), or a bare ``[K, C]``
+tensor in a ``.pt`` / ``.npy`` (then the prompts are given separately).
+
+User prompt groups: YAML (:meth:`Vocabulary.from_yaml`) -- a list of ``{label: <Occ3D label
+int or name>, prompts: [...]}`` (optionally under a top-level ``groups:`` key) -- or strings
+``"car|vehicle=4"`` / ``"car|vehicle=car"`` (:meth:`Vocabulary.from_strings`), or the config's
+``vocab.groups`` holding either form (:meth:`Vocabulary.from_config`).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import torch
+from torch import Tensor
+
+from .classes import DEFAULT_GROUP_LABELS, DEFAULT_GROUPS, FREE, OCC3D_CLASSES
+from .errors import GausstrError
+
+__all__ = [
+    "Vocabulary", "load_prototypes", "save_prototypes", "prompt_probabilities",
+    "denoise_prompts", "merge_groups", "labels_from_probabilities", "predict_occupancy",
+    "prompt_activations", "parse_label",
+]
+
+_LABEL_ALIASES = {"sky": FREE, "empty": FREE, "person": 7, "road": 11, "cone": 8}
+
+
+def parse_label(label) -> int:
+    """Occ3D label 0..17 from an int or a class name (``"car"``, ``"driveable surface"``,
+    ``"free"``/``"sky"`` -> 17). Raises :class:`GausstrError` for anything else."""
+    if isinstance(label, bool):
+        raise GausstrError(f"Occ3D label {label!r} is not a label; use 0..17 or a class name")
+    if isinstance(label, int) or (isinstance(label, str) and label.strip().isdigit()):
+        v = int(label)
+        if not 0 <= v < len(OCC3D_CLASSES):
+            raise GausstrError(f"Occ3D label {v} is out of range 0..{len(OCC3D_CLASSES) - 1}")
+        return v
+    if isinstance(label, str):
+        key = label.strip().lower().replace(" ", "_").replace("-", "_")
+        if key in OCC3D_CLASSES:
+            return OCC3D_CLASSES.index(key)
+        if key in _LABEL_ALIASES:
+            return _LABEL_ALIASES[key]
+    raise GausstrError(f"unknown Occ3D label {label!r}; use 0..17 or one of: "
+                       f"{', '.join(OCC3D_CLASSES)}")
+
+
+class Vocabulary:
+    """Prompt groups and the Occ3D label of each group.
+
+    Args:
+        groups: ``J`` non-empty lists of prompts (strings); a prompt may appear in one group only.
+        group_labels: ``J`` Occ3D labels (ints 0..17 or class names); 17 (free) for "sky"-like
+            groups.
+    Attributes:
+        groups, group_labels (ints), prompts (the ``K`` prompts flattened in group order),
+        prompt_group (``[K]`` int64 group index of each prompt).
+    """
+
+    def __init__(self, groups: Sequence[Sequence[str]], group_labels: Sequence):
+        if isinstance(groups, (str, bytes)) or not isinstance(groups, Sequence) or not groups:
+            raise GausstrError("the vocabulary needs at least one prompt group (a list of lists "
+                               "of prompts)")
+        clean: list[list[str]] = []
+        seen: dict[str, int] = {}
+        for j, g in enumerate(groups):
+            if isinstance(g, str):
+                g = [g]
+            g = [str(p).strip() for p in g]
+            if not g or any(not p for p in g):
+                raise GausstrError(f"prompt group {j} ({list(g)}) is empty or has an empty prompt; "
+                                   "every group needs at least one non-empty prompt")
+            for p in g:
+                if p.lower() in seen:
+                    raise GausstrError(f"prompt '{p}' is in groups {seen[p.lower()]} and {j}; "
+                                       "a prompt may belong to one group only")
+                seen[p.lower()] = j
+            clean.append(g)
+        labels = list(group_labels) if group_labels is not None else []
+        if len(labels) != len(clean):
+            raise GausstrError(f"the label map has {len(labels)} labels for {len(clean)} prompt "
+                               "groups; give one Occ3D label per group")
+        self.groups = clean
+        self.group_labels = [parse_label(v) for v in labels]
+        self.prompts = [p for g in clean for p in g]
+        self.prompt_group = torch.tensor([j for j, g in enumerate(clean) for _ in g],
+                                         dtype=torch.int64)
+
+    # ---------------------------------------------------------------- constructors
+
+    @classmethod
+    def default(cls) -> Vocabulary:
+        """REFERENCE.md's 16 groups (21 prompts) and their Occ3D labels."""
+        return cls([list(g) for g in DEFAULT_GROUPS], list(DEFAULT_GROUP_LABELS))
+
+    @classmethod
+    def from_list(cls, items: Iterable) -> Vocabulary:
+        """From ``[{label: L, prompts: [...]}, ...]`` and/or ``"a|b=L"`` strings."""
+        groups, labels = [], []
+        for i, it in enumerate(items):
+            if isinstance(it, str):
+                g, lab = _parse_group_string(it)
+            elif isinstance(it, dict):
+                unknown = set(it) - {"label", "prompts"}
+                if unknown or "prompts" not in it or "label" not in it:
+                    raise GausstrError(f"prompt group {i} must be {{label: <Occ3D label>, "
+                                       f"prompts: [...]}}, got {it!r}")
+                g = it["prompts"]
+                g = [g] if isinstance(g, str) else list(g or [])
+                lab = it["label"]
+            else:
+                raise GausstrError(f"prompt group {i} must be a mapping {{label, prompts}} or a "
+                                   f"string 'prompt|prompt=label', got {it!r}")
+            groups.append(g)
+            labels.append(lab)
+        return cls(groups, labels)
+
+    @classmethod
+    def from_strings(cls, items: Iterable[str]) -> Vocabulary:
+        """From command-line strings ``"car|vehicle=4"`` (prompts joined by ``|``, ``=`` then
+        the Occ3D label as an int or class name)."""
+        return cls.from_list(list(items))
+
+    @classmethod
+    def from_yaml(cls, path: str | os.PathLike) -> Vocabulary:
+        """From a YAML file: a list of ``{label, prompts}`` groups (or ``{groups: [...]}``)."""
+        import yaml
+
+        p = Path(path)
+        if not p.is_file():
+            raise GausstrError(f"prompt-group file {p} not found")
+        try:
+            data = yaml.safe_load(p.read_text())
+        except yaml.YAMLError as e:
+            raise GausstrError(f"prompt-group file {p} is not valid YAML: {e}") from None
+        if isinstance(data, dict) and "groups" in data:
+            data = data["groups"]
+        if not isinstance(data, list) or not data:
+            raise GausstrError(f"prompt-group file {p} must hold a non-empty list of groups "
+                               "{label: <Occ3D label>, prompts: [...]}")
+        return cls.from_list(data)
+
+    @classmethod
+    def from_config(cls, vocab_cfg) -> Vocabulary:
+        """From ``cfg.vocab.groups``: ``[]`` -> :meth:`default`; a list of ``{label, prompts}``
+        mappings or ``"a|b=label"`` strings; or one YAML path (``["groups.yaml"]``)."""
+        items = list(getattr(vocab_cfg, "groups", None) or [])
+        if not items:
+            return cls.default()
+        if len(items) == 1 and isinstance(items[0], str) and \
+                items[0].lower().endswith((".yaml", ".yml")):
+            return cls.from_yaml(items[0])
+        return cls.from_list(items)
+
+    # ---------------------------------------------------------------- helpers
+
+    def __len__(self) -> int:
+        return len(self.groups)
+
+    def __repr__(self) -> str:
+        body = ", ".join(f"{'|'.join(g)}={lab}" for g, lab in zip(self.groups, self.group_labels))
+        return f"Vocabulary({body})"
+
+    def __eq__(self, other) -> bool:
+        return (isinstance(other, Vocabulary) and self.groups == other.groups
+                and self.group_labels == other.group_labels)
+
+    def to_list(self) -> list[dict]:
+        """``[{label, prompts}, ...]`` (YAML / config friendly)."""
+        return [{"label": lab, "prompts": list(g)} for g, lab in zip(self.groups, self.group_labels)]
+
+    def select(self, prototypes: Tensor, prompts: Sequence[str] | None) -> Tensor:
+        """Rows of ``prototypes [K', C]`` in this vocabulary's prompt order.
+
+        ``prompts`` names the rows (case-insensitive); None means the rows already are this
+        vocabulary's prompts in order (then ``K'`` must equal ``K``)."""
+        _check_prototypes(prototypes)
+        if prompts is None:
+            if prototypes.shape[0] != len(self.prompts):
+                raise GausstrError(f"the text prototypes have {prototypes.shape[0]} rows but the "
+                                   f"vocabulary has {len(self.prompts)} prompts; give the "
+                                   "prototypes' prompt list or prototypes made for these prompts")
+            return prototypes
+        names = [str(p).strip().lower() for p in prompts]
+        if len(names) != prototypes.shape[0]:
+            raise GausstrError(f"{len(names)} prompts for {prototypes.shape[0]} prototype rows")
+        pos = {p: i for i, p in enumerate(names)}
+        missing = [p for p in self.prompts if p.lower() not in pos]
+        if missing:
+            raise GausstrError(f"no text prototype for prompt(s) {missing}; the prototypes hold "
+                               f"{list(prompts)} -- embed the missing prompts (`gausstr prepare "
+                               "text`) or drop them from the groups")
+        idx = torch.tensor([pos[p.lower()] for p in self.prompts], device=prototypes.device)
+        return prototypes[idx]
+
+
+def _parse_group_string(text: str):
+    if "=" not in text:
+        raise GausstrError(f"prompt group '{text}' has no label: write it as "
+                           "'prompt|prompt=<Occ3D label or class name>', e.g. 'car|vehicle=4'")
+    prompts, label = text.rsplit("=", 1)
+    return [p for p in (s.strip() for s in prompts.split("|"))], label.strip()
+
+
+# ------------------------------------------------------------------------------ prototype files
+
+
+def _check_prototypes(t) -> None:
+    if not isinstance(t, Tensor) or t.ndim != 2 or t.shape[0] < 1 or t.shape[1] < 1:
+        raise GausstrError(f"text prototypes must be a [K, C] tensor, got "
+                           f"{tuple(getattr(t, 'shape', ())) or type(t).__name__}")
+
+
+def load_prototypes(path: str | os.PathLike) -> tuple[Tensor, list[str] | None]:
+    """Read a text-prototype file: ``(prototypes [K, C] float32 CPU, prompts | None)``.
+
+    Accepts the dict ``.pt`` format (``prototypes``, ``prompts``, ``model``) and a bare
+    ``[K, C]`` tensor / array in ``.pt`` / ``.pth`` / ``.npy``."""
+    p = Path(path)
+    if not p.is_file():
+        raise GausstrError(f"text prototypes file {p} not found (make one with `gausstr prepare "
+                           "text`, or set vocab.prototypes)")
+    try:
+        if p.suffix == ".npy":
+            import numpy as np
+
+            obj = np.load(p, allow_pickle=False)
+        else:
+            obj = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:  # unreadable / not our format
+        raise GausstrError(f"text prototypes file {p} cannot be read ({type(e).__name__}: "
+                           f"{e}); expected a .pt dict {{prototypes, prompts, model}} or a bare "
+                           "[K, C] tensor (.pt / .npy)") from None
+    prompts = None
+    if isinstance(obj, dict):
+        if "prototypes" not in obj:
+            raise GausstrError(f"text prototypes file {p} has no 'prototypes' entry (keys: "
+                               f"{sorted(obj)})")
+        prompts = obj.get("prompts")
+        obj = obj["prototypes"]
+    t = torch.as_tensor(obj).detach().to("cpu", torch.float32)
+    if t.ndim != 2:
+        raise GausstrError(f"text prototypes in {p} must be [K, C], got {tuple(t.shape)}")
+    if not torch.isfinite(t).all():
+        raise GausstrError(f"text prototypes in {p} contain NaN or infinite values")
+    if prompts is not None:
+        prompts = [str(s) for s in prompts]
+        if len(prompts) != t.shape[0]:
+            raise GausstrError(f"text prototypes file {p}: {len(prompts)} prompts for "
+                               f"{t.shape[0]} rows")
+    return t, prompts
+
+
+def save_prototypes(path: str | os.PathLike, prototypes: Tensor, prompts: Sequence[str] | None,
+                    model: str = "") -> None:
+    """Write ``{"prototypes": float32 [K, C], "prompts": [...], "model": model}`` atomically
+    (temporary file, then rename). A ``.npy`` path gets the bare array (prompts dropped)."""
+    t = torch.as_tensor(prototypes).detach().to("cpu", torch.float32).contiguous()
+    _check_prototypes(t)
+    if prompts is not None:
+        prompts = [str(s) for s in prompts]
+        if len(prompts) != t.shape[0]:
+            raise GausstrError(f"save_prototypes: {len(prompts)} prompts for {t.shape[0]} rows")
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".tmp")
+    if p.suffix == ".npy":
+        import numpy as np
+
+        with open(tmp, "wb") as f:
+            np.save(f, t.numpy())
+    else:
+        torch.save({"prototypes": t, "prompts": prompts, "model": str(model)}, tmp)
+    os.replace(tmp, p)
+
+
+# ------------------------------------------------------------------------------ decision steps
+
+
+def _check_widths(features: Tensor, prototypes: Tensor) -> None:
+    _check_prototypes(prototypes)
+    if prototypes.shape[1] != features.shape[-1]:
+        raise GausstrError(f"text prototypes are {prototypes.shape[1]}-d but the Gaussian "
+                           f"features are {features.shape[-1]}-d; use prototypes made for this "
+                           "VFM's feature space")
+
+
+def prompt_probabilities(features: Tensor, prototypes: Tensor) -> Tensor:
+    """``softmax(f . T^T)`` over prompts: features ``[..., C]``, prototypes ``[K, C]`` ->
+    ``[..., K]`` (float32 at least)."""
+    _check_widths(features, prototypes)
+    dt = torch.promote_types(features.dtype, torch.float32)
+    logits = features.to(dt) @ prototypes.to(features.device, dt).T
+    return logits.softmax(-1)
+
+
+def denoise_prompts(probs: Tensor, threshold: float = 0.1, temperature: float = 100.0) -> Tensor:
+    """Prompt denoising per frame: ``probs [B, X, Y, Z, K]`` with prompt ``k`` set to 0 in frame
+    ``b`` when ``max over voxels of softmax(temperature * probs[b])_k < threshold``."""
+    B, K = probs.shape[0], probs.shape[-1]
+    sharp = torch.softmax(temperature * probs.reshape(B, -1, K), dim=-1)
+    keep = sharp.amax(1) >= threshold  # [B, K]
+    return probs * keep.to(probs.dtype).view(B, *([1] * (probs.dim() - 2)), K)
+
+
+def merge_groups(probs: Tensor, vocab: Vocabulary) -> Tensor:
+    """Max over each group's prompts: ``[..., K]`` -> ``[..., J]``."""
+    K = probs.shape[-1]
+    if K != len(vocab.prompts):
+        raise GausstrError(f"{K} prompt channels for a vocabulary of {len(vocab.prompts)} prompts")
+    out = []
+    start = 0
+    for g in vocab.groups:
+        out.append(probs[..., start:start + len(g)].amax(-1))
+        start += len(g)
+    return torch.stack(out, -1)
+
+
+def labels_from_probabilities(probs: Tensor, density: Tensor, vocab: Vocabulary,
+                              density_threshold: float = 0.04) -> Tensor:
+    """Occ3D labels ``[...]`` uint8 from prompt probabilities ``[..., K]`` and density ``[...]``:
+    group merge by max, argmax over groups, ``group_labels``, ``density <= threshold`` -> 17."""
+    groups = merge_groups(probs, vocab)
+    best = groups.argmax(-1)
+    lut = torch.tensor(vocab.group_labels, dtype=torch.uint8, device=probs.device)
+    labels = lut[best]
+    return torch.where(density <= density_threshold, torch.full_like(labels, FREE), labels)
+
+
+def _cfg(cfg):
+    if cfg is None:
+        from .config import VocabConfig
+
+        return VocabConfig()
+    return cfg
+
+
+def _voxelize_channels(gaussians, channels: Tensor, cfg):
+    from .voxelize import voxelize
+
+    return voxelize(gaussians.means, gaussians.covariances, gaussians.opacities, channels,
+                    vol_range=tuple(cfg.vol_range), voxel_size=cfg.voxel_size,
+                    memory_cap_mb=cfg.memory_cap_mb, filter=cfg.filter_gaussians,
+                    filter_opacity=cfg.filter_opacity, filter_scale=cfg.filter_scale)
+
+
+def predict_occupancy(gaussians, prototypes: Tensor, vocab: Vocabulary | None = None,
+                      cfg=None, *, prompts: Sequence[str] | None = None
+                      ) -> tuple[Tensor, Tensor]:
+    """The open-vocabulary occupancy decision (module docstring, steps 1-7).
+
+    Args:
+        gaussians: :class:`gausstr.model.gaussians.Gaussians` (means ``[B, N, 3]`` metres,
+            covariances ``[B, N, 3, 3]``, opacities ``[B, N]``, features ``[B, N, C]``).
+        prototypes: ``[K, C]`` text prototypes, one per prompt of ``vocab`` in order (or named
+            by ``prompts``, then picked by name).
+        vocab: :class:`Vocabulary` (None: :meth:`Vocabulary.from_config` of ``cfg``).
+        cfg: :class:`gausstr.config.VocabConfig` (None: defaults).
+    Returns:
+        ``(labels [B, X, Y, Z] uint8, density [B, X, Y, Z])``; ``[B, 200, 200, 16]`` on the
+        Occ3D grid.
+    """
+    cfg = _cfg(cfg)
+    vocab = vocab if vocab is not None else Vocabulary.from_config(cfg)
+    feats = gaussians.features
+    _check_widths(feats, prototypes)
+    protos = vocab.select(prototypes, prompts)
+    probs = prompt_probabilities(feats, protos)  # [B, N, K]
+    density, grid = _voxelize_channels(gaussians, probs, cfg)
+    if cfg.denoise:
+        grid = denoise_prompts(grid, cfg.denoise_threshold, cfg.denoise_temperature)
+    labels = labels_from_probabilities(grid, density, vocab, cfg.density_threshold)
+    return labels, density
+
+
+def prompt_activations(gaussians, prototypes: Tensor, cfg=None,
+                       prompts: Sequence[int] | None = None, mode: str = "softmax") -> Tensor:
+    """Per-prompt activation grid, the basis of ``gausstr query``.
+
+    ``mode="softmax"`` (default): the density-weighted mean over Gaussians of their softmax
+    probability over all ``K`` prototypes (as in inference; in [0, 1], 0 where the density is
+    below 1e-6). ``mode="cosine"``: the density-weighted mean of the cosine similarity between
+    each Gaussian's feature and each prototype (in [-1, 1]). No denoising, no density threshold
+    (multiply by ``density > cfg.density_threshold`` for occupied voxels only).
+
+    Args:
+        gaussians: as in :func:`predict_occupancy`; prototypes ``[K, C]``; cfg ``VocabConfig``.
+        prompts: optional row indices of ``prototypes`` to return (the softmax still runs over
+            all ``K``).
+    Returns:
+        ``[B, X, Y, Z, K]`` (``K = len(prompts)`` when given).
+    """
+    cfg = _cfg(cfg)
+    feats = gaussians.features
+    _check_widths(feats, prototypes)
+    if mode == "softmax":
+        chan = prompt_probabilities(feats, prototypes)
+    elif mode == "cosine":
+        dt = torch.promote_types(feats.dtype, torch.float32)
+        f = torch.nn.functional.normalize(feats.to(dt), dim=-1)
+        t = torch.nn.functional.normalize(prototypes.to(feats.device, dt), dim=-1)
+        chan = f @ t.T
+    else:
+        raise GausstrError(f"prompt_activations: mode must be 'softmax' or 'cosine', got '{mode}'")
+    if prompts is not None:
+        idx = torch.as_tensor(list(prompts), dtype=torch.int64, device=chan.device)
+        if idx.numel() == 0 or int(idx.min()) < 0 or int(idx.max()) >= chan.shape[-1]:
+            raise GausstrError(f"prompt_activations: prompt indices {list(prompts)} out of range "
+                               f"for {chan.shape[-1]} prototypes")
+        chan = chan[..., idx]
+    return _voxelize_channels(gaussians, chan, cfg)[1]
+

@@ -245,34 +245,38 @@ class GaussTR(nn.Module):
 
     @torch.no_grad()
     def predict(self, batch: Batch, prototypes: Tensor, vocab=None,
-                ref_points: Tensor | None = None) -> Prediction:
-        """Open-vocabulary occupancy of the last layer's Gaussians.
+                ref_points: Tensor | None = None, prompts: list[str] | None = None) -> Prediction:
+        """Open-vocabulary occupancy of the last layer's Gaussians
+        (:func:`gausstr.vocab.predict_occupancy` with ``cfg.vocab``).
 
         Args:
-            prototypes: ``[K, C]`` text prototypes in the VFM space (one per prompt).
-            vocab: a :class:`gausstr.vocab.Vocabulary` (None: the default 16 groups).
+            prototypes: ``[K, C]`` text prototypes in the VFM space, one per prompt of
+                ``vocab`` in order (or named by ``prompts``).
+            vocab: a :class:`gausstr.vocab.Vocabulary` (None: from ``cfg.vocab.groups``, the
+                16 default groups when empty).
+            prompts: the prompt of each prototype row (rows are then picked by name).
         Returns:
-            :class:`Prediction` (semantics ``[B, 200, 200, 16]`` uint8 with ``cfg.vocab``).
+            :class:`Prediction` (semantics ``[B, 200, 200, 16]`` uint8 on the Occ3D grid).
         """
         from .. import vocab as vocab_mod
 
         g = self.gaussians(batch, ref_points)[-1]
-        if vocab is None:
-            vocab = vocab_mod.Vocabulary.default()
         self._check_prototypes(prototypes)
         labels, density = vocab_mod.predict_occupancy(g, prototypes.to(g.features), vocab,
-                                                      self.cfg.vocab)
+                                                      self.cfg.vocab, prompts=prompts)
         return Prediction(semantics=labels, density=density, gaussians=g)
 
     @torch.no_grad()
-    def activations(self, batch: Batch, prototypes: Tensor,
-                    ref_points: Tensor | None = None) -> Tensor:
-        """Per-prompt activation grid ``[B, X, Y, Z, K]`` of the last layer's Gaussians."""
+    def activations(self, batch: Batch, prototypes: Tensor, ref_points: Tensor | None = None,
+                    **kwargs) -> Tensor:
+        """Per-prompt activation grid ``[B, X, Y, Z, K]`` of the last layer's Gaussians
+        (:func:`gausstr.vocab.prompt_activations`; ``kwargs`` e.g. ``prompts``, ``mode``)."""
         from .. import vocab as vocab_mod
 
         g = self.gaussians(batch, ref_points)[-1]
         self._check_prototypes(prototypes)
-        return vocab_mod.prompt_activations(g, prototypes.to(g.features), self.cfg.vocab)
+        return vocab_mod.prompt_activations(g, prototypes.to(g.features), self.cfg.vocab,
+                                            **kwargs)
 
     def _check_prototypes(self, prototypes: Tensor) -> None:
         C = self.cfg.model.feature_dim

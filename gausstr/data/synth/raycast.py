@@ -23,7 +23,7 @@ import torch
 from ...classes import FREE, OCC3D_RANGE, OCC3D_SHAPE, VOXEL_SIZE
 from .world import Scene
 
-__all__ = ["cast_rays", "cull_boxes", "voxel_labels", "visibility", "voxel_centres"]
+__all__ = ["cast_rays", "cull_boxes", "cull_tiles", "voxel_labels", "visibility", "voxel_centres"]
 
 
 def cull_boxes(scene: Scene, cam2global: np.ndarray, cam2img: np.ndarray,
@@ -53,6 +53,29 @@ def cull_boxes(scene: Scene, cam2global: np.ndarray, cam2img: np.ndarray,
         # inside half-space: n . p >= 0 for the image's (clockwise on screen) corner order
         keep &= (c @ n) >= -r
     return idx[keep].astype(np.int64)
+
+
+def cull_tiles(scene: Scene, cam2global: np.ndarray, cam2img: np.ndarray,
+               rects: np.ndarray, max_depth: float,
+               candidates: np.ndarray | None = None) -> list[np.ndarray]:
+    """:func:`cull_boxes` for many pixel rectangles ``rects [T, 4]`` at once -> T index arrays."""
+    idx = np.arange(len(scene.centre)) if candidates is None else np.asarray(candidates)
+    rects = np.asarray(rects, np.float64).reshape(-1, 4)
+    if len(idx) == 0:
+        return [idx.astype(np.int64) for _ in rects]
+    R, t = cam2global[:3, :3], cam2global[:3, 3]
+    c = (scene.centre[idx] - t) @ R  # [M, 3] camera frame
+    r = np.linalg.norm(scene.half[idx], axis=1)
+    Kinv = np.linalg.inv(cam2img)
+    u0, v0, u1, v1 = rects.T
+    one = np.ones_like(u0)
+    corners = np.stack([np.stack([u0, v0, one], 1), np.stack([u1, v0, one], 1),
+                        np.stack([u1, v1, one], 1), np.stack([u0, v1, one], 1)], 1) @ Kinv.T
+    n = np.cross(corners, np.roll(corners, -1, axis=1))  # [T, 4, 3]
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    keep = (np.einsum("tkj,mj->tkm", n, c) >= -r).all(1)  # [T, M]
+    keep &= ((c[:, 2] > -r) & (c[:, 2] < max_depth + r))[None]
+    return [idx[k].astype(np.int64) for k in keep]
 
 
 def cast_rays(scene: Scene, origin: np.ndarray, dirs: np.ndarray, max_t: float,

@@ -41,6 +41,7 @@ import json
 import math
 import os
 import sys
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -48,18 +49,19 @@ import numpy as np
 from ...classes import DEFAULT_PROMPTS, FREE, OCC3D_COLORS
 from ...errors import GausstrError
 from . import rig
-from .raycast import cast_rays, cull_boxes, visibility, voxel_labels
+from .raycast import cast_rays, cull_boxes, cull_tiles, visibility, voxel_labels
 from .text import ALL_PROMPTS, EXTRA_PROMPTS, encode_text
 from .world import FIRST_BOX_INSTANCE, Scene, generate_scene
 
 __all__ = ["SKY_DEPTH", "MAX_DEPTH", "INDEX_VERSION", "render_camera", "render_frame",
-           "generate_dataset", "atomic_write", "default_val_scenes", "MASK_RAY_SIZE"]
+           "generate_dataset", "atomic_write", "default_val_scenes", "MASK_RAY_SIZE",
+           "mask_rays", "feature_grid", "simulate_features"]
 
 SKY_DEPTH = 100.0  # metres, written for sky / no-hit pixels in the depth estimate
 MAX_DEPTH = 100.0  # metres; hits further away count as sky
 INDEX_VERSION = 1
-MASK_RAY_SIZE = (112, 200)
-TILE = 32  # pixels; images are cast tile by tile, each tile against the boxes it can see  # (H, W) rays per camera for mask_camera (fixed, resolution-free)
+MASK_RAY_SIZE = (90, 160)  # (H, W) rays per camera for mask_camera (fixed, resolution-free)
+TILE = 32  # pixels; images are cast tile by tile, each tile against the boxes it can see
 INSTANCE_NORM = 0.35
 PIXEL_NOISE_NORM = 0.5
 _LIGHT = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
@@ -124,18 +126,16 @@ def render_camera(scene: Scene, cam2global: np.ndarray, cam2img: np.ndarray,
     origin, dirs = rig.camera_rays(cam2img[None], cam2global[None], image_size)
     origin, dirs = origin[0], dirs[0].reshape(-1, 3)
     boxes = cull_boxes(scene, cam2global, cam2img, (0, 0, W, H), MAX_DEPTH)
-    tile = TILE
     t = np.empty(H * W)
     inst = np.empty(H * W, np.int64)
     normal = np.empty((H * W, 3))
     pix = np.arange(H * W).reshape(H, W)
-    for v0 in range(0, H, tile):
-        for u0 in range(0, W, tile):
-            sel = pix[v0:v0 + tile, u0:u0 + tile].ravel()
-            bx = cull_boxes(
-                scene, cam2global, cam2img, (u0, v0, min(u0 + tile, W), min(v0 + tile, H)),
-                MAX_DEPTH, boxes)
-            t[sel], inst[sel], normal[sel] = cast_rays(scene, origin, dirs[sel], MAX_DEPTH, bx)
+    rects = np.array([(u0, v0, min(u0 + TILE, W), min(v0 + TILE, H))
+                      for v0 in range(0, H, TILE) for u0 in range(0, W, TILE)])
+    for (u0, v0, u1, v1), bx in zip(rects, cull_tiles(scene, cam2global, cam2img, rects,
+                                                         MAX_DEPTH, boxes)):
+        sel = pix[v0:v1, u0:u1].ravel()
+        t[sel], inst[sel], normal[sel] = cast_rays(scene, origin, dirs[sel], MAX_DEPTH, bx)
     hit = np.isfinite(t)
     pts = origin + np.where(hit, t, 0.0)[:, None] * dirs
     g = inst == -1
@@ -179,6 +179,19 @@ def render_camera(scene: Scene, cam2global: np.ndarray, cam2img: np.ndarray,
     return {"depth": depth.reshape(H, W), "instance": inst.reshape(H, W),
             "semantic": sem.reshape(H, W).astype(np.uint8), "rgb": rgb.reshape(H, W, 3),
             "points": pts.reshape(H, W, 3)}
+
+
+@lru_cache(maxsize=1)
+def mask_rays() -> tuple[np.ndarray, np.ndarray]:
+    """The rays that define ``mask_camera``: ``origins [R, 3]``, ``dirs [R, 3]`` (ego frame),
+    through the pixel centres of every camera at :data:`MASK_RAY_SIZE` (R = 6 * 90 * 160)."""
+    Km = rig.scaled_intrinsics(MASK_RAY_SIZE)
+    org, dirs = rig.camera_rays(Km, rig.cam2ego_matrices(), MASK_RAY_SIZE)
+    org = np.repeat(org, dirs.shape[1] * dirs.shape[2], axis=0)
+    org.setflags(write=False)
+    dirs = dirs.reshape(-1, 3)
+    dirs.setflags(write=False)
+    return org, dirs
 
 
 def feature_grid(image_size: tuple[int, int], patch: int) -> tuple[int, int, int, int]:
@@ -230,10 +243,8 @@ def render_frame(scene: Scene, frame: int, image_size: tuple[int, int], patch: i
     sem = voxel_labels(scene, ego2global)
     occupied = sem != FREE
     # camera mask: rays of every camera at a fixed resolution (independent of the image size)
-    Km = rig.scaled_intrinsics(MASK_RAY_SIZE)
-    org, dirs = rig.camera_rays(Km, c2e, MASK_RAY_SIZE)
-    org = np.repeat(org, dirs.shape[1] * dirs.shape[2], axis=0)
-    mask_camera = visibility(occupied, org, dirs.reshape(-1, 3))
+    org, dirs = mask_rays()
+    mask_camera = visibility(occupied, org, dirs)
     ld = rig.lidar_directions()
     mask_lidar = visibility(occupied, rig.LIDAR2EGO[:3, 3], ld @ rig.LIDAR2EGO[:3, :3].T)
     return {"cams": cams, "semantics": sem, "mask_camera": mask_camera,

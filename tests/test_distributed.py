@@ -11,9 +11,16 @@ import torch
 import torch.multiprocessing as mp
 
 from gausstr.checkpointing import load_train_state
+from gausstr.config import load_config
 from gausstr.engine import train
 from gausstr.metrics import OccupancyMetric
-from tests.test_engine import Toy, ToyData, toy_cfg, toy_collate
+from tests import test_engine as E
+from tests.test_engine import Toy, ToyData, tiny_overrides, toy_cfg, toy_collate
+
+plane_world = E.plane_world  # fixtures shared with test_engine
+_single_thread = E._single_thread
+
+REAL = ("data.batch_size=1", "train.max_iters=2")
 
 OVERRIDES = ("train.accumulate=2", "train.max_iters=4", "train.checkpoint_interval=2")
 
@@ -24,7 +31,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _worker(rank, world, port, out):
+def _worker(rank, world, port, out, world_dir):
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
                       WORLD_SIZE=str(world), LOCAL_RANK=str(rank), GLOO_SOCKET_IFNAME="lo")
     torch.set_num_threads(1)
@@ -46,14 +53,25 @@ def _worker(rank, world, port, out):
         np.save(os.path.join(out, f"local{rank}.npy"), m.confusion.numpy())
         m.all_reduce()
         np.save(os.path.join(out, f"global{rank}.npy"), m.confusion.numpy())
+        # 3. the real (tiny demo) model under DDP, then an evaluation gathered across ranks
+        cfg = load_config("demo", tiny_overrides(world_dir) + list(REAL))
+        train(cfg, os.path.join(out, "real"), device="cpu", progress=False)
+        from gausstr.engine import evaluate
+
+        res = evaluate(cfg, baseline="unproject", device="cpu", progress=False)
+        if rank == 0:
+            import json
+
+            with open(os.path.join(out, "eval.json"), "w") as f:
+                json.dump({k: res[k] for k in ("iou", "miou", "num_voxels", "num_samples")}, f)
     finally:
         dist.destroy_process_group()
 
 
 @pytest.fixture(scope="module")
-def ddp_run(tmp_path_factory):
+def ddp_run(tmp_path_factory, plane_world):
     out = tmp_path_factory.mktemp("ddp")
-    mp.start_processes(_worker, args=(2, _free_port(), str(out)), nprocs=2,
+    mp.start_processes(_worker, args=(2, _free_port(), str(out), str(plane_world)), nprocs=2,
                        start_method="spawn")
     return out
 
@@ -82,3 +100,27 @@ def test_metric_all_reduce_sums_over_ranks(ddp_run):
     assert local[0].sum() == 2 * 6 * 6 * 3
     for r in range(2):
         np.testing.assert_array_equal(np.load(ddp_run / f"global{r}.npy"), local[0] + local[1])
+
+
+def test_real_model_ddp_matches_one_process(ddp_run, plane_world, tmp_path):
+    from gausstr.model.checkpoint import read_checkpoint
+
+    cfg = load_config("demo", tiny_overrides(plane_world) + list(REAL))
+    cfg.data.batch_size = 2  # one process, the same global batch of 2 frames
+    train(cfg, tmp_path, device="cpu", progress=False)
+    a = read_checkpoint(ddp_run / "real" / "model.pt")["state_dict"]
+    b = read_checkpoint(tmp_path / "model.pt")["state_dict"]
+    assert all(torch.allclose(a[k], b[k], atol=1e-5, rtol=0) for k in a)
+
+
+def test_evaluation_is_gathered_across_ranks(ddp_run, plane_world):
+    import json
+
+    from gausstr.engine import evaluate
+
+    cfg = load_config("demo", tiny_overrides(plane_world))
+    one = evaluate(cfg, baseline="unproject", device="cpu", progress=False)
+    two = json.loads((ddp_run / "eval.json").read_text())
+    assert two["num_samples"] == one["num_samples"] == 2
+    assert two["num_voxels"] == one["num_voxels"]
+    assert two["iou"] == pytest.approx(one["iou"]) and two["miou"] == pytest.approx(one["miou"])

@@ -1,6 +1,7 @@
 """Training loop, checkpointing and resume (a tiny stand-in model), then the real pipeline
 (`demo` model at tiny size on a tiny synthetic dataset): train -> eval / predict / baselines."""
 
+import contextlib
 import json
 import math
 import warnings
@@ -14,6 +15,25 @@ from gausstr.config import load_config
 from gausstr.engine import lr_factor, train
 from gausstr.engine.train import EpochSampler
 from gausstr.errors import GausstrError
+
+
+@contextlib.contextmanager
+def one_thread():
+    """Run torch single-threaded: on the shared 2-core test machine two threads per process
+    contend and make these small models many times slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
+@pytest.fixture(autouse=True)
+def _single_thread():
+    with one_thread():
+        yield
+
 
 # ---------------------------------------------------------------------------------------------
 # a stand-in model with the interface of GaussTR: model(batch) -> dict of scalar losses, with a
@@ -279,7 +299,8 @@ def trained(plane_world, tmp_path_factory):
     args = ["train", "--config", "demo", "--out", str(run), "--device", "cpu"]
     for o in tiny_overrides(plane_world):
         args += ["--set", o]
-    assert main(args) == 0
+    with one_thread():
+        assert main(args) == 0
     return run
 
 
@@ -355,33 +376,39 @@ def test_unproject_baseline_against_a_brute_force_lift(plane_world):
 
     from gausstr.baselines import prompt_labels, unproject_baseline
     from gausstr.engine.common import data_api, find_prototypes, open_dataset
-    from gausstr.geometry import unproject
 
     cfg = load_config("demo", tiny_overrides(plane_world))
     b = data_api()[1]([open_dataset(cfg, "val", False)[0]])
     P, prompts, _ = find_prototypes(cfg)
     labels = prompt_labels(prompts, P.shape[0], cfg)
     got = unproject_baseline(b, P, labels)[0].numpy()
-    # reference: pixel by pixel, nearest prompt of the bilinearly upsampled feature, vote
+    # reference: float64, per view: nearest prompt of the bilinearly upsampled cosine scores,
+    # every pixel lifted on its own ray, then a vote per voxel in plain python
     votes = {}
     Pn = torch.nn.functional.normalize(P.double(), dim=1)
+    vv, uu = np.meshgrid(np.arange(H_IMG) + 0.5, np.arange(W_IMG) + 0.5, indexing="ij")
     for v in range(6):
         f = torch.nn.functional.normalize(b.features[0, v].double(), dim=0)
         up = torch.nn.functional.interpolate((Pn @ f.flatten(1)).reshape(1, -1, *f.shape[1:]),
                                              size=(H_IMG, W_IMG), mode="bilinear")[0]
+        lab = labels[up.argmax(0)].numpy()
+        d = b.depth[0, v].double().numpy()
+        K = b.cam2img[0, v, :3, :3].double().numpy()
+        A = b.img_aug_mat[0, v].double().numpy()
+        T = b.cam2ego[0, v].double().numpy()
+        Kaug = np.eye(3)
+        Kaug[:2] = A[:2, :2] @ K[:2] + np.outer(A[:2, 3], K[2])  # augmented intrinsics
+        rays = np.stack([uu, vv, np.ones_like(uu)], -1) @ np.linalg.inv(Kaug).T
+        pts = (rays * d[..., None]) @ T[:3, :3].T + T[:3, 3]
+        ijk = np.floor((pts - np.array([-40, -40, -1.0])) / 0.4).astype(int)
         for y in range(H_IMG):
             for x in range(W_IMG):
-                d = float(b.depth[0, v, y, x])
-                lab = int(labels[int(up[:, y, x].argmax())])
-                if not (0 < d < 51.2) or lab == 17:
+                if not (0 < d[y, x] < 51.2) or lab[y, x] == 17:
                     continue
-                p = unproject(torch.tensor([[x + 0.5, y + 0.5, d]], dtype=torch.float64),
-                              b.cam2img[0, v].double(), b.cam2ego[0, v].double(),
-                              b.img_aug_mat[0, v].double())[0].numpy()
-                ijk = tuple(np.floor((p - np.array([-40, -40, -1.0])) / 0.4).astype(int))
-                if all(0 <= i < n for i, n in zip(ijk, (200, 200, 16))):
-                    votes.setdefault(ijk, {}).setdefault(lab, 0)
-                    votes[ijk][lab] += 1
+                key = tuple(ijk[y, x])
+                if all(0 <= i < n for i, n in zip(key, (200, 200, 16))):
+                    votes.setdefault(key, {}).setdefault(int(lab[y, x]), 0)
+                    votes[key][int(lab[y, x])] += 1
     ref = np.full((200, 200, 16), 17, np.uint8)
     for ijk, c in votes.items():
         ref[ijk] = max(sorted(c), key=lambda k: c[k])
@@ -445,3 +472,44 @@ def test_interrupted_evaluation_writes_no_metric(plane_world, tmp_path, monkeypa
     assert "interrupted after 1 of 2 frames" in err and "no metric" in err
     assert not (tmp_path / "m.json").exists()
     assert [p.name for p in (tmp_path / "pred").iterdir()] == ["scene-v-0.npz"]  # complete only
+
+
+def test_real_model_resume_after_kill_matches_uninterrupted(trained, plane_world, tmp_path):
+    """The demo architecture (random reference points, the renderer) resumed from step 2
+    reaches the uninterrupted run's step-3 weights."""
+    import shutil
+
+    from gausstr.cli import main
+    from gausstr.model.checkpoint import read_checkpoint
+
+    run = tmp_path / "r"
+    shutil.copytree(trained, run)
+    (run / "checkpoints" / "step_00000003.pt").unlink()
+    (run / "model.pt").unlink()
+    args = ["train", "--config", "demo", "--out", str(run), "--device", "cpu", "--resume"]
+    for o in tiny_overrides(plane_world):
+        args += ["--set", o]
+    assert main(args) == 0
+    a = read_checkpoint(trained / "model.pt")["state_dict"]
+    b = read_checkpoint(run / "model.pt")["state_dict"]
+    assert all(torch.allclose(a[k], b[k], atol=1e-6, rtol=0) for k in a)
+    assert [json.loads(x)["step"] for x in (run / "log.jsonl").read_text().splitlines()] == [
+        1, 2, 3]
+
+
+def test_tensorboard_events_when_available(tmp_path, monkeypatch):
+    import importlib
+
+    T = importlib.import_module("gausstr.engine.train")  # (the package's `train` is the function)
+    seen = []
+
+    class Writer:
+        def add_scalar(self, tag, value, step):
+            seen.append((tag, step))
+
+        def close(self):
+            seen.append(("closed", None))
+
+    monkeypatch.setattr(T, "_tensorboard", lambda run_dir, start: Writer())
+    run_toy(toy_cfg("train.max_iters=2"), tmp_path)
+    assert ("train/loss", 1) in seen and ("train/lr", 2) in seen and seen[-1][0] == "closed"

@@ -330,6 +330,11 @@ def build_dataloader(cfg, split: str, train: bool, distributed: bool = False,
     bs = batch_size or (cfg.data.batch_size if train else cfg.eval.batch_size)
     sampler = None
     if distributed:
+        import torch.distributed as dist
+
+        if not (dist.is_available() and dist.is_initialized()):
+            raise GausstrError("build_dataloader(distributed=True) needs an initialised "
+                               "torch.distributed process group (launch with torchrun)")
         sampler = torch.utils.data.DistributedSampler(ds, shuffle=train, seed=cfg.seed)
     gen = torch.Generator()
     gen.manual_seed(int(cfg.seed) + (0 if train else 1))

@@ -15,11 +15,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .classes import DEFAULT_GROUP_LABELS, DEFAULT_GROUPS, FREE, NUM_CLASSES, OCC3D_RANGE
+from .classes import FREE, NUM_CLASSES, OCC3D_RANGE
 from .errors import GausstrError
 from .geometry import unproject
 
-__all__ = ["free_baseline", "unproject_baseline", "prompt_labels", "BASELINES"]
+__all__ = ["free_baseline", "unproject_baseline", "vocab_prototypes", "BASELINES"]
 
 BASELINES = ("free", "unproject")
 
@@ -29,37 +29,22 @@ def free_baseline(batch, shape=(200, 200, 16)) -> Tensor:
     return torch.full((batch.batch_size, *shape), FREE, dtype=torch.uint8)
 
 
-def prompt_labels(prompts: list[str] | None, num_prompts: int, cfg=None) -> Tensor:
-    """Occ3D label ``[K]`` (int64) of each prompt, from the vocabulary's groups.
+def vocab_prototypes(prototypes: Tensor, prompts: list[str] | None, cfg=None):
+    """The vocabulary's prototypes and the Occ3D label of each of its prompts.
 
-    ``prompts`` None means the prototypes are in the order of the default 21 prompts."""
-    try:  # the configured vocabulary, when gausstr.vocab offers a per-prompt label map
-        from .vocab import Vocabulary
+    Args:
+        prototypes: ``[K', C]`` text prototypes; prompts: their ``K'`` prompts (None: already
+            the vocabulary's prompts in order).
+        cfg: a :class:`gausstr.config.Config` (its ``vocab.groups``; None: the default groups).
+    Returns:
+        ``(prototypes [K, C] in the vocabulary's prompt order, labels [K] int64)``.
+    """
+    from .vocab import Vocabulary
 
-        vocab = Vocabulary.from_config(cfg.vocab) if cfg is not None and hasattr(
-            Vocabulary, "from_config") else Vocabulary.default()
-        groups, labels = vocab.groups, vocab.group_labels
-    except Exception:
-        groups, labels = DEFAULT_GROUPS, DEFAULT_GROUP_LABELS
-    lookup = {}
-    for g, lab in zip(groups, labels):
-        for p in g:
-            lookup.setdefault(p.strip().lower(), int(lab))
-    if prompts is None:
-        order = [p for g in groups for p in g]
-        if len(order) != num_prompts:
-            raise GausstrError(f"the text prototypes have {num_prompts} rows but no prompt list, "
-                               f"and the vocabulary has {len(order)} prompts; save the "
-                               "prototypes with their prompts")
-        prompts = order
-    out = []
-    for p in prompts:
-        lab = lookup.get(p.strip().lower())
-        if lab is None:
-            raise GausstrError(f"prompt '{p}' of the text prototypes is in no vocabulary group "
-                               "(config vocab.groups); add it to a group")
-        out.append(lab)
-    return torch.tensor(out, dtype=torch.int64)
+    vocab = Vocabulary.from_config(cfg.vocab) if cfg is not None else Vocabulary.default()
+    sel = vocab.select(torch.as_tensor(prototypes, dtype=torch.float32), prompts)
+    labels = torch.tensor(vocab.group_labels, dtype=torch.int64)[vocab.prompt_group]
+    return sel, labels
 
 
 @torch.no_grad()

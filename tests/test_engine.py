@@ -281,7 +281,8 @@ def tiny_overrides(index):
     return [f"data.index={index}", f"data.image_size=[{H_IMG}, {W_IMG}]", "data.resize=1.0",
             f"model.patch_size={PATCH}", f"model.feature_dim={FEAT_DIM}", "model.pca_dim=8",
             "model.num_queries=8", "model.num_layers=1", "model.embed_dim=32",
-            "model.neck_channels=32", "model.ffn_dim=64", "train.max_iters=3",
+            "model.neck_channels=32", "model.ffn_dim=64", "model.scale_factor=0.5",
+            "train.max_iters=3",
             "train.log_interval=1", "train.checkpoint_interval=2", "train.warmup_iters=1"]
 
 
@@ -353,10 +354,14 @@ def test_eval_predict_and_scoring_agree(trained, plane_world, tmp_path, capsys):
             assert np.array_equal(a["semantics"], b["semantics"])
     assert json.loads((tmp_path / "p2" / "predictions.json").read_text())["tokens"] == [
         "scene-v-0", "scene-v-1"]
-    # a training-state checkpoint is accepted too
-    r_state = evaluate(checkpoint=trained / "checkpoints" / "step_00000003.pt",
-                       index=str(plane_world), device="cpu", progress=False)
-    assert r_state["iou"] == pytest.approx(res["iou"])
+    # a training-state checkpoint is accepted too (same weights, the dataset's prototypes)
+    from gausstr.engine import load_model
+
+    m1, _, p1, n1 = load_model(ck)
+    m2, _, p2, n2 = load_model(trained / "checkpoints" / "step_00000003.pt")
+    assert torch.equal(p1, p2) and n1 == n2
+    assert all(torch.equal(a, b) for a, b in zip(m1.state_dict().values(),
+                                                 m2.state_dict().values()))
 
 
 def test_baselines(plane_world):
@@ -374,13 +379,13 @@ def test_baselines(plane_world):
 def test_unproject_baseline_against_a_brute_force_lift(plane_world):
     import numpy as np
 
-    from gausstr.baselines import prompt_labels, unproject_baseline
+    from gausstr.baselines import unproject_baseline, vocab_prototypes
     from gausstr.engine.common import data_api, find_prototypes, open_dataset
 
     cfg = load_config("demo", tiny_overrides(plane_world))
     b = data_api()[1]([open_dataset(cfg, "val", False)[0]])
     P, prompts, _ = find_prototypes(cfg)
-    labels = prompt_labels(prompts, P.shape[0], cfg)
+    P, labels = vocab_prototypes(P, prompts, cfg)
     got = unproject_baseline(b, P, labels)[0].numpy()
     # reference: float64, per view: nearest prompt of the bilinearly upsampled cosine scores,
     # every pixel lifted on its own ray, then a vote per voxel in plain python

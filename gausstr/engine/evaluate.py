@@ -179,17 +179,20 @@ def _model_method(model, protos, prompts, cfg, dev):
         raise GausstrError("no text prototypes: the checkpoint has none, vocab.prototypes is "
                            f"empty and {cfg.data.index}/prototypes.pt does not exist; give "
                            "--set vocab.prototypes=FILE")
+    from ..vocab import Vocabulary
+
+    vocab = Vocabulary.from_config(cfg.vocab)
+    protos = vocab.select(torch.as_tensor(protos, dtype=torch.float32), prompts).to(dev)
     model.to(dev)
-    protos = protos.to(dev)
 
     def run(batch):
-        return model.predict(batch, protos).semantics
+        return model.predict(batch, protos, vocab).semantics
 
     return run
 
 
 def _baseline_method(name, cfg, dev):
-    from ..baselines import free_baseline, prompt_labels, unproject_baseline
+    from ..baselines import free_baseline, unproject_baseline, vocab_prototypes
 
     if name == "free":
         return lambda batch: free_baseline(batch)
@@ -198,7 +201,7 @@ def _baseline_method(name, cfg, dev):
         if protos is None:
             raise GausstrError("the 'unproject' baseline needs text prototypes: set "
                                f"vocab.prototypes or put prototypes.pt in {cfg.data.index}")
-        labels = prompt_labels(prompts, protos.shape[0], cfg)
+        protos, labels = vocab_prototypes(protos, prompts, cfg)
         vc = cfg.vocab
         return lambda batch: unproject_baseline(
             batch, protos, labels, vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,

@@ -120,7 +120,7 @@ class GaussTR(nn.Module):
             if batch.images is None:
                 raise GausstrError("model.feature_source=dinov2 needs images in the batch "
                                    "(batch.images is None)")
-            feats = self.backbone(batch.images.flatten(0, 1))
+            feats = self.backbone(batch.images.flatten(0, 1)).float()
         else:
             if batch.features is None:
                 raise GausstrError("model.feature_source=precomputed needs batch.features "
@@ -212,7 +212,6 @@ class GaussTR(nn.Module):
         m = self.cfg.model
         feats = self.extract_features(batch)
         gaussians = self._decode(batch, feats, ref_points)
-        B, V = batch.batch_size, batch.num_views
         H, W = batch.image_size
         if m.seg_classes and batch.seg is None:
             raise GausstrError(f"model.seg_classes={m.seg_classes} needs auxiliary masks "
@@ -232,7 +231,6 @@ class GaussTR(nn.Module):
                     logits = head.segment_head(rendered.movedim(1, -1)).movedim(-1, 1)
                     losses[f"seg_{i}"] = m.seg_loss_weight * L.seg_loss(
                         logits, batch.seg.flatten(0, 1))
-        del B, V
         return losses
 
     def train(self, mode: bool = True):

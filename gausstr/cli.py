@@ -98,6 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None)
     p.add_argument("--prototypes", default=None,
                    help="text prototypes file (.pt with 'prompts') holding the queried prompts")
+    p.add_argument("--temperature", type=float, default=None,
+                   help="softmax temperature on cosine similarities (default 50)")
 
     p = subs["viz"]
     p.add_argument("--checkpoint", "-k", default=None)

@@ -321,17 +321,170 @@ def test_text_prototypes_known_new_and_unknown():
 
 
 def test_gaussian_classes_follow_groups():
-    from types import SimpleNamespace
-
     from gausstr.viz.cli import gaussian_classes
+    from gausstr.vocab import Vocabulary
 
-    vocab = SimpleNamespace(groups=[["car"], ["building", "pole"], ["sky"]],
-                            group_labels=[4, 15, FREE])
-    prompts = ["pole", "car", "sky", "building"]
+    vocab = Vocabulary([["car"], ["building", "pole"], ["sky"]], [4, 15, FREE])
+    prompts = ["pole", "car", "sky", "building"]  # rows named, in another order
     protos = torch.eye(4) * 10
     feats = torch.stack([protos[1], protos[0], protos[3], protos[2]])  # car, pole, building, sky
     got = gaussian_classes(feats, protos, vocab, prompts)
     assert got.tolist() == [4, 15, 15, FREE]
-    with pytest.raises(GausstrError, match="no prototype"):
-        gaussian_classes(feats, protos, SimpleNamespace(groups=[["tree"]], group_labels=[16]),
-                         prompts)
+    with pytest.raises(GausstrError, match="tree"):
+        gaussian_classes(feats, protos, Vocabulary([["tree"]], [16]), prompts)
+
+
+def test_query_maps_light_up_where_the_prompt_is():
+    """Two Gaussians ahead, one left with prompt 0's feature, one right with prompt 1's: each
+    prompt's image map is bright on its side and its bird's-eye map at its Gaussian."""
+    from gausstr.config import load_config
+    from gausstr.data import Batch
+    from gausstr.data.synth.rig import cam2ego_matrices, scaled_intrinsics
+    from gausstr.geometry import covariance
+    from gausstr.model.gaussians import Gaussians
+    from gausstr.render import rasterize
+    from gausstr.viz.cli import query_maps
+
+    H, W = 24, 48
+    K = torch.eye(4)[None, None].clone()
+    K[0, 0, :3, :3] = torch.from_numpy(scaled_intrinsics((H, W))[0]).float()
+    T = torch.from_numpy(cam2ego_matrices()[0]).float()[None, None]  # CAM_FRONT
+    batch = Batch(cam2img=K, cam2ego=T, img_aug_mat=torch.eye(4)[None, None],
+                  depth=torch.zeros(1, 1, H, W))
+    protos = torch.nn.functional.normalize(torch.randn(5, 16, generator=torch.Generator()
+                                                       .manual_seed(0)), dim=-1)
+    means = torch.tensor([[[12.0, 3.0, 1.0], [12.0, -3.0, 1.0]]])
+    scales = torch.full((1, 2, 3), 0.6)
+    quats = torch.tensor([[[1.0, 0, 0, 0]] * 2])
+    g = Gaussians(means=means, quats=quats, scales=scales, covariances=covariance(scales, quats),
+                  opacities=torch.full((1, 2), 0.95), features=protos[[0, 1]][None] * 3.0)
+
+    class Stub:
+        def render(self, batch, gaussians, features=None):
+            return rasterize(gaussians.means, gaussians.quats, gaussians.scales,
+                             gaussians.opacities, features, batch.cam2img, batch.cam2ego,
+                             image_size=batch.image_size, backend="torch")
+
+    cfg = load_config("demo")
+    img, bev = query_maps(Stub(), batch, g, protos, [0, 1], cfg)
+    assert img.shape == (2, 1, H, W) and bev.shape == (2, 200, 200)
+    assert 0.0 <= float(img.min()) and float(img.max()) <= 1.0
+    left, right = img[..., : W // 2].mean((1, 2, 3)), img[..., W // 2:].mean((1, 2, 3))
+    assert left[0] > 5 * right[0] and right[1] > 5 * left[1]
+    assert img[0].max() > 0.9  # the winning prompt dominates at the Gaussian's centre
+    assert float(img[:, :, 0, :].max()) < 0.05  # the sky row: nothing rendered, no activation
+    ix, iy0, iy1 = int((12 + 40) / 0.4), int((3 + 40) / 0.4), int((-3 + 40) / 0.4)
+    assert bev[0, ix, iy0] > 0.9 and bev[0, ix, iy1] < 0.1
+    assert bev[1, ix, iy1] > 0.9 and bev[1, ix, iy0] < 0.1
+    assert float(bev[:, :50].max()) == 0.0  # behind the car: free, no activation
+
+
+# --------------------------------------------------------------------------------- end to end
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """A 2-scene synthetic index at 32 x 64 (hashed text encoder, so no model download) and a
+    random-init demo-architecture checkpoint (small Gaussians: cheap voxelisation)."""
+    from gausstr.config import load_config
+    from gausstr.data.synth import generate_dataset
+    from gausstr.model import build_model
+    from gausstr.model.checkpoint import save_checkpoint
+    from gausstr.vocab import load_prototypes
+
+    root = tmp_path_factory.mktemp("viz_e2e")
+    idx = root / "index"
+    generate_dataset(idx, scenes=2, frames=1, image_size=(32, 64), patch=8, val_scenes=1,
+                     progress=False, text_backend="fallback", log=lambda *a, **k: None)
+    cfg = load_config("demo", [f"data.index={idx}", "data.image_size=[32, 64]",
+                               "model.num_queries=20", "model.num_layers=1",
+                               "model.scale_factor=0.5"])
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    protos, prompts = load_prototypes(idx / "prototypes.pt")
+    ck = save_checkpoint(root / "model.pt", model, cfg, protos, prompts)
+    return idx, ck
+
+
+def _pngs(folder):
+    out = {}
+    for p in sorted(folder.iterdir()):
+        assert p.suffix == ".png" and not p.name.startswith("."), p.name
+        with Image.open(p) as im:
+            assert im.format == "PNG" and im.size[0] > 200 and im.size[1] > 100
+        out[p.name] = p
+    return out
+
+
+def test_cli_viz_with_checkpoint(tiny_run, tmp_path, capsys):
+    from gausstr.cli import main
+
+    idx, ck = tiny_run
+    out = tmp_path / "viz"
+    assert main(["viz", "--checkpoint", str(ck), "--sample", "0", "--split", "val",
+                 "--out", str(out), "--device", "cpu"]) == 0
+    files = _pngs(out)
+    assert set(files) == {"images.png", "renders.png", "bev.png", "voxels_3d.png",
+                          "gaussians.png"}
+    printed = capsys.readouterr().out.split()
+    assert sorted(printed) == sorted(str(p) for p in files.values())
+
+
+def test_cli_viz_inputs_and_ground_truth_only(tiny_run, tmp_path):
+    from gausstr.cli import main
+    from gausstr.data import load_index
+
+    idx, _ = tiny_run
+    token = load_index(idx, "train")[0]["token"]
+    out = tmp_path / "gt"
+    assert main(["viz", "--config", "demo", "--set", f"data.index={idx}",
+                 "--set", "data.image_size=[32, 64]", "--split", "train", "--sample", token,
+                 "--out", str(out)]) == 0
+    assert set(_pngs(out)) == {"images.png", "bev.png", "voxels_3d.png"}
+
+
+def test_cli_viz_bad_sample(tiny_run, tmp_path, capsys):
+    from gausstr.cli import main
+
+    idx, ck = tiny_run
+    assert main(["viz", "--checkpoint", str(ck), "--sample", "7", "--split", "val",
+                 "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "--sample 7" in err and "1 samples" in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_cli_query(tiny_run, tmp_path, capsys):
+    from gausstr.cli import main
+
+    idx, ck = tiny_run
+    out = tmp_path / "q"
+    # "traffic light": the index's extra prototypes; "zebra crossing": embedded on the fly by
+    # the synthetic world's (hashed) text encoder; a repeat in other case is drawn once.
+    # (Prompts of the vocabulary itself: test_text_prototypes_known_new_and_unknown.)
+    assert main(["query", "--checkpoint", str(ck), "--sample", "0", "--split", "val",
+                 "--prompt", "traffic light", "--prompt", "zebra crossing",
+                 "--prompt", "Zebra Crossing", "--out", str(out), "--device", "cpu"]) == 0
+    files = _pngs(out)
+    assert set(files) == {"query_traffic_light.png", "query_zebra_crossing.png"}
+    assert len(capsys.readouterr().out.split()) == 2
+
+
+def test_cli_query_unknown_prompt_without_encoder(tiny_run, tmp_path, capsys):
+    from gausstr.cli import main
+    from gausstr.vocab import load_prototypes, save_prototypes
+
+    idx, ck = tiny_run
+    protos, prompts = load_prototypes(idx / "prototypes.pt")
+    other = tmp_path / "clip_prototypes.pt"
+    save_prototypes(other, protos, prompts, "openai/clip-vit-base-patch16")
+    args = ["query", "--checkpoint", str(ck), "--sample", "0", "--split", "val",
+            "--prototypes", str(other), "--out", str(tmp_path / "q")]
+    assert main(args + ["--prompt", "zebra crossing"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "zebra crossing" in err and "--prototypes" in err and "clip-vit" in err
+    assert not (tmp_path / "q").exists()
+    assert main(["query", "--checkpoint", str(ck), "--prototypes", str(tmp_path / "none.pt"),
+                 "--prompt", "car", "--sample", "0"]) == 2
+    assert "none.pt" in capsys.readouterr().err

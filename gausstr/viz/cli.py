@@ -14,14 +14,14 @@ evaluation (``eval.mask``, camera by default) is applied to both grids, so the p
 voxels the metric scores.
 
 ``gausstr query --checkpoint K --sample S --prompt "traffic light" [--prompt ...]`` writes
-``query_<prompt>.png`` per prompt: the prompt's rendered activation over each image and a
-bird's-eye activation map. A prompt is scored against the whole vocabulary (the checkpoint's /
-dataset's prompts plus the queried ones): every Gaussian's activation for it is its softmax
-probability over that vocabulary (``f_G . T^T``, as in inference). The image maps render these
-probabilities like features (alpha-composited: 0 where nothing is rendered); the bird's-eye map
-is the max over z of :func:`gausstr.vocab.prompt_activations`. A prompt outside the known prompts
-is embedded with the text encoder the prototypes came from when that is the synthetic world's
-sentence encoder (or its hashed fallback); otherwise give ``--prototypes FILE`` holding it.
+``query_<prompt>.png`` per prompt: the prompt's activation over each image and a bird's-eye
+activation map (see :func:`query_maps`). A prompt is scored against the whole vocabulary (the
+checkpoint's / dataset's prompts plus the queried ones) by a softmax over the cosine
+similarities of the Gaussians' features to the prototypes. A prompt outside the known prompts
+(the vocabulary's, plus the synthetic index's ``prototypes_all.pt``) is embedded with the text
+encoder the prototypes came from when that is the synthetic world's sentence encoder (or its
+hashed fallback, :mod:`gausstr.data.synth.text`); otherwise give ``--prototypes FILE`` holding
+it, or the command fails naming the prompt and that option.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from pathlib import Path
 
 import torch
 
+from ..classes import DEFAULT_PROMPTS
 from ..errors import GausstrError
 
 __all__ = ["cli_viz", "cli_query", "load_sample", "resolve_sample", "text_prototypes",
@@ -66,41 +67,38 @@ def _with_data(cfg, index: str | None, split: str | None):
 
 
 def load_sample(cfg, split: str, sample: str | int):
-    """``(Batch of one frame, index dict of the sample)`` for ``sample`` of ``split`` of the
-    index ``cfg.data.index`` (network-input size, test-time augmentation)."""
-    from ..data import OccDataset, collate, load_index
+    """``(Batch of one frame, index dict of the sample)`` for ``sample`` (token or position) of
+    ``split`` of the index ``cfg.data.index`` (network-input size, test-time crop). Ground truth
+    is optional (``batch.occ`` is None without it)."""
+    from ..data import OccDataset, collate
     from ..engine.common import check_index
 
-    index_dir = check_index(cfg)
-    try:
-        entries = load_index(index_dir, split)
-    except FileNotFoundError as e:
-        raise GausstrError(f"split '{split}' not found in index '{index_dir}': {e}") from None
-    if not entries:
-        raise GausstrError(f"split '{split}' of index '{index_dir}' has no samples")
-    i = resolve_sample([str(e["token"]) for e in entries], sample)
-    ds = OccDataset(cfg, split, train=False)
-    return collate([ds[i]]), entries[i]
+    check_index(cfg)
+    ds = OccDataset(cfg, split, train=False, require_occ=False)
+    i = resolve_sample([str(e["token"]) for e in ds.samples], sample)
+    return collate([ds[i]]), ds.samples[i]
 
 
-def _load_model(path, device):
-    from ..model.checkpoint import load_checkpoint
+def _load_model(path, device, cfg=None):
+    """``(model in eval mode on device, its config, prototypes | None, prompts | None)`` of a
+    model checkpoint or a training state (``gausstr.engine.evaluate.load_model``); with ``cfg``
+    the checkpoint must be the same network."""
+    from ..engine.evaluate import load_model
 
-    p = Path(path)
-    if not p.is_file():
-        raise GausstrError(f"checkpoint '{p}' not found (give the .pt written by `gausstr train`)")
-    model, cfg, prototypes, prompts = load_checkpoint(p, map_location="cpu")
-    return model.to(device).eval(), cfg, prototypes, prompts
+    model, ck_cfg, protos, prompts = load_model(path, cfg)
+    return model.to(device).eval(), ck_cfg, protos, prompts
 
 
 def _prototypes(cfg, ckpt_protos, ckpt_prompts):
-    """``(prototypes [K, C], prompts | None)``: the checkpoint's when it holds them, else the
-    config's ``vocab.prototypes`` / the index's ``prototypes.pt``."""
-    if ckpt_protos is not None:
-        return torch.as_tensor(ckpt_protos, dtype=torch.float32), ckpt_prompts
+    """``(prototypes [K, C], prompts | None)`` as evaluation picks them: the config's
+    ``vocab.prototypes`` when set, else the checkpoint's, else the index's ``prototypes.pt``."""
     from ..engine.common import find_prototypes
 
+    if ckpt_protos is not None and not cfg.vocab.prototypes:
+        return torch.as_tensor(ckpt_protos, dtype=torch.float32), ckpt_prompts
     protos, prompts, _ = find_prototypes(cfg)
+    if protos is None and ckpt_protos is not None:
+        return torch.as_tensor(ckpt_protos, dtype=torch.float32), ckpt_prompts
     if protos is None:
         raise GausstrError(f"no text prototypes: the checkpoint holds none and neither "
                            f"vocab.prototypes nor {Path(cfg.data.index) / 'prototypes.pt'} "
@@ -108,37 +106,22 @@ def _prototypes(cfg, ckpt_protos, ckpt_prompts):
     return protos, prompts
 
 
-def _vocab(cfg, prompts):
-    """The prompt groups of ``cfg.vocab`` (default: REFERENCE.md's 16 groups), checked against
-    the prototypes' prompts."""
-    from ..vocab import Vocabulary
-
-    if cfg.vocab.groups:
-        return Vocabulary.from_config(cfg.vocab) if hasattr(Vocabulary, "from_config") else \
-            Vocabulary(cfg.vocab.groups, list(range(len(cfg.vocab.groups))))
-    return Vocabulary.default()
-
-
 def gaussian_classes(features, prototypes, vocab, prompts=None):
-    """Occ3D class of every Gaussian: argmax over the prompt groups of its softmax over prompts.
+    """Occ3D class of every Gaussian: argmax over the prompt groups (max over each group's
+    prompts) of its softmax over prompts, as :func:`gausstr.vocab.predict_occupancy` decides
+    voxels (no denoising, no density threshold).
 
     Args:
-        features: ``[M, C]`` Gaussian features; prototypes: ``[K, C]``.
-        vocab: :class:`gausstr.vocab.Vocabulary` (its groups name prompts of ``prompts``).
-        prompts: the ``K`` prompts of ``prototypes`` (None: the vocabulary's prompts, in order).
+        features: ``[..., M, C]`` Gaussian features; prototypes: ``[K, C]``.
+        vocab: :class:`gausstr.vocab.Vocabulary`.
+        prompts: the ``K`` prompt names of ``prototypes`` (None: ``vocab.prompts`` in order).
     Returns:
-        ``[M]`` int64 Occ3D labels (17 = free for "sky").
+        ``[..., M]`` int64 Occ3D labels (17 = free for "sky"), on the CPU.
     """
-    prompts = list(prompts) if prompts is not None else [p for g in vocab.groups for p in g]
-    pos = {p: i for i, p in enumerate(prompts)}
-    probs = torch.softmax(features.float() @ prototypes.float().T, dim=-1)  # [M, K]
-    cols = []
-    for g in vocab.groups:
-        idx = [pos[p] for p in g if p in pos]
-        if not idx:
-            raise GausstrError(f"prompt group {g} has no prototype (prompts: {prompts})")
-        cols.append(probs[:, idx].amax(dim=-1))
-    best = torch.stack(cols, dim=-1).argmax(dim=-1)
+    from ..vocab import merge_groups, prompt_probabilities
+
+    protos = vocab.select(prototypes, prompts)
+    best = merge_groups(prompt_probabilities(features, protos), vocab).argmax(-1)
     return torch.as_tensor(vocab.group_labels, dtype=torch.int64)[best.cpu()]
 
 
@@ -175,10 +158,9 @@ def cli_viz(args) -> int:
     model = protos = prompts = None
     if args.checkpoint:
         dev = resolve_device(args.device, args.cfg)
-        model, ck_cfg, ck_protos, ck_prompts = _load_model(args.checkpoint, dev)
+        model, ck_cfg, ck_protos, ck_prompts = _load_model(args.checkpoint, dev, args.cfg)
+        # data / vocab / eval settings from --config when given, else the checkpoint's own
         cfg = args.cfg or ck_cfg
-        if args.cfg is not None:  # data / vocab from --config, the network from the checkpoint
-            cfg = dataclasses.replace(args.cfg, model=ck_cfg.model)
     else:
         cfg = args.cfg or load_config("demo")
         dev = torch.device("cpu")
@@ -195,19 +177,27 @@ def cli_viz(args) -> int:
     gt = batch.occ[0] if batch.occ is not None else None
     pred = None
     if model is not None:
+        from ..checkpointing import seed_everything
+        from ..vocab import Vocabulary
+
         protos, prompts = _prototypes(cfg, ck_protos, ck_prompts)
-        vocab = _vocab(cfg, prompts)
+        vocab = Vocabulary.from_config(cfg.vocab)
+        protos = vocab.select(protos, prompts).to(dev)  # rows in the vocabulary's prompt order
         b = batch.to(dev)
+        seed_everything(cfg.seed)  # the reference points are random: same picture every run
         with torch.no_grad():
-            prediction = model.predict(b, protos.to(dev), vocab)
+            prediction = model.predict(b, protos, vocab)
             g = prediction.gaussians
             pred = prediction.semantics[0].cpu()
             if batch.depth is not None and batch.features is not None:
                 r = model.render(b, g)
-                written.append(draw.plot_renders(r.depth[0], batch.depth[0], r.features[0],
+                # as in training: targets at or beyond model.depth_max (sky) have no value
+                dmax = float(cfg.model.depth_max)
+                td = torch.where(batch.depth[0] < dmax, batch.depth[0], 0.0)
+                written.append(draw.plot_renders(r.depth[0], td, r.features[0],
                                                  batch.features[0], out / "renders.png",
-                                                 names=names))
-        labels = gaussian_classes(g.features[0], protos.to(dev), vocab, prompts)
+                                                 names=names, depth_max=dmax))
+        labels = gaussian_classes(g.features[0], protos, vocab)
         written.append(draw.plot_gaussians(g.means[0], labels, out / "gaussians.png",
                                            opacities=g.opacities[0], vol_range=cfg.vocab.vol_range,
                                            title=f"Gaussians of sample {token}"))
@@ -285,31 +275,77 @@ def text_prototypes(queries: list[str], prototypes, prompts, model_name: str | N
     return torch.stack(rows)
 
 
-def query_maps(model, batch, gaussians, prototypes, query_idx: list[int], cfg):
-    """Per-prompt activation of one frame.
+QUERY_TEMPERATURE = 50.0  # softmax temperature on cosine similarities (CLIP uses 100)
+
+
+def query_maps(model, batch, gaussians, prototypes, query_idx: list[int], cfg,
+               temperature: float = QUERY_TEMPERATURE):
+    """Per-prompt activation of one frame, in the images and in bird's-eye view.
+
+    The activation of prompt ``k`` at a place is its softmax probability over the whole
+    vocabulary of ``temperature x`` the (weighted mean) cosine similarity between the Gaussians
+    there and the prototypes: cosines are independent of the features' norms, which the
+    self-supervised losses leave free, and the temperature makes the winner visible (a plain
+    softmax of dot products is close to uniform for unit-scale features).
+
+    * images: every Gaussian's cosines to the ``K`` prototypes are rendered like features
+      (alpha-composited), divided by the pixel's alpha (a weighted mean), soft-maxed over
+      ``K`` and multiplied by alpha, so pixels with nothing rendered are 0;
+    * bird's-eye: :func:`gausstr.vocab.prompt_activations` (``mode="cosine"``: the density-
+      weighted mean cosine per voxel), soft-maxed over ``K``, 0 in free voxels (density <=
+      ``cfg.vocab.density_threshold``), max over z.
 
     Args:
-        model: the GaussTR model (its ``render`` draws the Gaussians' features).
+        model: the GaussTR model (its ``render`` splats into the batch's cameras).
         batch: a one-frame :class:`Batch` on the model's device.
         gaussians: its :class:`Gaussians` (``B = 1``).
-        prototypes: ``[K, C]`` the whole vocabulary, queries included.
-        query_idx: rows of ``prototypes`` that are the queried prompts (``Q`` of them).
-        cfg: the run's config (``vocab`` section).
+        prototypes: ``[K, C]`` the whole vocabulary, queried prompts included.
+        query_idx: rows of ``prototypes`` that are the ``Q`` queried prompts.
+        cfg: the run's config (``vocab`` section: grid, density threshold).
     Returns:
-        ``(image maps [Q, V, H, W], bird's-eye maps [Q, X, Y])`` activations in [0, 1]: the
-        alpha-composited softmax probability of each prompt, and the max over z of
-        :func:`gausstr.vocab.prompt_activations`.
+        ``(image maps [Q, V, H, W], bird's-eye maps [Q, X, Y])`` in [0, 1], on the CPU.
     """
-    from ..vocab import prompt_activations
+    import torch.nn.functional as F
 
+    from ..vocab import prompt_activations
+    from ..voxelize import voxelize
+
+    vc = cfg.vocab
     protos = prototypes.to(gaussians.features.device).float()
-    probs = torch.softmax(gaussians.features.float() @ protos.T, dim=-1)[..., query_idx]
-    g = dataclasses.replace(gaussians, features=probs.contiguous())  # [1, M, Q]
-    r = model.render(batch, g)
-    img = r.features[0].permute(1, 0, 2, 3)  # [Q, V, H, W]
-    act = prompt_activations(gaussians, protos, cfg.vocab)  # [1, X, Y, Z, K]
-    bev = act[0][..., query_idx].amax(dim=2).permute(2, 0, 1)  # [Q, X, Y]
-    return img.clamp(0, 1).cpu(), bev.cpu()
+    cos = F.normalize(gaussians.features.float(), dim=-1) @ F.normalize(protos, dim=-1).T
+    r = model.render(batch, gaussians, features=cos)  # [1, V, K, H, W]
+    alpha = r.alpha[0].clamp(0, 1)  # [V, H, W]
+    mean_cos = r.features[0] / alpha.clamp_min(1e-6)[:, None]
+    img = torch.softmax(temperature * mean_cos, dim=1)[:, query_idx] * alpha[:, None]
+    act = prompt_activations(gaussians, protos, vc, mode="cosine")[0]  # [X, Y, Z, K]
+    density, _ = voxelize(gaussians.means, gaussians.covariances, gaussians.opacities, None,
+                          vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
+                          memory_cap_mb=vc.memory_cap_mb, filter=vc.filter_gaussians,
+                          filter_opacity=vc.filter_opacity, filter_scale=vc.filter_scale)
+    occupied = (density[0] > vc.density_threshold).to(act.dtype)
+    p = torch.softmax(temperature * act, dim=-1)[..., query_idx] * occupied[..., None]
+    bev = p.amax(dim=2).permute(2, 0, 1)  # [Q, X, Y]
+    return img.permute(1, 0, 2, 3).clamp(0, 1).cpu(), bev.clamp(0, 1).cpu()
+
+
+def _index_extras(cfg, dim: int, prompts: list[str]):
+    """``(prototypes [E, C], prompts)`` of the index's ``prototypes_all.pt`` (the synthetic
+    world's extra prompts, e.g. "traffic light") not in ``prompts``; None when there are none."""
+    path = Path(cfg.data.index) / "prototypes_all.pt"
+    if not path.is_file():
+        return None
+    from ..vocab import load_prototypes
+
+    try:
+        t, names = load_prototypes(path)
+    except GausstrError:
+        return None
+    t = torch.as_tensor(t, dtype=torch.float32)
+    if names is None or t.ndim != 2 or t.shape[1] != dim:
+        return None
+    have = {p.lower().strip() for p in prompts}
+    keep = [i for i, n in enumerate(names) if n.lower().strip() not in have]
+    return (t[keep], [names[i] for i in keep]) if keep else None
 
 
 def _slug(prompt: str) -> str:
@@ -319,12 +355,15 @@ def _slug(prompt: str) -> str:
 
 def cli_query(args) -> int:
     """``gausstr query``: one activation picture per ``--prompt`` into ``--out``."""
+    from ..checkpointing import seed_everything
     from ..engine.common import resolve_device
     from ..vocab import load_prototypes
     from . import draw
 
-    dev = resolve_device(args.device, None)
-    model, cfg, ck_protos, ck_prompts = _load_model(args.checkpoint, dev)
+    arg_cfg = getattr(args, "cfg", None)  # a caller's (e.g. the demo's) config: data / vocab
+    dev = resolve_device(args.device, arg_cfg)
+    model, ck_cfg, ck_protos, ck_prompts = _load_model(args.checkpoint, dev, arg_cfg)
+    cfg = arg_cfg or ck_cfg
     cfg, split = _with_data(cfg, args.index, args.split)
     extra = getattr(args, "prototypes", None)
     if extra:
@@ -341,9 +380,20 @@ def cli_query(args) -> int:
         model_name = _prototype_model(Path(cfg.data.index) / "prototypes.pt") or \
             (_prototype_model(cfg.vocab.prototypes) if cfg.vocab.prototypes else None)
         source = "the checkpoint" if ck_protos is not None else "the dataset's prototypes"
+    if prompts is None and protos.shape[0] == len(DEFAULT_PROMPTS):
+        prompts = list(DEFAULT_PROMPTS)  # a bare [21, C] tensor: the default prompts in order
     prompts = list(prompts) if prompts is not None else []
-    queries = list(dict.fromkeys(args.prompt))  # unique, in order
-    q_protos = text_prototypes(queries, protos, prompts, model_name, source)
+    queries = list({q.lower().strip(): q.strip() for q in args.prompt[::-1]}.values())[::-1]
+    if not queries or not all(queries):
+        raise GausstrError("--prompt must be a non-empty text, e.g. --prompt 'traffic light'")
+    # look-up table: the vocabulary's prompts, plus the dataset's extra prompts when it has them
+    look_protos, look_prompts = protos, prompts
+    if not extra:
+        more = _index_extras(cfg, protos.shape[1], prompts)
+        if more is not None:
+            look_protos = torch.cat([protos.float(), more[0]])
+            look_prompts = prompts + more[1]
+    q_protos = text_prototypes(queries, look_protos, look_prompts, model_name, source)
     # the whole vocabulary: the known prompts, then queried prompts that are new
     known = {p.lower().strip(): i for i, p in enumerate(prompts)}
     new = [(q, e) for q, e in zip(queries, q_protos) if q.lower().strip() not in known]
@@ -354,9 +404,12 @@ def cli_query(args) -> int:
         q_idx.append(known[k] if k in known else len(prompts) + [n for n, _ in new].index(q))
     batch, entry = load_sample(cfg, split, args.sample)
     b = batch.to(dev)
+    seed_everything(cfg.seed)  # the same Gaussians as `gausstr viz` draws
     with torch.no_grad():
         g = model.gaussians(b)[-1]
-        img_maps, bev_maps = query_maps(model, b, g, all_protos, q_idx, cfg)
+        img_maps, bev_maps = query_maps(model, b, g, all_protos, q_idx, cfg,
+                                        temperature=getattr(args, "temperature", None)
+                                        or QUERY_TEMPERATURE)
     names = _names(entry, batch.num_views)
     out = Path(args.out)
     vr = tuple(cfg.vocab.vol_range)

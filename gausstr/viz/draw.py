@@ -190,6 +190,19 @@ def plot_images(images, path, names: Sequence[str] | None = None, figsize=None, 
 # --------------------------------------------------------------------------------- (b) renders
 
 
+def _blas_single_thread():
+    """Limit BLAS to one thread when ``threadpoolctl`` is installed (small matrices: threads
+    only cost, and on a loaded machine OpenBLAS' spinning threads can make an SVD 100x slower);
+    a no-op otherwise."""
+    import contextlib
+
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(1, user_api="blas")
+
+
 def pca_colors(target, others=(), normalize: bool = True, q: float = 1.0):
     """Colour feature maps by one 3-component PCA fitted on ``target``.
 
@@ -200,49 +213,54 @@ def pca_colors(target, others=(), normalize: bool = True, q: float = 1.0):
         normalize: L2-normalise every feature vector first (the losses compare directions).
         q: percentile (per component, over the target) mapped to 0 and ``100 - q`` to 1.
     Returns:
-        ``[rgb [V, h, w, 3] of target] + [rgb of each of others]``, float in [0, 1]; pixels whose
-        feature vector is zero are black.
+        ``[rgb [V, h, w, 3] of target] + [rgb of each of others]``, float32 in [0, 1]; pixels
+        whose feature vector is zero are black. Components have a fixed sign (largest loading
+        positive), so the colours are deterministic.
     """
     t = _np(target, "target features", np.float64)
     _check_ndim(t, 4, "target features", "[V, C, h, w]")
     C = t.shape[1]
-    mats = [t] + [_np(o, "features", np.float64) for o in others]
-    for m in mats[1:]:
+    mats = [_np(o, "features", np.float32) for o in others]
+    for m in mats:
         _check_ndim(m, 4, "features", "[V, C, H, W]")
         if m.shape[1] != C:
             raise GausstrError(f"rendered features have {m.shape[1]} channels, targets {C}")
 
-    def flat(m):
-        x = m.transpose(0, 2, 3, 1).reshape(-1, C)
+    def rows(view, dtype):  # [C, h, w] -> ([h*w, C] maybe normalised, zero-vector mask)
+        x = view.reshape(C, -1).T.astype(dtype, copy=False)
         n = np.linalg.norm(x, axis=1, keepdims=True)
-        zero = n[:, 0] <= 1e-12 * max(1.0, float(n.max(initial=0.0)))
-        if normalize:
-            x = x / np.maximum(n, 1e-12)
-        return x, zero
+        zero = n[:, 0] <= 1e-12
+        return (x / np.maximum(n, 1e-12) if normalize else x), zero
 
-    X, _ = flat(t)
-    mean = X.mean(0)
-    Xc = X - mean
-    k = min(3, C, max(1, X.shape[0]))
-    _, _, vt = np.linalg.svd(Xc, full_matrices=False)
-    comp = vt[:k].T  # [C, k]
-    for j in range(k):  # fixed sign: the largest-magnitude loading is positive (deterministic)
-        if comp[np.argmax(np.abs(comp[:, j])), j] < 0:
-            comp[:, j] *= -1
-    proj_t = Xc @ comp
-    lo = np.percentile(proj_t, q, axis=0)
-    hi = np.percentile(proj_t, 100 - q, axis=0)
-    span = np.where(hi - lo > 1e-12, hi - lo, 1.0)
-    out = []
-    for m in mats:
-        x, zero = flat(m)
-        p = np.clip(((x - mean) @ comp - lo) / span, 0.0, 1.0)
-        if k < 3:
-            p = np.concatenate([p, np.repeat(p[:, :1], 3 - k, axis=1)], axis=1)
-        p[zero] = 0.0
-        V, _, h, w = m.shape
-        out.append(p.reshape(V, h, w, 3).astype(np.float32))
-    return out
+    with _blas_single_thread():
+        X = np.concatenate([rows(v, np.float64)[0] for v in t])
+        mean = X.mean(0)
+        Xc = X - mean
+        k = min(3, C, max(1, X.shape[0]))
+        _, _, vt = np.linalg.svd(Xc, full_matrices=False)
+        comp = vt[:k].T  # [C, k]
+        for j in range(k):  # fixed sign: the largest-magnitude loading is positive
+            if comp[np.argmax(np.abs(comp[:, j])), j] < 0:
+                comp[:, j] *= -1
+        proj_t = Xc @ comp
+        lo = np.percentile(proj_t, q, axis=0)
+        hi = np.percentile(proj_t, 100 - q, axis=0)
+        span = np.where(hi - lo > 1e-12, hi - lo, 1.0)
+
+        def colour(m, dtype):
+            V, _, h, w = m.shape
+            out = np.zeros((V, h * w, 3), np.float32)
+            cm, mu = comp.astype(dtype), mean.astype(dtype)
+            for v in range(V):  # per view: bounded memory for full-resolution renders
+                x, zero = rows(m[v], dtype)
+                p = np.clip(((x - mu) @ cm - lo) / span, 0.0, 1.0)
+                if k < 3:
+                    p = np.concatenate([p, np.repeat(p[:, :1], 3 - k, axis=1)], axis=1)
+                p[zero] = 0.0
+                out[v] = p
+            return out.reshape(V, h, w, 3)
+
+        return [colour(t, np.float64)] + [colour(m, np.float32) for m in mats]
 
 
 def plot_renders(rendered_depth, target_depth, rendered_feat, target_feat, path,

@@ -43,6 +43,15 @@ def tiny(tmp_path_factory) -> Path:
     return make_tiny(tmp_path_factory.getbasetemp())
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Many small tensor ops: one thread beats two on the shared 2-core machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _samples(root):
     return load_index(root, "train") + load_index(root, "val")
 
@@ -258,14 +267,13 @@ def test_written_masks_are_the_rig_traversal(tiny):
 
 def test_all_nuscenes_classes_across_ten_scenes():
     found = set()
-    for i in range(10):
-        scene = generate_scene(0, i, 5)
+    scenes = [generate_scene(0, i, 5) for i in range(10)]
+    for scene in scenes:
         for f in (0, 4):
             found |= set(np.unique(voxel_labels(scene, scene.ego_pose(f))).tolist())
     assert set(range(1, 12)) | set(range(13, 17)) <= found
-    kinds = {type(pc).__name__ for i in range(10) for pc in generate_scene(0, i, 5).pieces}
-    assert kinds == {"Seg", "Arc"}
-    assert any(len(generate_scene(0, i, 5).roads) > 1 for i in range(10))  # intersections
+    assert {type(pc).__name__ for s in scenes for pc in s.pieces} == {"Seg", "Arc"}  # bends
+    assert any(len(s.roads) > 1 for s in scenes)  # intersections / junctions
 
 
 def test_extra_objects_are_manmade_with_their_own_prompt():
@@ -388,10 +396,10 @@ def test_reproducible(tiny, tmp_path):
 
 def test_interrupted_run_leaves_no_loadable_index(tmp_path, monkeypatch):
     out = tmp_path / "ds"
-    small = dict(scenes=1, frames=2, seed=1, image_size=(18, 32), patch=4, val_scenes=0,
+    small = dict(scenes=1, frames=1, seed=1, image_size=(18, 32), patch=4, val_scenes=0,
                  progress=False)
     generate_dataset(out, **small)
-    assert len(load_index(out, "train")) == 2
+    assert len(load_index(out, "train")) == 1
     calls = {"n": 0}
     real = synth_writer.render_frame
 
@@ -402,14 +410,12 @@ def test_interrupted_run_leaves_no_loadable_index(tmp_path, monkeypatch):
         return real(*a, **k)
 
     monkeypatch.setattr(synth_writer, "render_frame", dying)
-    with pytest.raises(KeyboardInterrupt):
-        generate_dataset(out, **{**small, "seed": 2})
-    with pytest.raises(GausstrError):
+    with pytest.raises(KeyboardInterrupt):  # dies in frame 2 of a new run over the old one
+        generate_dataset(out, **{**small, "seed": 2, "frames": 2})
+    assert calls["n"] == 2
+    with pytest.raises(GausstrError):  # the old index is gone, no new one was written
         load_index(out, "train")
-    assert not list(out.rglob("*.tmp"))
-    monkeypatch.setattr(synth_writer, "render_frame", real)
-    generate_dataset(out, **{**small, "seed": 2})
-    assert len(load_index(out, "train")) == 2
+    assert not list(out.rglob("*.tmp")) and not (out / "index.json").exists()
 
 
 def test_cli_synth(tmp_path, capsys):

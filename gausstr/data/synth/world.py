@@ -194,7 +194,7 @@ class _Builder:
         self.sc = scene
         self.rng = rng
         self.boxes: list[tuple] = []
-        self.discs = np.zeros((0, 3))
+        self.rects = np.zeros((0, 5))  # claimed footprints: x, y, yaw, half length, half width
         self.ego_path = ego_path  # [P, 2] global points the ego passes
         self.next_instance = FIRST_BOX_INSTANCE
         self.inst_label: list[int] = []
@@ -218,11 +218,24 @@ class _Builder:
             b = np.minimum(b, d - pc.hw - pc.sw)
         return a, b
 
-    def free(self, x, y, r) -> bool:
-        if len(self.discs) == 0:
+    def free(self, x, y, yaw, hx, hy) -> bool:
+        """True when the footprint rectangle overlaps no claimed one (separating axes)."""
+        if len(self.rects) == 0:
             return True
-        d = np.hypot(self.discs[:, 0] - x, self.discs[:, 1] - y)
-        return bool(np.all(d >= self.discs[:, 2] + r))
+        B = self.rects
+        d = B[:, :2] - [x, y]
+        ua = np.array([[math.cos(yaw), math.sin(yaw)], [-math.sin(yaw), math.cos(yaw)]])
+        ub = np.stack([np.stack([np.cos(B[:, 2]), np.sin(B[:, 2])], -1),
+                       np.stack([-np.sin(B[:, 2]), np.cos(B[:, 2])], -1)], 1)  # [N, 2, 2]
+        sep = np.zeros(len(B), bool)
+        for axes in (np.broadcast_to(ua, ub.shape), ub):
+            for k in range(2):
+                n = axes[:, k]  # [N, 2]
+                ra = hx * np.abs(n @ ua[0]) + hy * np.abs(n @ ua[1])
+                rb = (B[:, 3] * np.abs((n * ub[:, 0]).sum(1))
+                      + B[:, 4] * np.abs((n * ub[:, 1]).sum(1)))
+                sep |= np.abs((d * n).sum(1)) >= ra + rb
+        return bool(sep.all())
 
     def clear_of_ego(self, pts: np.ndarray, margin: float = 1.8) -> bool:
         d = np.linalg.norm(pts[:, None, :] - self.ego_path[None], axis=-1)
@@ -251,8 +264,8 @@ class _Builder:
         self.boxes.append((cx, cy, z0 + H / 2, L / 2, W / 2, H / 2, yaw, label,
                            self.inst_prompt[inst - FIRST_BOX_INSTANCE], inst, *color))
 
-    def claim(self, x, y, r):
-        self.discs = np.concatenate([self.discs, [[x, y, r]]])
+    def claim(self, x, y, yaw, hx, hy):
+        self.rects = np.concatenate([self.rects, [[x, y, yaw, hx, hy]]])
 
     def finish(self):
         sc = self.sc
@@ -289,14 +302,14 @@ def _vehicle(b: _Builder, kind: int, x, y, yaw) -> bool:
         L, W, H = rng.uniform(5.5, 7.5), rng.uniform(2.5, 3.0), rng.uniform(2.8, 3.4)
     else:
         raise ValueError(kind)
-    r = math.hypot(L, W) / 2
     fp = b.footprint(x, y, yaw, L / 2 + 0.3, W / 2 + 0.3)
-    if not (b.free(x, y, r) and b.clear_of_ego(fp)):
+    rect = (x, y, yaw, L / 2 + 0.3, W / 2 + 0.2)
+    if not (b.free(*rect) and b.clear_of_ego(fp)):
         return False
     inner, _ = b.road_margin(fp)
     if np.any(inner > 0.3):  # must stay on the driveable surface
         return False
-    b.claim(x, y, r)
+    b.claim(*rect)
     names = {CAR: "car", TRUCK: "truck", BUS: "bus", TRAILER: "trailer",
              CONSTRUCTION: "construction vehicle"}
     inst = b.new_instance(kind, names[kind])
@@ -331,15 +344,15 @@ def _small(b: _Builder, kind: int, x, y, yaw, need_sidewalk: bool = False) -> bo
         CONE: (0.4, 0.4, rng.uniform(0.6, 0.8)),
     }[kind]
     L, W, H = size
-    r = max(math.hypot(L, W) / 2, 0.3)
     fp = b.footprint(x, y, yaw, L / 2, W / 2)
-    if not (b.free(x, y, r) and b.clear_of_ego(fp, 1.6)):
+    rect = (x, y, yaw, L / 2 + 0.15, W / 2 + 0.15)
+    if not (b.free(*rect) and b.clear_of_ego(fp, 1.6)):
         return False
     if need_sidewalk:
         inner, _ = b.road_margin(fp)
         if np.any(inner < 0.1):
             return False
-    b.claim(x, y, r)
+    b.claim(*rect)
     names = {PEDESTRIAN: "person", BICYCLE: "bicycle", MOTORCYCLE: "motorcycle",
              BARRIER: "barrier", CONE: "cone"}
     inst = b.new_instance(kind, names[kind])
@@ -376,8 +389,9 @@ def _static(b: _Builder, kind: str, x, y, yaw, size=None) -> bool:
     else:
         L = W = 0.6
         H = 3.0
-    r = {"tree": 0.35 * L, "pole": 0.3, "traffic light": 0.3, "street sign": 0.3,
-         "fire hydrant": 0.3}.get(kind, math.hypot(L, W) / 2)
+    hr = {"tree": 0.4 * L, "pole": 0.3, "traffic light": 0.3, "street sign": 0.4,
+          "fire hydrant": 0.3}
+    rect = (x, y, yaw, hr.get(kind, L / 2), hr.get(kind, W / 2))
     fp = b.footprint(x, y, yaw, L / 2, W / 2) if kind in ("building", "wall", "fence",
                                                            "hedge") else np.array([[x, y]])
     inner, outer = b.road_margin(fp)
@@ -387,13 +401,13 @@ def _static(b: _Builder, kind: str, x, y, yaw, size=None) -> bool:
         return False
     if kind in ("pole", "traffic light", "street sign", "fire hydrant") and np.any(inner < 0.2):
         return False
-    if not (b.free(x, y, r) and b.clear_of_ego(fp, 1.6)):
+    if not (b.free(*rect) and b.clear_of_ego(fp, 1.6)):
         return False
     if kind in ("building", "tree"):  # crowns and roofs must not hang over the road
         big = b.footprint(x, y, yaw, L / 2, W / 2)
         if np.any(b.road_margin(big)[0] < 0.3) or not b.clear_of_ego(big, 2.0):
             return False
-    b.claim(x, y, r)
+    b.claim(*rect)
     if kind == "building":
         inst = b.new_instance(MANMADE, "building")
         tint = np.clip(np.array(OCC3D_COLORS[MANMADE]) / 255.0 * rng.uniform(0.55, 1.1)

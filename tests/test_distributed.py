@@ -70,10 +70,37 @@ def _worker(rank, world, port, out, world_dir):
 
 @pytest.fixture(scope="module")
 def ddp_run(tmp_path_factory, plane_world):
+    """Rank 1 in a spawned process, rank 0 in this one (one fresh interpreter instead of two:
+    starting torch is the slowest part on the shared machine)."""
     out = tmp_path_factory.mktemp("ddp")
-    mp.start_processes(_worker, args=(2, _free_port(), str(out), str(plane_world)), nprocs=2,
-                       start_method="spawn")
+    args = (2, _free_port(), str(out), str(plane_world))
+    ctx = mp.start_processes(_child, args=args, nprocs=1, start_method="spawn", join=False)
+    keys = ("MASTER_ADDR", "MASTER_PORT", "RANK", "WORLD_SIZE", "LOCAL_RANK",
+            "GLOO_SOCKET_IFNAME")
+    saved_env = {k: os.environ.get(k) for k in keys}
+    threads = torch.get_num_threads()
+    try:
+        _worker(0, *args)
+    except BaseException:
+        for p in ctx.processes:
+            p.kill()
+        raise
+    finally:
+        torch.set_num_threads(threads)
+        for k, v in saved_env.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    if not ctx.join(timeout=300):
+        for p in ctx.processes:
+            p.kill()
+        pytest.fail("rank 1 did not finish within 300 s")
     return out
+
+
+def _child(_index, world, port, out, world_dir):
+    _worker(1, world, port, out, world_dir)
 
 
 def test_two_gloo_processes_match_one_process(ddp_run, tmp_path):

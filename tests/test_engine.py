@@ -278,7 +278,7 @@ def write_plane_world(root, scenes=(("scene-a", 2), ("scene-b", 2), ("scene-v", 
 
 
 def tiny_overrides(index):
-    return [f"data.index={index}", f"data.image_size=[{H_IMG}, {W_IMG}]", "data.resize=1.0",
+    return [f"data.index={index}", f"data.image_size=[{H_IMG},{W_IMG}]", "data.resize=1.0",
             f"model.patch_size={PATCH}", f"model.feature_dim={FEAT_DIM}", "model.pca_dim=8",
             "model.num_queries=8", "model.num_layers=1", "model.embed_dim=32",
             "model.neck_channels=32", "model.ffn_dim=64", "model.scale_factor=0.5",

@@ -233,7 +233,7 @@ def _train(cfg, out, resume, dev, di, model, dataset, collate_fn, progress, fina
         if found is not None:
             ckpt_path, state = found
             _check_resume_compat(cfg, state, ckpt_path, global_batch)
-        elif di.is_main:
+        elif di.is_main and existing:
             print(f"gausstr train: no readable checkpoint in {out}; starting from scratch",
                   file=sys.stderr)
     elif existing or final_checkpoint_path(out).exists():

@@ -61,7 +61,7 @@ SKY_DEPTH = 100.0  # metres, written for sky / no-hit pixels in the depth estima
 MAX_DEPTH = 100.0  # metres; hits further away count as sky
 INDEX_VERSION = 1
 MASK_RAY_SIZE = (90, 160)  # (H, W) rays per camera for mask_camera (fixed, resolution-free)
-TILE = 32  # pixels; images are cast tile by tile, each tile against the boxes it can see
+TILE = 64  # pixels (128 above 0.5 MP); images are cast tile by tile against the boxes each sees
 INSTANCE_NORM = 0.35
 PIXEL_NOISE_NORM = 0.5
 _LIGHT = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
@@ -130,8 +130,9 @@ def render_camera(scene: Scene, cam2global: np.ndarray, cam2img: np.ndarray,
     inst = np.empty(H * W, np.int64)
     normal = np.empty((H * W, 3))
     pix = np.arange(H * W).reshape(H, W)
-    rects = np.array([(u0, v0, min(u0 + TILE, W), min(v0 + TILE, H))
-                      for v0 in range(0, H, TILE) for u0 in range(0, W, TILE)])
+    tile = TILE * 2 if H * W > 500_000 else TILE
+    rects = np.array([(u0, v0, min(u0 + tile, W), min(v0 + tile, H))
+                      for v0 in range(0, H, tile) for u0 in range(0, W, tile)])
     for (u0, v0, u1, v1), bx in zip(rects, cull_tiles(scene, cam2global, cam2img, rects,
                                                          MAX_DEPTH, boxes)):
         sel = pix[v0:v1, u0:u1].ravel()

@@ -518,3 +518,16 @@ def test_tensorboard_events_when_available(tmp_path, monkeypatch):
     monkeypatch.setattr(T, "_tensorboard", lambda run_dir, start: Writer())
     run_toy(toy_cfg("train.max_iters=2"), tmp_path)
     assert ("train/loss", 1) in seen and ("train/lr", 2) in seen and seen[-1][0] == "closed"
+
+
+@pytest.mark.cuda
+def test_cuda_mixed_precision_training_and_eval(plane_world, tmp_path):
+    from gausstr.engine import evaluate
+
+    cfg = load_config("demo", tiny_overrides(plane_world) + ["train.amp=true",
+                                                             "model.render.backend=auto"])
+    ck = train(cfg, tmp_path, device="cuda", progress=False)
+    recs = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert all(math.isfinite(r["loss"]) for r in recs)
+    res = evaluate(cfg, ck, device="cuda", progress=False)
+    assert 0 <= res["iou"] <= 100

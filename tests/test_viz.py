@@ -86,10 +86,15 @@ def test_writes_png_of_requested_size(name, tmp_path):
 
 
 def test_default_sizes_are_reasonable(tmp_path):
+    import os
+
     p = plot_bev(_scene(), _scene(), tmp_path / "b.png")
     with Image.open(p) as im:
         w, h = im.size
     assert 600 <= w <= 2000 and 300 <= h <= 1200
+    umask = os.umask(0)
+    os.umask(umask)
+    assert os.stat(p).st_mode & 0o777 == 0o666 & ~umask  # not private like a mkstemp file
 
 
 def _bev_reference(sem, mask=None):
@@ -377,6 +382,17 @@ def test_query_maps_light_up_where_the_prompt_is():
     assert bev[0, ix, iy0] > 0.9 and bev[0, ix, iy1] < 0.1
     assert bev[1, ix, iy1] > 0.9 and bev[1, ix, iy0] < 0.1
     assert float(bev[:, :50].max()) == 0.0  # behind the car: free, no activation
+    # the bird's-eye map is the softmax of gausstr.vocab.prompt_activations (cosine), free
+    # voxels zeroed, max over z
+    from gausstr.viz.cli import QUERY_TEMPERATURE
+    from gausstr.vocab import prompt_activations
+    from gausstr.voxelize import voxelize
+
+    act = prompt_activations(g, protos, cfg.vocab, mode="cosine")[0].double()
+    dens = voxelize(g.means, g.covariances, g.opacities)[0][0]
+    ref = torch.softmax(QUERY_TEMPERATURE * act, -1)[..., [0, 1]]
+    ref = (ref * (dens > cfg.vocab.density_threshold)[..., None]).amax(2).permute(2, 0, 1)
+    torch.testing.assert_close(bev.double(), ref, atol=1e-5, rtol=0)
 
 
 # --------------------------------------------------------------------------------- end to end

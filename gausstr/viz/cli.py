@@ -189,13 +189,15 @@ def cli_viz(args) -> int:
             prediction = model.predict(b, protos, vocab)
             g = prediction.gaussians
             pred = prediction.semantics[0].cpu()
-            if batch.depth is not None and batch.features is not None:
+            if batch.depth is not None:
                 r = model.render(b, g)
+                # the VFM targets: the batch's precomputed maps or the frozen backbone's
+                feats = model.extract_features(b).unflatten(0, (1, V))  # [1, V, C, h, w]
                 # as in training: targets at or beyond model.depth_max (sky) have no value
                 dmax = float(cfg.model.depth_max)
                 td = torch.where(batch.depth[0] < dmax, batch.depth[0], 0.0)
                 written.append(draw.plot_renders(r.depth[0], td, r.features[0],
-                                                 batch.features[0], out / "renders.png",
+                                                 feats[0], out / "renders.png",
                                                  names=names, depth_max=dmax))
         labels = gaussian_classes(g.features[0], protos, vocab)
         written.append(draw.plot_gaussians(g.means[0], labels, out / "gaussians.png",
@@ -292,8 +294,9 @@ def query_maps(model, batch, gaussians, prototypes, query_idx: list[int], cfg,
       (alpha-composited), divided by the pixel's alpha (a weighted mean), soft-maxed over
       ``K`` and multiplied by alpha, so pixels with nothing rendered are 0;
     * bird's-eye: :func:`gausstr.vocab.prompt_activations` (``mode="cosine"``: the density-
-      weighted mean cosine per voxel), soft-maxed over ``K``, 0 in free voxels (density <=
-      ``cfg.vocab.density_threshold``), max over z.
+      weighted mean cosine per voxel; computed here in the same voxelisation as the density),
+      soft-maxed over ``K``, 0 in free voxels (density <= ``cfg.vocab.density_threshold``),
+      max over z.
 
     Args:
         model: the GaussTR model (its ``render`` splats into the batch's cameras).
@@ -307,7 +310,6 @@ def query_maps(model, batch, gaussians, prototypes, query_idx: list[int], cfg,
     """
     import torch.nn.functional as F
 
-    from ..vocab import prompt_activations
     from ..voxelize import voxelize
 
     vc = cfg.vocab
@@ -317,11 +319,13 @@ def query_maps(model, batch, gaussians, prototypes, query_idx: list[int], cfg,
     alpha = r.alpha[0].clamp(0, 1)  # [V, H, W]
     mean_cos = r.features[0] / alpha.clamp_min(1e-6)[:, None]
     img = torch.softmax(temperature * mean_cos, dim=1)[:, query_idx] * alpha[:, None]
-    act = prompt_activations(gaussians, protos, vc, mode="cosine")[0]  # [X, Y, Z, K]
-    density, _ = voxelize(gaussians.means, gaussians.covariances, gaussians.opacities, None,
-                          vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
-                          memory_cap_mb=vc.memory_cap_mb, filter=vc.filter_gaussians,
-                          filter_opacity=vc.filter_opacity, filter_scale=vc.filter_scale)
+    # one voxelisation gives both the density and the density-weighted mean cosines, i.e.
+    # exactly gausstr.vocab.prompt_activations(gaussians, prototypes, vc, mode="cosine")
+    density, act = voxelize(gaussians.means, gaussians.covariances, gaussians.opacities, cos,
+                            vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
+                            memory_cap_mb=vc.memory_cap_mb, filter=vc.filter_gaussians,
+                            filter_opacity=vc.filter_opacity, filter_scale=vc.filter_scale)
+    act = act[0]  # [X, Y, Z, K]
     occupied = (density[0] > vc.density_threshold).to(act.dtype)
     p = torch.softmax(temperature * act, dim=-1)[..., query_idx] * occupied[..., None]
     bev = p.amax(dim=2).permute(2, 0, 1)  # [Q, X, Y]
@@ -377,8 +381,8 @@ def cli_query(args) -> int:
                                "dict with 'prompts', see gausstr.vocab.save_prototypes)")
     else:
         protos, prompts = _prototypes(cfg, ck_protos, ck_prompts)
-        model_name = _prototype_model(Path(cfg.data.index) / "prototypes.pt") or \
-            (_prototype_model(cfg.vocab.prototypes) if cfg.vocab.prototypes else None)
+        model_name = _prototype_model(cfg.vocab.prototypes) if cfg.vocab.prototypes else \
+            _prototype_model(Path(cfg.data.index) / "prototypes.pt")
         source = "the checkpoint" if ck_protos is not None else "the dataset's prototypes"
     if prompts is None and protos.shape[0] == len(DEFAULT_PROMPTS):
         prompts = list(DEFAULT_PROMPTS)  # a bare [21, C] tensor: the default prompts in order
@@ -416,6 +420,6 @@ def cli_query(args) -> int:
     for q, im, bev in zip(queries, img_maps, bev_maps):
         path = draw.plot_activation(batch.images[0] if batch.images is not None else None, im,
                                     bev, q, out / f"query_{_slug(q)}.png", names=names,
-                                    vol_range=vr)
+                                    vol_range=vr, vmax=1.0)  # probabilities: one fixed scale
         print(path)
     return 0

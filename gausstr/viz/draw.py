@@ -18,7 +18,7 @@ row back-left, back, back-right.
 from __future__ import annotations
 
 import os
-import tempfile
+import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -86,9 +86,11 @@ def _save(fig, path) -> Path:
     """Write ``fig`` to ``path`` as PNG atomically (temporary file + rename); return the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    # a unique hidden name beside the target; open(..., "xb") keeps the umask's permissions
+    # (tempfile.mkstemp would make the picture private, 0600)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
     try:
-        with os.fdopen(fd, "wb") as f:
+        with open(tmp, "xb") as f:
             fig.savefig(f, format="png", dpi=fig.dpi)
         os.replace(tmp, path)
     except BaseException:

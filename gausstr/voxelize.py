@@ -8,7 +8,8 @@ to the centres ``x = lo + (i + 0.5) * s`` of the voxels inside its 3-sigma box, 
 feature is the density-weighted mean of the Gaussians' features. The box is, per axis
 (``sigma = sqrt(diag Sigma)``, ``clamp`` to ``[lo, hi]`` of the volume, ``n`` voxels on the axis)::
 
-    i_lo = floor((clamp(mu - 3 sigma) - lo) / s),  i_hi = min(floor((clamp(mu + 3 sigma) - lo) / s), n - 1)
+    i_lo = floor((clamp(mu - 3 sigma) - lo) / s)
+    i_hi = min(floor((clamp(mu + 3 sigma) - lo) / s), n - 1)
 
 both inclusive. The upper index is clipped to ``n - 1`` because a bound clamped to the max face
 ``hi`` lands on ``floor((hi - lo) / s) = n``, one past the last voxel (this is what the reference's
@@ -20,9 +21,11 @@ Implementation (details above ``_Plan``): a Gaussian's box is enumerated as ``nx
 z-columns, along which the exponent is a quadratic in the z offset; the columns are cut into
 chunks whose working memory stays under ``memory_cap_mb`` (:func:`plan_chunks`; a huge Gaussian
 simply spans several chunks); each chunk is evaluated vectorised, its densities scattered
-row-wise and its features accumulated per grid row with batched matrix products. Same code on CPU and CUDA. A custom autograd function recomputes the
-chunks in the backward pass (analytic gradients), so gradients to means, covariances,
-opacities and features cost no stored per-pair memory either.
+row-wise and its features accumulated per grid row with batched matrix products. Plain torch
+ops, the same code on CPU and CUDA (the CUDA path is covered by a ``cuda``-marked test that
+could not run where this was written). A custom autograd function recomputes the chunks in
+the backward pass (analytic gradients), so gradients to means, covariances, opacities and
+features cost no stored per-pair memory either.
 Per-Gaussian set-up (box, Cholesky factor of ``Sigma``) runs in float64; the per-pair work runs
 in the input's dtype, with offsets taken relative to each box's first voxel so that float32
 keeps its precision far from the origin.
@@ -272,7 +275,7 @@ class _VoxelizeFn(torch.autograd.Function):
                 n = urows.numel()
                 dp = _padded(dens[cols], n, m, slot, rank)  # [U, m, Z]
                 fp = _padded(feats[g[cols]], n, m, slot, rank)  # [U, m, C]
-                fnum.index_add_(0, urows, torch.bmm(dp.transpose(1, 2), fp))
+                fnum.index_add_(0, urows, torch.einsum("umz,umc->uzc", dp, fp))
         ctx.plan = plan
         ctx.save_for_backward(params, feats)
         return density, fnum
@@ -302,11 +305,12 @@ class _VoxelizeFn(torch.autograd.Function):
                     gf = g_fnum[urows]  # [U, Z, C]
                     if need_p:  # d dens: sum_c g_fnum[v, c] * feats[g, c]
                         fp = _padded(feats[g[cols]], n, m, slot, rank)  # [U, m, C]
-                        gdf = torch.bmm(fp, gf.transpose(1, 2))  # [U, m, Z]
+                        gdf = torch.einsum("umc,uzc->umz", fp, gf)
                         gd.index_add_(0, cols, gdf[slot, rank])
                     if need_f:  # d feats[g]: sum_z dens[z] * g_fnum[v, z]
                         dp = _padded(dens[cols], n, m, slot, rank)  # [U, m, Z]
-                        g_feats.index_add_(0, g[cols], torch.bmm(dp, gf)[slot, rank])
+                        gfe = torch.einsum("umz,uzc->umc", dp, gf)
+                        g_feats.index_add_(0, g[cols], gfe[slot, rank])
             if not need_p:
                 continue
             # dens = o * exp(-0.5 (A + t^2)), t = a + b k  ->  per-column sums
@@ -431,4 +435,6 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
     ok = density >= eps
     inv = torch.where(ok, 1.0 / torch.where(ok, density, 1.0), torch.zeros((), dtype=dt,
                                                                              device=dev))
-    return density, fnum * inv[..., None]
+    if fnum.requires_grad:
+        return density, fnum * inv[..., None]
+    return density, fnum.mul_(inv[..., None])  # no autograd graph: reuse the buffer

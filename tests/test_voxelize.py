@@ -251,3 +251,17 @@ def test_errors_and_shapes():
     d, f = voxelize(torch.zeros(1, 0, 3), torch.zeros(1, 0, 3, 3), torch.zeros(1, 0),
                     torch.zeros(1, 0, 4), SMALL, S)
     assert d.shape == (1, 10, 10, 5) and (d == 0).all() and f.shape == (1, 10, 10, 5, 4)
+
+
+@pytest.mark.cuda
+def test_cuda_matches_cpu():
+    means, covs, opac, feats = random_gaussians(2, 40, 3, SMALL, seed=5)
+    d, f = voxelize(means, covs, opac, feats, SMALL, S)
+    dc, fc = voxelize(means.cuda(), covs.cuda(), opac.cuda(), feats.cuda(), SMALL, S,
+                      memory_cap_mb=0.05)
+    assert dc.is_cuda and torch.allclose(dc.cpu(), d, atol=1e-10)
+    assert torch.allclose(fc.cpu(), f, atol=1e-9)
+    m = means.cuda().float().requires_grad_()
+    d32, _ = voxelize(m, covs.cuda().float(), opac.cuda().float(), None, SMALL, S)
+    d32.sum().backward()
+    assert m.grad is not None and torch.isfinite(m.grad).all()

@@ -1,21 +1,27 @@
 """``gausstr bench voxelize``: our chunked voxelizer against a per-Gaussian Python loop.
 
 Set-up: 1800 Gaussians per frame shaped like GaussTR's (centres uniform in the Occ3D volume,
-per-axis standard deviations uniform in [0.1, 2] m, uniformly random rotations, opacities
-uniform in [0.05, 1]), 21 prompt channels (softmax probabilities of random logits), the full
-200 x 200 x 16 grid. ``--quick``: 200 Gaussians.
+uniformly random rotations, opacities uniform in [0.05, 1]), 21 prompt channels (softmax
+probabilities of random logits), the full 200 x 200 x 16 grid, memory cap 512 MiB. Two size
+cases: "large", per-axis standard deviations uniform in [0.1, 2] m, and "small", in
+[0.05, 1] m (1-sigma diameters of 0.1-2 m). ``--quick``: 200 Gaussians, the large case only.
 
-Reported per device: wall time of ours (best of a few runs) and of the loop reference (one
-Python iteration per Gaussian over its 3-sigma box, the way the reference implementation does
-it: :func:`loop_voxelize`), their ratio, the max abs difference of density and features, the
-peak memory of each (CPU: growth of the process's peak RSS, so the first one measured sets it;
-CUDA: ``torch.cuda.max_memory_allocated``), and the number of Gaussian-voxel pairs.
+Reported per case: wall and process CPU time of ours (best of 3 runs) and of the loop
+reference (one Python iteration per Gaussian over its 3-sigma box, the way the reference
+implementation does it: :func:`loop_voxelize`; one run), their ratios; the max abs difference
+between the two (float32) and each one's error against ours in float64 (max relative to the
+max density, and the features' max abs error on voxels with density > 0.04); the peak memory
+of one call of each, measured in a fresh process above its level before the call (CPU:
+sampled resident set size; CUDA: ``torch.cuda.max_memory_allocated``); ours with gradients
+(forward + backward); and the number of Gaussian-voxel pairs. The 1-minute load
+average is recorded because on a shared machine it dominates the wall times.
 """
 
 from __future__ import annotations
 
 import gc
 import math
+import os
 import time
 
 import torch
@@ -81,30 +87,163 @@ def loop_voxelize(means, covariances, opacities, features=None, vol_range=OCC3D_
     return density, torch.where(ok[..., None], fnum / density.clamp_min(eps)[..., None], 0.0)
 
 
+class _PeakRSS:
+    """Peak resident memory (MiB) of this process while the block runs, above its level at the
+    start: /proc/self/statm sampled every 2 ms by a thread (Linux; else ru_maxrss growth)."""
+
+    def __enter__(self):
+        import threading
+
+        self.base = self.peak = self._rss()
+        self._stop = threading.Event()
+        self._t = None
+        if self.base is not None:
+            self._t = threading.Thread(target=self._run, daemon=True)
+            self._t.start()
+        else:
+            self._ru = peak_rss_mb()
+        return self
+
+    @staticmethod
+    def _rss():
+        try:
+            with open("/proc/self/statm") as f:
+                return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+        except (OSError, ValueError, IndexError):
+            return None
+
+    def _run(self):
+        while not self._stop.wait(0.002):
+            r = self._rss()
+            if r is not None and r > self.peak:
+                self.peak = r
+
+    def __exit__(self, *exc):
+        if self._t is not None:
+            self._stop.set()
+            self._t.join()
+            r = self._rss()
+            if r is not None:
+                self.peak = max(self.peak, r)
+            self.mb = self.peak - self.base
+        else:
+            self.mb = peak_rss_mb() - self._ru
+        return False
+
+
 def _measure(fn, device, repeats):
-    """(best wall time s, peak memory MiB, output)."""
+    """(best wall time s, peak memory MiB above the start, output of the last run, best
+    process CPU time s)."""
     gc.collect()
-    if device.startswith("cuda"):
+    cuda = device.startswith("cuda")
+    if cuda:
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
         base = torch.cuda.memory_allocated()
-    else:
-        rss0 = peak_rss_mb()
-    best, out = math.inf, None
-    for _ in range(repeats):
-        out = None
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        out = fn()
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        best = min(best, time.perf_counter() - t0)
-    if device.startswith("cuda"):
-        mem = (torch.cuda.max_memory_allocated() - base) / 2**20
-    else:
-        mem = peak_rss_mb() - rss0
-    return best, mem, out
+    best, best_cpu, out = math.inf, math.inf, None
+    with _PeakRSS() as rss:
+        for _ in range(repeats):
+            out = None
+            if cuda:
+                torch.cuda.synchronize()
+            t0, c0 = time.perf_counter(), time.process_time()
+            out = fn()
+            if cuda:
+                torch.cuda.synchronize()
+            best = min(best, time.perf_counter() - t0)
+            best_cpu = min(best_cpu, time.process_time() - c0)
+    mem = (torch.cuda.max_memory_allocated() - base) / 2**20 if cuda else rss.mb
+    return best, mem, out, best_cpu
+
+
+def _child_peak(method: str, n: int, scale_range, cap: float, device: str) -> float | None:
+    """Peak memory (MiB) of one call of ``method`` ("ours", "ours_grad", "loop") in a fresh
+    Python process, above that process's level just before the call (CPU: sampled RSS; CUDA:
+    max_memory_allocated). A fresh process keeps earlier runs' freed-but-cached memory out."""
+    import json
+    import subprocess
+    import sys
+
+    code = ("import json, torch; from gausstr.bench.voxelize import _child_main; "
+            f"print(json.dumps(_child_main({method!r}, {n}, {tuple(scale_range)!r}, {cap}, "
+            f"{device!r})))")
+    try:
+        out = subprocess.run([sys.executable, "-W", "ignore", "-c", code], capture_output=True,
+                             text=True, timeout=900, check=True,
+                             env={**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())})
+        return json.loads(out.stdout.strip().splitlines()[-1])["peak_mb"]
+    except (subprocess.SubprocessError, ValueError, KeyError, IndexError):
+        return None
+
+
+def _child_main(method, n, scale_range, cap, device):
+    means, cov, opac, probs = [t.to(device) for t in make_gaussians(n, 21,
+                                                                     scale_range=scale_range)]
+    if method == "ours_grad":
+        means, cov, opac, probs = (t.requires_grad_() for t in (means, cov, opac, probs))
+
+    def fn():
+        if method == "loop":
+            return loop_voxelize(means, cov, opac, probs)
+        d, f = voxelize(means, cov, opac, probs, memory_cap_mb=cap)
+        if method == "ours_grad":
+            (d.sum() + f.square().sum()).backward()
+        return d, f
+
+    gc.collect()
+    _, mem, _, _ = _measure(fn, device, 1)
+    return {"peak_mb": round(mem, 1)}
+
+
+def _case(device, n, scale_range, cap, loop_repeats, grad):
+    means, cov, opac, probs = [t.to(device) for t in make_gaussians(n, 21,
+                                                                     scale_range=scale_range)]
+    i_lo, i_hi, valid = gaussian_boxes(means, cov)
+    pairs = int(((i_hi - i_lo + 1).prod(-1) * valid).sum())
+    res = {"scales_m": list(scale_range), "pairs": pairs}
+    voxelize(means, cov, opac, probs, memory_cap_mb=cap)  # warm-up
+    t_ours, _, (d1, f1), c_ours = _measure(
+        lambda: voxelize(means, cov, opac, probs, memory_cap_mb=cap), device, 3)
+    t_loop, _, (d0, f0), c_loop = _measure(
+        lambda: loop_voxelize(means, cov, opac, probs), device, loop_repeats)
+    # float64 ground truth: ours in float64 (checked against a brute force in the tests)
+    d64, f64 = voxelize(means.double(), cov.double(), opac.double(), probs.double(),
+                        memory_cap_mb=cap)
+    scale = float(d64.abs().max())
+    occ = d64 > 0.04
+
+    def rel(a, b):
+        return float((a.double() - b).abs().max()) / max(scale, 1e-30)
+
+    def fdiff(a, b):
+        return float((a.double() - b)[occ].abs().max()) if occ.any() else 0.0
+
+    res.update({
+        "ours_s": round(t_ours, 4), "loop_s": round(t_loop, 4),
+        "speedup": round(t_loop / t_ours, 2),
+        "ours_cpu_s": round(c_ours, 4), "loop_cpu_s": round(c_loop, 4),
+        "speedup_cpu_time": round(c_loop / c_ours, 2),
+        "max_abs_diff_density_ours_vs_loop": float((d1 - d0).abs().max()),
+        "max_abs_diff_features_ours_vs_loop": float((f1 - f0).abs().max()),
+        "max_density": scale,
+        "float64_max_rel_err_density_ours": rel(d1, d64),
+        "float64_max_rel_err_density_loop": rel(d0, d64),
+        "float64_max_abs_err_features_occupied_ours": fdiff(f1, f64),
+        "float64_max_abs_err_features_occupied_loop": fdiff(f0, f64),
+    })
+    del d0, f0, d1, f1, d64, f64
+    if grad:
+        m, c, o, p = (t.clone().requires_grad_() for t in (means, cov, opac, probs))
+
+        def fwd_bwd():
+            d, f = voxelize(m, c, o, p, memory_cap_mb=cap)
+            (d.sum() + f.square().sum()).backward()
+
+        t_grad, _, _, _ = _measure(fwd_bwd, device, 1)
+        res["ours_fwd_bwd_s"] = round(t_grad, 4)
+    for method in ("ours", "loop") + (("ours_grad",) if grad else ()):
+        res[f"{method}_peak_mb"] = _child_peak(method, n, scale_range, cap, device)
+    return res
 
 
 def run(args) -> dict:
@@ -112,37 +251,15 @@ def run(args) -> dict:
     quick = bool(getattr(args, "quick", False))
     n = 200 if quick else 1800
     cap = 512
-    means, cov, opac, probs = [t.to(device) for t in make_gaussians(n, 21)]
-    i_lo, i_hi, valid = gaussian_boxes(means, cov)
-    pairs = int(((i_hi - i_lo + 1).prod(-1) * valid).sum())
-    result = {"gaussians": n, "channels": 21, "grid": list(grid_shape()), "pairs": pairs,
-              "memory_cap_mb": cap, "threads": torch.get_num_threads()}
-    rss_start = peak_rss_mb()
-    # ours first (its peak RSS growth is then not hidden by the loop's)
-    t_ours, mem_ours, (d1, f1) = _measure(
-        lambda: voxelize(means, cov, opac, probs, memory_cap_mb=cap), device, 3)
-    t_loop, mem_loop, (d0, f0) = _measure(
-        lambda: loop_voxelize(means, cov, opac, probs), device, 1)
-    result.update({
-        "ours_s": round(t_ours, 4), "loop_s": round(t_loop, 4),
-        "speedup": round(t_loop / t_ours, 2),
-        "ours_peak_mb": round(mem_ours, 1), "loop_peak_mb": round(mem_loop, 1),
-        "process_peak_rss_mb": round(peak_rss_mb(), 1), "rss_before_mb": round(rss_start, 1),
-        "max_abs_diff_density": float((d1 - d0).abs().max()),
-        "max_abs_diff_features": float((f1 - f0).abs().max()),
-        "max_density": float(d0.max()),
-    })
-    # with gradients (forward + backward)
-    m = means.clone().requires_grad_()
-    c = cov.clone().requires_grad_()
-    o = opac.clone().requires_grad_()
-    p = probs.clone().requires_grad_()
-
-    def fwd_bwd():
-        d, f = voxelize(m, c, o, p, memory_cap_mb=cap)
-        (d.sum() + f.sum()).backward()
-        return None
-
-    t_grad, mem_grad, _ = _measure(fwd_bwd, device, 1)
-    result.update({"ours_fwd_bwd_s": round(t_grad, 4), "ours_fwd_bwd_peak_mb": round(mem_grad, 1)})
+    cases = {"large": (0.1, 2.0)} if quick else {"large": (0.1, 2.0), "small": (0.05, 1.0)}
+    result = {"gaussians": n, "channels": 21, "grid": list(grid_shape()),
+              "memory_cap_mb": cap, "torch_threads": torch.get_num_threads(),
+              "load_average_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg")
+              else None,
+              "note": "large: per-axis std 0.1-2 m; small: 0.05-1 m (1-sigma diameters 0.1-2 m); "
+                      "times are the best of 3 runs (ours) / 1 run (loop)"}
+    for name, sr in cases.items():
+        result[name] = _case(device, n, sr, cap, 1, grad=True)
+    result["load_average_1min_end"] = (round(os.getloadavg()[0], 2)
+                                       if hasattr(os, "getloadavg") else None)
     return result

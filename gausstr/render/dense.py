@@ -59,15 +59,16 @@ def rasterize_dense(means2d: Tensor, conics: Tensor, opacities: Tensor, depths: 
     fs, ds, as_ = [], [], []
     for b in range(B):
         for v in range(V):
+            # every Gaussian (culled ones get radius -1, so no pixel passes their box test)
             valid = radii[b, v] > 0
             zk = torch.where(valid, depths[b, v].detach(),
                              torch.full_like(depths[b, v].detach(), math.inf))
-            order = torch.sort(zk, stable=True).indices[: int(valid.sum())]
+            order = torch.sort(zk, stable=True).indices
             m = means2d[b, v][order]
             con = conics[b, v][order]
             o = opacities[b, v][order]
             z = depths[b, v][order]
-            r = radii[b, v][order].to(dtype)
+            r = torch.where(valid, radii[b, v], -1)[order].to(dtype)
             f = features[b][order]
             outs = []
             for p0 in range(0, H * W, pixel_chunk):

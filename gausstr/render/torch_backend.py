@@ -51,7 +51,8 @@ _LN255 = math.log(255.0)
 
 
 def bin_gaussians(means2d: Tensor, radii: Tensor, depths: Tensor, image_size: tuple[int, int],
-                  tile_size: int = 16, extent: Tensor | None = None):
+                  tile_size: int = 16, extent: Tensor | None = None,
+                  conics: Tensor | None = None, levels: Tensor | None = None):
     """Bin projected Gaussians into screen tiles.
 
     Args:
@@ -61,6 +62,10 @@ def bin_gaussians(means2d: Tensor, radii: Tensor, depths: Tensor, image_size: tu
         image_size: ``(H, W)``; tile_size: pixels.
         extent: optional ``[S, N, 2]`` half extents (pixels) of the footprint that can reach
             ``alpha >= 1/255`` (negative: none); the box used is ``min(radius, extent)``.
+        conics, levels: optional ``[S, N, 3]`` conics and ``[S, N]`` levels ``ln(255 o)``: a
+            (Gaussian, tile) pair is dropped when ``sigma > level`` over the whole tile (exact
+            minimum of the quadratic over the tile's pixel-centre rectangle), i.e. when no pixel
+            of the tile can reach ``alpha >= 1/255``.
     Returns:
         ``(flat_ids [M] int64, tile_start [S*ty*tx] int64, tile_count [S*ty*tx] int64)``:
         ``flat_ids`` holds ``s * N + n`` of every intersection, grouped by tile (tile id
@@ -110,12 +115,45 @@ def bin_gaussians(means2d: Tensor, radii: Tensor, depths: Tensor, image_size: tu
         wxg = wx.reshape(-1)[gid]
         col = tx0.reshape(-1)[gid] + local % wxg
         row = ty0.reshape(-1)[gid] + local // wxg
+        if conics is not None and levels is not None:
+            keep = _tile_reachable(m.reshape(-1, 2)[gid], conics.detach().reshape(-1, 3)[gid],
+                                   levels.detach().reshape(-1)[gid], row, col, tile_size, H, W)
+            gid, row, col = gid[keep], row[keep], col[keep]
+            if gid.numel() == 0:
+                z = torch.zeros(n_tiles, dtype=torch.long, device=dev)
+                return torch.zeros(0, dtype=torch.long, device=dev), z, z.clone()
         key = (gid // N) * (ntx * nty) + row * ntx + col
         key, perm = torch.sort(key, stable=True)
         flat_ids = gid[perm]
         tile_count = torch.bincount(key, minlength=n_tiles)
         tile_start = torch.cumsum(tile_count, 0) - tile_count
     return flat_ids, tile_start, tile_count
+
+
+def _tile_reachable(m: Tensor, con: Tensor, level: Tensor, row: Tensor, col: Tensor,
+                    ts: int, H: int, W: int) -> Tensor:
+    """Whether ``min sigma`` over each tile's pixel-centre rectangle is ``<= level`` (with a
+    small safety margin). ``m [M, 2]``, ``con [M, 3]``, ``level, row, col [M]``."""
+    dt = m.dtype
+    x0 = (col * ts).to(dt) + 0.5 - m[:, 0]
+    x1 = (torch.clamp((col + 1) * ts, max=W)).to(dt) - 0.5 - m[:, 0]
+    y0 = (row * ts).to(dt) + 0.5 - m[:, 1]
+    y1 = (torch.clamp((row + 1) * ts, max=H)).to(dt) - 0.5 - m[:, 1]
+    a, b, c = con.unbind(-1)
+
+    def q(dx, dy):
+        return 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy
+
+    inside = (x0 <= 0) & (x1 >= 0) & (y0 <= 0) & (y1 >= 0)
+    best = torch.full_like(a, math.inf)
+    for dx in (x0, x1):  # vertical edges: minimise over dy
+        dy = torch.minimum(torch.maximum(-b * dx / c, y0), y1)
+        best = torch.minimum(best, q(dx, dy))
+    for dy in (y0, y1):  # horizontal edges: minimise over dx
+        dx = torch.minimum(torch.maximum(-b * dy / a, x0), x1)
+        best = torch.minimum(best, q(dx, dy))
+    best = torch.where(inside, torch.zeros_like(best), best)
+    return ~(best > level * (1 + 1e-4) + 1e-4)  # NaN-safe: NaN keeps the pair
 
 
 def _plan_chunks(tile_count: Tensor, tile_size: int, n_channels: int, chunk_tiles: int,
@@ -227,30 +265,52 @@ def _step(sc: _Scene, ch: _Chunk, params: Tensor, k0: int, kc: int):
     # the box test |dx| <= r, |dy| <= r (and the image border) as separable penalties
     outx = ((mx[:, None, :] - ch.loc[None, :, None]).abs() > r[:, None, :]) | ~ch.colv[..., None]
     outy = ((my[:, None, :] - ch.loc[None, :, None]).abs() > r[:, None, :]) | ~ch.rowv[..., None]
-    coef = torch.cat([torch.stack([0.5 * ca, cb, 0.5 * cc, -(ca * mx + cb * my),
-                                   -(cb * mx + cc * my), const], dim=1),
-                      outx.to(params.dtype) * _PENALTY, outy.to(params.dtype) * _PENALTY], dim=1)
-    # sigma - log(o) (+ penalty) for every pixel of every tile: [P, 6 + 2 ts] @ [T, ., kc]
-    raw = torch.matmul(ch.basis, coef).neg_().exp_()  # = o * exp(-sigma)
-    a = torch.where(raw >= ALPHA_MIN, raw, 0.0).clamp_(max=ALPHA_MAX)
+    # minus (sigma - log(o) + penalties), so that one exp gives o * exp(-sigma)
+    coef = torch.cat([torch.stack([-0.5 * ca, -cb, -0.5 * cc, ca * mx + cb * my,
+                                   cb * mx + cc * my, -const], dim=1),
+                      outx.to(params.dtype) * -_PENALTY, outy.to(params.dtype) * -_PENALTY],
+                     dim=1)
+    raw = torch.matmul(ch.basis, coef).exp_()  # [P, 6 + 2 ts] @ [T, ., kc] -> [T, P, kc]
+    # alpha < 1/255 (compared in the working dtype) is skipped; alpha <= 0.999
+    a = torch.nn.functional.threshold(raw, _below(ALPHA_MIN, raw.dtype), 0.0).clamp_(max=ALPHA_MAX)
     return gidx, g, mx, my, raw, a
 
 
-def _composite(a: Tensor, Tc: Tensor):
+def _below(x: float, dtype) -> float:
+    """The largest value of ``dtype`` below ``x`` (so ``v > result`` iff ``v >= x``)."""
+    t = torch.tensor(x, dtype=dtype)
+    return float(torch.nextafter(t, torch.zeros_like(t)))
+
+
+def _composite(a: Tensor, Tc: Tensor, need_inc: bool = True):
     """Front-to-back compositing of one step; ``Tc [T, P]`` carried transmittance, 0 = done.
 
-    Returns ``(w, inc, T_excl, Tc_new, newly_done, T_at_stop)``.
+    Returns ``(w, inc, T_excl, Tc_new, newly_done, T_at_stop)``; ``inc`` (which pairs are
+    composited) is None unless ``need_inc``.
     """
-    Pl = torch.cumprod(1.0 - a, dim=-1)
-    P_incl = Pl.mul_(Tc[..., None])
-    inc = P_incl > T_MIN
+    one_m = 1.0 - a
+    one_m[..., 0] *= Tc
+    P_incl = one_m.cumprod_(dim=-1)  # Tc * prod_{j<=k} (1 - a_j)
     T_excl = torch.cat([Tc[..., None], P_incl[..., :-1]], dim=-1)
-    w = (a * T_excl).mul_(inc)
-    n_inc = inc.sum(-1, keepdim=True)
-    last = torch.gather(P_incl, -1, (n_inc - 1).clamp_min(0))[..., 0]
-    last = torch.where(n_inc[..., 0] > 0, last, Tc)
+    w = a * T_excl  # already 0 for pixels done before this step (Tc = 0)
     newly_done = (Tc > 0) & (P_incl[..., -1] <= T_MIN)
+    last = P_incl[..., -1].clone()
+    inc = None
+    if need_inc:
+        inc = P_incl > T_MIN
+        w.mul_(inc)
+        n_inc = inc.sum(-1, keepdim=True)
+        lst = torch.gather(P_incl, -1, (n_inc - 1).clamp_min(0))[..., 0]
+        last = torch.where(n_inc[..., 0] > 0, lst, Tc)
+    elif bool(newly_done.any()):
+        idx = newly_done.nonzero(as_tuple=True)
+        inc_s = P_incl[idx] > T_MIN  # [n, kc], a prefix of True
+        w[idx] = w[idx] * inc_s
+        n_inc = inc_s.sum(-1, keepdim=True)
+        lst = torch.gather(P_incl[idx], -1, (n_inc - 1).clamp_min(0))[..., 0]
+        last[idx] = torch.where(n_inc[..., 0] > 0, lst, Tc[idx])
     Tc_new = torch.where(newly_done, 0.0, last)
+    Tc_new = torch.where(Tc > 0, Tc_new, 0.0)
     return w, inc, T_excl, Tc_new, newly_done, last
 
 
@@ -273,7 +333,7 @@ def _forward(sc: _Scene, params, feat, fmap):
         Dl = torch.zeros(ch.T, 1, P, dtype=dtype, device=dev)
         for k0 in range(0, kmax, kc):
             gidx, g, _, _, _, a = _step(sc, ch, params, k0, kc)
-            w, _, _, Tc, newly, last = _composite(a, Tc)
+            w, _, _, Tc, newly, last = _composite(a, Tc, need_inc=False)
             Tfin = torch.where(newly, last, Tfin)
             Dl.baddbmm_(g[..., 7][:, None, :], w.transpose(1, 2))
             fid = fmap[gidx]
@@ -451,9 +511,13 @@ def rasterize_projected(means2d: Tensor, conics: Tensor, opacities: Tensor, dept
     cam = torch.arange(S, device=dev)
     fmap = ((cam // V)[:, None] * N + torch.arange(N, device=dev)[None]).reshape(-1)
     ext = footprint_extent(conics.reshape(S, N, 3), opacities.reshape(S, N))
+    with torch.no_grad():
+        levels = torch.log(opacities.detach().reshape(S, N).clamp_min(
+            torch.finfo(dtype).tiny)) + _LN255
     flat_ids, tile_start, tile_count = bin_gaussians(means2d.reshape(S, N, 2),
                                                      radii.reshape(S, N), depths.reshape(S, N),
-                                                     (H, W), tile_size, ext)
+                                                     (H, W), tile_size, ext,
+                                                     conics.reshape(S, N, 3), levels)
     chunks = _plan_chunks(tile_count, tile_size, C if chunk_channels <= 0 else chunk_channels,
                           chunk_tiles, chunk_gaussians)
     sc = _Scene(S, N, H, W, tile_size, flat_ids, tile_start, tile_count, chunks, chunk_channels)

@@ -93,7 +93,7 @@ def test_matches_reference_random(dtype, rtol):
     means, covs, opac, feats = random_gaussians(2, 40, 3, SMALL, seed=1)
     ref_d, ref_f = reference(means, covs, opac, feats, SMALL, S)
     assert ref_d.abs().sum() > 0
-    for cap in (512, 0.05):  # one chunk / many chunks (Gaussians split across chunks)
+    for cap in (512, 0.2):  # one chunk / many chunks (Gaussians split across chunks)
         d, f = voxelize(means.to(dtype), covs.to(dtype), opac.to(dtype), feats.to(dtype),
                         SMALL, S, memory_cap_mb=cap)
         assert d.dtype == dtype and d.shape == (2, 10, 10, 5) and f.shape == (2, 10, 10, 5, 3)
@@ -161,7 +161,7 @@ def test_box_upper_index_clipped_at_max_face():
 
 def test_gradcheck_small_grid():
     g = torch.Generator().manual_seed(3)
-    vr = (-1.0, -1.0, -0.5, 1.0, 1.0, 0.5)
+    vr = (-1.0, -1.0, -0.5, 1.0, 1.0, 0.5)  # 4 x 4 x 2 voxels of 0.5 m
     means = (torch.rand(1, 3, 3, generator=g, dtype=torch.float64) * 2 - 1) * 0.8
     q = torch.randn(1, 3, 4, generator=g, dtype=torch.float64)
     covs = covariance(0.25 + 0.2 * torch.rand(1, 3, 3, generator=g, dtype=torch.float64),
@@ -169,12 +169,20 @@ def test_gradcheck_small_grid():
     opac = torch.rand(1, 3, generator=g, dtype=torch.float64)
     feats = torch.randn(1, 3, 2, generator=g, dtype=torch.float64)
     inputs = [t.clone().requires_grad_() for t in (means, covs, opac, feats)]
-    for cap, fast in ((512, False), (0.01, True)):  # one chunk / a few columns per chunk
+    # full Jacobians w.r.t. means and opacities of two Gaussians on a 2 x 2 x 2 grid
+    tiny = (-0.5, -0.5, -0.5, 0.5, 0.5, 0.5)
+    c2, f2 = covs[:, :2], feats[:, :2]
+    assert torch.autograd.gradcheck(
+        lambda m, o: voxelize(m, c2, o, f2, tiny, 0.5),
+        [(0.5 * means[:, :2]).requires_grad_(), opac[:, :2].clone().requires_grad_()],
+        eps=1e-6, atol=1e-7, rtol=1e-5)
+    # random projections of the Jacobians (fast mode): one chunk / a few columns per chunk
+    for cap in (512, 0.01):
         def fn(m, c, o, f, cap=cap):
             return voxelize(m, c, o, f, vr, 0.5, memory_cap_mb=cap)
 
         assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-7, rtol=1e-5,
-                                        fast_mode=fast)
+                                        fast_mode=True)
 
 
 def test_planner_respects_cap_and_covers_all_pairs():

@@ -413,8 +413,8 @@ def tiny_run(tmp_path_factory):
     generate_dataset(idx, scenes=2, frames=1, image_size=(32, 64), patch=8, val_scenes=1,
                      progress=False, text_backend="fallback", log=lambda *a, **k: None)
     cfg = load_config("demo", [f"data.index={idx}", "data.image_size=[32, 64]",
-                               "model.num_queries=20", "model.num_layers=1",
-                               "model.scale_factor=0.5"])
+                               "model.num_queries=10", "model.num_layers=1",
+                               "model.scale_factor=0.1"])
     torch.manual_seed(0)
     model = build_model(cfg)
     protos, prompts = load_prototypes(idx / "prototypes.pt")

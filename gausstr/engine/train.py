@@ -257,7 +257,7 @@ def _train(cfg, out, resume, dev, di, model, dataset, collate_fn, progress, fina
     amp_dtype = _amp_dtype(dev, tc.amp)
     scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
     if state is not None:
-        model.load_state_dict(state["model"])
+        _load_trainable(model, state["model"], ckpt_path)
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         if "scaler" in state and state["scaler"]:
@@ -289,7 +289,8 @@ def _train(cfg, out, resume, dev, di, model, dataset, collate_fn, progress, fina
     def save_state(step: int) -> None:
         if di.is_main:
             atomic_torch_save({
-                "format": FORMAT, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                "format": FORMAT, "model": _trainable_state(model),
+                "optimizer": opt.state_dict(),
                 "scheduler": sched.state_dict(), "scaler": scaler.state_dict(),
                 "step": step, "epoch": step // spe, "step_in_epoch": step % spe,
                 "steps_per_epoch": spe, "global_batch": global_batch,
@@ -384,6 +385,32 @@ def _train(cfg, out, resume, dev, di, model, dataset, collate_fn, progress, fina
         _save_final(final, model, cfg, step)
     D.barrier()
     return final
+
+
+def _frozen_prefixes(model) -> tuple[str, ...]:
+    """Top-level submodules whose parameters are all frozen (the DINOv2 backbone): training
+    states leave them out (they are rebuilt from ``model.vit.checkpoint``)."""
+    out = []
+    for name, child in model.named_children():
+        ps = list(child.parameters())
+        if ps and not any(p.requires_grad for p in ps):
+            out.append(name + ".")
+    return tuple(out)
+
+
+def _trainable_state(model) -> dict:
+    frozen = _frozen_prefixes(model)
+    return {k: v for k, v in model.state_dict().items() if not (frozen and k.startswith(frozen))}
+
+
+def _load_trainable(model, sd: dict, path) -> None:
+    missing, unexpected = model.load_state_dict(sd, strict=False)
+    frozen = _frozen_prefixes(model)
+    bad = [k for k in missing if not (frozen and k.startswith(frozen))]
+    if bad or unexpected:
+        key = (bad or unexpected)[0]
+        raise GausstrError(f"cannot resume from {path}: its weights do not fit this model "
+                           f"('{key}' {'missing' if bad else 'unexpected'}); another config?")
 
 
 def _save_final(path: Path, model, cfg: Config, step: int) -> None:

@@ -531,3 +531,33 @@ def test_cuda_mixed_precision_training_and_eval(plane_world, tmp_path):
     assert all(math.isfinite(r["loss"]) for r in recs)
     res = evaluate(cfg, ck, device="cuda", progress=False)
     assert 0 <= res["iou"] <= 100
+
+
+class ToyWithBackbone(Toy):
+    def __init__(self):
+        super().__init__()
+        self.backbone = nn.Linear(4, 4)
+        self.backbone.requires_grad_(False)
+
+    def forward(self, batch):
+        return super().forward({"x": self.backbone(batch["x"]), "y": batch["y"]})
+
+
+def test_training_states_leave_out_the_frozen_backbone(tmp_path):
+    cfg = toy_cfg("train.max_iters=4")
+
+    def run(out, resume=False):
+        torch.manual_seed(7)  # the "pretrained" backbone: the same weights in every run
+        model = ToyWithBackbone()
+        train(cfg, out, resume=resume, device="cpu", model=model, dataset=ToyData(),
+              collate_fn=toy_collate, progress=False, final_checkpoint=False)
+        return model.state_dict()
+
+    ref = run(tmp_path / "ref")
+    st = load_train_state(list_checkpoints(tmp_path / "ref")[0][1])
+    assert "lin.weight" in st["model"] and not any(k.startswith("backbone.") for k in st["model"])
+    run(tmp_path / "run")
+    for s, p in list_checkpoints(tmp_path / "run"):
+        if s > 2:
+            p.unlink()
+    assert same(run(tmp_path / "run", resume=True), ref)

@@ -184,6 +184,8 @@ class _Plan:
         self.ny = ny  # [M]
         self.rowbase = rowbase  # [M] grid row (b, x, y) of the box's first column
         self.z0, self.nz = z0, nz  # [M] first z index and height of the box
+        # the per-Gaussian integers every column needs, packed for one gather per chunk
+        self.ints = torch.stack([starts, ny, rowbase], 1)  # [M, 3]
         self.chunks = chunks
         self.voxel_size = voxel_size
         self.rows = rows  # B * X * Y
@@ -198,32 +200,32 @@ def _enumerate(plan: _Plan, start: int, end: int):
     cnt = plan.ends[g0:g1 + 1].clamp_max(end) - plan.starts[g0:g1 + 1].clamp_min(start)
     g = torch.repeat_interleave(torch.arange(g0, g1 + 1, device=dev), cnt,
                                 output_size=end - start)
-    local = torch.arange(start, end, device=dev) - plan.starts[g]
-    ny = plan.ny[g]
+    ints = plan.ints[g]
+    local = torch.arange(start, end, device=dev) - ints[:, 0]
+    ny = ints[:, 1]
     jx = local // ny
     jy = local - jx * ny
-    row = plan.rowbase[g] + jx * plan.Y + jy
+    row = ints[:, 2] + jx * plan.Y + jy
     return g, jx, jy, row
 
 
 def _columns(plan: _Plan, params: Tensor, g: Tensor, jx: Tensor, jy: Tensor):
-    """Per-column terms from params ``[M, 10]`` (w00, w10, w11, w20, w21, w22, cx, cy, cz,
-    opacity): p [Q, 10], dx, dy, u0, u1 [Q], t, k [Q, Z], masked exp(-0.5 |W delta|^2) [Q, Z]."""
+    """Per-column terms from params ``[M, 12]`` (w00, w10, w11, w20, w21, w22, cx, cy, cz,
+    opacity, z0, nz): p [Q, 12], dx, dy, u0, u1 [Q], t, k [Q, Z], exp(-0.5 |W delta|^2)
+    [Q, Z] (0 outside the box)."""
     p = params[g]
     dt, s = p.dtype, plan.voxel_size
-    dx = jx.to(dt) * s + p[:, 6]
-    dy = jy.to(dt) * s + p[:, 7]
+    dx = torch.addcmul(p[:, 6], jx.to(dt), p.new_tensor(s))
+    dy = torch.addcmul(p[:, 7], jy.to(dt), p.new_tensor(s))
     u0 = p[:, 0] * dx
-    u1 = p[:, 1] * dx + p[:, 2] * dy
-    a = p[:, 3] * dx + p[:, 4] * dy + p[:, 5] * p[:, 8]
+    u1 = torch.addcmul(p[:, 1] * dx, p[:, 2], dy)
+    a = torch.addcmul(torch.addcmul(p[:, 3] * dx, p[:, 4], dy), p[:, 5], p[:, 8])
     b = p[:, 5] * s
-    zi = torch.arange(plan.Z, device=p.device)
-    z0, nz = plan.z0[g][:, None], plan.nz[g][:, None]
-    inside = (zi >= z0) & (zi < z0 + nz)
-    k = (zi - z0).to(dt)
-    t = a[:, None] + b[:, None] * k
-    ez = torch.exp(-0.5 * (t * t + (u0 * u0 + u1 * u1)[:, None]))
-    ez = torch.where(inside, ez, torch.zeros((), dtype=dt, device=p.device))
+    k = torch.arange(plan.Z, device=p.device, dtype=dt) - p[:, 10:11]  # z offset in the box
+    t = torch.addcmul(a[:, None], b[:, None], k)
+    q = torch.addcmul((u0 * u0 + u1 * u1)[:, None], t, t)
+    ez = q.mul_(-0.5).exp_()
+    ez.masked_fill_((k < 0) | (k >= p[:, 11:12]), 0.0)
     return p, dx, dy, u0, u1, t, k, ez
 
 
@@ -267,7 +269,7 @@ class _VoxelizeFn(torch.autograd.Function):
         for start, end in plan.chunks:
             g, jx, jy, row = _enumerate(plan, start, end)
             p, *_, ez = _columns(plan, params, g, jx, jy)
-            dens = ez * p[:, 9:10]  # [Q, Z]
+            dens = ez.mul_(p[:, 9:10])  # [Q, Z]
             density.index_add_(0, row, dens)
             if not C:
                 continue
@@ -326,7 +328,7 @@ class _VoxelizeFn(torch.autograd.Function):
                 gu0 * p[:, 0] + gu1 * p[:, 1] + g_a * p[:, 3],
                 gu1 * p[:, 2] + g_a * p[:, 4],
                 g_a * p[:, 5], g_o], 1)
-            g_params.index_add_(0, g, vals)
+            g_params[:, :10].index_add_(0, g, vals)  # z0, nz: no gradient
         return g_params, g_feats, None
 
 
@@ -385,7 +387,10 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
         dt = torch.float32
     C = 0 if features is None else features.shape[-1]
 
-    keep_mask = torch.ones(B, N, dtype=torch.bool, device=dev) if mask is None else mask.to(dev)
+    if mask is not None and tuple(mask.shape) != (B, N):
+        raise GausstrError(f"voxelize: mask must be [B, N] = {[B, N]}, got {list(mask.shape)}")
+    keep_mask = (torch.ones(B, N, dtype=torch.bool, device=dev) if mask is None
+                 else mask.to(dev, torch.bool))
     if filter:
         keep_mask = keep_mask & filter_gaussians(means, covariances, opacities, vol_range,
                                                  filter_opacity, filter_scale)
@@ -414,7 +419,8 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
     first_centre = lo + (i_lo.to(torch.float64) + 0.5) * float(voxel_size)
     c = first_centre - mu.to(torch.float64)
     o = opacities.reshape(-1)[idx].to(torch.float64)
-    params = torch.cat([W[:, 0, :1], W[:, 1, :2], W[:, 2, :3], c, o[:, None]], 1).to(dt)
+    zbox = torch.stack([i_lo[:, 2], dims[:, 2]], 1).to(torch.float64)  # z0, nz (no gradient)
+    params = torch.cat([W[:, 0, :1], W[:, 1, :2], W[:, 2, :3], c, o[:, None], zbox], 1).to(dt)
     if C:
         feats = features.reshape(-1, C)[idx].to(dt)
     else:

@@ -252,6 +252,8 @@ def test_errors_and_shapes():
         voxelize(m, c[:, :1], torch.ones(1, 2), None, SMALL, S)
     with pytest.raises(GausstrError, match="opacities"):
         voxelize(m, c, torch.ones(2), None, SMALL, S)
+    with pytest.raises(GausstrError, match="mask"):
+        voxelize(m, c, torch.ones(1, 2), None, SMALL, S, mask=torch.ones(2, dtype=torch.bool))
     with pytest.raises(GausstrError, match="positive definite"):
         voxelize(m, -c, torch.ones(1, 2), None, SMALL, S)
     with pytest.raises(GausstrError, match="vol_range"):

@@ -1,0 +1,174 @@
+"""``gausstr demo``: the whole method in one command, on the built-in synthetic world.
+
+1. generate the synthetic surround-view dataset (``gausstr synth``) into ``OUT/data``;
+2. train the ``demo`` preset self-supervised (rendered features + depth vs. the simulated VFM
+   features and depth estimates; no 3D labels) into ``OUT/run``;
+3. evaluate it on the held-out scenes next to two input-only baselines (``free``: everything
+   empty; ``unproject``: every pixel's depth estimate and nearest-prompt class lifted straight
+   into the grid);
+4. draw the pictures (inputs, renders, bird's-eye and 3D occupancy, Gaussians) and an
+   open-vocabulary query for categories Occ3D lacks ("traffic light");
+5. write ``OUT/report.md`` (metric table, where the files are) and print what to run next.
+
+Re-running with the same ``--out`` reuses the data and resumes training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+from .config import Config, load_config, save_config
+from .errors import GausstrError
+
+__all__ = ["run_demo", "cli_demo", "DEMO_DATA", "QUICK_DATA"]
+
+# The synthetic dataset the demo trains on (and the smaller one of --quick).
+DEMO_DATA = dict(scenes=10, frames=5, val_scenes=2)
+QUICK_DATA = dict(scenes=2, frames=2, val_scenes=1)
+QUICK_OVERRIDES = ["train.epochs=1", "train.max_iters=4", "train.warmup_iters=2",
+                   "train.checkpoint_interval=2", "train.log_interval=1",
+                   "model.num_queries=16", "model.num_layers=1"]
+QUERY_PROMPTS = ["traffic light", "car"]
+
+
+def _log(msg: str) -> None:
+    print(f"[demo] {msg}", file=sys.stderr, flush=True)
+
+
+def _synth_image_size(cfg: Config) -> tuple[int, int]:
+    """The written image size whose resize + bottom crop gives ``cfg.data.image_size``."""
+    H, W = cfg.data.image_size
+    r = cfg.data.resize
+    return (int(round(H / r + 0.49)), int(round(W / r)))
+
+
+def _data_matches(data_dir: Path, spec: dict, image_size, patch: int, seed: int) -> bool:
+    meta = data_dir / "demo_data.json"
+    if not (data_dir / "index.json").is_file() or not meta.is_file():
+        return False
+    try:
+        want = dict(spec, image_size=list(image_size), patch=patch, seed=seed)
+        return json.loads(meta.read_text()) == want
+    except (OSError, ValueError):
+        return False
+
+
+def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False) -> dict:
+    """Run the demo into ``out``; returns the metric results ``{method: metric dict}``."""
+    from .data.synth import generate_dataset
+    from .engine import evaluate, train
+    from .metrics import format_table
+
+    t_start = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    timings = {}
+
+    # 1. data -----------------------------------------------------------------------------
+    spec = QUICK_DATA if quick else DEMO_DATA
+    data_dir = out / "data"
+    image_size = _synth_image_size(cfg)
+    t0 = time.perf_counter()
+    if _data_matches(data_dir, spec, image_size, cfg.model.patch_size, cfg.seed):
+        _log(f"1/4 synthetic data: reusing {data_dir}")
+    else:
+        _log(f"1/4 synthetic data: {spec['scenes']} scenes x {spec['frames']} frames at "
+             f"{image_size[0]}x{image_size[1]} -> {data_dir}")
+        generate_dataset(data_dir, scenes=spec["scenes"], frames=spec["frames"], seed=cfg.seed,
+                         image_size=image_size, patch=cfg.model.patch_size,
+                         val_scenes=spec["val_scenes"])
+        tmp = data_dir / "demo_data.json.tmp"
+        tmp.write_text(json.dumps(dict(spec, image_size=list(image_size),
+                                       patch=cfg.model.patch_size, seed=cfg.seed)))
+        tmp.replace(data_dir / "demo_data.json")
+    timings["data_s"] = time.perf_counter() - t0
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, index=str(data_dir)))
+    save_config(cfg, out / "config.yaml")
+
+    # 2. train ----------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    _log(f"2/4 training the '{cfg.name}' preset (self-supervised) -> {out / 'run'}")
+    ckpt = train(cfg, out / "run", resume=True, device="cpu")
+    timings["train_s"] = time.perf_counter() - t0
+
+    # 3. evaluate -------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    _log("3/4 evaluating on the held-out scenes, next to the input-only baselines")
+    results = {}
+    for name, kw in (("baseline: free", dict(baseline="free")),
+                     ("baseline: unproject", dict(baseline="unproject")),
+                     ("GaussTR (demo)", dict(checkpoint=ckpt))):
+        r = evaluate(cfg, device="cpu", out=out / "metrics" / f"{name.split()[-1].strip('()')}.json",
+                     **kw)
+        results[name] = r
+    timings["eval_s"] = time.perf_counter() - t0
+    table = format_table(list(results.items()), title="Occ3D metric on the synthetic val scenes "
+                         "(camera mask)")
+    print(table)
+
+    # 4. pictures -------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    _log("4/4 pictures and an open-vocabulary query")
+    from .viz import cli_query, cli_viz
+
+    pics = out / "pictures"
+    cli_viz(argparse.Namespace(checkpoint=str(ckpt), sample="0", index=str(data_dir),
+                               split=cfg.data.val_split, out=str(pics), device="cpu", cfg=cfg))
+    qdir = out / "query"
+    try:
+        cli_query(argparse.Namespace(checkpoint=str(ckpt), sample="0", prompt=QUERY_PROMPTS,
+                                     index=str(data_dir), split=cfg.data.val_split,
+                                     out=str(qdir), device="cpu", cfg=cfg, prototypes=None))
+    except GausstrError as e:  # the query is a bonus; the demo's result stands without it
+        _log(f"query skipped: {e}")
+    timings["pictures_s"] = time.perf_counter() - t0
+    timings["total_s"] = time.perf_counter() - t_start
+
+    # report ------------------------------------------------------------------------------
+    model_r = results["GaussTR (demo)"]
+    free_r = results["baseline: free"]
+    verdict = ("beats" if model_r["iou"] > free_r["iou"] and model_r["miou"] > free_r["miou"]
+               else "does NOT beat")
+    pngs = sorted(str(p.relative_to(out)) for p in out.rglob("*.png") if "data" not in p.parts)
+    lines = [
+        "# gausstr demo report", "",
+        f"Synthetic world: {spec['scenes']} scenes x {spec['frames']} frames "
+        f"({spec['val_scenes']} held-out scenes), images {image_size[0]}x{image_size[1]}.",
+        f"Model: preset '{cfg.name}', trained without 3D labels; checkpoint `{ckpt}`.", "",
+        "```", table, "```", "",
+        f"The trained model {verdict} the `free` baseline in IoU and mIoU.", "",
+        "## Files", "",
+        f"- data: `{data_dir}` (index.json, images, depth, features, gts)",
+        f"- training run: `{out / 'run'}` (log.jsonl, checkpoints)",
+        f"- metrics: `{out / 'metrics'}` (one JSON per method)",
+        *[f"- picture: `{p}`" for p in pngs], "",
+        "## Timings (s)", "",
+        *[f"- {k}: {v:.1f}" for k, v in timings.items()], "",
+        "## Next", "",
+        f"- `gausstr query --checkpoint {ckpt} --index {data_dir} --split val --sample 1 "
+        "--prompt 'fire hydrant'`",
+        f"- `gausstr eval --config {out / 'config.yaml'} --checkpoint {ckpt}`",
+        "- real data: `gausstr prepare nuscenes ...` then `gausstr train --config "
+        "gausstr_talk2dino` (see README)",
+    ]
+    tmp = out / "report.md.tmp"
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(out / "report.md")
+    print(f"\nDemo finished in {timings['total_s']:.0f} s: the trained model {verdict} the "
+          f"free baseline. Report: {out / 'report.md'}; pictures: {pics}, {qdir}.")
+    print("Next: " + lines[-3][2:].strip("`"))
+    return results
+
+
+def cli_demo(args) -> int:
+    """``gausstr demo [--out DIR] [--quick]``."""
+    cfg = args.cfg if args.cfg is not None else load_config("demo")
+    if args.quick:
+        cfg = load_config(args.config or "demo", list(args.overrides) + QUICK_OVERRIDES)
+    run_demo(cfg, args.out, quick=args.quick)
+    return 0

@@ -34,6 +34,7 @@ Pipeline:
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import torch
@@ -44,8 +45,8 @@ from .projection import ALPHA_MAX, ALPHA_MIN, T_MIN
 __all__ = ["bin_gaussians", "rasterize_projected"]
 
 # default working-set budgets (elements)
-_PAIR_BUDGET = 1 << 20  # of one [tiles, pixels, gaussians] step
-_CHAN_BUDGET = 1 << 22  # of one [tiles, pixels, channels] block
+_PAIR_BUDGET = 1 << 22  # of one [tiles, pixels, gaussians] step
+_CHAN_BUDGET = 1 << 23  # of one [tiles, pixels, channels] block
 _DEFAULT_DEPTH = 256  # Gaussians of a tile's list per step
 _LN255 = math.log(255.0)
 
@@ -101,7 +102,7 @@ def bin_gaussians(means2d: Tensor, radii: Tensor, depths: Tensor, image_size: tu
         zkey = torch.where(valid, zd, torch.full_like(zd, math.inf))
         order = torch.sort(zkey, dim=-1, stable=True).indices  # [S, N]
         ids = (order + torch.arange(S, device=dev)[:, None] * N).reshape(-1)
-        cnt_o = cnt.reshape(-1)[ids]
+        cnt_o = _take(cnt.reshape(-1), ids)
         keep = cnt_o > 0
         ids = ids[keep]
         cnt_o = cnt_o[keep]
@@ -112,22 +113,30 @@ def bin_gaussians(means2d: Tensor, radii: Tensor, depths: Tensor, image_size: tu
         gid = torch.repeat_interleave(ids, cnt_o)
         first = torch.cumsum(cnt_o, 0) - cnt_o
         local = torch.arange(total, device=dev) - torch.repeat_interleave(first, cnt_o)
-        wxg = wx.reshape(-1)[gid]
-        col = tx0.reshape(-1)[gid] + local % wxg
-        row = ty0.reshape(-1)[gid] + local // wxg
+        wxg = _take(wx.reshape(-1), gid)
+        col = _take(tx0.reshape(-1), gid) + local % wxg
+        row = _take(ty0.reshape(-1), gid) + local // wxg
         if conics is not None and levels is not None:
-            keep = _tile_reachable(m.reshape(-1, 2)[gid], conics.detach().reshape(-1, 3)[gid],
-                                   levels.detach().reshape(-1)[gid], row, col, tile_size, H, W)
+            keep = _tile_reachable(_take(m.reshape(-1, 2), gid),
+                                   _take(conics.detach().reshape(-1, 3), gid),
+                                   _take(levels.detach().reshape(-1), gid), row, col,
+                                   tile_size, H, W)
             gid, row, col = gid[keep], row[keep], col[keep]
             if gid.numel() == 0:
                 z = torch.zeros(n_tiles, dtype=torch.long, device=dev)
                 return torch.zeros(0, dtype=torch.long, device=dev), z, z.clone()
         key = (gid // N) * (ntx * nty) + row * ntx + col
         key, perm = torch.sort(key, stable=True)
-        flat_ids = gid[perm]
+        flat_ids = _take(gid, perm)
         tile_count = torch.bincount(key, minlength=n_tiles)
         tile_start = torch.cumsum(tile_count, 0) - tile_count
     return flat_ids, tile_start, tile_count
+
+
+def _take(x: Tensor, idx: Tensor) -> Tensor:
+    """``x[idx]`` along dim 0 via ``index_select`` (much cheaper than advanced indexing on a
+    busy multi-threaded CPU); ``idx`` of any shape."""
+    return x.index_select(0, idx.reshape(-1)).view(idx.shape + x.shape[1:])
 
 
 def _tile_reachable(m: Tensor, con: Tensor, level: Tensor, row: Tensor, col: Tensor,
@@ -170,6 +179,7 @@ def _plan_chunks(tile_count: Tensor, tile_size: int, n_channels: int, chunk_tile
     step_cap = chunk_gaussians if chunk_gaussians > 0 else _DEFAULT_DEPTH
     chunks = []
     i, n = 0, len(c_list)
+    neg = [-c for c in c_list]  # ascending, for bisect
     while i < n:
         kc = max(1, min(c_list[i], step_cap))
         if chunk_tiles > 0:
@@ -178,6 +188,9 @@ def _plan_chunks(tile_count: Tensor, tile_size: int, n_channels: int, chunk_tile
             nt = max(1, _PAIR_BUDGET // (P * kc))
             if n_channels > 0:
                 nt = min(nt, max(1, _CHAN_BUDGET // (P * n_channels)))
+            # keep the padding small: stop where the lists get 4x shorter than the longest
+            j = bisect.bisect_left(neg, -(c_list[i] // 4), lo=i)
+            nt = max(1, min(nt, j - i))
         chunks.append((tiles[i:i + nt].to(tile_count.device), kc, c_list[i]))
         i += nt
     return chunks
@@ -228,6 +241,7 @@ class _Chunk:
         iy = trow[:, None] * ts + li[None]
         self.colv = ix < sc.W
         self.rowv = iy < sc.H
+        self.off = torch.stack([~self.colv, ~self.rowv], dim=1)  # [T, 2, ts] off the image
         pv = self.rowv[:, :, None] & self.colv[:, None, :]
         rows = cam[:, None, None] * (sc.H * sc.W) + iy[:, :, None] * sc.W + ix[:, None, :]
         self.dummy = sc.S * sc.H * sc.W  # an extra buffer row takes the pixels off the image
@@ -249,27 +263,26 @@ def _step(sc: _Scene, ch: _Chunk, params: Tensor, k0: int, kc: int):
     raw [T, P, kc] = o exp(-sigma) (0 outside the box), a [T, P, kc] = alpha used (0 where
     skipped))``.
     """
-    start = sc.tile_start[ch.tiles]
-    count = sc.tile_count[ch.tiles]
+    start = _take(sc.tile_start, ch.tiles)
+    count = _take(sc.tile_count, ch.tiles)
     pos = k0 + torch.arange(kc, device=params.device)
     lmask = pos[None] < count[:, None]  # [T, kc]
     M = sc.flat_ids.numel()
-    gidx = sc.flat_ids[(start[:, None] + pos[None]).clamp(max=M - 1)]
+    gidx = _take(sc.flat_ids, (start[:, None] + pos[None]).clamp(max=M - 1))
     gidx = torch.where(lmask, gidx, 0)
-    g = params[gidx]  # [T, kc, 8]
+    g = _take(params, gidx)  # [T, kc, 8]
     mx = g[..., 0] - ch.ox[:, None]
     my = g[..., 1] - ch.oy[:, None]
     ca, cb, cc, nlo, r = g[..., 2], g[..., 3], g[..., 4], g[..., 5], g[..., 6]
     const = 0.5 * ca * mx * mx + cb * mx * my + 0.5 * cc * my * my + nlo
     const = torch.where(lmask & torch.isfinite(const), const, _PENALTY)
     # the box test |dx| <= r, |dy| <= r (and the image border) as separable penalties
-    outx = ((mx[:, None, :] - ch.loc[None, :, None]).abs() > r[:, None, :]) | ~ch.colv[..., None]
-    outy = ((my[:, None, :] - ch.loc[None, :, None]).abs() > r[:, None, :]) | ~ch.rowv[..., None]
+    mxy = torch.stack([mx, my], dim=1)  # [T, 2, kc]
+    out = ((mxy[:, :, None, :] - ch.loc[:, None]).abs_() > r[:, None, None, :]) | ch.off[..., None]
     # minus (sigma - log(o) + penalties), so that one exp gives o * exp(-sigma)
     coef = torch.cat([torch.stack([-0.5 * ca, -cb, -0.5 * cc, ca * mx + cb * my,
                                    cb * mx + cc * my, -const], dim=1),
-                      outx.to(params.dtype) * -_PENALTY, outy.to(params.dtype) * -_PENALTY],
-                     dim=1)
+                      out.reshape(ch.T, -1, kc).to(params.dtype).mul_(-_PENALTY)], dim=1)
     raw = torch.matmul(ch.basis, coef).exp_()  # [P, 6 + 2 ts] @ [T, ., kc] -> [T, P, kc]
     # alpha < 1/255 (compared in the working dtype) is skipped; alpha <= 0.999
     a = torch.nn.functional.threshold(raw, _below(ALPHA_MIN, raw.dtype), 0.0).clamp_(max=ALPHA_MAX)
@@ -282,15 +295,19 @@ def _below(x: float, dtype) -> float:
     return float(torch.nextafter(t, torch.zeros_like(t)))
 
 
-def _composite(a: Tensor, Tc: Tensor, need_inc: bool = True):
+def _composite(a: Tensor, Tc: Tensor, need_inc: bool = True, keep_one_minus: bool = False):
     """Front-to-back compositing of one step; ``Tc [T, P]`` carried transmittance, 0 = done.
 
-    Returns ``(w, inc, T_excl, Tc_new, newly_done, T_at_stop)``; ``inc`` (which pairs are
-    composited) is None unless ``need_inc``.
+    Returns ``(w, inc, T_excl, Tc_new, newly_done, T_at_stop, one_minus_a)``; ``inc`` (which
+    pairs are composited) is None unless ``need_inc``; ``one_minus_a`` is None unless
+    ``keep_one_minus``. ``w > 0`` exactly for the composited pairs.
     """
     one_m = 1.0 - a
-    one_m[..., 0] *= Tc
-    P_incl = one_m.cumprod_(dim=-1)  # Tc * prod_{j<=k} (1 - a_j)
+    if keep_one_minus:
+        P_incl = torch.cat([one_m[..., :1] * Tc[..., None], one_m[..., 1:]], -1).cumprod_(-1)
+    else:
+        one_m[..., 0] *= Tc
+        P_incl = one_m.cumprod_(dim=-1)  # Tc * prod_{j<=k} (1 - a_j)
     T_excl = torch.cat([Tc[..., None], P_incl[..., :-1]], dim=-1)
     w = a * T_excl  # already 0 for pixels done before this step (Tc = 0)
     newly_done = (Tc > 0) & (P_incl[..., -1] <= T_MIN)
@@ -303,15 +320,19 @@ def _composite(a: Tensor, Tc: Tensor, need_inc: bool = True):
         lst = torch.gather(P_incl, -1, (n_inc - 1).clamp_min(0))[..., 0]
         last = torch.where(n_inc[..., 0] > 0, lst, Tc)
     elif bool(newly_done.any()):
-        idx = newly_done.nonzero(as_tuple=True)
-        inc_s = P_incl[idx] > T_MIN  # [n, kc], a prefix of True
-        w[idx] = w[idx] * inc_s
+        kc = a.shape[-1]
+        idx = newly_done.reshape(-1).nonzero().squeeze(1)
+        P_s = P_incl.reshape(-1, kc).index_select(0, idx)
+        inc_s = P_s > T_MIN  # [n, kc], a prefix of True
+        w2 = w.view(-1, kc)
+        w2.index_copy_(0, idx, w2.index_select(0, idx) * inc_s)
         n_inc = inc_s.sum(-1, keepdim=True)
-        lst = torch.gather(P_incl[idx], -1, (n_inc - 1).clamp_min(0))[..., 0]
-        last[idx] = torch.where(n_inc[..., 0] > 0, lst, Tc[idx])
+        lst = torch.gather(P_s, -1, (n_inc - 1).clamp_min(0))[..., 0]
+        lst = torch.where(n_inc[..., 0] > 0, lst, Tc.reshape(-1).index_select(0, idx))
+        last.view(-1).index_copy_(0, idx, lst)
     Tc_new = torch.where(newly_done, 0.0, last)
     Tc_new = torch.where(Tc > 0, Tc_new, 0.0)
-    return w, inc, T_excl, Tc_new, newly_done, last
+    return w, inc, T_excl, Tc_new, newly_done, last, (one_m if keep_one_minus else None)
 
 
 def _forward(sc: _Scene, params, feat, fmap):
@@ -333,16 +354,16 @@ def _forward(sc: _Scene, params, feat, fmap):
         Dl = torch.zeros(ch.T, 1, P, dtype=dtype, device=dev)
         for k0 in range(0, kmax, kc):
             gidx, g, _, _, _, a = _step(sc, ch, params, k0, kc)
-            w, _, _, Tc, newly, last = _composite(a, Tc, need_inc=False)
+            w, _, _, Tc, newly, last, _ = _composite(a, Tc, need_inc=False)
             Tfin = torch.where(newly, last, Tfin)
             Dl.baddbmm_(g[..., 7][:, None, :], w.transpose(1, 2))
-            fid = fmap[gidx]
+            fid = _take(fmap, gidx)
             if cch >= C:
-                Fl.baddbmm_(w, feat[fid])
+                Fl.baddbmm_(w, _take(feat, fid))
             else:
                 for c0 in range(0, C, cch):
                     c1 = min(C, c0 + cch)
-                    Fl[..., c0:c1].baddbmm_(w, feat[fid, c0:c1])
+                    Fl[..., c0:c1].baddbmm_(w, _take(feat, fid)[..., c0:c1])
             if not bool((Tc > 0).any()):
                 break
         Tfin = torch.where(Tc > 0, Tc, Tfin)
@@ -359,7 +380,7 @@ def _forward(sc: _Scene, params, feat, fmap):
 def _rows_of(g: Tensor, rows: Tensor, pvalid: Tensor) -> Tensor:
     """``g[rows]`` with the off-image (dummy) rows read as zeros; ``g`` has no dummy row."""
     r = rows.clamp(max=g.shape[0] - 1)
-    x = g[r]
+    x = _take(g, r)
     m = pvalid if x.dim() == 2 else pvalid[..., None]
     return x * m
 
@@ -385,21 +406,22 @@ def _backward(sc: _Scene, params, feat, fmap, Fb, Db, Ab, gF, gD, gA, need_feat:
         gD_r = _rows_of(gD, rows, ch.pvalid)
         gA_r = _rows_of(gA, rows, ch.pvalid)
         gF_r = _rows_of(gF, rows, ch.pvalid)  # [T, P, C]
-        Tf_r = 1.0 - Ab[rows]
-        total = gD_r * Db[rows] + (gF_r * Fb[rows]).sum(-1)
+        Tf_r = 1.0 - _take(Ab, rows)
+        total = gD_r * _take(Db, rows) + (gF_r * _take(Fb, rows)).sum(-1)
         tail = gA_r * Tf_r - total  # [T, P]
         Tc = torch.ones(ch.T, P, dtype=dtype, device=dev)
         Sp = torch.zeros(ch.T, P, dtype=dtype, device=dev)
         for k0 in range(0, kmax, kc):
             gidx, g, mx, my, raw, a = _step(sc, ch, params, k0, kc)
-            w, inc, T_excl, Tc_new, _, _ = _composite(a, Tc)
-            fid = fmap[gidx]
+            w, _, T_excl, Tc_new, _, _, one_m = _composite(a, Tc, need_inc=False,
+                                                           keep_one_minus=True)
+            fid = _take(fmap, gidx)
             flat = gidx.reshape(-1)
             # g . c_k for every pixel: [T, P, kc]
             gc = gD_r[..., None] * g[..., 7][:, None, :]
             for c0 in range(0, C, cch):
                 c1 = min(C, c0 + cch)
-                cols = feat[fid, c0:c1] if cch < C else feat[fid]  # [T, kc, cc]
+                cols = _take(feat, fid)[..., c0:c1] if cch < C else _take(feat, fid)
                 gFc = gF_r[..., c0:c1] if cch < C else gF_r
                 gc.baddbmm_(gFc, cols.transpose(1, 2))
                 if need_feat:
@@ -409,13 +431,14 @@ def _backward(sc: _Scene, params, feat, fmap, Fb, Db, Ab, gF, gD, gA, need_feat:
                     else:
                         g_feat[:, c0:c1].index_add_(0, fid.reshape(-1), gcol)
             g_z.index_add_(0, flat, torch.bmm(gD_r[:, None, :], w)[:, 0].reshape(-1))
-            cum = torch.cumsum(w * gc, dim=-1).add_(Sp[..., None])
-            Sp = cum[..., -1].clone()
+            cum = torch.cumsum(w * gc, dim=-1)
+            off = Sp + tail
+            Sp = Sp + cum[..., -1]
             # dL/da = T_excl g.c + (gA T_N - (g.F - cum)) / (1 - a)
-            ga = cum.add_(tail[..., None]).div_(1.0 - a).addcmul_(T_excl, gc)
-            live = inc & (a > 0) & (raw <= ALPHA_MAX)
-            gsig = ga.mul_(a).neg_().mul_(live)  # dL/dsigma
-            mom = torch.matmul(ch.moment_basis, gsig)  # [T, 6, kc]
+            ga = cum.add_(off[..., None]).div_(one_m).addcmul_(T_excl, gc)
+            # composited (w > 0) and not clamped at 0.999: dL/dsigma = -a dL/da
+            a_live = torch.where((w > 0) & (raw <= ALPHA_MAX), a, 0.0)
+            mom = torch.matmul(ch.moment_basis, ga.mul_(a_live)).neg_()  # [T, 6, kc]
             s_xx, s_xy, s_yy, s_x, s_y, s_1 = mom.unbind(1)
             ca, cb, cc = g[..., 2], g[..., 3], g[..., 4]
             sdx = mx * s_1 - s_x  # sum_p dx dL/dsigma
@@ -427,7 +450,7 @@ def _backward(sc: _Scene, params, feat, fmap, Fb, Db, Ab, gF, gD, gA, need_feat:
                                                   -1).reshape(-1, 2))
             g_con.index_add_(0, flat, torch.stack([0.5 * sdxx, sdxy, 0.5 * sdyy],
                                                   -1).reshape(-1, 3))
-            og = opa[gidx]
+            og = _take(opa, gidx)
             go = torch.where(og > 0, -s_1 / og.clamp_min(tiny), 0.0)
             g_opa.index_add_(0, flat, go.reshape(-1))
             Tc = Tc_new

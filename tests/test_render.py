@@ -37,14 +37,14 @@ def small_aug(B, V, H0, W0, H, W, g, dtype=F64):
 
 
 def make_scene(B=1, V=2, N=200, H=24, W=32, C=3, seed=0, aug=True, dtype=F64, margin=8,
-               sigma_px=(0.4, 4.0), zrange=(2.0, 20.0)):
+               sigma_px=(0.4, 4.0), zrange=(2.0, 20.0), shift=0.0):
     """Random Gaussians placed by unprojecting random pixels (some off-screen) of random views."""
     g = torch.Generator().manual_seed(seed)
     H0, W0 = (int(H * 1.5), int(W * 1.5)) if aug else (H, W)
     K, T = random_cameras((B, V), dtype=F64, generator=g, width=W0, height=H0)
     A = small_aug(B, V, H0, W0, H, W, g) if aug else None
     view = torch.randint(0, V, (B, N), generator=g)
-    u = torch.rand(B, N, generator=g, dtype=F64) * (W + 2 * margin) - margin
+    u = torch.rand(B, N, generator=g, dtype=F64) * (W + 2 * margin) - margin + shift
     v = torch.rand(B, N, generator=g, dtype=F64) * (H + 2 * margin) - margin
     d = zrange[0] + (zrange[1] - zrange[0]) * torch.rand(B, N, generator=g, dtype=F64)
     uvd = torch.stack([u, v, d], -1)
@@ -89,13 +89,13 @@ def _call(scene, **over):
 
 @pytest.mark.parametrize("seed,aug,tile", [(0, True, 16), (1, False, 8)])
 def test_matches_reference_outputs_and_gradients(seed, aug, tile):
-    scene = make_scene(B=1, V=2, N=250, seed=seed, aug=aug)
+    scene = make_scene(B=1, V=2, N=200, H=20, W=30, seed=seed, aug=aug)
     names = ("means", "quats", "scales", "opacities", "features")
     x = _leaves(scene, names)
     out = _call(scene, backend="torch", tile_size=tile, **x)
     assert isinstance(out, RenderOutput)
-    assert out.features.shape == (1, 2, 3, 24, 32)
-    assert out.depth.shape == out.alpha.shape == (1, 2, 24, 32)
+    assert out.features.shape == (1, 2, 3, 20, 30)
+    assert out.depth.shape == out.alpha.shape == (1, 2, 20, 30)
     y = _leaves(scene, names)
     ref = _ref(scene, y["means"], covars_from(y["quats"], y["scales"]), y["opacities"],
                y["features"])
@@ -112,12 +112,13 @@ def test_matches_reference_outputs_and_gradients(seed, aug, tile):
 
 
 def test_matches_reference_covars_path_batched():
-    scene = make_scene(B=2, V=1, N=150, seed=3, C=1)
+    scene = make_scene(B=2, V=1, N=150, H=20, W=30, seed=3, C=1)
     cov = covariance(scene["scales"], scene["quats"])
     x = {"means": scene["means"].clone().requires_grad_(), "covars": cov.clone().requires_grad_(),
          "opacities": scene["opacities"].clone().requires_grad_(),
          "features": scene["features"].clone().requires_grad_()}
-    out = _call(scene, backend="torch", quats=None, scales=None, **x)
+    out = _call(scene, backend="torch", quats=None, scales=None, **x,
+                cam2img=scene["cam2img"][..., :3, :3])  # 3x3 intrinsics work too
     y = {k: v.detach().clone().requires_grad_() for k, v in x.items()}
     ref = _ref(scene, y["means"], y["covars"], y["opacities"], y["features"])
     for a, b in zip(out, ref):
@@ -134,10 +135,10 @@ def test_matches_reference_covars_path_batched():
 
 
 def test_chunking_and_tile_size_do_not_change_results():
-    scene = make_scene(B=1, V=2, N=120, seed=4, C=5)
+    scene = make_scene(B=1, V=2, N=100, H=20, W=30, seed=4, C=5)
     names = ("means", "opacities", "features", "scales")
     base, grads = None, None
-    for kw in ({}, {"tile_size": 4, "chunk_tiles": 3, "chunk_gaussians": 2, "chunk_channels": 2},
+    for kw in ({}, {"tile_size": 4, "chunk_tiles": 5, "chunk_gaussians": 3, "chunk_channels": 2},
                {"tile_size": 64, "chunk_gaussians": 5}, {"tile_size": 7, "chunk_tiles": 1}):
         x = _leaves(scene, names)
         out = _call(scene, backend="torch", **kw, **x)
@@ -154,7 +155,7 @@ def test_chunking_and_tile_size_do_not_change_results():
 
 
 def test_dense_renderer_matches_reference():
-    scene = make_scene(B=1, V=2, N=120, seed=5, C=2)
+    scene = make_scene(B=1, V=2, N=120, H=20, W=30, seed=5, C=2)
     cov = covariance(scene["scales"], scene["quats"])
     p = project_gaussians(scene["means"], cov, scene["cam2img"], scene["cam2ego"],
                           scene["image_size"], scene["img_aug_mat"])
@@ -255,10 +256,9 @@ def test_robust_empty_offscreen_behind_degenerate(dtype):
         in_front = project(s2["means"], K[:, 0], T[:, 0], scene["img_aug_mat"][:, 0])[1] > 0.1
         if not in_front.any():
             assert out.alpha[:, 0].abs().max() == 0
-    offscreen = make_scene(N=40, dtype=dtype, seed=9, margin=-60)  # u, v in [60, W - 60]: none
-    s3 = make_scene(N=40, dtype=dtype, seed=9)
-    s3["means"] = offscreen["means"]
-    _assert_finite_everything(s3)
+    s3 = make_scene(N=40, dtype=dtype, seed=9, V=1, margin=0, shift=80.0, sigma_px=(0.5, 2))
+    out, _ = _assert_finite_everything(s3)  # centres 80+ px right of the image
+    assert out.alpha.abs().max() == 0
     # near-degenerate covariances: zero / tiny / needle / flat scales
     scene = make_scene(N=60, dtype=dtype, seed=10)
     sc = scene["scales"].clone()

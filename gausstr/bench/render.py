@@ -127,7 +127,7 @@ def _case(spec: dict) -> dict:
         x = {k: fr[k].clone().requires_grad_(mode == "fwd_bwd") for k in names}
         if cuda:
             torch.cuda.synchronize()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         if mode == "fwd":
             with torch.no_grad():
                 out = render(x)
@@ -137,20 +137,21 @@ def _case(spec: dict) -> dict:
             loss.backward()
         if cuda:
             torch.cuda.synchronize()
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
         cov = float(out[2].detach().mean())
-        return dt, cov
+        return dt, dc, cov
 
     base = _current_rss_mb()
     if cuda:
         torch.cuda.reset_peak_memory_stats()
         base_cuda = torch.cuda.memory_allocated() / 2**20
-    times = []
+    times, cpus = [], []
     for _ in range(spec["repeats"]):
-        dt, cov = once()
+        dt, dc, cov = once()
         times.append(dt)
+        cpus.append(dc)
     res = {"time_s": min(times), "times_s": [round(t, 4) for t in times],
-           "mean_alpha": round(cov, 4), "base_rss_mb": round(base, 1),
+           "cpu_s": min(cpus), "mean_alpha": round(cov, 4), "base_rss_mb": round(base, 1),
            "peak_rss_mb": round(_rss_mb(), 1)}
     if cuda:
         res["base_cuda_mb"] = round(base_cuda, 1)
@@ -169,42 +170,76 @@ def _run_case(spec: dict) -> dict:
     return {"error": (p.stderr or p.stdout)[-2000:]}
 
 
+def _merge(old: dict | None, new: dict) -> dict:
+    if old is None or "error" in old:
+        return new
+    if "error" in new:
+        return old
+    out = dict(old)
+    out["time_s"] = min(old["time_s"], new["time_s"])
+    out["cpu_s"] = min(old["cpu_s"], new["cpu_s"])
+    out["times_s"] = old["times_s"] + new["times_s"]
+    out["peak_rss_mb"] = max(old["peak_rss_mb"], new["peak_rss_mb"])
+    return out
+
+
 def run(args) -> dict:
-    """Benchmark cases (see the module docstring); ``args.quick`` runs small sizes once."""
+    """Benchmark cases (see the module docstring); ``args.quick`` runs small sizes.
+
+    Every case runs ``rounds`` times, interleaved (the machine may be shared: the minimum over
+    rounds and repeats is reported, with every wall time in ``times_s``; ``cpu_s`` is the
+    process CPU time, less sensitive to other load than wall time).
+    """
     dev = getattr(args, "device", None) or "cpu"
     quick = bool(getattr(args, "quick", False))
     threads = torch.get_num_threads()
-    rep = 1 if quick else 2
     if quick:
         sizes = {"small": (56, 100), "large": (112, 200)}
-        per_view, C = 60, 32
+        per_view, C, rounds, rep = 60, 32, 1, 2
     else:
         sizes = {"small": (112, 200), "large": (432, 768)}
-        per_view, C = 300, 128
-    cases = {}
-    plan = [("torch_small_6v", "torch", sizes["small"], 6),
-            ("torch_large_6v", "torch", sizes["large"], 6),
-            ("dense_small_1v", "dense", sizes["small"], 1)]
+        per_view, C, rounds, rep = 300, 128, 2, 2
+    plan = [("torch_small_6v", "torch", sizes["small"], 6, threads),
+            ("dense_small_1v", "dense", sizes["small"], 1, threads),
+            ("torch_large_6v", "torch", sizes["large"], 6, threads)]
+    if not dev.startswith("cuda") and threads > 1:
+        # a shared CPU stalls multi-threaded small ops: the comparison at one thread too
+        plan += [("torch_small_6v_1t", "torch", sizes["small"], 6, 1),
+                 ("dense_small_1v_1t", "dense", sizes["small"], 1, 1)]
     if dev.startswith("cuda"):
-        plan.insert(2, ("gsplat_large_6v", "gsplat", sizes["large"], 6))
-    for name, impl, size, views in plan:
-        for mode in ("fwd", "fwd_bwd"):
-            spec = {"impl": impl, "size": list(size), "views": views, "mode": mode,
-                    "channels": C, "per_view": per_view, "device": dev, "threads": threads,
-                    "repeats": rep}
-            cases[f"{name}_{mode}"] = {"size": list(size), "views": views, **_run_case(spec)}
+        plan.append(("gsplat_large_6v", "gsplat", sizes["large"], 6, threads))
+    cases: dict = {}
+    for r in range(rounds):
+        for name, impl, size, views, nth in plan:
+            if r > 0 and name.endswith("large_6v"):
+                continue  # the large case is slow and far from any target: one round
+            for mode in ("fwd", "fwd_bwd"):
+                spec = {"impl": impl, "size": list(size), "views": views, "mode": mode,
+                        "channels": C, "per_view": per_view, "device": dev, "threads": nth,
+                        "repeats": rep}
+                key = f"{name}_{mode}"
+                res = _run_case(spec)
+                cases[key] = {"size": list(size), "views": views, "threads": nth,
+                              **_merge(cases.get(key), res)}
     out = {"setup": {"gaussians": 6 * per_view, "channels": f"{C} + depth", "dtype": "float32",
-                     "memory": "peak RSS of a fresh subprocess per case (ru_maxrss); "
-                               "base = RSS after building the inputs",
-                     "loss": "mean(F*G) + mean(|D-Dt|), dense random G, Dt"},
+                     "threads": threads,
+                     "memory": "peak RSS of a fresh subprocess per case (ru_maxrss, MiB); "
+                               "base_rss_mb = RSS after building the inputs",
+                     "loss": "mean(F*G) + mean(|D-Dt|), dense random G, Dt",
+                     "timing": "min over rounds x repeats (first repeat includes warm-up)"},
            "cases": cases}
     try:
         ratios = {}
-        for mode in ("fwd", "fwd_bwd"):
-            t_tiled = cases[f"torch_small_6v_{mode}"]["time_s"] / 6
-            t_dense = cases[f"dense_small_1v_{mode}"]["time_s"]
-            ratios[mode] = round(t_dense / t_tiled, 2)
-        out["speedup_per_view_small"] = ratios
+        for sfx in ("", "_1t"):
+            for mode in ("fwd", "fwd_bwd"):
+                t_tiled = cases.get(f"torch_small_6v{sfx}_{mode}")
+                t_dense = cases.get(f"dense_small_1v{sfx}_{mode}")
+                if not t_tiled or not t_dense or "error" in t_tiled or "error" in t_dense:
+                    continue
+                ratios[f"{mode}{sfx}"] = {
+                    "wall": round(t_dense["time_s"] / (t_tiled["time_s"] / 6), 2),
+                    "cpu": round(t_dense["cpu_s"] / (t_tiled["cpu_s"] / 6), 2)}
+        out["speedup_per_view_small_vs_dense"] = ratios
         out["peak_rss_large_fwd_bwd_mb"] = cases["torch_large_6v_fwd_bwd"]["peak_rss_mb"]
     except (KeyError, ZeroDivisionError, TypeError):
         pass

@@ -32,7 +32,7 @@ DEMO_DATA = dict(scenes=10, frames=5, val_scenes=2)
 QUICK_DATA = dict(scenes=2, frames=2, val_scenes=1)
 QUICK_OVERRIDES = ["train.epochs=1", "train.max_iters=4", "train.warmup_iters=2",
                    "train.checkpoint_interval=2", "train.log_interval=1",
-                   "model.num_queries=16", "model.num_layers=1"]
+                   "data.image_size=[48, 88]", "model.num_queries=16", "model.num_layers=1"]
 QUERY_PROMPTS = ["traffic light", "car"]
 
 

@@ -17,6 +17,9 @@ model:
   ffn_dim: 256
   dropout: 0.0
   pca_dim: 32
+  # the synthetic intrinsics are for the small written image (f ~ 139 px), so the paper's 7.5
+  # would give Gaussians ~9x nuScenes size; 1.0 keeps them near metric nuScenes size
+  scale_factor: 1.0
   render:
     backend: torch
 vocab:

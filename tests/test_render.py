@@ -370,3 +370,20 @@ def test_cuda_gsplat_backend_matches_torch_backend():
         torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-4)
     for a, b in zip(res["gsplat"][1], res["torch"][1]):
         torch.testing.assert_close(a, b, rtol=1e-2, atol=1e-3 * b.abs().max().item())
+
+
+def test_bench_frame_places_gaussians_in_their_views():
+    from gausstr.bench.render import make_frame
+
+    fr = make_frame(112, 200, C=4, per_view=50)
+    assert fr["means"].shape == (1, 300, 3) and fr["features"].shape == (1, 300, 4)
+    uv, z = project(fr["means"].double().reshape(1, 6, 50, 3), fr["cam2img"].double(),
+                    fr["cam2ego"].double(), fr["img_aug_mat"].double())
+    assert (z > 1.99).all() and (z < 50.01).all()
+    assert (uv[..., 0] > -1e-3).all() and (uv[..., 0] < 200 + 1e-3).all()
+    assert (uv[..., 1] > -1e-3).all() and (uv[..., 1] < 112 + 1e-3).all()
+    # head's scale rule: (1 + 15 sigmoid(x)) * d * 7.5 / f_x, f_x = 1266 px
+    ratio = fr["scales"].double().reshape(1, 6, 50, 3) / (z[..., None] * 7.5 / 1266.0)
+    assert (ratio > 1).all() and (ratio < 16).all()
+    out = _call(fr, backend="torch")
+    assert out.features.shape == (1, 6, 4, 112, 200) and out.alpha.mean() > 0.3

@@ -14,8 +14,12 @@ checkpointing per pixel block) on one view at 112 x 200. "fwd" renders; "fwd_bwd
 backpropagates ``loss = mean(F * G) + mean(|D - Dt|)`` with dense random ``G`` and ``Dt``
 (a full-size gradient like the training losses'). Each case runs in its own subprocess; memory
 is that process's peak RSS (``ru_maxrss``), reported with the RSS after building the scene
-(torch + inputs) so the renderer's share is ``peak_rss_mb - base_rss_mb``. On CUDA the peak of
-``torch.cuda.max_memory_allocated`` is reported instead.
+(torch + inputs + the loss targets) so the renderer's share is about
+``peak_rss_mb - base_rss_mb``. On CUDA the peak of ``torch.cuda.max_memory_allocated`` is
+reported too. Cases are repeated (``repeats`` per subprocess, ``rounds`` interleaved
+subprocesses) and the minimum wall / CPU time is kept: on a shared machine single timings are
+noisy. On a multi-core CPU the small comparison also runs at one thread (``*_1t``): multi-
+threaded small ops stall when other processes hold the cores.
 """
 
 from __future__ import annotations

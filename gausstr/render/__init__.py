@@ -80,7 +80,8 @@ def rasterize(means: Tensor, quats: Tensor | None, scales: Tensor | None, opacit
         tile_size: tile side in pixels.
         chunk_tiles, chunk_channels, chunk_gaussians: torch backend working-set sizes: tiles per
             chunk, channels composited at once, Gaussians of a tile's list per step
-            (0 = automatic: about 2^20 pixel-Gaussian pairs and 2^22 pixel-channel values).
+            (0 = automatic: steps of at most 256 Gaussians, about 2^22 pixel-Gaussian pairs
+            and 2^23 pixel-channel values per chunk, i.e. tens of MB in float32).
         expected_depth: divide the depth by alpha (clamped to >= 1e-10).
         eps2d: 2D covariance dilation (px^2).
     Returns:

@@ -387,3 +387,18 @@ def test_bench_frame_places_gaussians_in_their_views():
     assert (ratio > 1).all() and (ratio < 16).all()
     out = _call(fr, backend="torch")
     assert out.features.shape == (1, 6, 4, 112, 200) and out.alpha.mean() > 0.3
+
+
+def test_invalid_covariance_is_culled_not_garbage():
+    scene = make_scene(N=20, seed=18)
+    cov = covariance(scene["scales"], scene["quats"])
+    cov[:, ::2] = -cov[:, ::2] * 100  # negative definite: not a covariance
+    x = cov.clone().requires_grad_()
+    out = _call(scene, backend="torch", quats=None, scales=None, covars=x)
+    ok = _call(dict(scene, means=scene["means"][:, 1::2], opacities=scene["opacities"][:, 1::2],
+                    features=scene["features"][:, 1::2]), backend="torch", quats=None,
+               scales=None, covars=cov[:, 1::2])
+    for a, b in zip(out, ok):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    (g,) = torch.autograd.grad(sum(t.sum() for t in out), x)
+    assert torch.isfinite(g).all() and g[:, ::2].abs().max() == 0

@@ -17,8 +17,8 @@ Semantics follow gsplat's classic 3DGS projection (``fully_fused_projection``):
   determinant clamped to >= 1e-10;
 * ``radius = ceil(3.33 * sqrt(lambda_max))`` pixels with
   ``lambda_max = (a+c)/2 + sqrt(max(0.01, ((a+c)/2)^2 - det))`` of ``Sigma2D`` (gsplat's rule);
-  ``radius = 0`` (culled) when the centre's depth is not inside ``(near, far)`` or the
-  ``radius`` box misses the image.
+  ``radius = 0`` (culled) when the centre's depth is not inside ``(near, far)``, the
+  ``radius`` box misses the image, or ``Sigma2D`` is not positive definite (a non-PSD input).
 
 Every tensor output is differentiable (radii are integers); degenerate inputs (zero scales,
 points behind the camera) give finite values and finite gradients.
@@ -131,7 +131,8 @@ def project_gaussians(means: Tensor, covars: Tensor, cam2img: Tensor, cam2ego: T
     c00 = cov2[..., 0, 0]
     c01 = 0.5 * (cov2[..., 0, 1] + cov2[..., 1, 0])
     c11 = cov2[..., 1, 1]
-    det = (c00 * c11 - c01 * c01).clamp_min(1e-10)
+    det_raw = c00 * c11 - c01 * c01
+    det = det_raw.clamp_min(1e-10)
     conics = torch.stack([c11 / det, -c01 / det, c00 / det], dim=-1)
 
     with torch.no_grad():
@@ -139,7 +140,11 @@ def project_gaussians(means: Tensor, covars: Tensor, cam2img: Tensor, cam2ego: T
         lam = b + torch.sqrt(torch.clamp(b * b - det, min=0.01))
         radius = torch.ceil(SIGMA_EXTENT * torch.sqrt(lam))
         inside = ((u + radius > 0) & (u - radius < W) & (v + radius > 0) & (v - radius < H))
-        keep = valid & inside & torch.isfinite(radius) & torch.isfinite(u) & torch.isfinite(v)
+        # a 2D covariance that is not positive definite (only from an invalid, non-PSD 3D
+        # covariance) is culled, as gsplat's kernels do for det <= 0
+        pd = (det_raw > 0) & (c00 > 0)
+        keep = (valid & inside & pd & torch.isfinite(radius) & torch.isfinite(u)
+                & torch.isfinite(v))
         radii = torch.where(keep, radius, torch.zeros_like(radius)).to(torch.int32)
     return Projected(means2d, conics, z, radii, cov2)
 

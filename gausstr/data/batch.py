@@ -18,7 +18,8 @@ class Batch:
         cam2img: ``[B, V, 4, 4]`` intrinsics of the *original* images (pixels).
         cam2ego: ``[B, V, 4, 4]`` camera-to-ego poses (metres).
         img_aug_mat: ``[B, V, 4, 4]`` original -> augmented pixel map (see ``gausstr.geometry``).
-        depth: ``[B, V, H, W]`` metric z-depth targets (metres; 0 = no value).
+        depth: ``[B, V, H, W]`` metric z-depth targets (metres; 0 = no value; values at or
+            beyond ``model.depth_max`` (51.2 m) are sky, which the model learns to leave empty).
         features: ``[B, V, C, h, w]`` VFM patch features (``h = H / patch``), or None when a
             backbone computes them from ``images``.
         images: ``[B, V, 3, H, W]`` RGB in [0, 1], float32, or None.

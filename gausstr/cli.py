@@ -122,7 +122,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="also write the JSON here")
 
     p = subs["convert"]
-    p.add_argument("rest", nargs=argparse.REMAINDER)
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--official", metavar="CKPT", default=None,
+                   help="an official (mmengine) checkpoint to convert to gausstr")
+    g.add_argument("--to-official", metavar="CKPT", default=None,
+                   help="a gausstr checkpoint to export in the official layout")
+    p.add_argument("--out", required=True, help="output checkpoint path")
+    p.add_argument("--preset", default=None,
+                   help="with --official: gausstr_featup | gausstr_talk2dino (or a YAML path)")
+    p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"), default=None,
+                   help="network input size in pixels (default: the preset's)")
+    p.add_argument("--patch-size", type=int, default=None,
+                   help="pixels per feature cell (default: the preset's / the backbone's)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a preset key the shapes cannot tell (repeatable)")
+    p.add_argument("--strict", action="store_true",
+                   help="refuse (instead of ignoring) any non-tensor class in the file")
+    p.add_argument("--no-backbone", action="store_true",
+                   help="with --to-official: leave the DINOv2 weights out")
     return parser
 
 

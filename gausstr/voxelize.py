@@ -33,6 +33,8 @@ keeps its precision far from the origin.
 
 from __future__ import annotations
 
+import bisect
+import math
 from typing import Sequence
 
 import torch
@@ -259,25 +261,192 @@ def _padded(vals: Tensor, n_rows: int, m: int, slot: Tensor, rank: Tensor) -> Te
     return out
 
 
+# ------------------------------------------------------------------------------ forward: blocks
+#
+# The forward pass works on grid *blocks*: ``TY`` consecutive y of one (b, x), all Z, i.e. the
+# ``TY * Z`` voxels ``[b, x, t*TY:(t+1)*TY, :]`` (contiguous in the output). A Gaussian's box
+# meets ``nx * nt`` blocks (its "pieces"; nt tiles of y). Per piece and y the exponent along z is
+#     -0.5 |W delta|^2 = h(y) - (a'(y) + b' k)^2,   h = -0.5 (u0^2 + u1^2),
+#     a' = a / sqrt(2), b' = b / sqrt(2)
+# (u0, u1, a, b as in the column kernel above), and the box is applied by h = -inf for y
+# outside it and b' k = +inf for z outside it (exp gives exactly 0 there). The opacity goes
+# into the right-hand side of the product: a block's voxels get, for all its n pieces at once,
+#     [TY*Z, n] weights @ [n, C + 1] of (o * f, o)   ->   (features numerator, density),
+# a dense batched matmul (blocks batched by piece count, padded to the largest in the batch).
+# Each block is written once; nothing of size [pairs, C] is materialised. The pieces are put in
+# block order by a sort of ~ (pieces) keys, 1/16 of the pairs for Occ3D-sized Gaussians.
+
+_TY = 8  # y extent of a block
+
+
+class _Blocks:
+    """Per-piece terms of all pieces, in block order, plus one padding piece at index P:
+    gp [P+1] Gaussian (M = padding), h [P+1, TY], a [P+1, TY]; per Gaussian kb [M+1, Z] and
+    rhs [M+1, C+1]; per non-empty block (sorted by piece count, descending): ids [U] (block
+    index), first [U] (its first piece), count [U]; and the output block count."""
+
+
+def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx: Tensor,
+                X: int, Y: int, Z: int, voxel_size: float) -> _Blocks:
+    """Build :class:`_Blocks` from params ``[M, 12]`` (see ``_columns``), feats ``[M, C]``,
+    boxes ``i_lo, dims [M, 3]`` and frame index ``bidx [M]``."""
+    dev, dt = params.device, params.dtype
+    TY, s = _TY, float(voxel_size)
+    T = -(-Y // TY)  # y tiles per (b, x)
+    M = params.shape[0]
+    x0, y0, z0 = i_lo.unbind(1)
+    nx, ny, nz = dims.unbind(1)
+    t0 = torch.div(y0, TY, rounding_mode="floor")
+    nt = torch.div(y0 + ny - 1, TY, rounding_mode="floor") - t0 + 1
+    npc = nx * nt  # [M] pieces per Gaussian
+    P = int(npc.sum()) if M else 0
+    gp = torch.repeat_interleave(torch.arange(M, device=dev), npc, output_size=P)
+    # per Gaussian ints, one row gather: first piece, tiles, first block, tile row 0 - y0, ny
+    ints = torch.stack([torch.cumsum(npc, 0) - npc, nt, (bidx * X + x0) * T + t0,
+                        t0 * TY - y0, ny], 1)
+    start, nt_p, base, e0, ny_p = torch.index_select(ints, 0, gp).unbind(1)  # [P] each
+    local = torch.arange(P, device=dev) - start
+    jx = torch.div(local, nt_p, rounding_mode="floor")
+    jt = local - jx * nt_p
+    block, order = torch.sort(base + jx * T + jt, stable=True)  # [P] pieces in block order
+    ids, count = torch.unique_consecutive(block, return_counts=True)
+    first = torch.cumsum(count, 0) - count
+    count, by = torch.sort(count, descending=True, stable=True)
+    ids, first = ids[by], first[by]
+    gp = gp[order]
+    jx, jt, jy0, ny_p = (v[order] for v in (jx, jt, e0 + jt * TY, ny_p))  # jy0: tile row 0
+
+    # per piece the values on its tile's first row are linear in (jx, jt): float64 per-Gaussian
+    # coefficients (offsets from the box's first voxel centre, so no cancellation), one gather
+    p = params.double()
+    w00, w10, w11, w20, w21, w22, cx, cy, cz = p[:, :9].unbind(1)
+    cy0 = cy + s * (t0 * TY - y0).double()  # dy of the first tile's first row
+    coef = torch.stack([w00 * cx, w00 * s,  # u0 = . + . jx
+                        w10 * cx + w11 * cy0, w10 * s, w11 * (s * TY), w11 * s,  # u1
+                        w20 * cx + w21 * cy0 + w22 * cz, w20 * s, w21 * (s * TY), w21 * s], 1)
+    # (the [P]-long axis is kept innermost and contiguous: broadcasting over a short inner
+    # axis is ~10x slower in torch's elementwise kernels)
+    c = torch.index_select(coef, 0, gp).t().contiguous()  # [10, P]
+    jxd, jtd = jx.double(), jt.double()
+    iy = torch.arange(TY, device=dev)[:, None]  # [TY, 1]
+    iyd = iy.double()
+    u0 = c[0] + c[1] * jxd  # [P]
+    u1 = torch.addcmul(c[2] + c[3] * jxd + c[4] * jtd, c[5], iyd)  # [TY, P]
+    a = torch.addcmul(c[6] + c[7] * jxd + c[8] * jtd, c[9], iyd).mul_(_RSQRT2)
+    jy = jy0 + iy  # [TY, P] y - y0
+    h = torch.addcmul(u0 * u0, u1, u1).mul_(-0.5).masked_fill_((jy < 0) | (jy >= ny_p),
+                                                                -math.inf)
+    h_ = torch.full((P + 1, TY), -math.inf, dtype=dt, device=dev)  # last: the padding piece
+    a_ = torch.zeros(P + 1, TY, dtype=dt, device=dev)
+    h_[:P] = h.t()
+    a_[:P] = a.t()
+    h, a = h_, a_
+    # per Gaussian: b' k over the grid's z (+inf outside the box), rhs (o f, o)
+    k = torch.arange(Z, device=dev)[None] - z0[:, None]  # [M, Z]
+    kb = (params[:, 5:6].double() * (s * _RSQRT2)) * k.double()
+    kb = kb.masked_fill((k < 0) | (k >= nz[:, None]), math.inf)
+    kb = torch.cat([kb, kb.new_full((1, Z), math.inf)]).to(dt)
+    o = params[:, 9:10]
+    rhs = torch.cat([torch.cat([feats * o, o], 1), params.new_zeros(1, feats.shape[1] + 1)])
+
+    b = _Blocks()
+    b.gp = torch.cat([gp, gp.new_full((1,), M)])
+    b.h, b.a, b.kb, b.rhs = h, a, kb, rhs
+    b.ids, b.first, b.count = ids, first, count
+    b.P, b.TY, b.T = P, TY, T
+    return b
+
+
+_RSQRT2 = 0.5 ** 0.5
+_FILL = 0.75  # a batch's blocks have at least this fraction of its first's pieces
+_BATCH_BYTES = 8 << 20  # working set per batch (cache-sized), unless memory_cap_mb is lower
+
+
+def _zeros(shape: tuple, like: Tensor, empty: bool = False) -> Tensor:
+    """``torch.zeros(shape)`` (``empty``: ``torch.empty``) like ``like``. A large CPU buffer is
+    allocated by numpy, which asks the kernel for transparent huge pages (madvise): on Linux
+    the first touch of the ~54 MB Occ3D feature grid then costs ~6 ms instead of ~25 ms of
+    4 KiB page faults."""
+    n = math.prod(shape) * like.element_size()
+    if like.device.type == "cpu" and n >= 4 << 20 and like.dtype in (torch.float32,
+                                                                     torch.float64):
+        try:
+            import numpy as np
+        except ImportError:  # optional: plain torch.zeros without it
+            pass
+        else:
+            dt = np.float32 if like.dtype == torch.float32 else np.float64
+            return torch.from_numpy((np.empty if empty else np.zeros)(shape, dt))
+    return like.new_empty(shape) if empty else like.new_zeros(shape)
+
+
+def _empty(shape, like: Tensor) -> Tensor:
+    return _zeros(tuple(shape), like, empty=True)
+
+
+def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int) -> Tensor:
+    """``[n_blocks, TY * Z, C + 1]``: per block, its voxels' (feature numerator, density).
+    Blocks are processed in batches of similar piece count whose working memory (weights,
+    gathered terms, product) stays under ``cap_bytes``; a block with more pieces than fit is
+    split over several batches (partial products added)."""
+    TY, C1 = bl.TY, bl.rhs.shape[1]
+    e = bl.rhs.element_size()
+    out = _zeros((n_blocks, TY * Z, C1), bl.rhs)
+    V = TY * Z
+    per_piece = e * (2 * V + 2 * TY + Z + C1) + 8 * 2  # weights (+ transient), terms, indices
+    per_block = e * 2 * V * C1 + 8 * 3
+    cap_bytes = min(cap_bytes, _BATCH_BYTES)
+    lim = -87.0 if bl.rhs.dtype == torch.float32 else -708.0  # exp(lim): smallest normal
+    floor = math.exp(lim)
+    counts = bl.count.tolist()
+    neg = [-c for c in counts]  # ascending, for bisect
+    U, i = len(counts), 0
+    while i < U:
+        m = counts[i]
+        if per_piece * m + per_block <= cap_bytes:
+            # blocks with at least _FILL * m pieces, as many as the budget holds
+            n_fit = max(1, (cap_bytes - per_block) // (per_piece * m + per_block))
+            j = bisect.bisect_right(neg, -math.ceil(_FILL * m), i)
+            spans = [(i, min(j, i + n_fit), 0, m)]
+        else:  # one block, its pieces over several batches
+            mc = max(1, (cap_bytes - per_block) // per_piece)
+            spans = [(i, i + 1, j, min(m, j + mc)) for j in range(0, m, mc)]
+        for u0, u1, j0, j1 in spans:
+            r = torch.arange(j0, j1, device=out.device)
+            idx = bl.first[u0:u1, None] + r  # [Ub, m] piece (padding: P)
+            idx = torch.where(r < bl.count[u0:u1, None], idx, bl.P)
+            g = bl.gp[idx]  # [Ub, m]
+            # w [Ub, m, TY, Z] = exp(h - (a + kb)^2), in place in one buffer
+            w = torch.add(bl.a[idx].unsqueeze(-1), bl.kb[g].unsqueeze(-2))
+            w.square_()
+            torch.sub(bl.h[idx].unsqueeze(-1), w, out=w)
+            # exp is ~10x slower on arguments below its underflow limit, so clamp there and
+            # subtract the floor: exactly 0 outside the box, elsewhere off by < 2e-38
+            w.clamp_min_(lim).exp_().sub_(floor)
+            prod = torch.bmm(w.view(idx.shape[0], idx.shape[1], V).transpose(1, 2),
+                             bl.rhs[g])  # [Ub, TY*Z, C+1]
+            out.index_add_(0, bl.ids[u0:u1], prod)
+        i = spans[-1][1]
+    return out
+
+
 class _VoxelizeFn(torch.autograd.Function):
+    """(params [M, 12], feats [M, C]) -> (density [B, X, Y, Z], feature numerator
+    [B, X, Y, Z, C]); forward by blocks (:func:`_forward_blocks`), backward by recomputing the
+    z-columns chunk by chunk (``plan``)."""
+
     @staticmethod
-    def forward(ctx, params: Tensor, feats: Tensor, plan: _Plan):
-        dt, dev = params.dtype, params.device
+    def forward(ctx, params: Tensor, feats: Tensor, plan: _Plan, blocks: _Blocks | None,
+                shape: tuple, cap_bytes: int):
+        B, X, Y, Z = shape
         C = feats.shape[1]
-        density = torch.zeros(plan.rows, plan.Z, dtype=dt, device=dev)
-        fnum = torch.zeros(plan.rows, plan.Z, C, dtype=dt, device=dev)
-        for start, end in plan.chunks:
-            g, jx, jy, row = _enumerate(plan, start, end)
-            p, *_, ez = _columns(plan, params, g, jx, jy)
-            dens = ez.mul_(p[:, 9:10])  # [Q, Z]
-            density.index_add_(0, row, dens)
-            if not C:
-                continue
-            for m, urows, cols, slot, rank in _row_buckets(row):
-                n = urows.numel()
-                dp = _padded(dens[cols], n, m, slot, rank)  # [U, m, Z]
-                fp = _padded(feats[g[cols]], n, m, slot, rank)  # [U, m, C]
-                fnum.index_add_(0, urows, torch.einsum("umz,umc->uzc", dp, fp))
+        if blocks is None:  # nothing in the volume
+            density, fnum = params.new_zeros(B, X, Y, Z), params.new_zeros(B, X, Y, Z, C)
+        else:
+            out = _forward_blocks(blocks, B * X * blocks.T, Z, cap_bytes)
+            out = out.view(B, X, blocks.T * blocks.TY, Z, C + 1)[:, :, :Y]  # crop padded y
+            density = out[..., C].contiguous()
+            fnum = out[..., :C]  # a strided view; voxelize() writes the normalised copy
         ctx.plan = plan
         ctx.save_for_backward(params, feats)
         return density, fnum
@@ -293,6 +462,10 @@ class _VoxelizeFn(torch.autograd.Function):
         g_params = torch.zeros_like(params) if need_p else None
         g_feats = torch.zeros_like(feats) if need_f else None
         use_f = C and g_fnum is not None
+        if g_density is not None:
+            g_density = g_density.reshape(plan.rows, plan.Z)
+        if use_f:
+            g_fnum = g_fnum.reshape(plan.rows, plan.Z, C)
         for start, end in plan.chunks:
             g, jx, jy, row = _enumerate(plan, start, end)
             p, dx, dy, u0, u1, t, k, ez = _columns(plan, params, g, jx, jy)
@@ -329,7 +502,7 @@ class _VoxelizeFn(torch.autograd.Function):
                 gu1 * p[:, 2] + g_a * p[:, 4],
                 g_a * p[:, 5], g_o], 1)
             g_params[:, :10].index_add_(0, g, vals)  # z0, nz: no gradient
-        return g_params, g_feats, None
+        return g_params, g_feats, None, None, None, None
 
 
 # ------------------------------------------------------------------------------ public API
@@ -433,14 +606,15 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
     plan = _Plan(torch.cumsum(ncols, 0) - ncols, ncols, dims[:, 1], rowbase, i_lo[:, 2],
                  dims[:, 2], chunks, float(voxel_size), B * X * Y, Y, Z)
 
-    density, fnum = _VoxelizeFn.apply(params, feats, plan)
-    density = density.view(B, X, Y, Z)
+    blocks = (_block_plan(params.detach(), feats.detach(), i_lo, dims, bidx, X, Y, Z,
+                          float(voxel_size)) if M else None)
+    density, fnum = _VoxelizeFn.apply(params, feats, plan, blocks, (B, X, Y, Z),
+                                      int(memory_cap_mb * 2**20))
     if not C:
         return density, None
-    fnum = fnum.view(B, X, Y, Z, C)
     ok = density >= eps
     inv = torch.where(ok, 1.0 / torch.where(ok, density, 1.0), torch.zeros((), dtype=dt,
                                                                              device=dev))
     if fnum.requires_grad:
         return density, fnum * inv[..., None]
-    return density, fnum.mul_(inv[..., None])  # no autograd graph: reuse the buffer
+    return density, torch.mul(fnum, inv[..., None], out=_empty(fnum.shape, fnum))

@@ -19,6 +19,7 @@ average is recorded because on a shared machine it dominates the wall times.
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import math
 import os
@@ -131,9 +132,12 @@ class _PeakRSS:
         return False
 
 
-def _measure(fn, device, repeats):
-    """(best wall time s, peak memory MiB above the start, output of the last run, best
-    process CPU time s)."""
+def _measure(fn, device, repeats, memory=False):
+    """(best wall time s, peak memory MiB above the start (None unless ``memory``), output of
+    the last run, best process CPU time s). The CPU memory sampler is a Python thread that
+    wakes every 2 ms and takes the GIL, so it is off for the timed runs (it slowed both
+    implementations on the shared 2-core machine); memory is measured separately, in a fresh
+    process (:func:`_child_peak`)."""
     gc.collect()
     cuda = device.startswith("cuda")
     if cuda:
@@ -141,7 +145,7 @@ def _measure(fn, device, repeats):
         torch.cuda.reset_peak_memory_stats()
         base = torch.cuda.memory_allocated()
     best, best_cpu, out = math.inf, math.inf, None
-    with _PeakRSS() as rss:
+    with (_PeakRSS() if memory and not cuda else contextlib.nullcontext()) as rss:
         for _ in range(repeats):
             out = None
             if cuda:
@@ -152,7 +156,8 @@ def _measure(fn, device, repeats):
                 torch.cuda.synchronize()
             best = min(best, time.perf_counter() - t0)
             best_cpu = min(best_cpu, time.process_time() - c0)
-    mem = (torch.cuda.max_memory_allocated() - base) / 2**20 if cuda else rss.mb
+    mem = ((torch.cuda.max_memory_allocated() - base) / 2**20 if cuda
+           else rss.mb if memory else None)
     return best, mem, out, best_cpu
 
 
@@ -191,7 +196,7 @@ def _child_main(method, n, scale_range, cap, device):
         return d, f
 
     gc.collect()
-    _, mem, _, _ = _measure(fn, device, 1)
+    _, mem, _, _ = _measure(fn, device, 1, memory=True)
     return {"peak_mb": round(mem, 1)}
 
 

@@ -119,7 +119,7 @@ class DataConfig:
     """Where the data lives and how images are augmented (``gausstr.data``)."""
 
     index: str = "data/demo"  # index directory written by `gausstr synth` / `gausstr prepare`
-    dataroot: str = ""  # base of relative image paths ("" -> the index directory)
+    dataroot: str = ""  # base of the index's relative paths ("" -> the index's own dataroot)
     occ_root: str = ""  # Occ3D gts/ ("" -> paths as written in the index)
     depth_dir: str = ""  # per-image depth .npy ("" -> the index's own)
     feature_dir: str = ""  # per-image feature .npy ("" -> the index's own)
@@ -130,6 +130,9 @@ class DataConfig:
     resize: float = 0.56  # resize factor of the original image before the crop
     random_crop: bool = True  # random horizontal crop offset in training (centred at test)
     flip: bool = False
+    # neighbouring frames to load with each sample, as offsets in the scene (e.g. [-1, 1]);
+    # images + poses relative to the key frame land in Batch.meta[i]["adjacent"]
+    adjacent: list = field(default_factory=list)
     batch_size: int = 1  # frames per process
     num_workers: int = 0
 

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..classes import OCC3D_SHAPE
 from ..errors import GausstrError
 from .batch import Batch
 from .index import load_index, read_index_meta, resolve
@@ -139,7 +140,9 @@ class OccDataset(torch.utils.data.Dataset):
         self.train = bool(train)
         self.require_occ = (not train) if require_occ is None else bool(require_occ)
         self.load_images = load_images
-        self.root = Path(d.dataroot) if d.dataroot else self.index_dir
+        self.dataroot = Path(d.dataroot) if d.dataroot else None  # overrides the index's root
+        self._by_token = {s["token"]: i for i, s in enumerate(self.samples)}
+        self.adjacent = [int(o) for o in (getattr(d, "adjacent", None) or [])]
         self.out_size = (int(d.image_size[0]), int(d.image_size[1]))
         self.patch = int(cfg.model.patch_size)
         self.load_features = cfg.model.feature_source == "precomputed"
@@ -150,22 +153,26 @@ class OccDataset(torch.utils.data.Dataset):
         return len(self.samples)
 
     # paths ---------------------------------------------------------------------------------
-    def _image_path(self, cam) -> Path:
-        return resolve(self.root, cam["image_path"])
+    def _root(self, s) -> Path:
+        """Base of the relative paths of sample ``s``: ``data.dataroot``, else the index's."""
+        return self.dataroot or Path(s.get("root") or self.index_dir)
+
+    def _image_path(self, cam, root: Path) -> Path:
+        return resolve(root, cam["image_path"])
 
     def _stem(self, cam) -> str:
         return Path(cam["image_path"]).stem
 
-    def _depth_path(self, cam) -> Path:
+    def _depth_path(self, cam, root: Path) -> Path:
         d = self.cfg.data
         if d.depth_dir:
             return Path(d.depth_dir) / f"{self._stem(cam)}.npy"
         if not cam.get("depth_path"):
             raise GausstrError(f"the sample index {self.index_dir} has no depth_path for camera "
                                f"{cam.get('name')}; set data.depth_dir")
-        return resolve(self.index_dir, cam["depth_path"])
+        return resolve(root, cam["depth_path"])
 
-    def _feature_path(self, cam) -> Path:
+    def _feature_path(self, cam, root: Path) -> Path:
         d = self.cfg.data
         if d.feature_dir:
             return Path(d.feature_dir) / f"{self._stem(cam)}.npy"
@@ -173,37 +180,45 @@ class OccDataset(torch.utils.data.Dataset):
             raise GausstrError(f"the sample index {self.index_dir} has no feature_path for "
                                f"camera {cam.get('name')}; set data.feature_dir or "
                                f"model.feature_source: dinov2")
-        return resolve(self.index_dir, cam["feature_path"])
+        return resolve(root, cam["feature_path"])
 
     def _occ_path(self, s) -> Path:
         d = self.cfg.data
         if d.occ_root:
             return Path(d.occ_root) / s["scene_name"] / s["token"] / "labels.npz"
-        return resolve(self.index_dir, s["occ_path"])
+        return resolve(self._root(s), s["occ_path"])
 
     # loading -------------------------------------------------------------------------------
-    def _view(self, cam):
+    def _view(self, cam, root: Path, aug=None, maps: bool = True):
+        """One camera: image, depth, features, seg through one augmentation. ``aug``: reuse
+        ``(crop_x, flip)`` (adjacent frames); ``maps=False``: the image only."""
         from PIL import Image
 
         d = self.cfg.data
-        ipath = self._image_path(cam)
+        ipath = self._image_path(cam, root)
         img = None
         if self.load_images or "image_size" not in cam:
             if not ipath.is_file():
-                raise _missing("image", ipath, self._hint)
+                where = (f"data.dataroot={self.dataroot}" if self.dataroot
+                         else f"the index's dataroot {root}")
+                raise _missing("image", ipath, f"image paths are relative to {where}; "
+                                               f"{self._hint}")
             img = Image.open(ipath)
             W0, H0 = img.size
         else:
             H0, W0 = cam["image_size"]
         H, W = self.out_size
         newW = max(1, int(round(W0 * d.resize)))
-        if self.train and d.random_crop and newW > W:
-            crop_x = int(torch.randint(0, newW - W + 1, ()).item())
+        if aug is not None:
+            crop_x, flip = aug
         else:
-            crop_x = None
-        flip = bool(self.train and d.flip and torch.rand(()).item() < 0.5)
+            if self.train and d.random_crop and newW > W:
+                crop_x = int(torch.randint(0, newW - W + 1, ()).item())
+            else:
+                crop_x = None
+            flip = bool(self.train and d.flip and torch.rand(()).item() < 0.5)
         A, (newW, newH), (x0, y0) = augmentation_matrix((H0, W0), d.resize, (H, W), crop_x, flip)
-        out = {"img_aug_mat": A}
+        out = {"img_aug_mat": A, "aug": (crop_x, flip)}
         if self.load_images:
             im = img.convert("RGB")
             if (newW, newH) != (W0, H0):
@@ -212,9 +227,12 @@ class OccDataset(torch.utils.data.Dataset):
             if flip:
                 im = im.transpose(Image.FLIP_LEFT_RIGHT)
             out["image"] = np.asarray(im, dtype=np.float32).transpose(2, 0, 1) / 255.0
-        dpath = self._depth_path(cam)
+        if not maps:
+            return out
+        dpath = self._depth_path(cam, root)
         if not dpath.is_file():
-            raise _missing("depth", dpath, self._hint)
+            raise _missing("depth", dpath,
+                           f"(the depth map of image {ipath.name}); {self._hint}")
         depth = np.load(dpath).astype(np.float32)
         if depth.ndim == 3:
             depth = depth[0]
@@ -223,12 +241,19 @@ class OccDataset(torch.utils.data.Dataset):
                                f"image is {H0}x{W0}")
         out["depth"] = _nearest(depth, A, (H, W))
         if self.load_features:
-            fpath = self._feature_path(cam)
+            fpath = self._feature_path(cam, root)
             if not fpath.is_file():
-                raise _missing("feature", fpath, self._hint)
+                raise _missing("feature", fpath,
+                               f"(the feature map of image {ipath.name}); {self._hint}")
             feat = np.load(fpath)
             if feat.ndim != 3:
                 raise GausstrError(f"feature map {fpath} must be [C, h, w], got {feat.shape}")
+            want = int(self.cfg.model.feature_dim)
+            if feat.shape[0] != want:
+                raise GausstrError(f"feature map {fpath} has width (channels) {feat.shape[0]} but "
+                                   f"the config's model.feature_dim is {want}; point "
+                                   f"data.feature_dir at features of the preset's VFM or set "
+                                   f"model.feature_dim={feat.shape[0]}")
             _, h0, w0 = feat.shape
             stride = tuple(cam.get("feature_stride") or (W0 / w0, H0 / h0))
             origin = tuple(cam.get("feature_origin") or (0.0, 0.0))
@@ -246,9 +271,41 @@ class OccDataset(torch.utils.data.Dataset):
             out["seg"] = _nearest(seg, A, (H, W))
         return out
 
+    def _adjacent(self, s, views) -> dict:
+        """Neighbouring frames (``data.adjacent`` offsets, e.g. ``[-1, 1]``) of sample ``s``:
+        images through the key views' augmentation and camera poses relative to the key frame's
+        ego (``cam2key [T, V, 4, 4]`` = inv(key ego2global) @ ego2global(cam) @ cam2ego). At a
+        scene end (or when the neighbour is not in this split) the key frame stands in
+        (``valid`` False)."""
+        key_e2g = np.asarray(s.get("ego2global", s.get("lidar_ego2global")), dtype=np.float64)
+        g2key = np.linalg.inv(key_e2g)
+        toks, valid, imgs, c2k = [], [], [], []
+        for off in self.adjacent:
+            cur, ok = s, True
+            for _ in range(abs(off)):
+                nxt = cur.get("prev" if off < 0 else "next", "")
+                if not nxt or nxt not in self._by_token:
+                    ok = False
+                    break
+                cur = self.samples[self._by_token[nxt]]
+            cur = cur if ok else s
+            toks.append(cur["token"])
+            valid.append(ok)
+            root = self._root(cur)
+            vv = [self._view(c, root, aug=v["aug"], maps=False) for c, v in zip(cur["cams"], views)]
+            if self.load_images:
+                imgs.append(np.stack([v["image"] for v in vv]))
+            c2k.append(np.stack([g2key @ np.asarray(c["ego2global"]) @ np.asarray(c["cam2ego"])
+                                 for c in cur["cams"]]))
+        return {"offsets": list(self.adjacent), "tokens": toks,
+                "valid": torch.tensor(valid),
+                "images": torch.as_tensor(np.stack(imgs)) if imgs else None,
+                "cam2key": torch.as_tensor(np.stack(c2k), dtype=torch.float32)}
+
     def __getitem__(self, i: int) -> dict:
         s = self.samples[i]
-        views = [self._view(c) for c in s["cams"]]
+        root = self._root(s)
+        views = [self._view(c, root) for c in s["cams"]]
         K = np.zeros((len(views), 4, 4))
         for v, c in enumerate(s["cams"]):
             K[v, :3, :3] = c["cam2img"]
@@ -273,11 +330,22 @@ class OccDataset(torch.utils.data.Dataset):
                      "split": self.split, "ego2global": s.get("ego2global"),
                      "lidar2ego": s.get("lidar2ego"),
                      "lidar_ego2global": s.get("lidar_ego2global"),
-                     "cam_names": [c.get("name", "") for c in s["cams"]]},
+                     "cam_names": [c.get("name", "") for c in s["cams"]],
+                     "prev": s.get("prev", ""), "next": s.get("next", "")},
         }
+        if self.adjacent:
+            item["meta"]["adjacent"] = self._adjacent(s, views)
         opath = self._occ_path(s)
         if opath.is_file():
             with np.load(opath) as z:
+                if "semantics" not in z.files:
+                    raise GausstrError(f"Occ3D labels {opath} have no 'semantics' array (it has: "
+                                       f"{', '.join(z.files)})")
+                for key in ("semantics", "mask_camera", "mask_lidar"):
+                    if key in z.files and z[key].shape != OCC3D_SHAPE:
+                        raise GausstrError(f"Occ3D labels {opath}: '{key}' has shape "
+                                           f"{tuple(z[key].shape)}, expected {OCC3D_SHAPE} "
+                                           f"(x, y, z); is data.occ_root the Occ3D-nuScenes gts/?")
                 item["occ"] = torch.as_tensor(z["semantics"].astype(np.uint8))
                 if "mask_camera" in z.files:
                     item["mask_camera"] = torch.as_tensor(z["mask_camera"].astype(bool))

@@ -18,9 +18,15 @@ A sample::
                "image_size": [H, W], "feature_stride": [sx, sy], "feature_origin": [u0, v0],
                "depth_gt_path", "semantic_path", "timestamp"}, ... 6 cameras]}
 
-Matrices are nested lists (metres, pixels); all paths are relative to ``DIR`` (a path may also
-be absolute). ``DIR/prototypes.pt`` holds the dataset's text prototypes (``gausstr.vocab``'s
-format).
+Matrices are nested lists (metres, pixels). Paths are absolute or relative to the index's
+*dataroot*: the top-level ``"dataroot"`` of ``index.json`` when present (absolute, or relative to
+``DIR``; ``gausstr prepare nuscenes`` records the nuScenes root there, so ``image_path`` is e.g.
+``samples/CAM_FRONT/<name>.jpg`` and ``occ_path`` ``gts/<scene>/<token>/labels.npz``), else ``DIR``
+itself (the synthetic world). ``depth_path`` / ``feature_path`` may be ``null``: the dataset then
+takes ``<data.depth_dir | data.feature_dir>/<image stem>.npy`` (the reference's convention).
+A nuScenes sample also carries ``prev`` / ``next`` (neighbouring sample tokens of its scene,
+``""`` at the ends) and ``scene_frames``. ``DIR/prototypes.pt`` holds the dataset's text
+prototypes (``gausstr.vocab``'s format; a nuScenes index has none: use ``vocab.prototypes``).
 """
 
 from __future__ import annotations
@@ -73,7 +79,7 @@ def resolve(index_dir, path: str) -> Path:
     return p if p.is_absolute() else Path(index_dir) / p
 
 
-def _convert(sample: dict, index_dir: Path, split: str, where: Path) -> dict:
+def _convert(sample: dict, index_dir: Path, split: str, where: Path, root: Path) -> dict:
     s = dict(sample)
     for key in ("token", "occ_path", "cams"):
         if key not in s:
@@ -97,6 +103,9 @@ def _convert(sample: dict, index_dir: Path, split: str, where: Path) -> dict:
         s["lidar_ego2global"] = s["ego2global"]
     s["split"] = split
     s["index_dir"] = str(index_dir.resolve())
+    s["root"] = str(root)
+    s.setdefault("prev", "")
+    s.setdefault("next", "")
     return s
 
 
@@ -107,8 +116,8 @@ def load_index(index_dir, split: str) -> list[dict]:
         list of sample dicts (see the module docstring) with matrices as float64 numpy arrays
         (``ego2global``, ``lidar2ego``, ``lidar_ego2global`` ``[4, 4]``; per camera ``cam2img``
         ``[3, 3]``, ``cam2ego`` ``[4, 4]``, ``ego2global`` ``[4, 4]``), paths as written
-        (relative to ``index_dir``: use :func:`resolve`), plus ``"split"`` and ``"index_dir"``
-        (absolute).
+        (relative to the index's dataroot: ``resolve(sample["root"], path)``), plus ``"split"``,
+        ``"index_dir"`` and ``"root"`` (the dataroot the relative paths start from; absolute).
     Raises:
         GausstrError: the directory, the index or the split is missing or malformed.
     """
@@ -117,6 +126,7 @@ def load_index(index_dir, split: str) -> list[dict]:
         raise GausstrError(f"sample index directory {index_dir} does not exist; "
                            f"{_hint(index_dir)}")
     main = index_dir / "index.json"
+    root = index_dir.resolve()
     per_split = index_dir / f"{split}.json"
     if main.is_file():
         data = _read_json(main)
@@ -128,6 +138,8 @@ def load_index(index_dir, split: str) -> list[dict]:
                                f"{', '.join(sorted(splits)) or 'none'}); choose one with "
                                f"data.train_split / data.val_split or --split")
         samples, where = splits[split], main
+        if data.get("dataroot"):
+            root = resolve(index_dir, data["dataroot"]).resolve()
     elif per_split.is_file():
         data = _read_json(per_split)
         samples = data.get("samples") if isinstance(data, dict) else data
@@ -139,4 +151,4 @@ def load_index(index_dir, split: str) -> list[dict]:
         raise GausstrError(f"no sample index for split '{split}' in {index_dir} (neither "
                            f"index.json nor {split}.json; found: {', '.join(have) or 'nothing'})"
                            f"; {_hint(index_dir)}")
-    return [_convert(s, index_dir, split, where) for s in samples]
+    return [_convert(s, index_dir, split, where, root) for s in samples]

@@ -30,8 +30,15 @@ import argparse
 import numpy as np
 
 from ..errors import GausstrError
-from .common import (add_common_args, autocast, load_model, pick_device, prepare_items, report,
-                     run_images)
+from .common import (
+    add_common_args,
+    autocast,
+    load_model,
+    pick_device,
+    prepare_items,
+    report,
+    run_images,
+)
 
 __all__ = ["main", "metric3d_geometry", "preprocess", "postprocess", "INPUT_SIZE",
            "CANONICAL_FOCAL", "MEAN", "STD"]
@@ -94,7 +101,7 @@ def postprocess(pred, geo, sizes, fx) -> list[np.ndarray]:
     if pred.ndim == 3:
         pred = pred[:, None]
     out = []
-    for k, ((scale, (nh, nw), (t, b, left, r)), (h, w)) in enumerate(zip(geo, sizes)):
+    for k, ((scale, (nh, nw), (t, _b, left, _r)), (h, w)) in enumerate(zip(geo, sizes)):
         d = pred[k:k + 1, :1, t:t + nh, left:left + nw].float()
         if (nh, nw) != (h, w):
             d = F.interpolate(d, size=(h, w), mode="bilinear", align_corners=False)

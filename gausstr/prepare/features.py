@@ -36,8 +36,15 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import GausstrError
-from .common import (add_common_args, autocast, load_model, pick_device, prepare_items, report,
-                     run_images)
+from .common import (
+    add_common_args,
+    autocast,
+    load_model,
+    pick_device,
+    prepare_items,
+    report,
+    run_images,
+)
 
 __all__ = ["main", "augment", "NORMS"]
 

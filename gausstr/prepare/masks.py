@@ -24,8 +24,15 @@ import argparse
 import numpy as np
 
 from ..errors import GausstrError
-from .common import (add_common_args, autocast, load_model, pick_device, prepare_items, report,
-                     run_images)
+from .common import (
+    add_common_args,
+    autocast,
+    load_model,
+    pick_device,
+    prepare_items,
+    report,
+    run_images,
+)
 
 __all__ = ["main", "to_uint8_labels"]
 

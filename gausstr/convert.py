@@ -59,7 +59,7 @@ _ALLOWED = {
     ("torch._utils", "_rebuild_tensor"), ("torch._utils", "_rebuild_tensor_v2"),
     ("torch._utils", "_rebuild_tensor_v3"), ("torch._utils", "_rebuild_parameter"),
     ("torch._utils", "_rebuild_parameter_with_state"), ("torch", "Size"), ("torch", "device"),
-    ("torch.nn.parameter", "Parameter"),
+    ("torch.nn.parameter", "Parameter"), ("_codecs", "encode"),  # protocol-2 bytes
 }
 _TORCH_DTYPES = {name for name in dir(torch) if isinstance(getattr(torch, name, None), torch.dtype)}
 

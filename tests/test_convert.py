@@ -121,6 +121,12 @@ def test_restricted_reader_never_imports_or_runs_foreign_code(tmp_path):
     sd, info = read_official(evil)
     assert not marker.exists() and isinstance(info["meta"]["x"], Opaque)
     assert info["meta"]["x"].args == (f"touch {marker}",)
+    # the legacy (non-zip) torch format reads the same way
+    legacy = tmp_path / "legacy.pth"
+    torch.save({"meta": {"s": np.float64(1.0)}, "state_dict": {"a": torch.nn.Parameter(
+        torch.ones(2))}}, legacy, _use_new_zipfile_serialization=False)
+    sd, info = read_official(legacy)
+    assert torch.equal(sd["a"], torch.ones(2)) and isinstance(info["meta"]["s"], Opaque)
     # and a plain pickle (not a torch file) is refused cleanly
     bad = tmp_path / "bad.pth"
     bad.write_bytes(pickle.dumps([1, 2]))
@@ -181,6 +187,16 @@ def test_talk2dino_with_and_without_its_dinov2_backbone(tmp_path):
     batch = synthetic_batch(cfg, batch_size=1, num_views=2)
     pred = model.predict(batch, protos, prompts=prompts)
     assert pred.semantics.shape == (1, 200, 200, 16)
+    # and back: the official layout (backbone.* hub keys) round-trips exactly
+    obj = to_official(model, prototypes=protos, prompts=prompts)
+    assert set(obj["state_dict"]) == set(full)
+    back, _, bprotos, _ = from_official(obj, "gausstr_talk2dino", input_size=(28, 56))
+    assert all(torch.equal(v, back.state_dict()[k]) for k, v in model.state_dict().items())
+    assert torch.equal(bprotos, protos)
+    # --strict refuses the foreign classes
+    strict = main(["convert", "--official", str(tmp_path / "official.pth"), "--preset",
+                   "gausstr_talk2dino", "--strict", "--out", str(tmp_path / "x.pt")])
+    assert strict == 2 and not (tmp_path / "x.pt").exists()
     # a backbone in a FeatUp preset is a user error
     with pytest.raises(GausstrError, match="gausstr_talk2dino"):
         from_official(full, "gausstr_featup")

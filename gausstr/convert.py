@@ -341,6 +341,10 @@ def infer_model_config(sd: dict, cfg: Config, input_size=None, patch_size=None) 
         if len(hw) != 2:
             raise GausstrError(f"input_size must be (H, W), got {input_size!r}")
         put(cfg.data, "image_size", hw, "input_size option")
+    H, W = cfg.data.image_size
+    if H % m.patch_size or W % m.patch_size:
+        raise GausstrError(f"input size {H}x{W} is not a multiple of the patch size "
+                           f"{m.patch_size}; pass --input-size / --patch-size that fit")
     # the official forward: the head's second regression, self-attention within each view
     put(m, "reapply_regression", True, "official head")
     put(m, "global_self_attention", False, "official decoder: per-view self-attention")
@@ -431,7 +435,7 @@ def from_official(path_or_state_dict, preset=None, input_size=None, patch_size=N
     if preset is None:
         stored = meta.get("gausstr_config")
         if not isinstance(stored, dict):
-            raise GausstrError(f"{info['where']}: give the preset (gausstr_featup or "
+            raise GausstrError(f"{info['where']}: give the preset (--preset gausstr_featup or "
                                "gausstr_talk2dino): the checkpoint does not say its config")
         from .config import _apply_override
 
@@ -570,14 +574,11 @@ def cli_convert(args) -> int:
     """``gausstr convert --official CKPT --preset P --out OUT [--input-size H W]
     [--patch-size N] [--set K=V]`` or ``gausstr convert --to-official CKPT --out OUT``."""
     if args.official:
-        if not args.preset:
-            raise GausstrError("--official needs --preset gausstr_featup|gausstr_talk2dino "
-                               "(the architecture the shapes cannot tell)")
         path, info = convert_official(args.official, args.preset, args.out,
                                       input_size=args.input_size, patch_size=args.patch_size,
                                       overrides=args.overrides or [],
                                       unknown="refuse" if args.strict else "placeholder")
-        print(f"converted {args.official} -> {path} (preset {args.preset}; "
+        print(f"converted {args.official} -> {path} (preset {args.preset or 'stored'}; "
               f"{'with' if info['includes_backbone'] else 'without'} DINOv2 backbone)")
         for n in info["notes"]:
             print(f"  {n}")

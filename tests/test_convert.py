@@ -264,3 +264,5 @@ def test_round_trip_through_the_official_layout(tmp_path):
     assert all(torch.equal(v, m3.state_dict()[k]) for k, v in m2.state_dict().items())
     with pytest.raises(GausstrError, match="preset"):
         from_official(obj["state_dict"])
+    with pytest.raises(GausstrError, match="multiple of the patch size"):
+        from_official(obj, input_size=(30, 64))

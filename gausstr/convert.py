@@ -522,11 +522,16 @@ def to_official(source, out=None, prototypes: Tensor | None = None, prompts=None
         inc = bool(read_checkpoint(source).get("includes_backbone", True))
         prototypes = protos if prototypes is None else prototypes
         prompts = prm if prompts is None else prompts
+        if prototypes is None:  # an engine training state: its config's / dataset's
+            from .engine.common import find_prototypes
+
+            prototypes, prompts, _ = find_prototypes(cfg)
     else:
         model, cfg, inc = source, source.cfg, True
     if prototypes is None:
         raise GausstrError("the official layout needs the text prototypes (text_proto_embeds): "
-                           "the checkpoint has none; give prototypes [K, C]")
+                           "the checkpoint has none (nor has vocab.prototypes / the index's "
+                           "prototypes.pt); give prototypes [K, C]")
     prototypes = torch.as_tensor(prototypes).detach().float().cpu()
     if prompts is not None:
         names = [str(p).strip().lower() for p in prompts]

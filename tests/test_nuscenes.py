@@ -368,7 +368,9 @@ def test_augmentation_keeps_image_content(nus, resize, size, train):
 def test_dataset_batch_feeds_the_featup_model(nus):
     from gausstr.model import build_model
 
-    cfg = _cfg(nus, "gausstr_featup", "data.image_size=[96,176]", "model.num_queries=8",
+    # the FeatUp preset (512-d features, patch 16, seg head) at reduced width and size
+    cfg = _cfg(nus, "gausstr_featup", "data.image_size=[48,96]", "model.num_queries=8",
+               "model.embed_dim=32", "model.ffn_dim=64", "model.pca_dim=16",
                "data.adjacent=[-1,1]")
     ds = OccDataset(cfg, "train", train=True)
     item = ds[1]
@@ -378,7 +380,7 @@ def test_dataset_batch_feeds_the_featup_model(nus):
     # adjacent frames: camera poses relative to the key frame's ego, computed here
     adj = batch.meta[0]["adjacent"]
     assert adj["tokens"] == ["scene-0061_s0", "scene-0061_s2"] and adj["valid"].all()
-    assert adj["images"].shape == (2, 6, 3, 96, 176)
+    assert adj["images"].shape == (2, 6, 3, 48, 96)
     key = ds.samples[1]
     for t, tok in enumerate(adj["tokens"]):
         s = ds.samples[ds._by_token[tok]]

@@ -263,3 +263,8 @@ def write_json(path: str | os.PathLike, results: dict) -> Path:
     tmp.write_text(json.dumps(_jsonable(results), indent=2, allow_nan=False) + "\n")
     os.replace(tmp, path)
     return path
+
+
+from .ray_iou import RayIoU  # noqa: E402  (RayIoU lives in gausstr.ray_iou; exported here)
+
+__all__ += ["RayIoU"]

@@ -7,6 +7,9 @@
   with or without ground truth.
 - :func:`score_predictions` scores any method's saved ``<token>.npz`` against Occ3D labels.
 
+With ``ray_iou=True`` (``gausstr eval --ray-iou``) each also reports SparseOcc's RayIoU
+(``gausstr.ray_iou``; origins from the sample index's lidar poses) beside mIoU.
+
 Every file is written atomically (temporary name + rename): an interrupted run leaves complete
 prediction files and no metric file.
 """
@@ -128,9 +131,11 @@ def _eval_cfg(cfg: Config, index: str | None) -> Config:
 
 
 def _run_split(cfg: Config, split: str, method, dev: torch.device, metric: OccupancyMetric | None,
-               save_pred: str | None, progress: bool, desc: str, need_gt: bool) -> int:
+               save_pred: str | None, progress: bool, desc: str, need_gt: bool,
+               ray_metric=None, ray_origins: dict | None = None) -> int:
     """Run ``method(batch) -> [B, X, Y, Z]`` over this rank's share of ``split``; returns the
-    number of frames done by this rank."""
+    number of frames done by this rank. ``ray_metric`` (a ``RayIoU``) is updated too, with the
+    origins ``ray_origins[token]``."""
     check_index(cfg)
     ds = open_dataset(cfg, split, train=False, require_occ=need_gt)
     collate = data_api()[1]
@@ -159,6 +164,8 @@ def _run_split(cfg: Config, split: str, method, dev: torch.device, metric: Occup
                 if metric is not None:
                     metric.update(sem, batch.occ, mask_camera=batch.mask_camera,
                                   mask_lidar=batch.mask_lidar)
+                if ray_metric is not None:
+                    ray_metric.update(sem, batch.occ, [ray_origins[t] for t in batch.tokens])
                 if save_pred is not None:
                     for t, s in zip(batch.tokens, sem):
                         save_prediction(save_pred, t, s)
@@ -214,7 +221,7 @@ def evaluate(cfg: Config | None = None, checkpoint: str | os.PathLike | None = N
              gt_root: str | os.PathLike | None = None, index: str | None = None,
              split: str | None = None, save_pred: str | os.PathLike | None = None,
              mask: str | None = None, out: str | os.PathLike | None = None,
-             device: str | None = None, progress: bool = True) -> dict:
+             device: str | None = None, progress: bool = True, ray_iou: bool = False) -> dict:
     """Occ3D metric of one method over a split; exactly one of ``checkpoint``, ``baseline``
     (``"free"`` | ``"unproject"``) or ``pred_dir`` (saved ``<token>.npz``).
 
@@ -224,8 +231,11 @@ def evaluate(cfg: Config | None = None, checkpoint: str | os.PathLike | None = N
         save_pred: also write each frame's prediction ``<token>.npz`` here.
         mask: ``camera`` | ``lidar`` | ``both`` | ``none`` (default ``cfg.eval.mask``).
         out: write the result as JSON here (atomically).
+        ray_iou: also compute RayIoU (``gausstr.ray_iou.RayIoU``; needs the index's poses).
     Returns:
-        ``OccupancyMetric.compute()``'s dict (percent) plus ``method``, ``split``, ``index``.
+        ``OccupancyMetric.compute()``'s dict (percent) plus ``method``, ``split``, ``index``;
+        with ``ray_iou``: ``ray_iou``, ``ray_iou@1``, ``ray_iou@2``, ``ray_iou@4`` (percent)
+        and ``ray`` (``RayIoU.compute()``'s full dict, per class included).
     """
     chosen = [x is not None for x in (checkpoint, baseline, pred_dir)]
     if sum(chosen) != 1:
@@ -237,7 +247,7 @@ def evaluate(cfg: Config | None = None, checkpoint: str | os.PathLike | None = N
                                                 gt_root is None else None),
                                 split=split or (c.data.val_split if c is not None else None),
                                 mask=mask or (c.eval.mask if c is not None else "camera"),
-                                progress=progress)
+                                progress=progress, ray_iou=ray_iou, device=device)
         if out is not None and D.info().is_main:
             write_json(out, res)
         return res
@@ -261,11 +271,14 @@ def evaluate(cfg: Config | None = None, checkpoint: str | os.PathLike | None = N
             name = f"baseline: {baseline}"
         split = split or cfg.data.val_split
         metric = OccupancyMetric(mask or cfg.eval.mask)
+        ray, origins = _ray_setup(cfg.data.index, split, dev) if ray_iou else (None, None)
         _run_split(cfg, split, method, dev, metric,
                    str(save_pred) if save_pred is not None else None, progress,
-                   f"eval {name}", need_gt=True)
+                   f"eval {name}", need_gt=True, ray_metric=ray, ray_origins=origins)
         metric.all_reduce()
         res = metric.compute()
+        if ray is not None:
+            _add_ray(res, ray.all_reduce())
         res.update(method=name, split=split, index=str(cfg.data.index),
                    checkpoint=str(checkpoint) if checkpoint is not None else None)
         if out is not None and D.info().is_main:
@@ -314,19 +327,37 @@ def predict(checkpoint: str | os.PathLike, index: str | os.PathLike, split: str 
 # scoring saved predictions
 
 
+def _ray_setup(index, split: str, dev: torch.device):
+    """A ``RayIoU`` casting on ``dev`` and the ray origins of every sample of ``split``."""
+    from ..data import load_index
+    from ..ray_iou import RayIoU, split_ray_origins
+
+    return RayIoU(device=dev), split_ray_origins(load_index(index, split))
+
+
+def _add_ray(res: dict, ray) -> dict:
+    r = ray.compute()
+    for k in ("ray_iou", "ray_iou@1", "ray_iou@2", "ray_iou@4"):
+        res[k] = r[k]
+    res["ray"] = r
+    return res
+
+
 def _gt_by_token(gt_root: Path) -> dict[str, Path]:
     return {p.parent.name: p for p in gt_root.glob("*/*/labels.npz")}
 
 
 def score_predictions(pred_dir: str | os.PathLike, gt_root: str | os.PathLike | None = None,
                       index: str | os.PathLike | None = None, split: str | None = None,
-                      mask: str = "camera", progress: bool = True) -> dict:
+                      mask: str = "camera", progress: bool = True, ray_iou: bool = False,
+                      device: str | None = None) -> dict:
     """Score saved predictions ``<pred_dir>/<token>.npz`` (``semantics`` ``[200, 200, 16]``).
 
     Ground truth: ``<gt_root>/<scene>/<token>/labels.npz`` (Occ3D layout), or the ``occ_path``
     of each sample of ``split`` in the sample ``index`` (relative to it). With an index, every
     frame of the split needs a prediction; with only ``gt_root``, every prediction present is
-    scored and needs its ground truth. Returns the metric dict (percent)."""
+    scored and needs its ground truth. Returns the metric dict (percent). ``ray_iou`` adds
+    RayIoU (needs ``index``: the origins come from its lidar poses; cast on ``device``)."""
     pred_dir = Path(pred_dir)
     if not pred_dir.is_dir():
         raise GausstrError(f"prediction directory '{pred_dir}' not found")
@@ -365,6 +396,15 @@ def score_predictions(pred_dir: str | os.PathLike, gt_root: str | os.PathLike | 
         raise GausstrError("scoring saved predictions needs --gt-root (Occ3D gts/) or "
                            "--index (a sample index with occ paths)")
     metric = OccupancyMetric(mask)
+    ray = origins = None
+    if ray_iou:
+        if index is None:
+            raise GausstrError("--ray-iou needs the sample index (--index): the ray origins "
+                               "come from its lidar poses")
+        from ..ray_iou import RayIoU, split_ray_origins
+
+        origins = split_ray_origins(samples)
+        ray = RayIoU(device=resolve_device(device, None))
     from tqdm import tqdm
 
     try:
@@ -380,9 +420,13 @@ def score_predictions(pred_dir: str | os.PathLike, gt_root: str | os.PathLike | 
                                    f"{list(OCC3D_SHAPE)})")
             metric.update(p, g["semantics"], mask_camera=g.get("mask_camera"),
                           mask_lidar=g.get("mask_lidar"))
+            if ray is not None:
+                ray.update(p, g["semantics"], origins[t])
     except KeyboardInterrupt:
         raise GausstrError("scoring interrupted: no metric was written; run it again") from None
     res = metric.compute()
+    if ray is not None:
+        _add_ray(res, ray)
     res.update(method=f"predictions: {pred_dir}", split=split, index=str(index) if index else None,
                gt_root=str(gt_root) if gt_root else None)
     return res
@@ -398,14 +442,17 @@ def cli_eval(args) -> int:
     if out is None and args.checkpoint is not None:
         split = args.split or (args.cfg.data.val_split if args.cfg is not None else "val")
         out = Path(args.checkpoint).parent / f"eval_{split}.json"
-    if getattr(args, "ray_iou", False):
-        raise GausstrError("--ray-iou is not implemented yet")
     res = evaluate(args.cfg, args.checkpoint, baseline=args.baseline, pred_dir=args.pred_dir,
                    gt_root=args.gt_root, index=args.index, split=args.split,
-                   save_pred=args.save_pred, mask=args.mask, out=out, device=args.device)
+                   save_pred=args.save_pred, mask=args.mask, out=out, device=args.device,
+                   ray_iou=getattr(args, "ray_iou", False))
     if D.info().is_main:
         print(format_table([(res["method"], res)],
                            title=f"Occ3D, split '{res.get('split')}', {res['num_samples']} frames"))
+        if "ray" in res:
+            from ..ray_iou import format_ray_table
+
+            print(format_ray_table(res["ray"]))
         if out is not None:
             print(f"metric written to {out}")
     return 0

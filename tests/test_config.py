@@ -27,6 +27,7 @@ def test_overrides_are_typed():
     assert cfg.data.index == "/tmp/x"
     assert cfg.model.render.near == 0.5
     assert load_config("demo", ["train.lr=1"]).train.lr == 1.0
+    assert load_config("demo", ["train.lr=5e-4"]).train.lr == 5e-4  # YAML 1.1 reads a string
 
 
 @pytest.mark.parametrize("bad,name", [

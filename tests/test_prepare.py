@@ -200,9 +200,10 @@ def test_features_hub_model_shapes_and_values(index, hub, tmp_path):
     ref = torch.hub.load(str(hub), "tiny_features", source="local", dim=8)(x)[0]
     np.testing.assert_allclose(f.astype(np.float32), ref.detach().numpy(), atol=2e-3, rtol=2e-3)
     meta = json.loads((out / "features.json").read_text())
-    assert meta["grid"] == [5, 8]
-    np.testing.assert_allclose(meta["feature_stride"], [4 / 0.8, 4 / 0.8])
-    np.testing.assert_allclose(meta["feature_origin"], [0.0, 4 / 0.8])
+    g = meta["grids"][f"{H0}x{W0}"]
+    assert g["grid"] == [5, 8]
+    np.testing.assert_allclose(g["feature_stride"], [4 / 0.8, 4 / 0.8])
+    np.testing.assert_allclose(g["feature_origin"], [0.0, 4 / 0.8])
 
 
 def test_features_dinov2_own_vit(index, tmp_path):
@@ -391,3 +392,31 @@ def test_text_errors(tmp_path):
         text.main(["--model", "clip", "--out", str(tmp_path / "x.pt")])
     with pytest.raises(GausstrError, match="proj-weights"):
         text.main(["--model", "talk2dino", "--out", str(tmp_path / "x.pt")])
+
+
+def test_dataset_reads_prepared_depth_and_features(index, hub, tmp_path):
+    """The dataset's test-time view of `prepare features` output (crop rows 4..24 of the 0.8
+    resize: the grid does not span the original image) is the stored grid itself."""
+    from gausstr.config import load_config
+    from gausstr.data import OccDataset
+
+    fdir, ddir = tmp_path / "f", tmp_path / "d"
+    sets = ["data.image_size=[20,32]", "data.resize=0.8"]
+    argv = ["--index", str(index), "--hub", str(hub), "--split", "train", "--no-progress"]
+    assert depth.main(argv + ["--out", str(ddir)]) == 0
+    assert features.main(argv + ["--out", str(fdir), "--model", "tiny_features",
+                                 "--set", sets[0], "--set", sets[1]]) == 0
+    cfg = load_config("demo", sets + [f"data.index={index}", f"data.depth_dir={ddir}",
+                                      f"data.feature_dir={fdir}", "data.dataroot=",
+                                      "model.feature_source=precomputed",
+                                      "model.patch_size=4", "model.feature_dim=8"])
+    item = OccDataset(cfg, "train", train=False, require_occ=False)[0]
+    assert item["features"].shape == (6, 8, 5, 8) and item["depth"].shape == (6, 20, 32)
+    for v, name in enumerate(CAMS):
+        stored = np.load(fdir / f"s0_{name}.npy").astype(np.float32)
+        np.testing.assert_array_equal(item["features"][v].numpy(), stored)
+        assert float(item["depth"][v].min()) > 0
+    # without the recorded geometry the dataset would assume the grid spans the whole image
+    (fdir / "features.json").unlink()
+    item2 = OccDataset(cfg, "train", train=False, require_occ=False)[0]
+    assert not torch.equal(item2["features"], item["features"])

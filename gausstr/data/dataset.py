@@ -19,7 +19,9 @@ per worker by the DataLoader, see :func:`build_dataloader`). The map is recorded
 * features stay at patch resolution: the output grid is ``(H // p) x (W // p)`` with
   ``p = cfg.model.patch_size``; each output cell takes the feature at its centre mapped back
   through ``img_aug_mat`` into the stored grid (whose cell size and origin in original pixels
-  are the camera's ``feature_stride`` / ``feature_origin``, default: the grid spans the image).
+  are the camera's ``feature_stride`` / ``feature_origin``, else those recorded for the image
+  size in ``data.feature_dir/features.json`` by ``gausstr prepare features``, default: the grid
+  spans the image).
   When the cell centres land exactly on stored cell centres (the synthetic data's default:
   resize 1, bottom-aligned crop of a whole number of patches) the values are copied exactly;
   otherwise they are interpolated bilinearly (border values outside);
@@ -109,6 +111,23 @@ def _resample_features(feat: np.ndarray, A: np.ndarray, out_grid: tuple[int, int
     return out[0].numpy()
 
 
+def _read_feature_grids(feature_dir: str) -> dict:
+    """``{"H0xW0": {"grid", "feature_stride", "feature_origin"}}`` from the ``features.json``
+    that ``gausstr prepare features`` writes next to its maps (``{}`` when there is none)."""
+    if not feature_dir:
+        return {}
+    p = Path(feature_dir) / "features.json"
+    if not p.is_file():
+        return {}
+    import json
+
+    try:
+        grids = json.loads(p.read_text()).get("grids") or {}
+    except (json.JSONDecodeError, AttributeError):
+        raise GausstrError(f"{p} is not valid JSON; re-run gausstr prepare features") from None
+    return grids if isinstance(grids, dict) else {}
+
+
 def _missing(kind: str, path: Path, hint: str) -> GausstrError:
     return GausstrError(f"{kind} file {path} is missing; {hint}")
 
@@ -146,6 +165,8 @@ class OccDataset(torch.utils.data.Dataset):
         self.out_size = (int(d.image_size[0]), int(d.image_size[1]))
         self.patch = int(cfg.model.patch_size)
         self.load_features = cfg.model.feature_source == "precomputed"
+        # grid geometry of `gausstr prepare features` outputs (their features.json), if any
+        self._feature_grids = _read_feature_grids(d.feature_dir) if self.load_features else {}
         self._hint = (f"re-create the dataset (gausstr synth --out {self.index_dir}) or fix "
                       f"data.index / data.depth_dir / data.feature_dir")
 
@@ -255,8 +276,12 @@ class OccDataset(torch.utils.data.Dataset):
                                    f"data.feature_dir at features of the preset's VFM or set "
                                    f"model.feature_dim={feat.shape[0]}")
             _, h0, w0 = feat.shape
-            stride = tuple(cam.get("feature_stride") or (W0 / w0, H0 / h0))
-            origin = tuple(cam.get("feature_origin") or (0.0, 0.0))
+            g = self._feature_grids.get(f"{H0}x{W0}") or {}
+            if list(g.get("grid", ())) != [h0, w0]:
+                g = {}
+            stride = tuple(cam.get("feature_stride") or g.get("feature_stride")
+                           or (W0 / w0, H0 / h0))
+            origin = tuple(cam.get("feature_origin") or g.get("feature_origin") or (0.0, 0.0))
             out["features"] = _resample_features(feat.astype(np.float32), A,
                                                  (H // self.patch, W // self.patch), self.patch,
                                                  stride, origin)

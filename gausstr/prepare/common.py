@@ -56,19 +56,19 @@ class ImageItem:
 def collect_images(index_dir, split: str | None = None, dataroot: str | None = None
                    ) -> list[ImageItem]:
     """Camera images of ``split`` (None: every split) of the index in ``index_dir``, in index
-    order, one per image stem. Image paths resolve against ``dataroot`` (default: the index
-    directory). Raises GausstrError for a missing index or two images sharing a stem."""
+    order, one per image stem. Relative image paths resolve against ``dataroot`` (default:
+    the index's own dataroot, ``sample["root"]``). Raises GausstrError for a missing index or two images sharing a stem."""
     from ..data import load_index, read_index_meta, resolve
 
     index_dir = Path(index_dir)
     splits = [split] if split else read_index_meta(index_dir)["split_names"]
     if not splits:
         raise GausstrError(f"sample index {index_dir} has no splits")
-    root = Path(dataroot) if dataroot else index_dir
     items: list[ImageItem] = []
     seen: dict[str, Path] = {}
     for sp in splits:
         for s in load_index(index_dir, sp):
+            root = Path(dataroot) if dataroot else Path(s.get("root") or index_dir)
             for c in s["cams"]:
                 p = resolve(root, c["image_path"])
                 stem = Path(c["image_path"]).stem
@@ -432,7 +432,8 @@ def add_common_args(p: argparse.ArgumentParser, batch_size: int = 4) -> None:
     p.add_argument("--index", required=True, help="gausstr sample index directory")
     p.add_argument("--split", default=None, help="one split of the index (default: all)")
     p.add_argument("--dataroot", default=None,
-                   help="base of the index's relative image paths (default: the index dir)")
+                   help="base of the index's relative image paths (default: the index's "
+                        "dataroot)")
     p.add_argument("--out", required=True, help="output directory (one file per image stem)")
     p.add_argument("--shard", default=None, help="i/n: process every n-th image from the i-th")
     p.add_argument("--batch-size", type=int, default=batch_size)

@@ -20,10 +20,12 @@ centred crop of ``data.image_size``), run through the model, and written as
   k=v`` keywords and the model as ``model(x) -> [B, C, h, w]`` on images normalised by
   ``--norm`` (imagenet | clip | none: [0, 1]).
 
-``OUT/features.json`` records the model, the preset's augmentation and the grid geometry in
-original-image pixels (``feature_stride``, ``feature_origin``, as the index's per-camera
-fields of the same names; the dataset's default, a grid spanning the whole image, holds when
-the crop keeps the whole resized image, as for nuScenes at resize 0.56 / 0.48).
+``OUT/features.json`` records the model, the preset's augmentation and, per original image
+size ``"H0xW0"``, the grid geometry in original-image pixels: ``{"grids": {"900x1600":
+{"grid": [h, w], "feature_stride": [sx, sy], "feature_origin": [u0, v0]}}}`` (the index's
+per-camera fields of the same names). :class:`gausstr.data.OccDataset` reads it from
+``data.feature_dir``; without it the dataset assumes the grid spans the whole original image,
+which holds when the crop keeps the whole resized image (nuScenes at resize 0.56 / 0.48).
 """
 
 from __future__ import annotations
@@ -172,15 +174,18 @@ def main(argv: list[str]) -> int:
             raise GausstrError(f"feature model '{args.model}' must return [B, C, h, w] for a "
                                f"batch of {len(images)}; got "
                                f"{getattr(f, 'shape', type(f).__name__)}")
-        if not meta:
-            meta.update(_grid_meta(aug[0][1], out_size, tuple(f.shape[-2:])))
+        for im, (_, A) in zip(images, aug):
+            key = f"{im.shape[0]}x{im.shape[1]}"
+            if key not in meta:
+                meta[key] = _grid_meta(A, out_size, tuple(f.shape[-2:]))
         return list(f.float().cpu().numpy().astype(np.float16))
 
     summary = run_images(items, args.out, ".npy", process, args.batch_size, "features",
                          args.workers, not args.no_progress)
     if meta:
         info = {"model": args.model, "hub": args.hub, "resize": resize,
-                "image_size": list(out_size), "norm": None if is_dino else args.norm, **meta}
+                "image_size": list(out_size), "norm": None if is_dino else args.norm,
+                "grids": meta}
         out = Path(args.out) / "features.json"
         tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps(info, indent=1) + "\n")

@@ -420,3 +420,25 @@ def test_dataset_reads_prepared_depth_and_features(index, hub, tmp_path):
     (fdir / "features.json").unlink()
     item2 = OccDataset(cfg, "train", train=False, require_occ=False)[0]
     assert not torch.equal(item2["features"], item["features"])
+
+
+def test_cli_dispatch_and_feature_pooling(index, hub, tmp_path):
+    from gausstr.cli import main as cli_main
+
+    out = tmp_path / "pooled"
+    assert cli_main(["prepare", "features", "--index", str(index), "--out", str(out), "--hub",
+                     str(hub), "--model", "tiny_features", "--model-arg", "patch=2",
+                     "--feature-stride", "4", "--split", "val", "--no-progress", "--set",
+                     "data.image_size=[20,32]", "--set", "data.resize=0.8"]) == 0
+    f = np.load(out / "s1_CAM_FRONT.npy").astype(np.float32)
+    assert f.shape == (8, 5, 8)
+    img = Image.open(index / "images/s1_CAM_FRONT.png").convert("RGB").resize((32, 24),
+                                                                              Image.BILINEAR)
+    x = torch.tensor(np.asarray(img)[4:], dtype=torch.float32).permute(2, 0, 1)[None] / 255
+    x = (x - torch.tensor(features.NORMS["imagenet"][0]).view(1, 3, 1, 1)) \
+        / torch.tensor(features.NORMS["imagenet"][1]).view(1, 3, 1, 1)
+    full = torch.hub.load(str(hub), "tiny_features", source="local", patch=2)(x)[0]
+    ref = full.detach().double().reshape(8, 5, 2, 8, 2).mean((2, 4))
+    np.testing.assert_allclose(f, ref.numpy(), atol=3e-3, rtol=3e-3)
+    meta = json.loads((out / "features.json").read_text())
+    np.testing.assert_allclose(meta["grids"][f"{H0}x{W0}"]["feature_stride"], [5.0, 5.0])

@@ -18,7 +18,13 @@ centred crop of ``data.image_size``), run through the model, and written as
   ``model.vit.checkpoint``).
 * anything else: the hub entry / ``module:function`` factory is called with ``--model-arg
   k=v`` keywords and the model as ``model(x) -> [B, C, h, w]`` on images normalised by
-  ``--norm`` (imagenet | clip | none: [0, 1]).
+  ``--norm`` (imagenet | clip | none: [0, 1]). ``--feature-stride S`` average-pools the
+  output to the ``(H/S) x (W/S)`` grid (full-resolution FeatUp maps of 432 x 768 x 512 would
+  be 340 MB per image in float16).
+* ``featup_maskclip``: alias of the entry ``maskclip`` of mhamilton723/FeatUp (``--hub`` a
+  local checkout, else the GitHub repo), ``use_norm=False``, pooled to the preset's
+  ``model.patch_size`` grid (27 x 48 at 432 x 768). That the reference stored FeatUp features
+  at this grid is our reading of its config (patch 16), not checked against its files.
 
 ``OUT/features.json`` records the model, the preset's augmentation and, per original image
 size ``"H0xW0"``, the grid geometry in original-image pixels: ``{"grids": {"900x1600":
@@ -48,13 +54,23 @@ from .common import (
     run_images,
 )
 
-__all__ = ["main", "augment", "NORMS"]
+__all__ = ["main", "augment", "NORMS", "ALIASES"]
 
 NORMS = {
     "imagenet": ((0.485, 0.456, 0.406), (0.229, 0.224, 0.225)),
     "clip": ((0.48145466, 0.4578275, 0.40821073), (0.26862954, 0.26130258, 0.27577711)),
     "none": ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0)),
 }
+
+
+# --model aliases: name -> (default --hub, hub entry, entry keywords)
+ALIASES = {
+    # FeatUp's MaskCLIP upsampler: model(x [B,3,H,W] ImageNet-normalised) -> [B,512,H,W]
+    "featup_maskclip": ("mhamilton723/FeatUp", "maskclip", {"use_norm": False}),
+}
+HOW_TO_GET = ("on a machine with internet, `git clone` the model's torch.hub repository (e.g. "
+              "https://github.com/mhamilton723/FeatUp) and let it fetch its weights once "
+              "(torch.hub's cache, ~/.cache/torch/hub), copy both here and pass --hub <checkout>")
 
 
 def augment(img: np.ndarray, resize: float, out_size) -> tuple[np.ndarray, np.ndarray]:
@@ -115,6 +131,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="input normalisation of hub models (default imagenet)")
     p.add_argument("--model-arg", action="append", default=[],
                    help="key=value keyword for the hub entry / factory (repeatable)")
+    p.add_argument("--feature-stride", type=int, default=None,
+                   help="average-pool the model's output to the (H/S) x (W/S) grid of the "
+                        "input (default: keep it; aliases such as featup_maskclip: the "
+                        "preset's model.patch_size)")
     return p
 
 
@@ -149,8 +169,12 @@ def main(argv: list[str]) -> int:
     if is_dino:
         model, norm = _dinov2(cfg, args.weights)
     else:
-        model = load_model(args.model, args.hub, what="feature model",
-                           **_parse_kv(args.model_arg))
+        name, hub, kw = args.model, args.hub, _parse_kv(args.model_arg)
+        if name in ALIASES:
+            default_hub, name, akw = ALIASES[args.model]
+            hub = hub or default_hub
+            kw = {**akw, **kw}
+        model = load_model(name, hub, what="feature model", how_to_get=HOW_TO_GET, **kw)
         norm = NORMS[args.norm]
     model = model.to(device).eval()
     fp16 = not args.fp32
@@ -158,6 +182,9 @@ def main(argv: list[str]) -> int:
         mean = torch.tensor(norm[0], device=device).view(1, 3, 1, 1)
         std = torch.tensor(norm[1], device=device).view(1, 3, 1, 1)
     meta: dict = {}
+    stride = args.feature_stride
+    if stride is None and args.model in ALIASES:
+        stride = int(cfg.model.patch_size)
 
     @torch.no_grad()
     def process(batch_items, images):
@@ -170,6 +197,10 @@ def main(argv: list[str]) -> int:
             f = model(x)
         if isinstance(f, (tuple, list)):
             f = f[0]
+        if stride and hasattr(f, "ndim") and f.ndim == 4:
+            grid = (out_size[0] // stride, out_size[1] // stride)
+            if tuple(f.shape[-2:]) != grid:
+                f = torch.nn.functional.adaptive_avg_pool2d(f.float(), grid)
         if not hasattr(f, "ndim") or f.ndim != 4 or f.shape[0] != len(images):
             raise GausstrError(f"feature model '{args.model}' must return [B, C, h, w] for a "
                                f"batch of {len(images)}; got "
@@ -185,7 +216,7 @@ def main(argv: list[str]) -> int:
     if meta:
         info = {"model": args.model, "hub": args.hub, "resize": resize,
                 "image_size": list(out_size), "norm": None if is_dino else args.norm,
-                "grids": meta}
+                "pooled_to_stride": stride, "grids": meta}
         out = Path(args.out) / "features.json"
         tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps(info, indent=1) + "\n")

@@ -425,3 +425,25 @@ def test_presets_point_at_the_conventional_folders():
                                                          "data/nuscenes_metric3d")
         assert d.feature_dir == feat
     assert load_config("gausstr_featup").data.seg_dir == "data/nuscenes_grounded_sam2"
+
+
+def test_depth_maps_at_a_scaled_size(nus, tmp_path):
+    # the reference writes Metric3D maps at the test input size (x 0.56): same aspect ratio
+    root, out, truth = nus
+    small = tmp_path / "small"
+    small.mkdir()
+    h, w = 126, 224  # 225 x 400 * 0.56
+    for p in truth["depth_dir"].glob("*.npy"):
+        np.save(small / p.name, 1.0 + np.arange(h * w, dtype=np.float32).reshape(h, w) / 2000)
+    cfg = _cfg(nus, "gausstr_featup", f"data.depth_dir={small}", "data.image_size=[96,176]")
+    item = OccDataset(cfg, "val")[0]
+    A = item["img_aug_mat"][0].double().numpy()
+    vv, uu = np.meshgrid(np.arange(96) + 0.5, np.arange(176) + 0.5, indexing="ij")
+    u0 = (uu - A[0, 3]) / A[0, 0]  # original pixels
+    v0 = (vv - A[1, 3]) / A[1, 1]
+    ref = 1.0 + (np.floor(v0 * h / H0) * w + np.floor(u0 * w / W0)) / 2000
+    np.testing.assert_allclose(item["depth"][0].numpy(), ref, rtol=1e-6)
+    stem = Path(truth["samples"]["scene-0103_s0"]["cams"]["CAM_BACK"][2]).stem
+    np.save(small / f"{stem}.npy", np.ones((100, 100), np.float32))
+    with pytest.raises(GausstrError, match=r"100x100 but its image is 225x400"):
+        OccDataset(cfg, "val")[0]

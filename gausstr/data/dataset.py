@@ -15,7 +15,9 @@ per worker by the DataLoader, see :func:`build_dataloader`). The map is recorded
 ``img_aug_mat`` (4x4; ``uv_aug = A[:2, :2] @ uv + A[:2, 3]``, pixel centres at +0.5).
 
 * depth (and ``seg``) maps are resampled with *nearest* neighbour through the same map
-  (values are never blended across depth edges; pixels outside the original image get 0);
+  (values are never blended across depth edges; pixels outside the original image get 0); a
+  map may be stored at the image's resolution or scaled (same aspect ratio, covering the whole
+  image, as the reference's Metric3D maps at 504x896);
 * features stay at patch resolution: the output grid is ``(H // p) x (W // p)`` with
   ``p = cfg.model.patch_size``; each output cell takes the feature at its centre mapped back
   through ``img_aug_mat`` into the stored grid (whose cell size and origin in original pixels
@@ -126,6 +128,25 @@ def _read_feature_grids(feature_dir: str) -> dict:
     except (json.JSONDecodeError, AttributeError):
         raise GausstrError(f"{p} is not valid JSON; re-run gausstr prepare features") from None
     return grids if isinstance(grids, dict) else {}
+
+
+def _map_scale(shape, orig_size: tuple[int, int], path, kind: str) -> np.ndarray:
+    """4x4 map from the pixels of a stored per-pixel map ``[h, w]`` to original image pixels.
+
+    A map is taken to span the whole original image ``(H0, W0)``: at the original resolution
+    (identity) or at any scaled size of the same aspect ratio, e.g. the reference's Metric3D
+    maps written at the test-time input size (900x1600 * 0.56 = 504x896)."""
+    h, w = int(shape[0]), int(shape[1])
+    H0, W0 = orig_size
+    S = np.eye(4)
+    if (h, w) == (H0, W0):
+        return S
+    if len(shape) != 2 or abs((W0 / w) / (H0 / h) - 1) > 0.01:
+        raise GausstrError(f"{kind} map {path} is {'x'.join(map(str, shape))} but its image is "
+                           f"{H0}x{W0} (a map must cover the whole image, at its resolution or "
+                           f"scaled with the same aspect ratio)")
+    S[0, 0], S[1, 1] = W0 / w, H0 / h
+    return S
 
 
 def _missing(kind: str, path: Path, hint: str) -> GausstrError:
@@ -257,10 +278,8 @@ class OccDataset(torch.utils.data.Dataset):
         depth = np.load(dpath).astype(np.float32)
         if depth.ndim == 3:
             depth = depth[0]
-        if depth.shape != (H0, W0):
-            raise GausstrError(f"depth map {dpath} is {depth.shape[0]}x{depth.shape[1]} but its "
-                               f"image is {H0}x{W0}")
-        out["depth"] = _nearest(depth, A, (H, W))
+        out["depth"] = _nearest(depth, A @ _map_scale(depth.shape, (H0, W0), dpath, "depth"),
+                                (H, W))
         if self.load_features:
             fpath = self._feature_path(cam, root)
             if not fpath.is_file():
@@ -293,7 +312,8 @@ class OccDataset(torch.utils.data.Dataset):
                 raise _missing("segmentation", cands[0], "fix data.seg_dir or set it to ''")
             seg = (np.load(spath) if spath.suffix == ".npy"
                    else np.asarray(Image.open(spath))).astype(np.int64)
-            out["seg"] = _nearest(seg, A, (H, W))
+            out["seg"] = _nearest(seg, A @ _map_scale(seg.shape, (H0, W0), spath, "segmentation"),
+                                  (H, W))
         return out
 
     def _adjacent(self, s, views) -> dict:

@@ -202,7 +202,10 @@ def traverse(grids: torch.Tensor, origins: torch.Tensor, dirs: torch.Tensor,
 
 def _walk(flat, shape, o, d, lo, vs, free, max_steps, ids, labels, dist, voxel) -> None:
     """Walk rays ``o + t d`` (``[n, 3]``); writes results at ``ids`` of ``labels`` / ``dist`` /
-    ``voxel`` (``[G, N(, 3)]``)."""
+    ``voxel`` (``[G, N(, 3)]``, pre-filled with the never-inside answer ``free`` / -1 / -1).
+
+    A grid without a hit keeps ``free`` as its label (every voxel it crossed was free); its
+    distance / voxel are those of the step on which the ray leaves the grid."""
     dev, dtype = o.device, o.dtype
     G = flat.shape[0]
     X, Y, Z = shape
@@ -216,69 +219,47 @@ def _walk(flat, shape, o, d, lo, vs, free, max_steps, ids, labels, dist, voxel) 
     bound = lo + (v + (step > 0).long()).to(dtype) * vs
     tmax = torch.where(nz, (bound - o) / safe, inf)
     tdelta = torch.where(nz, vs / safe.abs(), inf)
-    n = o.shape[0]
-    done = torch.zeros(G, n, dtype=torch.bool, device=dev)  # hit found in grid g
-    was_inside = torch.zeros(n, dtype=torch.bool, device=dev)
-    last_lab = torch.full((G, n), free, dtype=torch.long, device=dev)
-    last_d = torch.full((n,), -1.0, dtype=dtype, device=dev)
-    last_v = torch.full((n, 3), -1, dtype=torch.long, device=dev)
+    done = torch.zeros(G, o.shape[0], dtype=torch.bool, device=dev)  # hit found in grid g
+    inside = ((v >= 0) & (v < size)).all(1)
     # axis order for ties: z wins over y over x (the reference kernel's comparisons)
     order = torch.tensor([2, 1, 0], device=dev)
-    gidx = torch.arange(G, device=dev)[:, None]
-    for _ in range(max_steps):
+    axes = torch.arange(3, device=dev)
+    for it in range(max_steps + 1):
         if ids.numel() == 0:
             break
-        inside = ((v >= 0) & (v < size)).all(1)
-        tm = tmax[:, order]
-        axis = order[tm.argmin(1)]  # argmin returns the first minimum: z, then y, then x
+        last = it == max_steps
+        axis = order[tmax[:, order].argmin(1)]  # argmin takes the first minimum: z, y, x
         t_exit = tmax.gather(1, axis[:, None])[:, 0]
-        # record the voxel being left (only where inside and not yet hit)
-        lin = (v.clamp_min(0).minimum(size - 1) * stride).sum(1)
-        lab = flat[:, lin]  # [G, n]
-        upd = inside[None, :] & ~done
-        if upd.any():
-            last_lab = torch.where(upd, lab, last_lab)
-            hit = upd & (lab != free)
-            # per-grid distance / voxel: store into the outputs directly when a hit happens
-            if hit.any():
-                gi, ri = hit.nonzero(as_tuple=True)
-                labels[gi, ids[ri]] = lab[gi, ri]
+        lin = (v.clamp(min=0).minimum(size - 1) * stride).sum(1)
+        lab = flat[:, lin]  # [G, n]: the voxel being left
+        hit = (lab != free) & inside[None, :] & ~done
+        if hit.any():
+            gi, ri = hit.nonzero(as_tuple=True)
+            labels[gi, ids[ri]] = lab[gi, ri]
+            dist[gi, ids[ri]] = t_exit[ri]
+            voxel[gi, ids[ri]] = v[ri]
+            done = done | hit
+        one = axis[:, None] == axes
+        v_next = v + torch.where(one, step, 0)
+        now_in = ((v_next >= 0) & (v_next < size)).all(1)
+        away = (((v_next < 0) & (step < 0)) | ((v_next >= size) & (step > 0))).any(1)
+        # finished: hit in every grid, left the grid, or outside and moving away along some
+        # axis (it can never enter); on the last allowed step, everything
+        fin = done.all(0) | (inside & ~now_in) | (~inside & ~now_in & away)
+        if last:
+            fin = torch.ones_like(fin)
+        if fin.any():
+            miss = ~done & (fin & inside)[None, :]  # no hit: report the voxel being left
+            if miss.any():
+                gi, ri = miss.nonzero(as_tuple=True)
                 dist[gi, ids[ri]] = t_exit[ri]
                 voxel[gi, ids[ri]] = v[ri]
-                done = done | hit
-        last_d = torch.where(inside, t_exit, last_d)
-        last_v = torch.where(inside[:, None], v, last_v)
-        was_inside = was_inside | inside
-        # step
-        one = torch.nn.functional.one_hot(axis, 3).bool()
-        v = v + torch.where(one, step, 0)
-        tmax = torch.where(one, tmax + tdelta, tmax)
-        # finished: hit in every grid, left the grid after being inside, or outside and moving
-        # away along some axis (it can never enter)
-        now_in = ((v >= 0) & (v < size)).all(1)
-        away = (((v < 0) & (step < 0)) | ((v >= size) & (step > 0))).any(1)
-        fin = done.all(0) | (was_inside & ~now_in) | (~was_inside & ~now_in & away)
-        if fin.any():
-            _finish(fin, done, ids, last_lab, last_d, last_v, labels, dist, voxel, gidx)
             keep = ~fin
-            ids, v, tmax, tdelta, step = ids[keep], v[keep], tmax[keep], tdelta[keep], step[keep]
-            done, last_lab, was_inside = done[:, keep], last_lab[:, keep], was_inside[keep]
-            last_d, last_v = last_d[keep], last_v[keep]
-    if ids.numel():  # ran out of steps
-        _finish(torch.ones_like(ids, dtype=torch.bool), done, ids, last_lab, last_d, last_v,
-                labels, dist, voxel, gidx)
-
-
-def _finish(fin, done, ids, last_lab, last_d, last_v, labels, dist, voxel, gidx) -> None:
-    """Write the no-hit result (last voxel inside, its exit distance) for finished rays."""
-    miss = ~done[:, fin]  # [G, m]
-    if not miss.any():
-        return
-    fid = ids[fin]
-    gi, ri = miss.nonzero(as_tuple=True)
-    labels[gi, fid[ri]] = last_lab[:, fin][gi, ri]
-    dist[gi, fid[ri]] = last_d[fin][ri]
-    voxel[gi, fid[ri]] = last_v[fin][ri]
+            ids, v_next, tmax, tdelta, step = (ids[keep], v_next[keep], tmax[keep],
+                                               tdelta[keep], step[keep])
+            done, now_in, one = done[:, keep], now_in[keep], one[keep]
+        tmax = torch.where(one, tmax + tdelta, tmax)
+        v, inside = v_next, now_in
 
 
 # ---------------------------------------------------------------------------------------------

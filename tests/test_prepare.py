@@ -178,6 +178,7 @@ def test_effective_shard_with_torchrun_env():
     flat = sorted(x for g in got for x in g)
     assert flat == items
     assert common.effective_shard(None, {}) == (0, 1)
+    assert common.pick_device("cpu", {"LOCAL_RANK": "1"}) == "cpu"
     with pytest.raises(GausstrError):
         common.parse_shard("2/2")
 
@@ -269,8 +270,8 @@ def test_oom_message_names_smaller_batch(index, tmp_path):
 
 def test_masks_uint8_png(index, hub, tmp_path):
     out = tmp_path / "m"
-    assert masks.main(["--index", str(index), "--out", str(out), "--hub", str(hub),
-                       "--model", "tiny_masks", "--no-progress"]) == 0
+    assert masks.main(["--index", str(index), "--out", str(out), "--no-progress", "--hub",
+                       str(hub), "tiny_masks"]) == 0
     assert _stems(out, ".png") == ALL
     m = np.asarray(Image.open(out / "s1_CAM_BACK_LEFT.png"))
     img = np.asarray(Image.open(index / "images/s1_CAM_BACK_LEFT.png").convert("RGB"))

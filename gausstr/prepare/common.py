@@ -183,14 +183,18 @@ def _entries(hub_dir: Path) -> list[str]:
             and not n.name.startswith("_")]
 
 
-def pick_device(name: str | None) -> str:
+def pick_device(name: str | None, env=None) -> str:
+    """``--device`` (default: cuda when available). A bare ``cuda`` under torchrun becomes
+    ``cuda:$LOCAL_RANK`` so each process of a machine takes its own GPU."""
     import torch
 
-    if name:
-        if name.startswith("cuda") and not torch.cuda.is_available():
-            raise GausstrError("--device cuda given but CUDA is not available; use --device cpu")
-        return name
-    return "cuda" if torch.cuda.is_available() else "cpu"
+    env = os.environ if env is None else env
+    if name and name.startswith("cuda") and not torch.cuda.is_available():
+        raise GausstrError("--device cuda given but CUDA is not available; use --device cpu")
+    dev = name or ("cuda" if torch.cuda.is_available() else "cpu")
+    if dev == "cuda" and env.get("LOCAL_RANK"):
+        dev = f"cuda:{int(env['LOCAL_RANK'])}"
+    return dev
 
 
 def autocast(device: str, fp16: bool):

@@ -4,7 +4,7 @@ Usage::
 
     gausstr prepare masks --index I --out data/nuscenes_grounded_sam2 \\
         --model my_gsam2:build          # a factory importable from PYTHONPATH
-    gausstr prepare masks --index I --out DIR --hub /models/gsam2_hub --model grounded_sam2
+    gausstr prepare masks --index I --out DIR --hub /models/gsam2_hub grounded_sam2
 
 The factory (``module:function``, or the torch.hub entry ``--model`` of ``--hub``) is called
 once with the ``--model-arg key=value`` keywords (and ``prompts=[...]`` when ``--prompts`` is
@@ -61,9 +61,11 @@ def to_uint8_labels(labels, shape, source: str = "mask model") -> np.ndarray:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gausstr prepare masks", description=__doc__.split("\n")[0])
     add_common_args(p, batch_size=1)
-    p.add_argument("--model", required=True,
+    p.add_argument("--model", default=None,
                    help="module:function factory, or the torch.hub entry of --hub")
-    p.add_argument("--hub", default=None, help="local torch.hub directory (or GitHub repo)")
+    p.add_argument("--hub", nargs="+", default=None, metavar=("DIR", "NAME"),
+                   help="local torch.hub directory (or GitHub repo), optionally followed by "
+                        "the entry name (else --model)")
     p.add_argument("--prompts", default=None,
                    help="YAML of prompts passed to the factory as prompts=[...]")
     p.add_argument("--model-arg", action="append", default=[],
@@ -85,9 +87,18 @@ def main(argv: list[str]) -> int:
         from .text import read_prompts
 
         kwargs["prompts"] = read_prompts(args.prompts)
-    segment = load_model(args.model, args.hub, what="mask model", **kwargs)
+    hub, name = None, args.model
+    if args.hub:
+        if len(args.hub) > 2:
+            raise GausstrError("--hub takes DIR [NAME]")
+        hub = args.hub[0]
+        if len(args.hub) == 2:
+            name = args.hub[1]
+    if not name:
+        raise GausstrError("prepare masks needs --model module:function, or --hub DIR NAME")
+    segment = load_model(name, hub, what="mask model", **kwargs)
     if not callable(segment):
-        raise GausstrError(f"mask model '{args.model}' returned a {type(segment).__name__}, not "
+        raise GausstrError(f"mask model '{name}' returned a {type(segment).__name__}, not "
                            f"a callable segment(image) -> [H, W] labels")
     if hasattr(segment, "to") and hasattr(segment, "eval"):
         segment = segment.to(device).eval()

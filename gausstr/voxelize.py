@@ -281,8 +281,8 @@ _TY = 8  # y extent of a block
 
 class _Blocks:
     """Per-piece terms of all pieces, in block order, plus one padding piece at index P:
-    gp [P+1] Gaussian (M = padding), h [P+1, TY], a [P+1, TY]; per Gaussian kb [M+1, Z] and
-    rhs [M+1, C+1]; per non-empty block (sorted by piece count, descending): ids [U] (block
+    gp [P+1] Gaussian (M = padding), ptab [P+1, 2 * TY] = (a' [TY], h [TY]); per Gaussian
+    gtab [M+1, Z + C + 1] = (b' k [Z], o f [C], o); per non-empty block (sorted by piece count, descending): ids [U] (block
     index), first [U] (its first piece), count [U]; and the output block count."""
 
 
@@ -336,22 +336,24 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     jy = jy0 + iy  # [TY, P] y - y0
     h = torch.addcmul(u0 * u0, u1, u1).mul_(-0.5).masked_fill_((jy < 0) | (jy >= ny_p),
                                                                 -math.inf)
-    h_ = torch.full((P + 1, TY), -math.inf, dtype=dt, device=dev)  # last: the padding piece
-    a_ = torch.zeros(P + 1, TY, dtype=dt, device=dev)
-    h_[:P] = h.t()
-    a_[:P] = a.t()
-    h, a = h_, a_
+    ptab = torch.empty(P + 1, 2, TY, dtype=dt, device=dev)  # last row: the padding piece
+    ptab[:P, 0] = a.t()
+    ptab[:P, 1] = h.t()
+    ptab[P, 0], ptab[P, 1] = 0.0, -math.inf
     # per Gaussian: b' k over the grid's z (+inf outside the box), rhs (o f, o)
     k = torch.arange(Z, device=dev)[None] - z0[:, None]  # [M, Z]
     kb = (params[:, 5:6].double() * (s * _RSQRT2)) * k.double()
     kb = kb.masked_fill((k < 0) | (k >= nz[:, None]), math.inf)
-    kb = torch.cat([kb, kb.new_full((1, Z), math.inf)]).to(dt)
     o = params[:, 9:10]
-    rhs = torch.cat([torch.cat([feats * o, o], 1), params.new_zeros(1, feats.shape[1] + 1)])
+    gtab = torch.zeros(M + 1, Z + feats.shape[1] + 1, dtype=dt, device=dev)  # last: padding
+    gtab[:M, :Z] = kb
+    gtab[M, :Z] = math.inf
+    gtab[:M, Z:-1] = feats * o
+    gtab[:M, -1:] = o
 
     b = _Blocks()
     b.gp = torch.cat([gp, gp.new_full((1,), M)])
-    b.h, b.a, b.kb, b.rhs = h, a, kb, rhs
+    b.ptab, b.gtab = ptab.view(P + 1, 2 * TY), gtab
     b.ids, b.first, b.count = ids, first, count
     b.P, b.TY, b.T = P, TY, T
     return b
@@ -384,19 +386,36 @@ def _empty(shape, like: Tensor) -> Tensor:
     return _zeros(tuple(shape), like, empty=True)
 
 
-def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int) -> Tensor:
-    """``[n_blocks, TY * Z, C + 1]``: per block, its voxels' (feature numerator, density).
+def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: float | None
+                    ) -> tuple[Tensor, Tensor]:
+    """``(density [n_blocks, TY * Z], features [n_blocks, TY * Z, C])`` per block: the feature
+    numerator, or with ``eps`` set the normalised features (0 where density < eps), written
+    block by block as each is completed (no pass over the whole grid afterwards).
     Blocks are processed in batches of similar piece count whose working memory (weights,
     gathered terms, product) stays under ``cap_bytes``; a block with more pieces than fit is
     split over several batches (partial products added)."""
-    TY, C1 = bl.TY, bl.rhs.shape[1]
-    e = bl.rhs.element_size()
-    out = _zeros((n_blocks, TY * Z, C1), bl.rhs)
+    TY, C1 = bl.TY, bl.gtab.shape[1] - Z
+    e = bl.gtab.element_size()
     V = TY * Z
+    density = bl.gtab.new_zeros(n_blocks, V)
+    feats = _zeros((n_blocks, V, C1 - 1), bl.gtab)
+
+    def finish(ids: Tensor, prod: Tensor):  # prod [Ub, V, C+1] of complete blocks
+        d = prod[..., -1]
+        density.index_copy_(0, ids, d.contiguous())
+        if C1 == 1:
+            return
+        f = prod[..., :-1]
+        if eps is not None:
+            ok = d >= eps
+            inv = torch.where(ok, 1.0 / torch.where(ok, d, 1.0), 0.0)
+            f = f * inv[..., None]
+        feats.index_copy_(0, ids, f.contiguous())
+
     per_piece = e * (2 * V + 2 * TY + Z + C1) + 8 * 2  # weights (+ transient), terms, indices
     per_block = e * 2 * V * C1 + 8 * 3
     cap_bytes = min(cap_bytes, _BATCH_BYTES)
-    lim = -87.0 if bl.rhs.dtype == torch.float32 else -708.0  # exp(lim): smallest normal
+    lim = -87.0 if bl.gtab.dtype == torch.float32 else -708.0  # exp(lim): smallest normal
     floor = math.exp(lim)
     counts = bl.count.tolist()
     neg = [-c for c in counts]  # ascending, for bisect
@@ -411,23 +430,28 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int) -> Tenso
         else:  # one block, its pieces over several batches
             mc = max(1, (cap_bytes - per_block) // per_piece)
             spans = [(i, i + 1, j, min(m, j + mc)) for j in range(0, m, mc)]
+        acc = None
         for u0, u1, j0, j1 in spans:
-            r = torch.arange(j0, j1, device=out.device)
+            r = torch.arange(j0, j1, device=density.device)
             idx = bl.first[u0:u1, None] + r  # [Ub, m] piece (padding: P)
             idx = torch.where(r < bl.count[u0:u1, None], idx, bl.P)
-            g = bl.gp[idx]  # [Ub, m]
+            Ub, mb = idx.shape
+            # row gathers (index_select is ~4x faster than advanced indexing here)
+            pt = torch.index_select(bl.ptab, 0, idx.view(-1)).view(Ub, mb, 2, TY, 1)
+            gt = torch.index_select(bl.gtab, 0, torch.index_select(bl.gp, 0, idx.view(-1)))
+            gt = gt.view(Ub, mb, Z + C1)
             # w [Ub, m, TY, Z] = exp(h - (a + kb)^2), in place in one buffer
-            w = torch.add(bl.a[idx].unsqueeze(-1), bl.kb[g].unsqueeze(-2))
+            w = torch.add(pt[:, :, 0], gt[:, :, None, :Z])
             w.square_()
-            torch.sub(bl.h[idx].unsqueeze(-1), w, out=w)
+            torch.sub(pt[:, :, 1], w, out=w)
             # exp is ~10x slower on arguments below its underflow limit, so clamp there and
             # subtract the floor: exactly 0 outside the box, elsewhere off by < 2e-38
             w.clamp_min_(lim).exp_().sub_(floor)
-            prod = torch.bmm(w.view(idx.shape[0], idx.shape[1], V).transpose(1, 2),
-                             bl.rhs[g])  # [Ub, TY*Z, C+1]
-            out.index_add_(0, bl.ids[u0:u1], prod)
-        i = spans[-1][1]
-    return out
+            prod = torch.bmm(w.view(Ub, mb, V).transpose(1, 2), gt[:, :, Z:])  # [Ub, TY*Z, C+1]
+            acc = prod if acc is None else acc + prod
+        finish(bl.ids[i:u1], acc)
+        i = u1
+    return density, feats
 
 
 class _VoxelizeFn(torch.autograd.Function):
@@ -437,16 +461,16 @@ class _VoxelizeFn(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, params: Tensor, feats: Tensor, plan: _Plan, blocks: _Blocks | None,
-                shape: tuple, cap_bytes: int):
+                shape: tuple, cap_bytes: int, eps: float | None):
         B, X, Y, Z = shape
         C = feats.shape[1]
         if blocks is None:  # nothing in the volume
             density, fnum = params.new_zeros(B, X, Y, Z), params.new_zeros(B, X, Y, Z, C)
         else:
-            out = _forward_blocks(blocks, B * X * blocks.T, Z, cap_bytes)
-            out = out.view(B, X, blocks.T * blocks.TY, Z, C + 1)[:, :, :Y]  # crop padded y
-            density = out[..., C].contiguous()
-            fnum = out[..., :C]  # a strided view; voxelize() writes the normalised copy
+            density, fnum = _forward_blocks(blocks, B * X * blocks.T, Z, cap_bytes, eps)
+            Yp = blocks.T * blocks.TY  # Y padded to whole tiles: crop (no copy when Yp == Y)
+            density = density.view(B, X, Yp, Z)[:, :, :Y].contiguous()
+            fnum = fnum.view(B, X, Yp, Z, C)[:, :, :Y].contiguous()
         ctx.plan = plan
         ctx.save_for_backward(params, feats)
         return density, fnum
@@ -502,7 +526,7 @@ class _VoxelizeFn(torch.autograd.Function):
                 gu1 * p[:, 2] + g_a * p[:, 4],
                 g_a * p[:, 5], g_o], 1)
             g_params[:, :10].index_add_(0, g, vals)  # z0, nz: no gradient
-        return g_params, g_feats, None, None, None, None
+        return g_params, g_feats, None, None, None, None, None
 
 
 # ------------------------------------------------------------------------------ public API
@@ -608,13 +632,15 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
 
     blocks = (_block_plan(params.detach(), feats.detach(), i_lo, dims, bidx, X, Y, Z,
                           float(voxel_size)) if M else None)
+    # without gradients the forward also normalises (block by block); with them the
+    # normalisation is left to autograd
     density, fnum = _VoxelizeFn.apply(params, feats, plan, blocks, (B, X, Y, Z),
-                                      int(memory_cap_mb * 2**20))
+                                      int(memory_cap_mb * 2**20), None if needs_grad else eps)
     if not C:
         return density, None
+    if not needs_grad:
+        return density, fnum
     ok = density >= eps
     inv = torch.where(ok, 1.0 / torch.where(ok, density, 1.0), torch.zeros((), dtype=dt,
                                                                              device=dev))
-    if fnum.requires_grad:
-        return density, fnum * inv[..., None]
-    return density, torch.mul(fnum, inv[..., None], out=_empty(fnum.shape, fnum))
+    return density, fnum * inv[..., None]

@@ -447,3 +447,15 @@ def test_depth_maps_at_a_scaled_size(nus, tmp_path):
     np.save(small / f"{stem}.npy", np.ones((100, 100), np.float32))
     with pytest.raises(GausstrError, match=r"100x100 but its image is 225x400"):
         OccDataset(cfg, "val")[0]
+
+
+def test_official_scene_splits():
+    from gausstr.prepare.nuscenes_splits import SPLITS
+
+    n = {k: len(v) for k, v in SPLITS.items()}
+    assert n == {"train": 700, "val": 150, "test": 150, "mini_train": 8, "mini_val": 2}
+    tr, va, te = set(SPLITS["train"]), set(SPLITS["val"]), set(SPLITS["test"])
+    assert len(tr | va | te) == 1000 and not (tr & va or tr & te or va & te)
+    assert set(SPLITS["mini_train"] + SPLITS["mini_val"]) <= tr | va
+    assert SPLITS["train"][:3] == ["scene-0001", "scene-0002", "scene-0004"]
+    assert SPLITS["val"][-1] == "scene-1073" and SPLITS["mini_val"] == ["scene-0103", "scene-0916"]

@@ -113,7 +113,7 @@ def build_samples(tables: dict, occ_rel, depth_dir=None, feature_dir=None) -> di
     Returns:
         ``{scene_name: [sample dict, ...]}`` (see the module docstring).
     """
-    by_tok = {k: {r["token"]: r for r in tables[k]} for k in TABLES}
+    by_tok = {k: {r["token"]: r for r in tables[k]} for k in TABLES if k != "sample_data"}
     channel = {t: r["channel"] for t, r in by_tok["sensor"].items()}
     # key-frame sample_data of each sample, per channel
     keyframes: dict[str, dict[str, dict]] = {}
@@ -379,7 +379,8 @@ def main(argv: list[str]) -> int:
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / f".index.json.tmp{os.getpid()}"
     try:
-        tmp.write_text(json.dumps(index, indent=1))
+        # compact: v1.0-trainval is ~34k samples (pretty-printing would triple the size)
+        tmp.write_text(json.dumps(index, separators=(",", ":")))
         os.replace(tmp, out / "index.json")
     finally:
         if tmp.exists():

@@ -221,6 +221,7 @@ def _walk(flat, shape, o, d, lo, vs, free, max_steps, ids, labels, dist, voxel) 
     tdelta = torch.where(nz, vs / safe.abs(), inf)
     done = torch.zeros(G, o.shape[0], dtype=torch.bool, device=dev)  # hit found in grid g
     inside = ((v >= 0) & (v < size)).all(1)
+    alive = torch.ones_like(inside)  # finished rays stay in the arrays until the next compaction
     # axis order for ties: z wins over y over x (the reference kernel's comparisons)
     order = torch.tensor([2, 1, 0], device=dev)
     axes = torch.arange(3, device=dev)
@@ -231,8 +232,8 @@ def _walk(flat, shape, o, d, lo, vs, free, max_steps, ids, labels, dist, voxel) 
         axis = order[tmax[:, order].argmin(1)]  # argmin takes the first minimum: z, y, x
         t_exit = tmax.gather(1, axis[:, None])[:, 0]
         lin = (v.clamp(min=0).minimum(size - 1) * stride).sum(1)
-        lab = flat[:, lin]  # [G, n]: the voxel being left
-        hit = (lab != free) & inside[None, :] & ~done
+        lab = flat.index_select(1, lin)  # [G, n]: the voxel being left
+        hit = (lab != free) & (inside & alive)[None, :] & ~done
         if hit.any():
             gi, ri = hit.nonzero(as_tuple=True)
             labels[gi, ids[ri]] = lab[gi, ri]
@@ -246,18 +247,21 @@ def _walk(flat, shape, o, d, lo, vs, free, max_steps, ids, labels, dist, voxel) 
         # finished: hit in every grid, left the grid, or outside and moving away along some
         # axis (it can never enter); on the last allowed step, everything
         fin = done.all(0) | (inside & ~now_in) | (~inside & ~now_in & away)
-        if last:
-            fin = torch.ones_like(fin)
-        if fin.any():
-            miss = ~done & (fin & inside)[None, :]  # no hit: report the voxel being left
-            if miss.any():
-                gi, ri = miss.nonzero(as_tuple=True)
-                dist[gi, ids[ri]] = t_exit[ri]
-                voxel[gi, ids[ri]] = v[ri]
-            keep = ~fin
-            ids, v_next, tmax, tdelta, step = (ids[keep], v_next[keep], tmax[keep],
-                                               tdelta[keep], step[keep])
-            done, now_in, one = done[:, keep], now_in[keep], one[keep]
+        fin = alive if last else fin & alive
+        miss = ~done & (fin & inside)[None, :]  # no hit: report the voxel being left
+        if miss.any():
+            gi, ri = miss.nonzero(as_tuple=True)
+            dist[gi, ids[ri]] = t_exit[ri]
+            voxel[gi, ids[ri]] = v[ri]
+        alive = alive & ~fin
+        n_alive = int(alive.sum())
+        if n_alive == 0:
+            break
+        if n_alive < 0.75 * alive.numel():  # compact: drop the finished rays
+            k = alive.nonzero()[:, 0]
+            ids, v_next, tmax, tdelta, step = (ids[k], v_next[k], tmax[k], tdelta[k], step[k])
+            done, now_in, one = done[:, k], now_in[k], one[k]
+            alive = torch.ones_like(now_in)
         tmax = torch.where(one, tmax + tdelta, tmax)
         v, inside = v_next, now_in
 

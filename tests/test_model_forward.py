@@ -121,7 +121,7 @@ def test_forward_demo():
 
 
 def test_overfit_one_batch_halves_the_loss():
-    cfg = gausstr.load_config("demo", TINY + ["model.seg_classes=5"])
+    cfg = gausstr.load_config("demo", TINY + ["model.seg_classes=5", "model.scale_factor=7.5"])
     torch.manual_seed(0)
     model = build_model(cfg).train()
     batch = synthetic_batch(cfg, num_views=2, seed=1, pitch_deg=25.0)

@@ -459,3 +459,26 @@ def test_official_scene_splits():
     assert set(SPLITS["mini_train"] + SPLITS["mini_val"]) <= tr | va
     assert SPLITS["train"][:3] == ["scene-0001", "scene-0002", "scene-0004"]
     assert SPLITS["val"][-1] == "scene-1073" and SPLITS["mini_val"] == ["scene-0103", "scene-0916"]
+
+
+def test_pose_matrix_matches_pyquaternion():
+    pyq = pytest.importorskip("pyquaternion")  # the devkit's quaternion library
+    from gausstr.prepare.nuscenes import pose_matrix
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        T = pose_matrix(q.tolist(), [1.0, 2.0, 3.0])
+        np.testing.assert_allclose(T[:3, :3], pyq.Quaternion(q).rotation_matrix, atol=1e-12)
+
+
+def test_dataloader_with_a_worker(nus):
+    from gausstr.data import build_dataloader
+
+    cfg = _cfg(nus, "gausstr_featup", "data.image_size=[48,96]", "data.num_workers=1",
+               "data.adjacent=[-1]")
+    batch = next(iter(build_dataloader(cfg, "val", train=True, batch_size=2)))
+    assert batch.images.shape == (2, 6, 3, 48, 96) and batch.features.shape[2] == 512
+    assert sorted(batch.tokens) == ["scene-0103_s0", "scene-0103_s1"]
+    assert batch.seg.dtype == torch.int64 and batch.occ.dtype == torch.uint8

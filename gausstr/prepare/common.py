@@ -51,6 +51,7 @@ class ImageItem:
     cam2img: np.ndarray
     name: str = ""
     token: str = ""
+    orig_size: tuple | None = None  # (H0, W0), set when decoded
 
 
 def collect_images(index_dir, split: str | None = None, dataroot: str | None = None
@@ -288,12 +289,14 @@ class RunSummary:
         return self.written / self.seconds if self.seconds > 0 else 0.0
 
 
-def _decode(item: ImageItem):
+def _decode(item: ImageItem, transform=None):
     from PIL import Image
 
     try:
         with Image.open(item.path) as im:
-            return np.array(im.convert("RGB")), None  # writable (torch.from_numpy)
+            img = np.array(im.convert("RGB"))  # writable (torch.from_numpy)
+        item.orig_size = tuple(img.shape[:2])
+        return (img if transform is None else transform(img)), None
     except FileNotFoundError:
         return None, "file not found"
     except Exception as e:  # noqa: BLE001 - PIL raises many types for corrupt files
@@ -311,18 +314,20 @@ def run_images(items: Sequence[ImageItem], out_dir, ext: str,
                process: Callable[[list[ImageItem], list[np.ndarray]], list[np.ndarray]],
                batch_size: int = 1, desc: str = "prepare", workers: int = 2,
                progress: bool = True, writer: Callable[[Path, np.ndarray], None] | None = None,
-               same_size_batches: bool = False) -> RunSummary:
+               same_size_batches: bool = False,
+               transform: Callable[[np.ndarray], np.ndarray] | None = None) -> RunSummary:
     """Run ``process(items, images)`` over ``items`` in batches and write one output each.
 
     Args:
         items: images (this shard's); out_dir: output directory (created).
         ext: output extension (``".npy"`` / ``".png"``); outputs are ``out_dir/<stem><ext>``.
-        process: batch of items and their decoded RGB images (``uint8 [H, W, 3]``) -> one
-            array per item.
+        process: batch of items and their decoded RGB images (``uint8 [H, W, 3]``, after
+            ``transform``) -> one array per item (``item.orig_size`` holds the decoded size).
         batch_size: images per ``process`` call; same_size_batches: flush a batch when the
             image size changes (for models that stack raw images).
         workers: decoding / writing threads; writer: ``(path, array)`` (default
-            :func:`save_npy` / :func:`save_png` by ``ext``).
+            :func:`save_npy` / :func:`save_png` by ``ext``); transform: applied to each
+            decoded image in the decoding threads (e.g. the resize + crop).
     Returns:
         :class:`RunSummary`. Raises GausstrError on CUDA out-of-memory (naming a batch size).
     """
@@ -355,7 +360,7 @@ def run_images(items: Sequence[ImageItem], out_dir, ext: str,
                 nxt = next(it_iter, None)
                 if nxt is None:
                     return
-                queue.append((nxt, pool.submit(_decode, nxt)))
+                queue.append((nxt, pool.submit(_decode, nxt, transform)))
 
         refill()
         batch_items, batch_imgs = [], []

@@ -186,10 +186,11 @@ def main(argv: list[str]) -> int:
     if stride is None and args.model in ALIASES:
         stride = int(cfg.model.patch_size)
 
+    from ..data import augmentation_matrix
+
     @torch.no_grad()
     def process(batch_items, images):
-        aug = [augment(im, resize, out_size) for im in images]
-        x = torch.from_numpy(np.stack([a[0] for a in aug])).to(device)
+        x = torch.from_numpy(np.stack(images)).to(device)
         x = x.permute(0, 3, 1, 2).float().div_(255.0)
         if norm is not None:
             x = (x - mean) / std
@@ -205,14 +206,16 @@ def main(argv: list[str]) -> int:
             raise GausstrError(f"feature model '{args.model}' must return [B, C, h, w] for a "
                                f"batch of {len(images)}; got "
                                f"{getattr(f, 'shape', type(f).__name__)}")
-        for im, (_, A) in zip(images, aug):
-            key = f"{im.shape[0]}x{im.shape[1]}"
+        for it in batch_items:
+            key = f"{it.orig_size[0]}x{it.orig_size[1]}"
             if key not in meta:
+                A = augmentation_matrix(it.orig_size, resize, out_size)[0]
                 meta[key] = _grid_meta(A, out_size, tuple(f.shape[-2:]))
         return list(f.float().cpu().numpy().astype(np.float16))
 
     summary = run_images(items, args.out, ".npy", process, args.batch_size, "features",
-                         args.workers, not args.no_progress)
+                         args.workers, not args.no_progress,
+                         transform=lambda im: augment(im, resize, out_size)[0])
     if meta:
         info = {"model": args.model, "hub": args.hub, "resize": resize,
                 "image_size": list(out_size), "norm": None if is_dino else args.norm,

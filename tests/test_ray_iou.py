@@ -94,6 +94,54 @@ def test_traversal_matches_a_brute_force_marcher_on_random_grids():
     assert checked > 300  # grazing rays are rare
 
 
+def kernel_loop(grid, o_vox, d):
+    """SparseOcc's per-ray loop (its CUDA kernel's logic, in voxel units, float64, one ray):
+    returns (voxel, exit distance in voxels) of the first occupied voxel, else the last one."""
+    X, Y, Z = grid.shape
+    v = [int(math.floor(c)) for c in o_vox]
+    st = [1 if c >= 0 else -1 for c in d]
+    tm = [((v[i] + (st[i] > 0)) - o_vox[i]) / d[i] if d[i] != 0 else math.inf for i in range(3)]
+    td = [st[i] / d[i] if d[i] != 0 else math.inf for i in range(3)]
+    path, dist, was_inside = [], [], False
+    for _ in range(1001):
+        inside = 0 <= v[0] < X and 0 <= v[1] < Y and 0 <= v[2] < Z
+        if inside:
+            was_inside = True
+            path.append(tuple(v))
+        elif was_inside:
+            break
+        if tm[0] < tm[1]:
+            ax = 0 if tm[0] < tm[2] else 2
+        else:
+            ax = 1 if tm[1] < tm[2] else 2
+        t = tm[ax]
+        v[ax] += st[ax]
+        tm[ax] += td[ax]
+        if inside:
+            dist.append(t)
+    for p, t in zip(path, dist):
+        if grid[p] != FREE:
+            return p, t
+    return path[-1], dist[-1]
+
+
+def test_traversal_matches_sparseocc_kernel_loop_on_the_lidar_pattern():
+    gen = torch.Generator().manual_seed(5)
+    grid = torch.full((200, 200, 16), FREE, dtype=torch.uint8)
+    occ = torch.rand(grid.shape, generator=gen) < 0.004
+    grid[occ] = 4
+    grid[:, :, 0] = 11
+    dirs = lidar_rays()[torch.randperm(len(lidar_rays()), generator=gen)[:150]]
+    o = torch.tensor([[3.17, -1.93, 1.84]], dtype=torch.float64)
+    lab, dist, vox = traverse(grid, o, dirs)
+    g = grid.numpy()
+    o_vox = ((o[0] - torch.tensor(OCC3D_RANGE[:3], dtype=torch.float64)) / VS).tolist()
+    for r in range(len(dirs)):
+        p, t = kernel_loop(g, o_vox, dirs[r].tolist())
+        assert tuple(vox[0, 0, r].tolist()) == p and int(lab[0, 0, r]) == g[p]
+        assert abs(float(dist[0, 0, r]) - t * VS) < 1e-9
+
+
 def test_several_grids_share_the_rays():
     gen = torch.Generator().manual_seed(1)
     grids = torch.full((3, 10, 10, 5), FREE, dtype=torch.uint8)

@@ -102,7 +102,7 @@ def _convert(sample: dict, index_dir: Path, split: str, where: Path, root: Path)
     if "lidar_ego2global" not in s and "ego2global" in s:
         s["lidar_ego2global"] = s["ego2global"]
     s["split"] = split
-    s["index_dir"] = str(index_dir.resolve())
+    s["index_dir"] = str(index_dir)
     s["root"] = str(root)
     s.setdefault("prev", "")
     s.setdefault("next", "")
@@ -151,4 +151,5 @@ def load_index(index_dir, split: str) -> list[dict]:
         raise GausstrError(f"no sample index for split '{split}' in {index_dir} (neither "
                            f"index.json nor {split}.json; found: {', '.join(have) or 'nothing'})"
                            f"; {_hint(index_dir)}")
-    return [_convert(s, index_dir, split, where, root) for s in samples]
+    absdir = index_dir.resolve()
+    return [_convert(s, absdir, split, where, root) for s in samples]

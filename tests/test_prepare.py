@@ -443,3 +443,22 @@ def test_cli_dispatch_and_feature_pooling(index, hub, tmp_path):
     np.testing.assert_allclose(f, ref.numpy(), atol=3e-3, rtol=3e-3)
     meta = json.loads((out / "features.json").read_text())
     np.testing.assert_allclose(meta["grids"][f"{H0}x{W0}"]["feature_stride"], [5.0, 5.0])
+
+
+def test_hub_repo_name_uses_torch_hub_cache(hub, tmp_path, monkeypatch):
+    cache = tmp_path / "hubcache"
+    shutil.copytree(hub, cache / "someone_models_main")
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(cache))
+    m = common.load_model("tiny_features", "someone/models", dim=3)
+    assert m(torch.zeros(1, 3, 8, 8)).shape == (1, 3, 2, 2)
+
+
+def test_offline_hub_repo_says_how_to_get_a_copy(index, tmp_path, monkeypatch):
+    def offline(*a, **k):
+        raise RuntimeError("It looks like there is no internet connection and the repo could "
+                           "not be found in the cache")
+
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
+    monkeypatch.setattr(torch.hub, "load", offline)
+    with pytest.raises(GausstrError, match="git clone https://github.com/YvanYin/Metric3D"):
+        depth.main(["--index", str(index), "--out", str(tmp_path / "o"), "--no-progress"])

@@ -161,16 +161,35 @@ def load_model(name: str, hub: str | None = None, what: str = "model",
             raise
     if hub.startswith((".", "/", "~")) or os.sep in hub.replace("/", "", 1):
         raise GausstrError(f"{what}: --hub {hub} is not a directory; {hint}")
+    cached = _hub_cache_dir(hub)
+    if cached is not None:  # already in torch.hub's cache: no network needed
+        return torch.hub.load(str(cached), name, source="local", **kwargs)
     try:
         return torch.hub.load(hub, name, **kwargs)
     except (OSError, ConnectionError) as e:
         raise GausstrError(f"{what}: cannot fetch '{name}' from the torch.hub repo {hub} "
                            f"({type(e).__name__}: {e}); no internet? {hint}") from None
     except Exception as e:  # urllib / http errors are not all OSError subclasses
-        if type(e).__name__ in ("URLError", "HTTPError", "RemoteDisconnected", "gaierror"):
+        if type(e).__name__ in ("URLError", "HTTPError", "RemoteDisconnected", "gaierror") \
+                or "internet" in str(e):
             raise GausstrError(f"{what}: cannot fetch '{name}' from {hub} ({e}); no internet? "
                                f"{hint}") from None
         raise
+
+
+def _hub_cache_dir(repo: str) -> Path | None:
+    """torch.hub's cached checkout of ``owner/name[:ref]`` (``<hub dir>/owner_name_ref``)."""
+    import torch
+
+    owner_name, _, ref = repo.partition(":")
+    if owner_name.count("/") != 1:
+        return None
+    base = Path(torch.hub.get_dir())
+    for r in ([ref] if ref else ["main", "master"]):
+        d = base / f"{owner_name.replace('/', '_')}_{r}"
+        if (d / "hubconf.py").is_file():
+            return d
+    return None
 
 
 def _entries(hub_dir: Path) -> list[str]:

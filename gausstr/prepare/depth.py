@@ -48,6 +48,8 @@ CANONICAL_FOCAL = 1000.0  # pixels
 MEAN = (123.675, 116.28, 103.53)  # ImageNet, 0-255 units
 STD = (58.395, 57.12, 57.375)
 MAX_DEPTH = 300.0  # metres
+DEFAULT_HUB = "yvanyin/metric3d"  # torch.hub repo of the metric3d_* entries (needs internet
+# unless already in torch.hub's cache)
 
 HOW_TO_GET = ("on a machine with internet: `git clone https://github.com/YvanYin/Metric3D` and "
               "download metric_depth_vit_large_800k.pth (its README's model zoo); copy both here "
@@ -133,7 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "metric3d_vit_large)")
     p.add_argument("--hub", default=None,
                    help="local Metric3D checkout (with hubconf.py) or a GitHub repo "
-                        "(e.g. yvanyin/metric3d, needs internet)")
+                        "(default for metric3d_* entries: yvanyin/metric3d, from torch.hub's "
+                        "cache or the internet)")
     p.add_argument("--weights", default=None,
                    help="local checkpoint file loaded into the model (then the hub entry gets "
                         "pretrain=False)")
@@ -149,8 +152,10 @@ def main(argv: list[str]) -> int:
     kwargs = {}
     if args.model.startswith("metric3d"):
         kwargs["pretrain"] = not args.weights
-    model = load_model(args.model, args.hub, what="depth model", how_to_get=HOW_TO_GET,
-                       **kwargs)
+    hub = args.hub
+    if hub is None and args.model.startswith("metric3d") and ":" not in args.model:
+        hub = DEFAULT_HUB
+    model = load_model(args.model, hub, what="depth model", how_to_get=HOW_TO_GET, **kwargs)
     if args.weights:
         from pathlib import Path
 

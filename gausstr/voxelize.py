@@ -313,32 +313,38 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     first = torch.cumsum(count, 0) - count
     count, by = torch.sort(count, descending=True, stable=True)
     ids, first = ids[by], first[by]
-    gp = gp[order]
-    jx, jt, jy0, ny_p = (v[order] for v in (jx, jt, e0 + jt * TY, ny_p))  # jy0: tile row 0
+    gp, jx, jt, jy0, ny_p = torch.index_select(  # jy0: y - y0 of the tile's first row
+        torch.stack([gp, jx, jt, e0 + jt * TY, ny_p], 1), 0, order).unbind(1)
 
     # per piece the values on its tile's first row are linear in (jx, jt): float64 per-Gaussian
-    # coefficients (offsets from the box's first voxel centre, so no cancellation), one gather
+    # coefficients (offsets from the box's first voxel centre, so no cancellation), one gather;
+    # along the tile's rows they grow linearly (slopes), built as [P, TY] outer products
+    # (broadcasting two [P, 1] operands over a short inner axis is ~10x slower in torch)
     p = params.double()
     w00, w10, w11, w20, w21, w22, cx, cy, cz = p[:, :9].unbind(1)
     cy0 = cy + s * (t0 * TY - y0).double()  # dy of the first tile's first row
-    coef = torch.stack([w00 * cx, w00 * s,  # u0 = . + . jx
-                        w10 * cx + w11 * cy0, w10 * s, w11 * (s * TY), w11 * s,  # u1
-                        w20 * cx + w21 * cy0 + w22 * cz, w20 * s, w21 * (s * TY), w21 * s], 1)
-    # (the [P]-long axis is kept innermost and contiguous: broadcasting over a short inner
-    # axis is ~10x slower in torch's elementwise kernels)
-    c = torch.index_select(coef, 0, gp).t().contiguous()  # [10, P]
-    jxd, jtd = jx.double(), jt.double()
-    iy = torch.arange(TY, device=dev)[:, None]  # [TY, 1]
-    iyd = iy.double()
-    u0 = c[0] + c[1] * jxd  # [P]
-    u1 = torch.addcmul(c[2] + c[3] * jxd + c[4] * jtd, c[5], iyd)  # [TY, P]
-    a = torch.addcmul(c[6] + c[7] * jxd + c[8] * jtd, c[9], iyd).mul_(_RSQRT2)
-    jy = jy0 + iy  # [TY, P] y - y0
-    h = torch.addcmul(u0 * u0, u1, u1).mul_(-0.5).masked_fill_((jy < 0) | (jy >= ny_p),
-                                                                -math.inf)
+    zero = torch.zeros_like(w00)
+    coef = torch.stack([w00 * cx, w00 * s, zero,  # u0 = . + . jx + . jt
+                        w10 * cx + w11 * cy0, w10 * s, w11 * (s * TY),  # u1 on row 0
+                        w20 * cx + w21 * cy0 + w22 * cz, w20 * s, w21 * (s * TY),  # a on row 0
+                        w11 * s, w21 * s], 1)  # slopes of u1, a per row
+    iy = torch.arange(TY, device=dev, dtype=torch.float64)
+    iyl = iy.long()
     ptab = torch.empty(P + 1, 2, TY, dtype=dt, device=dev)  # last row: the padding piece
-    ptab[:P, 0] = a.t()
-    ptab[:P, 1] = h.t()
+    for q0 in range(0, P, _PLAN_PIECES):  # in slices: small temporaries, no page faults
+        sl = slice(q0, min(P, q0 + _PLAN_PIECES))
+        n = sl.stop - sl.start
+        c = torch.index_select(coef, 0, gp[sl])  # [n, 11]
+        lin = torch.stack([torch.ones_like(jx[sl]), jx[sl], jt[sl]], 1).double()  # [n, 3]
+        u0, u1r, ar = (c[:, :9].view(n, 3, 3) * lin[:, None]).sum(-1).unbind(1)  # [n] each
+        u1 = torch.outer(c[:, 9], iy).add_(u1r[:, None])  # [n, TY]
+        a = torch.outer(c[:, 10], iy).add_(ar[:, None]).mul_(_RSQRT2)
+        h = torch.addcmul((u0 * u0)[:, None], u1, u1).mul_(-0.5)
+        lo_y = (-jy0[sl]).clamp_min(0)  # the tile rows inside the box: [lo_y, hi_y)
+        hi_y = (ny_p[sl] - jy0[sl]).clamp_max(TY)
+        h.masked_fill_((iyl < lo_y[:, None]) | (iyl >= hi_y[:, None]), -math.inf)
+        ptab[sl, 0] = a
+        ptab[sl, 1] = h
     ptab[P, 0], ptab[P, 1] = 0.0, -math.inf
     # per Gaussian: b' k over the grid's z (+inf outside the box), rhs (o f, o)
     k = torch.arange(Z, device=dev)[None] - z0[:, None]  # [M, Z]
@@ -361,6 +367,7 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
 
 _RSQRT2 = 0.5 ** 0.5
 _FILL = 0.75  # a batch's blocks have at least this fraction of its first's pieces
+_PLAN_PIECES = 8192  # pieces per slice of the per-piece set-up
 _BATCH_BYTES = 8 << 20  # working set per batch (cache-sized), unless memory_cap_mb is lower
 
 
@@ -400,18 +407,6 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
     density = bl.gtab.new_zeros(n_blocks, V)
     feats = _zeros((n_blocks, V, C1 - 1), bl.gtab)
 
-    def finish(ids: Tensor, prod: Tensor):  # prod [Ub, V, C+1] of complete blocks
-        d = prod[..., -1]
-        density.index_copy_(0, ids, d.contiguous())
-        if C1 == 1:
-            return
-        f = prod[..., :-1]
-        if eps is not None:
-            ok = d >= eps
-            inv = torch.where(ok, 1.0 / torch.where(ok, d, 1.0), 0.0)
-            f = f * inv[..., None]
-        feats.index_copy_(0, ids, f.contiguous())
-
     per_piece = e * (2 * V + 2 * TY + Z + C1) + 8 * 2  # weights (+ transient), terms, indices
     per_block = e * 2 * V * C1 + 8 * 3
     cap_bytes = min(cap_bytes, _BATCH_BYTES)
@@ -419,38 +414,70 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
     floor = math.exp(lim)
     counts = bl.count.tolist()
     neg = [-c for c in counts]  # ascending, for bisect
-    U, i = len(counts), 0
+    U, i, batches = len(counts), 0, []
     while i < U:
         m = counts[i]
         if per_piece * m + per_block <= cap_bytes:
             # blocks with at least _FILL * m pieces, as many as the budget holds
             n_fit = max(1, (cap_bytes - per_block) // (per_piece * m + per_block))
             j = bisect.bisect_right(neg, -math.ceil(_FILL * m), i)
-            spans = [(i, min(j, i + n_fit), 0, m)]
+            batches.append([(i, min(j, i + n_fit), 0, m)])
         else:  # one block, its pieces over several batches
             mc = max(1, (cap_bytes - per_block) // per_piece)
-            spans = [(i, i + 1, j, min(m, j + mc)) for j in range(0, m, mc)]
+            batches.append([(i, i + 1, j, min(m, j + mc)) for j in range(0, m, mc)])
+        i = batches[-1][-1][1]
+    # scratch buffers reused by every batch: fresh multi-MB temporaries would each be
+    # page-faulted in again (that cost ~30% of the time)
+    n_pc = max((u1 - u0) * (j1 - j0) for sp in batches for u0, u1, j0, j1 in sp) if U else 0
+    n_bl = max((u1 - u0) for sp in batches for u0, u1, _, _ in sp) if U else 0
+    like = bl.gtab
+    s_pt, s_gt = like.new_empty(n_pc * 2 * TY), like.new_empty(n_pc * (Z + C1))
+    s_w, s_prod = like.new_empty(n_pc * V), like.new_empty(n_bl * V * C1)
+    s_f = like.new_empty(n_bl * V * (C1 - 1))
+    s_g = bl.gp.new_empty(n_pc)
+
+    def finish(ids: Tensor, prod: Tensor):  # prod [Ub, V, C+1] of complete blocks
+        d = prod[..., -1]
+        density.index_copy_(0, ids, d.contiguous())
+        if C1 == 1:
+            return
+        f = s_f[:prod.shape[0] * V * (C1 - 1)].view(prod.shape[0], V, C1 - 1)
+        if eps is not None:
+            ok = d >= eps
+            inv = torch.where(ok, 1.0 / torch.where(ok, d, 1.0), 0.0)
+            torch.mul(prod[..., :-1], inv[..., None], out=f)
+        else:
+            f.copy_(prod[..., :-1])
+        feats.index_copy_(0, ids, f)
+
+    for spans in batches:
         acc = None
         for u0, u1, j0, j1 in spans:
             r = torch.arange(j0, j1, device=density.device)
             idx = bl.first[u0:u1, None] + r  # [Ub, m] piece (padding: P)
-            idx = torch.where(r < bl.count[u0:u1, None], idx, bl.P)
-            Ub, mb = idx.shape
+            idx = torch.where(r < bl.count[u0:u1, None], idx, bl.P).view(-1)
+            Ub, mb, n = u1 - u0, j1 - j0, idx.numel()
             # row gathers (index_select is ~4x faster than advanced indexing here)
-            pt = torch.index_select(bl.ptab, 0, idx.view(-1)).view(Ub, mb, 2, TY, 1)
-            gt = torch.index_select(bl.gtab, 0, torch.index_select(bl.gp, 0, idx.view(-1)))
+            pt = torch.index_select(bl.ptab, 0, idx, out=s_pt[:n * 2 * TY].view(n, 2 * TY))
+            pt = pt.view(Ub, mb, 2, TY, 1)
+            g = torch.index_select(bl.gp, 0, idx, out=s_g[:n])
+            gt = torch.index_select(bl.gtab, 0, g, out=s_gt[:n * (Z + C1)].view(n, Z + C1))
             gt = gt.view(Ub, mb, Z + C1)
             # w [Ub, m, TY, Z] = exp(h - (a + kb)^2), in place in one buffer
-            w = torch.add(pt[:, :, 0], gt[:, :, None, :Z])
+            w = torch.add(pt[:, :, 0], gt[:, :, None, :Z],
+                          out=s_w[:n * V].view(Ub, mb, TY, Z))
             w.square_()
             torch.sub(pt[:, :, 1], w, out=w)
             # exp is ~10x slower on arguments below its underflow limit, so clamp there and
             # subtract the floor: exactly 0 outside the box, elsewhere off by < 2e-38
             w.clamp_min_(lim).exp_().sub_(floor)
-            prod = torch.bmm(w.view(Ub, mb, V).transpose(1, 2), gt[:, :, Z:])  # [Ub, TY*Z, C+1]
-            acc = prod if acc is None else acc + prod
-        finish(bl.ids[i:u1], acc)
-        i = u1
+            prod = torch.bmm(w.view(Ub, mb, V).transpose(1, 2), gt[:, :, Z:],
+                             out=s_prod[:Ub * V * C1].view(Ub, V, C1))  # [Ub, TY*Z, C+1]
+            if len(spans) > 1:  # a split block: add up its partial products
+                acc = prod.clone() if acc is None else acc.add_(prod)
+            else:
+                acc = prod
+        finish(bl.ids[spans[0][0]:spans[-1][1]], acc)
     return density, feats
 
 

@@ -17,15 +17,20 @@ Python slice ``i_lo:i_hi + 1`` does implicitly). A Gaussian whose box misses the
 ``[lo, hi)`` on any axis (``mu + 3 sigma < lo`` or ``mu - 3 sigma >= hi``) contributes nothing.
 Each Gaussian covers its *whole* box with the full anisotropic Gaussian (no fixed neighbourhood).
 
-Implementation (details above ``_Plan``): a Gaussian's box is enumerated as ``nx * ny``
-z-columns, along which the exponent is a quadratic in the z offset; the columns are cut into
-chunks whose working memory stays under ``memory_cap_mb`` (:func:`plan_chunks`; a huge Gaussian
-simply spans several chunks); each chunk is evaluated vectorised, its densities scattered
-row-wise and its features accumulated per grid row with batched matrix products. Plain torch
+Implementation. Forward (details above ``_Blocks``): the grid is cut into blocks of 8 y-rows
+x all Z of one (b, x); each Gaussian meets ``nx * ntiles`` blocks ("pieces"); pieces are
+sorted by block (a sort over ~P = 1/16 of the pairs), blocks batched by piece count, and
+each batch evaluates the exact exponent densely over its blocks' voxels, ``[TY * Z, n]``, and
+multiplies it with the pieces' ``[n, C + 1]`` of (opacity * feature, opacity): one batched
+matmul gives feature numerators and densities together, each block is normalised and
+written once. Backward (details above ``_Plan``): a Gaussian's box is enumerated as
+``nx * ny`` z-columns, along which the exponent is a quadratic in the z offset, cut into
+chunks whose working memory stays under ``memory_cap_mb`` (:func:`plan_chunks`; a huge
+Gaussian simply spans several chunks), and recomputed chunk by chunk (analytic gradients),
+so gradients to means, covariances, opacities and features cost no stored per-pair memory.
+Both respect ``memory_cap_mb`` (a block with more pieces than fit is split). Plain torch
 ops, the same code on CPU and CUDA (the CUDA path is covered by a ``cuda``-marked test that
-could not run where this was written). A custom autograd function recomputes the chunks in
-the backward pass (analytic gradients), so gradients to means, covariances, opacities and
-features cost no stored per-pair memory either.
+could not run where this was written).
 Per-Gaussian set-up (box, Cholesky factor of ``Sigma``) runs in float64; the per-pair work runs
 in the input's dtype, with offsets taken relative to each box's first voxel so that float32
 keeps its precision far from the origin.

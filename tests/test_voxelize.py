@@ -275,3 +275,22 @@ def test_cuda_matches_cpu():
     d32, _ = voxelize(m, covs.cuda().float(), opac.cuda().float(), None, SMALL, S)
     d32.sum().backward()
     assert m.grad is not None and torch.isfinite(m.grad).all()
+
+
+def test_exact_zero_outside_boxes_and_partial_y_tiles():
+    # the forward clamps exponents at exp's underflow limit and subtracts the floor: voxels
+    # outside every box must stay exactly 0; Y = 13 is not a whole number of 8-row tiles
+    vr = (-2.0, -2.6, -0.8, 2.0, 2.6, 1.2)  # 10 x 13 x 5 voxels
+    for dt in (torch.float64, torch.float32):
+        mu = torch.tensor([[[0.3, 2.3, 0.1], [-1.5, -2.2, -0.5]]], dtype=dt)
+        covs = torch.stack([torch.diag(torch.tensor([0.05, 0.02, 0.03])),
+                            torch.diag(torch.tensor([0.3, 0.1, 0.2]))])[None].to(dt)
+        opac = torch.tensor([[0.8, 0.6]], dtype=dt)
+        feats = torch.tensor([[[1.0, 2.0], [3.0, -1.0]]], dtype=dt)
+        ref_d, ref_f = reference(mu.double(), covs.double(), opac.double(), feats.double(),
+                                 vr, S)
+        d, f = voxelize(mu, covs, opac, feats, vr, S)
+        assert d.shape == (1, 10, 13, 5) and f.shape == (1, 10, 13, 5, 2)
+        assert torch.equal(d > 0, ref_d > 0)
+        _assert_close(d, ref_d, 1e-10 if dt == torch.float64 else 1e-5)
+        _assert_close(f, ref_f, 1e-10 if dt == torch.float64 else 1e-5)

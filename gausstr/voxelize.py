@@ -338,10 +338,10 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     ptab = torch.empty(P + 1, 2, TY, dtype=dt, device=dev)  # last row: the padding piece
     for q0 in range(0, P, _PLAN_PIECES):  # in slices: small temporaries, no page faults
         sl = slice(q0, min(P, q0 + _PLAN_PIECES))
-        n = sl.stop - sl.start
         c = torch.index_select(coef, 0, gp[sl])  # [n, 11]
-        lin = torch.stack([torch.ones_like(jx[sl]), jx[sl], jt[sl]], 1).double()  # [n, 3]
-        u0, u1r, ar = (c[:, :9].view(n, 3, 3) * lin[:, None]).sum(-1).unbind(1)  # [n] each
+        jxs, jts = jx[sl].to(torch.float64), jt[sl].to(torch.float64)
+        u0, u1r, ar = (torch.addcmul(torch.addcmul(c[:, k], c[:, k + 1], jxs), c[:, k + 2], jts)
+                       for k in (0, 3, 6))  # [n] each
         u1 = torch.outer(c[:, 9], iy).add_(u1r[:, None])  # [n, TY]
         a = torch.outer(c[:, 10], iy).add_(ar[:, None]).mul_(_RSQRT2)
         h = torch.addcmul((u0 * u0)[:, None], u1, u1).mul_(-0.5)

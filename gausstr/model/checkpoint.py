@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from ..checkpointing import atomic_torch_save
 from ..config import Config, config_from_dict, config_to_dict
 from ..errors import GausstrError
 
@@ -80,19 +81,7 @@ def save_checkpoint(path: str | os.PathLike, model, cfg: Config | None = None,
     obj = {"format": FORMAT, "config": config_to_dict(cfg), "state_dict": sd,
            "includes_backbone": bool(include_backbone and has_backbone),
            "prototypes": prototypes, "prompts": prompts, "extra": extra}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    return atomic_torch_save(obj, path)
 
 
 def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:

@@ -420,6 +420,6 @@ def cli_query(args) -> int:
     for q, im, bev in zip(queries, img_maps, bev_maps):
         path = draw.plot_activation(batch.images[0] if batch.images is not None else None, im,
                                     bev, q, out / f"query_{_slug(q)}.png", names=names,
-                                    vol_range=vr, vmax=1.0)  # probabilities: one fixed scale
+                                    vol_range=vr)  # scale 0..max: the colour bar shows the values
         print(path)
     return 0

@@ -367,6 +367,7 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     b.ptab, b.gtab = ptab.view(P + 1, 2 * TY), gtab
     b.ids, b.first, b.count = ids, first, count
     b.P, b.TY, b.T = P, TY, T
+    b.workers = 1  # threads for the batches (set by voxelize)
     return b
 
 
@@ -392,6 +393,30 @@ def _zeros(shape: tuple, like: Tensor, empty: bool = False) -> Tensor:
             dt = np.float32 if like.dtype == torch.float32 else np.float64
             return torch.from_numpy((np.empty if empty else np.zeros)(shape, dt))
     return like.new_empty(shape) if empty else like.new_zeros(shape)
+
+
+class _one_thread:
+    """On CPU, torch single-threaded inside the block (restored on exit); ``.workers`` is the
+    thread count there was. The forward's ops are small (~0.1-1 ms): torch's intra-op
+    parallelism barely pays on them, and each parallel op is a barrier that stalls for a whole
+    scheduler time slice (~5 ms) whenever another process holds one of the cores (that made
+    the forward ~10x slower with 2 threads on a shared 2-core machine). The block batches are
+    spread over ``workers`` Python threads instead (:func:`_forward_blocks`), which need no
+    barrier but the final join."""
+
+    def __init__(self, device: torch.device):
+        self.cpu = device.type == "cpu"
+        self.workers = torch.get_num_threads() if self.cpu else 1
+
+    def __enter__(self):
+        if self.cpu and self.workers > 1:
+            torch.set_num_threads(1)
+        return self
+
+    def __exit__(self, *exc):
+        if self.cpu and self.workers > 1:
+            torch.set_num_threads(self.workers)
+        return False
 
 
 def _empty(shape, like: Tensor) -> Tensor:
@@ -436,12 +461,13 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
     n_pc = max((u1 - u0) * (j1 - j0) for sp in batches for u0, u1, j0, j1 in sp) if U else 0
     n_bl = max((u1 - u0) for sp in batches for u0, u1, _, _ in sp) if U else 0
     like = bl.gtab
-    s_pt, s_gt = like.new_empty(n_pc * 2 * TY), like.new_empty(n_pc * (Z + C1))
-    s_w, s_prod = like.new_empty(n_pc * V), like.new_empty(n_bl * V * C1)
-    s_f = like.new_empty(n_bl * V * (C1 - 1))
-    s_g = bl.gp.new_empty(n_pc)
 
-    def finish(ids: Tensor, prod: Tensor):  # prod [Ub, V, C+1] of complete blocks
+    def scratch():
+        return (like.new_empty(n_pc * 2 * TY), like.new_empty(n_pc * (Z + C1)),
+                like.new_empty(n_pc * V), like.new_empty(n_bl * V * C1),
+                like.new_empty(n_bl * V * (C1 - 1)), bl.gp.new_empty(n_pc))
+
+    def finish(ids: Tensor, prod: Tensor, s_f: Tensor):  # prod [Ub, V, C+1], complete blocks
         d = prod[..., -1]
         density.index_copy_(0, ids, d.contiguous())
         if C1 == 1:
@@ -455,7 +481,8 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
             f.copy_(prod[..., :-1])
         feats.index_copy_(0, ids, f)
 
-    for spans in batches:
+    def do_batch(spans, buf):
+        s_pt, s_gt, s_w, s_prod, s_f, s_g = buf
         acc = None
         for u0, u1, j0, j1 in spans:
             r = torch.arange(j0, j1, device=density.device)
@@ -482,7 +509,41 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
                 acc = prod.clone() if acc is None else acc.add_(prod)
             else:
                 acc = prod
-        finish(bl.ids[spans[0][0]:spans[-1][1]], acc)
+        finish(bl.ids[spans[0][0]:spans[-1][1]], acc, s_f)
+
+    nthreads = bl.workers
+    if nthreads <= 1 or len(batches) < 4:
+        buf = scratch()
+        for spans in batches:
+            do_batch(spans, buf)
+        return density, feats
+    # CPU with several threads: run the batches on worker threads, each single-threaded
+    # (see _one_thread), pulling batches from a shared counter
+    import threading
+
+    lock, nxt, errors = threading.Lock(), [0], []
+
+    def worker():
+        try:
+            torch.set_num_threads(1)
+            buf = scratch()
+            while True:
+                with lock:
+                    i = nxt[0]
+                    nxt[0] += 1
+                if i >= len(batches):
+                    return
+                do_batch(batches[i], buf)
+        except BaseException as exc:  # re-raised in the calling thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=worker, daemon=True) for _ in range(nthreads)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
     return density, feats
 
 
@@ -609,6 +670,14 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
         covariances, opacities and features (first order; the boxes are piecewise constant).
     """
     _check_inputs(means, covariances, opacities, features)
+    with _one_thread(means.device) as ot:
+        return _voxelize(means, covariances, opacities, features, vol_range, voxel_size,
+                         memory_cap_mb, mask, filter, filter_opacity, filter_scale, eps,
+                         ot.workers)
+
+
+def _voxelize(means, covariances, opacities, features, vol_range, voxel_size, memory_cap_mb,
+              mask, filter, filter_opacity, filter_scale, eps, workers):
     B, N = means.shape[:2]
     X, Y, Z = grid_shape(vol_range, voxel_size)
     dev, dt = means.device, means.dtype
@@ -664,6 +733,8 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
 
     blocks = (_block_plan(params.detach(), feats.detach(), i_lo, dims, bidx, X, Y, Z,
                           float(voxel_size)) if M else None)
+    if blocks is not None:
+        blocks.workers = workers
     # without gradients the forward also normalises (block by block); with them the
     # normalisation is left to autograd
     density, fnum = _VoxelizeFn.apply(params, feats, plan, blocks, (B, X, Y, Z),

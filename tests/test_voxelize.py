@@ -294,3 +294,41 @@ def test_exact_zero_outside_boxes_and_partial_y_tiles():
         assert torch.equal(d > 0, ref_d > 0)
         _assert_close(d, ref_d, 1e-10 if dt == torch.float64 else 1e-5)
         _assert_close(f, ref_f, 1e-10 if dt == torch.float64 else 1e-5)
+
+
+def test_worker_threads_match_single_thread_and_restore_threads(monkeypatch):
+    # with several torch threads the CPU forward runs its block batches on worker threads
+    # (torch single-threaded meanwhile): same values as one thread, thread count restored
+    import threading
+
+    rng = (-8.0, -8.0, -1.0, 8.0, 8.0, 5.4)
+    means, covs, opac, feats = random_gaussians(1, 60, 5, rng, seed=7, scale=(0.1, 2.0))
+    ref_d, ref_f = reference(means, covs, opac, feats, rng, 0.4)
+    started = []
+
+    class Spy(threading.Thread):
+        def start(self):
+            started.append(self)
+            super().start()
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        d1, f1 = voxelize(means.float(), covs.float(), opac.float(), feats.float(), rng, 0.4,
+                          memory_cap_mb=0.5)
+        torch.set_num_threads(2)
+        monkeypatch.setattr(threading, "Thread", Spy)
+        d2, f2 = voxelize(means.float(), covs.float(), opac.float(), feats.float(), rng, 0.4,
+                          memory_cap_mb=0.5)
+        assert len(started) == 2 and torch.get_num_threads() == 2
+        m = means.float().requires_grad_()
+        d3, _ = voxelize(m, covs.float(), opac.float(), feats.float(), rng, 0.4,
+                         memory_cap_mb=0.5)
+        d3.sum().backward()
+        assert len(started) == 4 and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(d1, d2) and torch.equal(f1, f2) and torch.equal(d1, d3.detach())
+    _assert_close(d2, ref_d, 1e-5)
+    _assert_close(d2.double()[..., None] * f2.double(), ref_d[..., None] * ref_f, 1e-5)
+    assert m.grad is not None and torch.isfinite(m.grad).all()

@@ -8,9 +8,13 @@ cases: "large", per-axis standard deviations uniform in [0.1, 2] m, and "small",
 
 Reported per case: wall and process CPU time of ours (best of 3 runs) and of the loop
 reference (one Python iteration per Gaussian over its 3-sigma box, the way the reference
-implementation does it: :func:`loop_voxelize`; one run), their ratios; the max abs difference
-between the two (float32) and each one's error against ours in float64 (max relative to the
-max density, and the features' max abs error on voxels with density > 0.04); the peak memory
+implementation does it: :func:`loop_voxelize`; one run, float32), their ratios; the output
+check "same output within 1e-5": ours (float32) against the loop reference run again in float64
+(untimed), density error relative to the max density and the features' max abs error (the
+float32 loop's own rounding exceeds 1e-5, so it cannot serve as the yardstick); the max abs
+difference between the two float32 outputs and each one's error against ours in float64 (max
+relative to the max density, and the features' max abs error on voxels with density > 0.04);
+the peak memory
 of one call of each, measured in a fresh process above its level before the call (CPU:
 sampled resident set size; CUDA: ``torch.cuda.max_memory_allocated``); ours with gradients
 (forward + backward); and the number of Gaussian-voxel pairs. The 1-minute load
@@ -214,6 +218,9 @@ def _case(device, n, scale_range, cap, loop_repeats, grad):
     # float64 ground truth: ours in float64 (checked against a brute force in the tests)
     d64, f64 = voxelize(means.double(), cov.double(), opac.double(), probs.double(),
                         memory_cap_mb=cap)
+    # the output check: the loop reference itself in float64 (untimed; its float32 rounding
+    # alone reaches ~1.7e-5 of the max density, above the 1e-5 tolerance)
+    dl64, fl64 = loop_voxelize(means.double(), cov.double(), opac.double(), probs.double())
     scale = float(d64.abs().max())
     occ = d64 > 0.04
 
@@ -231,12 +238,17 @@ def _case(device, n, scale_range, cap, loop_repeats, grad):
         "max_abs_diff_density_ours_vs_loop": float((d1 - d0).abs().max()),
         "max_abs_diff_features_ours_vs_loop": float((f1 - f0).abs().max()),
         "max_density": scale,
+        "same_output_check": "ours (float32) vs loop reference in float64, max abs error / "
+                             "max density (density) and max abs error (features)",
+        "max_rel_err_density_ours_vs_loop64": rel(d1, dl64),
+        "max_abs_err_features_ours_vs_loop64": float((f1.double() - fl64).abs().max()),
+        "within_1e-5": rel(d1, dl64) <= 1e-5 and float((f1.double() - fl64).abs().max()) <= 1e-5,
         "float64_max_rel_err_density_ours": rel(d1, d64),
         "float64_max_rel_err_density_loop": rel(d0, d64),
         "float64_max_abs_err_features_occupied_ours": fdiff(f1, f64),
         "float64_max_abs_err_features_occupied_loop": fdiff(f0, f64),
     })
-    del d0, f0, d1, f1, d64, f64
+    del d0, f0, d1, f1, d64, f64, dl64, fl64
     if grad:
         m, c, o, p = (t.clone().requires_grad_() for t in (means, cov, opac, probs))
 

@@ -291,10 +291,48 @@ class _Blocks:
     index), first [U] (its first piece), count [U]; and the output block count."""
 
 
+def _parallel(n: int, fn, workers: int) -> None:
+    """``fn(i, state)`` for ``i`` in ``range(n)``, on ``workers`` Python threads pulling ``i``
+    from a shared counter (``workers <= 1``: in this thread); ``state`` is per thread, made by
+    ``fn(None, None)``. Used with torch single-threaded (see :class:`_one_thread`): torch ops
+    release the GIL, so the threads run in parallel without intra-op barriers."""
+    if workers <= 1 or n < 2:
+        state = fn(None, None)
+        for i in range(n):
+            fn(i, state)
+        return
+    import threading
+
+    lock, nxt, errors = threading.Lock(), [0], []
+
+    def worker():
+        try:
+            torch.set_num_threads(1)
+            state = fn(None, None)
+            while True:
+                with lock:
+                    i = nxt[0]
+                    nxt[0] += 1
+                if i >= n or errors:
+                    return
+                fn(i, state)
+        except BaseException as exc:  # re-raised in the calling thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=worker, daemon=True) for _ in range(min(workers, n))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
+
+
 def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx: Tensor,
-                X: int, Y: int, Z: int, voxel_size: float) -> _Blocks:
+                X: int, Y: int, Z: int, voxel_size: float, workers: int = 1) -> _Blocks:
     """Build :class:`_Blocks` from params ``[M, 12]`` (see ``_columns``), feats ``[M, C]``,
-    boxes ``i_lo, dims [M, 3]`` and frame index ``bidx [M]``."""
+    boxes ``i_lo, dims [M, 3]`` and frame index ``bidx [M]``; the per-piece terms are computed
+    in slices on ``workers`` threads (:func:`_parallel`)."""
     dev, dt = params.device, params.dtype
     TY, s = _TY, float(voxel_size)
     T = -(-Y // TY)  # y tiles per (b, x)
@@ -336,7 +374,10 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     iy = torch.arange(TY, device=dev, dtype=torch.float64)
     iyl = iy.long()
     ptab = torch.empty(P + 1, 2, TY, dtype=dt, device=dev)  # last row: the padding piece
-    for q0 in range(0, P, _PLAN_PIECES):  # in slices: small temporaries, no page faults
+    def piece_terms(q, _):  # in slices: small temporaries, no page faults
+        if q is None:
+            return None
+        q0 = q * _PLAN_PIECES
         sl = slice(q0, min(P, q0 + _PLAN_PIECES))
         c = torch.index_select(coef, 0, gp[sl])  # [n, 11]
         jxs, jts = jx[sl].to(torch.float64), jt[sl].to(torch.float64)
@@ -350,6 +391,8 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
         h.masked_fill_((iyl < lo_y[:, None]) | (iyl >= hi_y[:, None]), -math.inf)
         ptab[sl, 0] = a
         ptab[sl, 1] = h
+
+    _parallel(-(-P // _PLAN_PIECES), piece_terms, workers)
     ptab[P, 0], ptab[P, 1] = 0.0, -math.inf
     # per Gaussian: b' k over the grid's z (+inf outside the box), rhs (o f, o)
     k = torch.arange(Z, device=dev)[None] - z0[:, None]  # [M, Z]
@@ -469,13 +512,12 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
 
     def finish(ids: Tensor, prod: Tensor, s_f: Tensor):  # prod [Ub, V, C+1], complete blocks
         d = prod[..., -1]
-        density.index_copy_(0, ids, d.contiguous())
+        density.index_copy_(0, ids, d)
         if C1 == 1:
             return
         f = s_f[:prod.shape[0] * V * (C1 - 1)].view(prod.shape[0], V, C1 - 1)
-        if eps is not None:
-            ok = d >= eps
-            inv = torch.where(ok, 1.0 / torch.where(ok, d, 1.0), 0.0)
+        if eps is not None:  # (no gradient through here: 1 / 0 = inf is masked harmlessly)
+            inv = torch.where(d >= eps, d.reciprocal(), 0.0)
             torch.mul(prod[..., :-1], inv[..., None], out=f)
         else:
             f.copy_(prod[..., :-1])
@@ -511,39 +553,13 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
                 acc = prod
         finish(bl.ids[spans[0][0]:spans[-1][1]], acc, s_f)
 
-    nthreads = bl.workers
-    if nthreads <= 1 or len(batches) < 4:
-        buf = scratch()
-        for spans in batches:
-            do_batch(spans, buf)
-        return density, feats
-    # CPU with several threads: run the batches on worker threads, each single-threaded
-    # (see _one_thread), pulling batches from a shared counter
-    import threading
+    def batch(i, buf):
+        if i is None:
+            return scratch()
+        do_batch(batches[i], buf)
 
-    lock, nxt, errors = threading.Lock(), [0], []
-
-    def worker():
-        try:
-            torch.set_num_threads(1)
-            buf = scratch()
-            while True:
-                with lock:
-                    i = nxt[0]
-                    nxt[0] += 1
-                if i >= len(batches):
-                    return
-                do_batch(batches[i], buf)
-        except BaseException as exc:  # re-raised in the calling thread
-            errors.append(exc)
-
-    threads = [threading.Thread(target=worker, daemon=True) for _ in range(nthreads)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    if errors:
-        raise errors[0]
+    # CPU with several threads: the batches on worker threads, each single-threaded
+    _parallel(len(batches), batch, bl.workers if len(batches) >= 4 else 1)
     return density, feats
 
 
@@ -732,7 +748,7 @@ def _voxelize(means, covariances, opacities, features, vol_range, voxel_size, me
                  dims[:, 2], chunks, float(voxel_size), B * X * Y, Y, Z)
 
     blocks = (_block_plan(params.detach(), feats.detach(), i_lo, dims, bidx, X, Y, Z,
-                          float(voxel_size)) if M else None)
+                          float(voxel_size), workers) if M else None)
     if blocks is not None:
         blocks.workers = workers
     # without gradients the forward also normalises (block by block); with them the

@@ -42,13 +42,36 @@ PROTOCOL_17 = "mIoU over 17 classes 0..16 (GaussTR protocol)"
 PROTOCOL_15 = "mIoU over 15 classes, without others/other_flat (SelfOcc/OccNeRF/GaussianOcc protocol)"
 
 
-def _to_tensor(x: Any, name: str) -> torch.Tensor:
+def _to_tensor(x: Any, name: str, who: str = "metric", cpu: bool = True) -> torch.Tensor:
     if isinstance(x, torch.Tensor):
-        return x.detach().cpu()
+        return x.detach().cpu() if cpu else x.detach()
     if isinstance(x, np.ndarray):
         return torch.from_numpy(np.ascontiguousarray(x))
-    raise GausstrError(f"metric: '{name}' must be a numpy array or a torch tensor, "
+    raise GausstrError(f"{who}: '{name}' must be a numpy array or a torch tensor, "
                        f"got {type(x).__name__}")
+
+
+def label_pair(pred, gt, who: str = "metric", cpu: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    """Check and convert a prediction / ground-truth pair of Occ3D label grids.
+
+    Args:
+        pred, gt: integer class ids 0..17, ``[B, X, Y, Z]`` or ``[X, Y, Z]``, numpy or torch.
+        who: the name errors start with; cpu: move tensors to the CPU.
+    Returns:
+        ``(pred, gt)`` as tensors of the same shape; a :class:`GausstrError` otherwise.
+    """
+    p = _to_tensor(pred, "pred", who, cpu)
+    g = _to_tensor(gt, "gt", who, cpu)
+    if p.shape != g.shape:
+        raise GausstrError(f"{who}: prediction shape {list(p.shape)} differs from ground "
+                           f"truth shape {list(g.shape)}")
+    if p.dim() not in (3, 4):
+        raise GausstrError(f"{who}: labels must be [B, X, Y, Z] or [X, Y, Z], got "
+                           f"{list(p.shape)}")
+    if p.is_floating_point() or g.is_floating_point() or p.dtype == torch.bool:
+        raise GausstrError(f"{who}: labels must be integer class ids 0..17 (got "
+                           f"{p.dtype} / {g.dtype}); take the argmax first")
+    return p, g
 
 
 def metrics_from_confusion(conf: np.ndarray | torch.Tensor) -> dict:
@@ -132,17 +155,7 @@ class OccupancyMetric:
 
     def update(self, pred, gt, mask_camera=None, mask_lidar=None) -> None:
         """Add ``pred`` vs ``gt`` (integer labels ``[B, X, Y, Z]`` or ``[X, Y, Z]``, 0..17)."""
-        p = _to_tensor(pred, "pred")
-        g = _to_tensor(gt, "gt")
-        if p.shape != g.shape:
-            raise GausstrError(f"metric: prediction shape {list(p.shape)} differs from ground "
-                               f"truth shape {list(g.shape)}")
-        if p.dim() not in (3, 4):
-            raise GausstrError(f"metric: labels must be [B, X, Y, Z] or [X, Y, Z], got "
-                               f"{list(p.shape)}")
-        if p.is_floating_point() or g.is_floating_point() or p.dtype == torch.bool:
-            raise GausstrError("metric: labels must be integer class ids 0..17 (got "
-                               f"{p.dtype} / {g.dtype}); take the argmax first")
+        p, g = label_pair(pred, gt)
         sel = self._select(p.shape, mask_camera, mask_lidar)
         n = 1 if p.dim() == 3 else int(p.shape[0])
         p = p.long()

@@ -333,17 +333,9 @@ class RayIoU:
 
     def update(self, pred, gt, origins) -> None:
         """Add samples (see the class docstring for the shapes)."""
-        p = _to_tensor(pred, "pred")
-        g = _to_tensor(gt, "gt")
-        if p.shape != g.shape:
-            raise GausstrError(f"RayIoU: prediction shape {list(p.shape)} differs from ground "
-                               f"truth shape {list(g.shape)}")
-        if p.dim() not in (3, 4):
-            raise GausstrError(f"RayIoU: labels must be [B, X, Y, Z] or [X, Y, Z], got "
-                               f"{list(p.shape)}")
-        if p.is_floating_point() or g.is_floating_point() or p.dtype == torch.bool:
-            raise GausstrError(f"RayIoU: labels must be integer class ids 0..17 (got {p.dtype} "
-                               f"/ {g.dtype}); take the argmax first")
+        from .metrics import label_pair  # (metrics re-exports this module)
+
+        p, g = label_pair(pred, gt, "RayIoU", cpu=False)
         if p.dim() == 3:
             p, g = p[None], g[None]
             origins = [origins]

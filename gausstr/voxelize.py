@@ -270,25 +270,42 @@ def _padded(vals: Tensor, n_rows: int, m: int, slot: Tensor, rank: Tensor) -> Te
 #
 # The forward pass works on grid *blocks*: ``TY`` consecutive y of one (b, x), all Z, i.e. the
 # ``TY * Z`` voxels ``[b, x, t*TY:(t+1)*TY, :]`` (contiguous in the output). A Gaussian's box
-# meets ``nx * nt`` blocks (its "pieces"; nt tiles of y). Per piece and y the exponent along z is
+# meets ``nx * nt`` blocks (its "pieces"; nt tiles of y). Per piece and row y the exponent along
+# z is
 #     -0.5 |W delta|^2 = h(y) - (a'(y) + b' k)^2,   h = -0.5 (u0^2 + u1^2),
 #     a' = a / sqrt(2), b' = b / sqrt(2)
-# (u0, u1, a, b as in the column kernel above), and the box is applied by h = -inf for y
-# outside it and b' k = +inf for z outside it (exp gives exactly 0 there). The opacity goes
-# into the right-hand side of the product: a block's voxels get, for all its n pieces at once,
+# (u0, u1, a, b as in the column kernel above; k the z offset in the box), and the box is
+# applied by h = -inf for y outside it and b' k = +inf for z outside it (exp gives exactly 0
+# there). The opacity goes into the right-hand side of the product: a block's voxels get, for
+# all its n pieces at once,
 #     [TY*Z, n] weights @ [n, C + 1] of (o * f, o)   ->   (features numerator, density),
 # a dense batched matmul (blocks batched by piece count, padded to the largest in the batch).
-# Each block is written once; nothing of size [pairs, C] is materialised. The pieces are put in
-# block order by a sort of ~ (pieces) keys, 1/16 of the pairs for Occ3D-sized Gaussians.
+# Each block is written once; nothing of size [pairs, C] is materialised.
+#
+# The set-up is small: the pieces are listed (Gaussian id only) in block order by one sort of
+# ~P keys (P ~ pairs / 80 for Occ3D-sized Gaussians). Everything per piece is computed inside
+# the batches, from per-Gaussian float64 coefficients written in absolute grid indices
+# (dx = DX0 + s * x etc.), so the rows' terms are exact to float64 before they are rounded
+# once to the working dtype; the batches run in parallel on worker threads (CPU).
 
 _TY = 8  # y extent of a block
+_RSQRT2 = 0.5 ** 0.5
+_FILL = 0.75  # a batch's blocks have at least this fraction of its first's pieces
+_BATCH_BYTES = 8 << 20  # working set per batch (cache-sized), unless memory_cap_mb is lower
+_PLAN_PIECES = 16384  # pieces per slice of the set-up's row terms
+_NO_ROWS = 1e18  # first row of the padding Gaussian: no row of any block is inside its box
 
 
 class _Blocks:
-    """Per-piece terms of all pieces, in block order, plus one padding piece at index P:
-    gp [P+1] Gaussian (M = padding), ptab [P+1, 2 * TY] = (a' [TY], h [TY]); per Gaussian
-    gtab [M+1, Z + C + 1] = (b' k [Z], o f [C], o); per non-empty block (sorted by piece count, descending): ids [U] (block
-    index), first [U] (its first piece), count [U]; and the output block count."""
+    """The pieces in block order and what the batches need to evaluate them.
+
+    pg ``[P + 1]`` Gaussian of each piece (the last, index P, is padding: Gaussian M);
+    coef ``[M + 1, 10]`` float64 per Gaussian: w00, w10, w11, w20', w21', w22' cz, DX0, DY0,
+    first row y0, end row y0 + ny (primes: / sqrt 2; DX0, DY0: the x / y offset from the mean
+    of voxel index 0's centre, so dx = DX0 + s x); gtab ``[M + 1, Z + C + 1]`` per Gaussian
+    (b' k [Z] with +inf outside its z-range, o f [C], o); per non-empty block, sorted by piece
+    count (descending): ids [U] block index ``(b * X + x) * T + t``, bx, bt [U] float64 (its x
+    and tile), first [U] (its first piece), count [U]."""
 
 
 def _parallel(n: int, fn, workers: int) -> None:
@@ -329,10 +346,11 @@ def _parallel(n: int, fn, workers: int) -> None:
 
 
 def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx: Tensor,
-                X: int, Y: int, Z: int, voxel_size: float, workers: int = 1) -> _Blocks:
+                B: int, X: int, Y: int, Z: int, voxel_size: float, workers: int = 1
+                ) -> _Blocks:
     """Build :class:`_Blocks` from params ``[M, 12]`` (see ``_columns``), feats ``[M, C]``,
-    boxes ``i_lo, dims [M, 3]`` and frame index ``bidx [M]``; the per-piece terms are computed
-    in slices on ``workers`` threads (:func:`_parallel`)."""
+    boxes ``i_lo, dims [M, 3]`` (voxel indices) and frame index ``bidx [M]``; the pieces' row
+    terms are computed in slices on ``workers`` threads (:func:`_parallel`)."""
     dev, dt = params.device, params.dtype
     TY, s = _TY, float(voxel_size)
     T = -(-Y // TY)  # y tiles per (b, x)
@@ -342,82 +360,94 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     t0 = torch.div(y0, TY, rounding_mode="floor")
     nt = torch.div(y0 + ny - 1, TY, rounding_mode="floor") - t0 + 1
     npc = nx * nt  # [M] pieces per Gaussian
-    P = int(npc.sum()) if M else 0
+    P = int(npc.sum())
+    # piece q of Gaussian g: local index l = jx * nt + jt -> block base_g + jx * T + jt
     gp = torch.repeat_interleave(torch.arange(M, device=dev), npc, output_size=P)
-    # per Gaussian ints, one row gather: first piece, tiles, first block, tile row 0 - y0, ny
-    ints = torch.stack([torch.cumsum(npc, 0) - npc, nt, (bidx * X + x0) * T + t0,
-                        t0 * TY - y0, ny], 1)
-    start, nt_p, base, e0, ny_p = torch.index_select(ints, 0, gp).unbind(1)  # [P] each
+    ints = torch.stack([torch.cumsum(npc, 0) - npc, nt, (bidx * X + x0) * T + t0], 1)
+    start, nt_p, base = torch.index_select(ints, 0, gp).unbind(1)  # [P] each
     local = torch.arange(P, device=dev) - start
     jx = torch.div(local, nt_p, rounding_mode="floor")
-    jt = local - jx * nt_p
-    block, order = torch.sort(base + jx * T + jt, stable=True)  # [P] pieces in block order
-    ids, count = torch.unique_consecutive(block, return_counts=True)
+    key = base + local + jx * (T - nt_p)
+    block, order = torch.sort(key, stable=True)
+    pg = torch.index_select(gp, 0, order)  # [P] Gaussian of each piece, in block order
+    count = torch.bincount(key, minlength=B * X * T)
     first = torch.cumsum(count, 0) - count
-    count, by = torch.sort(count, descending=True, stable=True)
-    ids, first = ids[by], first[by]
-    gp, jx, jt, jy0, ny_p = torch.index_select(  # jy0: y - y0 of the tile's first row
-        torch.stack([gp, jx, jt, e0 + jt * TY, ny_p], 1), 0, order).unbind(1)
+    count, ids = torch.sort(count, descending=True, stable=True)
+    U = int((count > 0).sum())
+    ids, count = ids[:U], count[:U]
 
-    # per piece the values on its tile's first row are linear in (jx, jt): float64 per-Gaussian
-    # coefficients (offsets from the box's first voxel centre, so no cancellation), one gather;
-    # along the tile's rows they grow linearly (slopes), built as [P, TY] outer products
-    # (broadcasting two [P, 1] operands over a short inner axis is ~10x slower in torch)
+    # per Gaussian, float64: the row terms of a piece in block (x, t) are, with the absolute
+    # offsets dx = DX0 + s x and dy = DY0 + s TY t of the block's first row from the mean,
+    #   u0 = w00 dx,  u1 = w10 dx + w11 dy,  a' = w20' dx + w21' dy + w22' cz   (' = / sqrt 2)
+    # and along the tile's rows i: a'(i) = a' + w21' s i, h(i) = -0.5 (u0^2 + (u1 + w11 s i)^2)
     p = params.double()
     w00, w10, w11, w20, w21, w22, cx, cy, cz = p[:, :9].unbind(1)
-    cy0 = cy + s * (t0 * TY - y0).double()  # dy of the first tile's first row
-    zero = torch.zeros_like(w00)
-    coef = torch.stack([w00 * cx, w00 * s, zero,  # u0 = . + . jx + . jt
-                        w10 * cx + w11 * cy0, w10 * s, w11 * (s * TY),  # u1 on row 0
-                        w20 * cx + w21 * cy0 + w22 * cz, w20 * s, w21 * (s * TY),  # a on row 0
-                        w11 * s, w21 * s], 1)  # slopes of u1, a per row
-    iy = torch.arange(TY, device=dev, dtype=torch.float64)
-    iyl = iy.long()
-    ptab = torch.empty(P + 1, 2, TY, dtype=dt, device=dev)  # last row: the padding piece
-    def piece_terms(q, _):  # in slices: small temporaries, no page faults
-        if q is None:
-            return None
-        q0 = q * _PLAN_PIECES
-        sl = slice(q0, min(P, q0 + _PLAN_PIECES))
-        c = torch.index_select(coef, 0, gp[sl])  # [n, 11]
-        jxs, jts = jx[sl].to(torch.float64), jt[sl].to(torch.float64)
-        u0, u1r, ar = (torch.addcmul(torch.addcmul(c[:, k], c[:, k + 1], jxs), c[:, k + 2], jts)
-                       for k in (0, 3, 6))  # [n] each
-        u1 = torch.outer(c[:, 9], iy).add_(u1r[:, None])  # [n, TY]
-        a = torch.outer(c[:, 10], iy).add_(ar[:, None]).mul_(_RSQRT2)
-        h = torch.addcmul((u0 * u0)[:, None], u1, u1).mul_(-0.5)
-        lo_y = (-jy0[sl]).clamp_min(0)  # the tile rows inside the box: [lo_y, hi_y)
-        hi_y = (ny_p[sl] - jy0[sl]).clamp_max(TY)
-        h.masked_fill_((iyl < lo_y[:, None]) | (iyl >= hi_y[:, None]), -math.inf)
-        ptab[sl, 0] = a
-        ptab[sl, 1] = h
-
-    _parallel(-(-P // _PLAN_PIECES), piece_terms, workers)
-    ptab[P, 0], ptab[P, 1] = 0.0, -math.inf
+    coef = torch.zeros(M + 1, 11, dtype=torch.float64, device=dev)  # last row: padding
+    coef[:M] = torch.stack([w00, w10, w11, w20 * _RSQRT2, w21 * _RSQRT2, w22 * cz * _RSQRT2,
+                            cx - s * x0.double(), cy - s * y0.double(), w11 * s,
+                            y0.double(), (y0 + ny).double()], 1)
+    coef[M, 9:] = _NO_ROWS
     # per Gaussian: b' k over the grid's z (+inf outside the box), rhs (o f, o)
     k = torch.arange(Z, device=dev)[None] - z0[:, None]  # [M, Z]
-    kb = (params[:, 5:6].double() * (s * _RSQRT2)) * k.double()
+    kb = (w22 * (s * _RSQRT2))[:, None] * k.double()
     kb = kb.masked_fill((k < 0) | (k >= nz[:, None]), math.inf)
     o = params[:, 9:10]
-    gtab = torch.zeros(M + 1, Z + feats.shape[1] + 1, dtype=dt, device=dev)  # last: padding
+    C = feats.shape[1]
+    gtab = torch.zeros(M + 1, Z + C + 1, dtype=dt, device=dev)  # last: padding
     gtab[:M, :Z] = kb
     gtab[M, :Z] = math.inf
-    gtab[:M, Z:-1] = feats * o
-    gtab[:M, -1:] = o
+    gtab[:M, Z:Z + C] = feats * o
+    gtab[:M, Z + C] = o[:, 0]
+
+    # rows' basis: [a'(i) | h(i)] = [a', w21' s, h0, h1, h2] @ basis, i = 0..TY-1
+    i = torch.arange(TY, device=dev, dtype=torch.float64)
+    basis = torch.zeros(5, 2 * TY, dtype=torch.float64, device=dev)
+    basis[0, :TY], basis[1, :TY] = 1.0, i
+    basis[2, TY:], basis[3, TY:], basis[4, TY:] = 1.0, i, i * i
+    # y-range penalty of a row, by (first, end) row inside the box in the tile: 0 or -inf
+    W1 = TY + 1
+    lo_hi = torch.arange(W1 * W1, device=dev)
+    lo, hi = lo_hi // W1, lo_hi % W1
+    penalty = torch.where((i[None] >= lo[:, None]) & (i[None] < hi[:, None]), 0.0,
+                          -math.inf).to(dt)  # [(TY + 1)^2, TY]
+    # ptab [P + 1, 2 TY]: every piece's rows (a' [TY], h [TY]); the last is the padding piece
+    ptab = torch.empty(P + 1, 2 * TY, dtype=dt, device=dev)
+    ptab[P, :TY], ptab[P, TY:] = 0.0, -math.inf
+
+    def piece_rows(q, _):  # in slices: small temporaries, no page faults, parallel
+        if q is None:
+            return None
+        sl = slice(q * _PLAN_PIECES, min(P, (q + 1) * _PLAN_PIECES))
+        blk = block[sl]
+        xt = torch.div(blk, T, rounding_mode="floor")
+        t = (blk - xt * T).double()  # the piece's tile and x
+        x = (xt % X).double()
+        c = torch.index_select(coef, 0, pg[sl])  # [n, 11]
+        w00, w10, w11, w20, w21, w22cz, dx0, dy0, sl1, y0_, y1_ = c.unbind(1)
+        dx = torch.addcmul(dx0, x, dx0.new_tensor(s))
+        dy = torch.addcmul(dy0, t, dy0.new_tensor(s * TY))
+        u0, u1 = w00 * dx, torch.addcmul(w10 * dx, w11, dy)
+        cm = torch.stack([
+            torch.addcmul(torch.addcmul(w22cz, w20, dx), w21, dy),  # a' on row 0
+            w21 * s,  # its slope per row
+            torch.addcmul(u0 * u0, u1, u1).mul_(-0.5),  # h = h0 + h1 i + h2 i^2
+            -(u1 * sl1), -0.5 * (sl1 * sl1)], 1)
+        rows = ptab[sl]
+        rows.copy_(_bmm(cm, basis, cm.new_empty(cm.shape[0], 2 * TY)))  # -> dt: one rounding
+        ty0 = t * TY  # rows of the tile inside the box: [lo, hi), as a 0 / -inf penalty
+        code = torch.addcmul((y1_ - ty0).clamp_(0, TY), (y0_ - ty0).clamp_(0, TY),
+                             ty0.new_tensor(W1)).long()
+        rows[:, TY:] += torch.index_select(penalty, 0, code)
+
+    _parallel(-(-P // _PLAN_PIECES), piece_rows, workers)
 
     b = _Blocks()
-    b.gp = torch.cat([gp, gp.new_full((1,), M)])
-    b.ptab, b.gtab = ptab.view(P + 1, 2 * TY), gtab
-    b.ids, b.first, b.count = ids, first, count
-    b.P, b.TY, b.T = P, TY, T
+    b.pg = torch.cat([pg, pg.new_full((1,), M)])
+    b.ptab, b.gtab = ptab, gtab
+    b.ids, b.first, b.count = ids, first[ids], count
+    b.P, b.TY, b.T, b.C = P, TY, T, C
     b.workers = 1  # threads for the batches (set by voxelize)
     return b
-
-
-_RSQRT2 = 0.5 ** 0.5
-_FILL = 0.75  # a batch's blocks have at least this fraction of its first's pieces
-_PLAN_PIECES = 8192  # pieces per slice of the per-piece set-up
-_BATCH_BYTES = 8 << 20  # working set per batch (cache-sized), unless memory_cap_mb is lower
 
 
 def _zeros(shape: tuple, like: Tensor, empty: bool = False) -> Tensor:
@@ -439,31 +469,86 @@ def _zeros(shape: tuple, like: Tensor, empty: bool = False) -> Tensor:
 
 
 class _one_thread:
-    """On CPU, torch single-threaded inside the block (restored on exit); ``.workers`` is the
-    thread count there was. The forward's ops are small (~0.1-1 ms): torch's intra-op
-    parallelism barely pays on them, and each parallel op is a barrier that stalls for a whole
-    scheduler time slice (~5 ms) whenever another process holds one of the cores (that made
-    the forward ~10x slower with 2 threads on a shared 2-core machine). The block batches are
-    spread over ``workers`` Python threads instead (:func:`_forward_blocks`), which need no
-    barrier but the final join."""
+    """On CPU, torch (and numpy's BLAS) single-threaded inside the block (restored on exit);
+    ``.workers`` is the torch thread count there was. The forward's ops are small (~0.1-1
+    ms): intra-op parallelism barely pays on them, and each parallel op is a barrier that
+    stalls for a whole scheduler time slice (~5 ms) whenever another process holds one of
+    the cores (that made the forward ~10x slower with 2 threads on a shared 2-core machine);
+    BLAS threads of two workers' concurrent matmuls oversubscribe the cores (~1.6x slower).
+    The block batches are spread over ``workers`` Python threads instead
+    (:func:`_forward_blocks`), which need no barrier but the final join."""
 
     def __init__(self, device: torch.device):
         self.cpu = device.type == "cpu"
         self.workers = torch.get_num_threads() if self.cpu else 1
+        self._blas = None
 
     def __enter__(self):
         if self.cpu and self.workers > 1:
             torch.set_num_threads(1)
+        if self.cpu:
+            ctl = _blas_controller()
+            if ctl is not None:
+                self._blas = ctl.limit(limits=1, user_api="blas")
         return self
 
     def __exit__(self, *exc):
+        if self._blas is not None:
+            self._blas.restore_original_limits()
+            self._blas = None
         if self.cpu and self.workers > 1:
             torch.set_num_threads(self.workers)
         return False
 
 
-def _empty(shape, like: Tensor) -> Tensor:
-    return _zeros(tuple(shape), like, empty=True)
+_BLAS_CTL: list = []
+
+
+def _blas_controller():
+    """threadpoolctl's controller of the BLAS libraries loaded (numpy's), made once; None
+    without threadpoolctl (then the matmuls run on torch when several workers share them)."""
+    if not _BLAS_CTL:
+        try:
+            from threadpoolctl import ThreadpoolController
+            _BLAS_CTL.append(ThreadpoolController())
+        except Exception:  # not installed / cannot inspect the process: no BLAS control
+            _BLAS_CTL.append(None)
+    return _BLAS_CTL[0]
+
+
+def _exp_(x: Tensor) -> Tensor:
+    """In-place exp. On CPU through numpy (same memory): its vectorised exp is ~2x torch's
+    here, and unlike torch's it does not slow down ~5x on the -inf arguments that mark the
+    voxels outside the boxes (exp(-inf) = 0 exactly in both)."""
+    if x.device.type == "cpu" and _np is not None:
+        a = x.numpy()
+        _np.exp(a, out=a)
+        return x
+    return x.exp_()
+
+
+def _bmm(a: Tensor, b: Tensor, out: Tensor) -> Tensor:
+    """``out [..., n, k] = a [..., n, m] @ b [..., m, k]`` (batched or 2-D). On CPU through
+    numpy's BLAS: ~1.6x torch's batched matmul for these many small float32 products, ~2x
+    for the set-up's skinny float64 one (measured here)."""
+    if _np is not None and a.device.type == "cpu" and _blas_controller() is not None:
+        _np.matmul(a.numpy(), b.numpy(), out=out.numpy())
+        return out
+    return torch.matmul(a, b, out=out)
+
+
+def _scatter_rows(dst: Tensor, ids: Tensor, src: Tensor) -> None:
+    """``dst[ids] = src`` along dim 0 (CPU: numpy's row copies, ~1.5x ``index_copy_``)."""
+    if _np is not None and dst.device.type == "cpu":
+        dst.numpy()[ids.numpy()] = src.numpy()
+    else:
+        dst.index_copy_(0, ids, src)
+
+
+try:  # numpy is a dependency; the fallback keeps the module importable without it
+    import numpy as _np
+except ImportError:  # pragma: no cover
+    _np = None
 
 
 def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: float | None
@@ -474,89 +559,111 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
     Blocks are processed in batches of similar piece count whose working memory (weights,
     gathered terms, product) stays under ``cap_bytes``; a block with more pieces than fit is
     split over several batches (partial products added)."""
-    TY, C1 = bl.TY, bl.gtab.shape[1] - Z
+    TY, C, C1 = bl.TY, bl.C, bl.gtab.shape[1] - Z
+    dev = bl.gtab.device
     e = bl.gtab.element_size()
     V = TY * Z
     density = bl.gtab.new_zeros(n_blocks, V)
-    feats = _zeros((n_blocks, V, C1 - 1), bl.gtab)
+    feats = _zeros((n_blocks, V, C), bl.gtab)
 
-    per_piece = e * (2 * V + 2 * TY + Z + C1) + 8 * 2  # weights (+ transient), terms, indices
-    per_block = e * 2 * V * C1 + 8 * 3
+    # working memory: weights, gathered piece / Gaussian rows and index per piece; product
+    # and normalised features per block
+    per_piece = e * (V + Z + C1 + 2 * TY + 1) + 8 * 3
+    per_block = e * V * (C + 2) + 8 * 3
     cap_bytes = min(cap_bytes, _BATCH_BYTES)
-    lim = -87.0 if bl.gtab.dtype == torch.float32 else -708.0  # exp(lim): smallest normal
-    floor = math.exp(lim)
     counts = bl.count.tolist()
     neg = [-c for c in counts]  # ascending, for bisect
     U, i, batches = len(counts), 0, []
+    width = []  # per batch: (piece count of its blocks (0: a split block), its blocks)
+    split = []
     while i < U:
         m = counts[i]
         if per_piece * m + per_block <= cap_bytes:
             # blocks with at least _FILL * m pieces, as many as the budget holds
             n_fit = max(1, (cap_bytes - per_block) // (per_piece * m + per_block))
-            j = bisect.bisect_right(neg, -math.ceil(_FILL * m), i)
-            batches.append([(i, min(j, i + n_fit), 0, m)])
+            j = min(bisect.bisect_right(neg, -math.ceil(_FILL * m), i), i + n_fit)
+            batches.append([(i, j, 0, m)])
+            width.append((m, j - i))
+            split.append(False)
         else:  # one block, its pieces over several batches
             mc = max(1, (cap_bytes - per_block) // per_piece)
             batches.append([(i, i + 1, j, min(m, j + mc)) for j in range(0, m, mc)])
-        i = batches[-1][-1][1]
+            width.append((0, 1))
+            split.append(True)
+            j = i + 1
+        i = j
+    # the pieces of every block padded to its batch's width, one index tensor: block u's
+    # slots are [off_u, off_u + width_u), padding = piece P (zero weight)
+    if U:
+        w_u = torch.repeat_interleave(torch.tensor([w for w, _ in width], device=dev),
+                                      torch.tensor([n for _, n in width], device=dev))
+        off = torch.cumsum(w_u, 0) - w_u
+        S = int(w_u.sum())
+        ru = torch.repeat_interleave(torch.arange(U, device=dev), w_u, output_size=S)
+        rank = torch.arange(S, device=dev) - off[ru]
+        slots = torch.where(rank < bl.count[ru], bl.first[ru] + rank, bl.P)
+        off = off.tolist()
     # scratch buffers reused by every batch: fresh multi-MB temporaries would each be
-    # page-faulted in again (that cost ~30% of the time)
+    # page-faulted in again
     n_pc = max((u1 - u0) * (j1 - j0) for sp in batches for u0, u1, j0, j1 in sp) if U else 0
     n_bl = max((u1 - u0) for sp in batches for u0, u1, _, _ in sp) if U else 0
-    like = bl.gtab
 
-    def scratch():
-        return (like.new_empty(n_pc * 2 * TY), like.new_empty(n_pc * (Z + C1)),
-                like.new_empty(n_pc * V), like.new_empty(n_bl * V * C1),
-                like.new_empty(n_bl * V * (C1 - 1)), bl.gp.new_empty(n_pc))
+    def scratch():  # (piece rows, Gaussian rows, weights, opacities, density, features, ids)
+        return (bl.gtab.new_empty(n_pc * 2 * TY), bl.gtab.new_empty(n_pc * (Z + C1)),
+                bl.gtab.new_empty(n_pc * V), bl.gtab.new_empty(n_pc),
+                bl.gtab.new_empty(n_bl * V), bl.gtab.new_empty(n_bl * V * C),
+                bl.pg.new_empty(n_pc))
 
-    def finish(ids: Tensor, prod: Tensor, s_f: Tensor):  # prod [Ub, V, C+1], complete blocks
-        d = prod[..., -1]
-        density.index_copy_(0, ids, d)
-        if C1 == 1:
+    def weights(u0: int, u1: int, idx: Tensor, buf) -> tuple[Tensor, Tensor]:
+        """(w [Ub, m, TY * Z], gathered Gaussian rows gt [Ub, m, Z + C + 1]) of the pieces
+        ``idx [Ub * m]`` of blocks u0:u1: w = exp(h - (a' + b' k)^2), in place in one buffer."""
+        s_pt, s_gt, s_w = buf[:3]
+        n = idx.numel()
+        pt = torch.index_select(bl.ptab, 0, idx, out=s_pt[:n * 2 * TY].view(n, 2 * TY))
+        g = torch.index_select(bl.pg, 0, idx, out=buf[-1][:n])  # [n] Gaussians
+        gt = torch.index_select(bl.gtab, 0, g, out=s_gt[:n * (Z + C1)].view(n, Z + C1))
+        w = torch.add(pt[:, :TY, None], gt[:, None, :Z], out=s_w[:n * V].view(n, TY, Z))
+        torch.addcmul(pt[:, TY:, None], w, w, value=-1.0, out=w)
+        _exp_(w)
+        Ub = u1 - u0
+        return w.view(Ub, n // Ub, V), gt.view(Ub, n // Ub, Z + C1)
+
+    def do_batch(spans, is_split, buf):
+        s_o, s_d, s_f = buf[3:6]
+        if not is_split:  # whole blocks: density, then features from the normalised weights
+            (u0, u1, j0, j1), = spans
+            Ub, mb = u1 - u0, j1 - j0
+            w, gt = weights(u0, u1, slots[off[u0]:off[u0] + Ub * mb], buf)
+            o = s_o[:Ub * mb].view(Ub, 1, mb)
+            o.copy_(gt[:, None, :, Z + C])
+            d = _bmm(o, w, s_d[:Ub * V].view(Ub, 1, V)).view(Ub, V)  # density [Ub, V]
+            ids = bl.ids[u0:u1]
+            _scatter_rows(density, ids, d)
+            if C:
+                if eps is not None:  # (no gradient through here)
+                    w.mul_(torch.where(d >= eps, d.reciprocal(), 0.0)[:, None, :])
+                f = _bmm(w.transpose(1, 2), gt[:, :, Z:Z + C], s_f[:Ub * V * C].view(Ub, V, C))
+                _scatter_rows(feats, ids, f)
             return
-        f = s_f[:prod.shape[0] * V * (C1 - 1)].view(prod.shape[0], V, C1 - 1)
-        if eps is not None:  # (no gradient through here: 1 / 0 = inf is masked harmlessly)
-            inv = torch.where(d >= eps, d.reciprocal(), 0.0)
-            torch.mul(prod[..., :-1], inv[..., None], out=f)
-        else:
-            f.copy_(prod[..., :-1])
-        feats.index_copy_(0, ids, f)
-
-    def do_batch(spans, buf):
-        s_pt, s_gt, s_w, s_prod, s_f, s_g = buf
-        acc = None
-        for u0, u1, j0, j1 in spans:
-            r = torch.arange(j0, j1, device=density.device)
-            idx = bl.first[u0:u1, None] + r  # [Ub, m] piece (padding: P)
-            idx = torch.where(r < bl.count[u0:u1, None], idx, bl.P).view(-1)
-            Ub, mb, n = u1 - u0, j1 - j0, idx.numel()
-            # row gathers (index_select is ~4x faster than advanced indexing here)
-            pt = torch.index_select(bl.ptab, 0, idx, out=s_pt[:n * 2 * TY].view(n, 2 * TY))
-            pt = pt.view(Ub, mb, 2, TY, 1)
-            g = torch.index_select(bl.gp, 0, idx, out=s_g[:n])
-            gt = torch.index_select(bl.gtab, 0, g, out=s_gt[:n * (Z + C1)].view(n, Z + C1))
-            gt = gt.view(Ub, mb, Z + C1)
-            # w [Ub, m, TY, Z] = exp(h - (a + kb)^2), in place in one buffer
-            w = torch.add(pt[:, :, 0], gt[:, :, None, :Z],
-                          out=s_w[:n * V].view(Ub, mb, TY, Z))
-            w.square_()
-            torch.sub(pt[:, :, 1], w, out=w)
-            # exp is ~10x slower on arguments below its underflow limit, so clamp there and
-            # subtract the floor: exactly 0 outside the box, elsewhere off by < 2e-38
-            w.clamp_min_(lim).exp_().sub_(floor)
-            prod = torch.bmm(w.view(Ub, mb, V).transpose(1, 2), gt[:, :, Z:],
-                             out=s_prod[:Ub * V * C1].view(Ub, V, C1))  # [Ub, TY*Z, C+1]
-            if len(spans) > 1:  # a split block: add up its partial products
-                acc = prod.clone() if acc is None else acc.add_(prod)
-            else:
-                acc = prod
-        finish(bl.ids[spans[0][0]:spans[-1][1]], acc, s_f)
+        # one block, its pieces over several batches: partial sums added, normalised at the end
+        u0 = spans[0][0]
+        d_acc, f_acc = density.new_zeros(1, V), density.new_zeros(1, V, C)
+        for _, _, j0, j1 in spans:
+            w, gt = weights(u0, u0 + 1, torch.arange(j0, j1, device=dev) + bl.first[u0], buf)
+            d_acc += torch.bmm(gt[:, None, :, Z + C], w)[:, 0]
+            if C:
+                f_acc += torch.bmm(w.transpose(1, 2), gt[:, :, Z:Z + C])
+        ids = bl.ids[u0:u0 + 1]
+        _scatter_rows(density, ids, d_acc)
+        if C:
+            if eps is not None:
+                f_acc *= torch.where(d_acc >= eps, d_acc.reciprocal(), 0.0)[..., None]
+            _scatter_rows(feats, ids, f_acc)
 
     def batch(i, buf):
         if i is None:
             return scratch()
-        do_batch(batches[i], buf)
+        do_batch(batches[i], split[i], buf)
 
     # CPU with several threads: the batches on worker threads, each single-threaded
     _parallel(len(batches), batch, bl.workers if len(batches) >= 4 else 1)
@@ -747,7 +854,7 @@ def _voxelize(means, covariances, opacities, features, vol_range, voxel_size, me
     plan = _Plan(torch.cumsum(ncols, 0) - ncols, ncols, dims[:, 1], rowbase, i_lo[:, 2],
                  dims[:, 2], chunks, float(voxel_size), B * X * Y, Y, Z)
 
-    blocks = (_block_plan(params.detach(), feats.detach(), i_lo, dims, bidx, X, Y, Z,
+    blocks = (_block_plan(params.detach(), feats.detach(), i_lo, dims, bidx, B, X, Y, Z,
                           float(voxel_size), workers) if M else None)
     if blocks is not None:
         blocks.workers = workers

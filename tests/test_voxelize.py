@@ -301,7 +301,6 @@ def test_worker_threads_match_single_thread_and_restore_threads(monkeypatch):
     # (torch single-threaded meanwhile): same values as one thread, thread count restored
     import threading
 
-    import gausstr.voxelize as vox
 
     rng = (-8.0, -8.0, -1.0, 8.0, 8.0, 5.4)
     means, covs, opac, feats = random_gaussians(1, 60, 5, rng, seed=7, scale=(0.1, 2.0))
@@ -320,15 +319,14 @@ def test_worker_threads_match_single_thread_and_restore_threads(monkeypatch):
                           memory_cap_mb=0.5)
         torch.set_num_threads(2)
         monkeypatch.setattr(threading, "Thread", Spy)
-        monkeypatch.setattr(vox, "_PLAN_PIECES", 16)  # the set-up's slices in parallel too
         d2, f2 = voxelize(means.float(), covs.float(), opac.float(), feats.float(), rng, 0.4,
                           memory_cap_mb=0.5)
-        assert len(started) == 4 and torch.get_num_threads() == 2
+        assert len(started) == 2 and torch.get_num_threads() == 2
         m = means.float().requires_grad_()
         d3, _ = voxelize(m, covs.float(), opac.float(), feats.float(), rng, 0.4,
                          memory_cap_mb=0.5)
         d3.sum().backward()
-        assert len(started) == 8 and torch.get_num_threads() == 2
+        assert len(started) == 4 and torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
     assert torch.equal(d1, d2) and torch.equal(f1, f2) and torch.equal(d1, d3.detach())

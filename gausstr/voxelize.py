@@ -294,6 +294,8 @@ _FILL = 0.75  # a batch's blocks have at least this fraction of its first's piec
 _BATCH_BYTES = 8 << 20  # working set per batch (cache-sized), unless memory_cap_mb is lower
 _PLAN_PIECES = 16384  # pieces per slice of the set-up's row terms
 _NO_ROWS = 1e18  # first row of the padding Gaussian: no row of any block is inside its box
+_FAR = -1e30  # exponent of the tile rows outside a box: exp gives exactly 0 (finite, unlike
+# -inf, so that it can go through the rows' matmul)
 
 
 class _Blocks:
@@ -368,6 +370,8 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     local = torch.arange(P, device=dev) - start
     jx = torch.div(local, nt_p, rounding_mode="floor")
     key = base + local + jx * (T - nt_p)
+    if B * X * T < 2**31:  # int32 keys sort ~2x faster
+        key = key.int()
     block, order = torch.sort(key, stable=True)
     pg = torch.index_select(gp, 0, order)  # [P] Gaussian of each piece, in block order
     count = torch.bincount(key, minlength=B * X * T)
@@ -399,17 +403,20 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     gtab[:M, Z:Z + C] = feats * o
     gtab[:M, Z + C] = o[:, 0]
 
-    # rows' basis: [a'(i) | h(i)] = [a', w21' s, h0, h1, h2] @ basis, i = 0..TY-1
+    # rows' basis: [a'(i) | h(i)] = [a', w21' s, h0, h1, h2, pen_0..pen_TY-1] @ basis,
+    # i = 0..TY-1, pen_i = 0 for the tile's rows inside the box, else _FAR (exp -> 0)
     i = torch.arange(TY, device=dev, dtype=torch.float64)
-    basis = torch.zeros(5, 2 * TY, dtype=torch.float64, device=dev)
+    basis = torch.zeros(5 + TY, 2 * TY, dtype=torch.float64, device=dev)
     basis[0, :TY], basis[1, :TY] = 1.0, i
     basis[2, TY:], basis[3, TY:], basis[4, TY:] = 1.0, i, i * i
-    # y-range penalty of a row, by (first, end) row inside the box in the tile: 0 or -inf
+    basis[5:, TY:] = torch.eye(TY, dtype=torch.float64, device=dev)
+    # the penalties by (first, end) row inside the box in the tile, code = first * W1 + end
     W1 = TY + 1
     lo_hi = torch.arange(W1 * W1, device=dev)
     lo, hi = lo_hi // W1, lo_hi % W1
-    penalty = torch.where((i[None] >= lo[:, None]) & (i[None] < hi[:, None]), 0.0,
-                          -math.inf).to(dt)  # [(TY + 1)^2, TY]
+    penalty = torch.where((i[:, None] >= lo) & (i[:, None] < hi), 0.0,
+                          _FAR).to(torch.float64)  # [TY, W1^2]
+    coef_t = coef.T.contiguous()  # [11, M + 1]: gathered columns are contiguous rows
     # ptab [P + 1, 2 TY]: every piece's rows (a' [TY], h [TY]); the last is the padding piece
     ptab = torch.empty(P + 1, 2 * TY, dtype=dt, device=dev)
     ptab[P, :TY], ptab[P, TY:] = 0.0, -math.inf
@@ -422,22 +429,27 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
         xt = torch.div(blk, T, rounding_mode="floor")
         t = (blk - xt * T).double()  # the piece's tile and x
         x = (xt % X).double()
-        c = torch.index_select(coef, 0, pg[sl])  # [n, 11]
-        w00, w10, w11, w20, w21, w22cz, dx0, dy0, sl1, y0_, y1_ = c.unbind(1)
+        g = pg[sl]
+        c = coef_t.new_empty(11, g.shape[0])  # [11, n]: row by row (~3x one dim-1 gather)
+        for r in range(11):
+            torch.index_select(coef_t[r], 0, g, out=c[r])
+        w00, w10, w11, w20, w21, w22cz, dx0, dy0, sl1, y0_, y1_ = c
         dx = torch.addcmul(dx0, x, dx0.new_tensor(s))
         dy = torch.addcmul(dy0, t, dy0.new_tensor(s * TY))
         u0, u1 = w00 * dx, torch.addcmul(w10 * dx, w11, dy)
-        cm = torch.stack([
-            torch.addcmul(torch.addcmul(w22cz, w20, dx), w21, dy),  # a' on row 0
-            w21 * s,  # its slope per row
-            torch.addcmul(u0 * u0, u1, u1).mul_(-0.5),  # h = h0 + h1 i + h2 i^2
-            -(u1 * sl1), -0.5 * (sl1 * sl1)], 1)
-        rows = ptab[sl]
-        rows.copy_(_bmm(cm, basis, cm.new_empty(cm.shape[0], 2 * TY)))  # -> dt: one rounding
-        ty0 = t * TY  # rows of the tile inside the box: [lo, hi), as a 0 / -inf penalty
+        cm = c.new_empty(5 + TY, dx.shape[0])
+        torch.addcmul(torch.addcmul(w22cz, w20, dx), w21, dy, out=cm[0])  # a' on row 0
+        torch.mul(w21, s, out=cm[1])  # its slope per row
+        torch.addcmul(u0 * u0, u1, u1, out=cm[2]).mul_(-0.5)  # h = h0 + h1 i + h2 i^2
+        torch.mul(u1, sl1, out=cm[3]).neg_()
+        torch.mul(sl1, sl1, out=cm[4]).mul_(-0.5)
+        ty0 = t * TY  # rows of the tile inside the box: [lo, hi)
         code = torch.addcmul((y1_ - ty0).clamp_(0, TY), (y0_ - ty0).clamp_(0, TY),
                              ty0.new_tensor(W1)).long()
-        rows[:, TY:] += torch.index_select(penalty, 0, code)
+        for r in range(TY):
+            torch.index_select(penalty[r], 0, code, out=cm[5 + r])
+        # float64 -> working dtype: one rounding
+        ptab[sl] = _bmm(cm.T, basis, cm.new_empty(cm.shape[1], 2 * TY))
 
     _parallel(-(-P // _PLAN_PIECES), piece_rows, workers)
 

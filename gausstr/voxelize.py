@@ -310,13 +310,58 @@ class _Blocks:
     and tile), first [U] (its first piece), count [U]."""
 
 
+class _Workspace:
+    """Scratch buffers kept from one call to the next (CPU): fresh multi-MB temporaries cost
+    a page fault per 4 KiB on every call (~10-20 ms of kernel time per Occ3D-sized call
+    here). :func:`_workspace` hands one out per call (a concurrent call gets its own); it
+    holds at most ``_WORKSPACE_BYTES``. Buffers are never returned to callers."""
+
+    def __init__(self):
+        self.bufs: dict = {}
+
+    def get(self, name, numel: int, dtype: torch.dtype, device) -> Tensor:
+        """A flat ``[numel]`` tensor (uninitialised) named ``name``."""
+        if torch.device(device).type != "cpu":
+            return torch.empty(numel, dtype=dtype, device=device)
+        key = (name, dtype)
+        buf = self.bufs.get(key)
+        if buf is None or buf.numel() < numel:
+            if numel * torch.empty((), dtype=dtype).element_size() > _WORKSPACE_BYTES:
+                return torch.empty(numel, dtype=dtype)  # too big to keep
+            buf = self.bufs[key] = torch.empty(max(numel, 1), dtype=dtype)
+        return buf[:numel]
+
+    def nbytes(self) -> int:
+        return sum(b.numel() * b.element_size() for b in self.bufs.values())
+
+
+_WORKSPACE_BYTES = 256 << 20  # what one workspace keeps at most
+_FREE_WORKSPACES: list = []
+
+
+class _workspace:
+    """``with _workspace() as ws``: a :class:`_Workspace` for this call, returned after."""
+
+    def __enter__(self) -> _Workspace:
+        try:
+            self.ws = _FREE_WORKSPACES.pop()
+        except IndexError:
+            self.ws = _Workspace()
+        return self.ws
+
+    def __exit__(self, *exc):
+        if self.ws.nbytes() <= _WORKSPACE_BYTES and len(_FREE_WORKSPACES) < 2:
+            _FREE_WORKSPACES.append(self.ws)
+        return False
+
+
 def _parallel(n: int, fn, workers: int) -> None:
     """``fn(i, state)`` for ``i`` in ``range(n)``, on ``workers`` Python threads pulling ``i``
     from a shared counter (``workers <= 1``: in this thread); ``state`` is per thread, made by
-    ``fn(None, None)``. Used with torch single-threaded (see :class:`_one_thread`): torch ops
+    ``fn(None, k)`` for worker ``k``. Used with torch single-threaded (see :class:`_one_thread`): torch ops
     release the GIL, so the threads run in parallel without intra-op barriers."""
     if workers <= 1 or n < 2:
-        state = fn(None, None)
+        state = fn(None, 0)
         for i in range(n):
             fn(i, state)
         return
@@ -324,10 +369,10 @@ def _parallel(n: int, fn, workers: int) -> None:
 
     lock, nxt, errors = threading.Lock(), [0], []
 
-    def worker():
+    def worker(k):
         try:
             torch.set_num_threads(1)
-            state = fn(None, None)
+            state = fn(None, k)
             while True:
                 with lock:
                     i = nxt[0]
@@ -338,7 +383,8 @@ def _parallel(n: int, fn, workers: int) -> None:
         except BaseException as exc:  # re-raised in the calling thread
             errors.append(exc)
 
-    threads = [threading.Thread(target=worker, daemon=True) for _ in range(min(workers, n))]
+    threads = [threading.Thread(target=worker, args=(k,), daemon=True)
+               for k in range(min(workers, n))]
     for t in threads:
         t.start()
     for t in threads:
@@ -348,8 +394,8 @@ def _parallel(n: int, fn, workers: int) -> None:
 
 
 def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx: Tensor,
-                B: int, X: int, Y: int, Z: int, voxel_size: float, workers: int = 1
-                ) -> _Blocks:
+                B: int, X: int, Y: int, Z: int, voxel_size: float, workers: int = 1,
+                ws: _Workspace | None = None) -> _Blocks:
     """Build :class:`_Blocks` from params ``[M, 12]`` (see ``_columns``), feats ``[M, C]``,
     boxes ``i_lo, dims [M, 3]`` (voxel indices) and frame index ``bidx [M]``; the pieces' row
     terms are computed in slices on ``workers`` threads (:func:`_parallel`)."""
@@ -363,17 +409,31 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     nt = torch.div(y0 + ny - 1, TY, rounding_mode="floor") - t0 + 1
     npc = nx * nt  # [M] pieces per Gaussian
     P = int(npc.sum())
-    # piece q of Gaussian g: local index l = jx * nt + jt -> block base_g + jx * T + jt
-    gp = torch.repeat_interleave(torch.arange(M, device=dev), npc, output_size=P)
-    ints = torch.stack([torch.cumsum(npc, 0) - npc, nt, (bidx * X + x0) * T + t0], 1)
-    start, nt_p, base = torch.index_select(ints, 0, gp).unbind(1)  # [P] each
-    local = torch.arange(P, device=dev) - start
-    jx = torch.div(local, nt_p, rounding_mode="floor")
-    key = base + local + jx * (T - nt_p)
-    if B * X * T < 2**31:  # int32 keys sort ~2x faster
-        key = key.int()
-    block, order = torch.sort(key, stable=True)
-    pg = torch.index_select(gp, 0, order)  # [P] Gaussian of each piece, in block order
+    # piece q of Gaussian g: local index l = jx * nt + jt -> block base_g + jx * T + jt.
+    # The [P] integer arrays live in the workspace (no page faults), int32 when they fit.
+    ws = ws if ws is not None else _Workspace()
+    idt = torch.int32 if max(B * X * T, P + 1, M + 1) < 2**31 else torch.int64
+    startg = torch.cumsum(npc, 0) - npc
+    gp = ws.get("gp", P, idt, dev)  # Gaussian of each piece: cumsum of its start marks
+    marks = ws.get("marks", P, idt, dev).zero_()
+    marks.index_fill_(0, startg[1:], 1)
+    torch.cumsum(marks, 0, out=gp)
+    ints = torch.stack([startg, nt, (bidx * X + x0) * T + t0]).to(idt)  # [3, M]
+    pint = ws.get("pint", 3 * P, idt, dev).view(3, P)
+    for r in range(3):
+        torch.index_select(ints[r], 0, gp, out=pint[r])
+    start, nt_p, key = pint  # key starts as the Gaussian's first block, base
+    local = torch.arange(P, device=dev, dtype=idt, out=ws.get("local", P, idt, dev))
+    local -= start
+    jx = torch.div(local, nt_p, rounding_mode="floor", out=marks)
+    key += local
+    key += jx.mul_(nt_p.neg_().add_(T))  # + jx * (T - nt)
+    block = ws.get("block", P, idt, dev)
+    order = ws.get("order", P, torch.int64, dev)
+    torch.sort(key, stable=True, out=(block, order))
+    pg = ws.get("pg", P + 1, idt, dev)  # [P + 1] Gaussian of each piece in block order; padding
+    torch.index_select(gp, 0, order, out=pg[:P])
+    pg[P] = M
     count = torch.bincount(key, minlength=B * X * T)
     first = torch.cumsum(count, 0) - count
     count, ids = torch.sort(count, descending=True, stable=True)
@@ -418,7 +478,8 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
                           _FAR).to(torch.float64)  # [TY, W1^2]
     coef_t = coef.T.contiguous()  # [11, M + 1]: gathered columns are contiguous rows
     # ptab [P + 1, 2 TY]: every piece's rows (a' [TY], h [TY]); the last is the padding piece
-    ptab = torch.empty(P + 1, 2 * TY, dtype=dt, device=dev)
+    ws = ws if ws is not None else _Workspace()
+    ptab = ws.get("ptab", (P + 1) * 2 * TY, dt, dev).view(P + 1, 2 * TY)
     ptab[P, :TY], ptab[P, TY:] = 0.0, -math.inf
 
     def piece_rows(q, _):  # in slices: small temporaries, no page faults, parallel
@@ -454,7 +515,7 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     _parallel(-(-P // _PLAN_PIECES), piece_rows, workers)
 
     b = _Blocks()
-    b.pg = torch.cat([pg, pg.new_full((1,), M)])
+    b.pg = pg
     b.ptab, b.gtab = ptab, gtab
     b.ids, b.first, b.count = ids, first[ids], count
     b.P, b.TY, b.T, b.C = P, TY, T, C
@@ -606,25 +667,36 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
         i = j
     # the pieces of every block padded to its batch's width, one index tensor: block u's
     # slots are [off_u, off_u + width_u), padding = piece P (zero weight)
-    if U:
+    if U:  # (the [S] index arrays in the workspace: no page faults)
+        ws = bl.ws
         w_u = torch.repeat_interleave(torch.tensor([w for w, _ in width], device=dev),
                                       torch.tensor([n for _, n in width], device=dev))
         off = torch.cumsum(w_u, 0) - w_u
         S = int(w_u.sum())
-        ru = torch.repeat_interleave(torch.arange(U, device=dev), w_u, output_size=S)
-        rank = torch.arange(S, device=dev) - off[ru]
-        slots = torch.where(rank < bl.count[ru], bl.first[ru] + rank, bl.P)
+        ru = ws.get("ru", S, torch.int64, dev)  # the block of each slot
+        marks = ws.get("smarks", S, torch.int64, dev).zero_()
+        starts = off[w_u > 0]
+        marks.index_fill_(0, starts[1:], 1)
+        torch.cumsum(marks, 0, out=ru)
+        ru = torch.index_select((w_u > 0).nonzero().squeeze(1), 0, ru, out=marks)
+        rank = torch.arange(S, device=dev, out=ws.get("rank", S, torch.int64, dev))
+        rank -= torch.index_select(off, 0, ru, out=ws.get("tmp", S, torch.int64, dev))
+        cnt = torch.index_select(bl.count, 0, ru, out=ws.get("tmp", S, torch.int64, dev))
+        keep = torch.lt(rank, cnt, out=ws.get("keep", S, torch.bool, dev))
+        slots = torch.index_select(bl.first, 0, ru, out=ws.get("slots", S, torch.int64, dev))
+        slots += rank
+        slots.masked_fill_(~keep, bl.P)
         off = off.tolist()
     # scratch buffers reused by every batch: fresh multi-MB temporaries would each be
     # page-faulted in again
     n_pc = max((u1 - u0) * (j1 - j0) for sp in batches for u0, u1, j0, j1 in sp) if U else 0
     n_bl = max((u1 - u0) for sp in batches for u0, u1, _, _ in sp) if U else 0
 
-    def scratch():  # (piece rows, Gaussian rows, weights, opacities, density, features, ids)
-        return (bl.gtab.new_empty(n_pc * 2 * TY), bl.gtab.new_empty(n_pc * (Z + C1)),
-                bl.gtab.new_empty(n_pc * V), bl.gtab.new_empty(n_pc),
-                bl.gtab.new_empty(n_bl * V), bl.gtab.new_empty(n_bl * V * C),
-                bl.pg.new_empty(n_pc))
+    def scratch(k):  # (piece rows, Gaussian rows, weights, opacities, density, features, ids)
+        dt, ws = bl.gtab.dtype, bl.ws
+        return tuple(ws.get((k, i), n, t, dev) for i, (n, t) in enumerate([
+            (n_pc * 2 * TY, dt), (n_pc * (Z + C1), dt), (n_pc * V, dt), (n_pc, dt),
+            (n_bl * V, dt), (n_bl * V * C, dt), (n_pc, bl.pg.dtype)]))
 
     def weights(u0: int, u1: int, idx: Tensor, buf) -> tuple[Tensor, Tensor]:
         """(w [Ub, m, TY * Z], gathered Gaussian rows gt [Ub, m, Z + C + 1]) of the pieces
@@ -674,7 +746,7 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
 
     def batch(i, buf):
         if i is None:
-            return scratch()
+            return scratch(buf)
         do_batch(batches[i], split[i], buf)
 
     # CPU with several threads: the batches on worker threads, each single-threaded
@@ -866,14 +938,16 @@ def _voxelize(means, covariances, opacities, features, vol_range, voxel_size, me
     plan = _Plan(torch.cumsum(ncols, 0) - ncols, ncols, dims[:, 1], rowbase, i_lo[:, 2],
                  dims[:, 2], chunks, float(voxel_size), B * X * Y, Y, Z)
 
-    blocks = (_block_plan(params.detach(), feats.detach(), i_lo, dims, bidx, B, X, Y, Z,
-                          float(voxel_size), workers) if M else None)
-    if blocks is not None:
-        blocks.workers = workers
-    # without gradients the forward also normalises (block by block); with them the
-    # normalisation is left to autograd
-    density, fnum = _VoxelizeFn.apply(params, feats, plan, blocks, (B, X, Y, Z),
-                                      int(memory_cap_mb * 2**20), None if needs_grad else eps)
+    with _workspace() as ws:
+        blocks = (_block_plan(params.detach(), feats.detach(), i_lo, dims, bidx, B, X, Y, Z,
+                              float(voxel_size), workers, ws) if M else None)
+        if blocks is not None:
+            blocks.workers, blocks.ws = workers, ws
+        # without gradients the forward also normalises (block by block); with them the
+        # normalisation is left to autograd
+        density, fnum = _VoxelizeFn.apply(params, feats, plan, blocks, (B, X, Y, Z),
+                                          int(memory_cap_mb * 2**20),
+                                          None if needs_grad else eps)
     if not C:
         return density, None
     if not needs_grad:

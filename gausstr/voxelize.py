@@ -482,23 +482,28 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     ptab = ws.get("ptab", (P + 1) * 2 * TY, dt, dev).view(P + 1, 2 * TY)
     ptab[P, :TY], ptab[P, TY:] = 0.0, -math.inf
 
-    def piece_rows(q, _):  # in slices: small temporaries, no page faults, parallel
-        if q is None:
-            return None
+    def piece_rows(q, k):  # in slices, parallel; the slice buffers in the workspace
+        if q is None:  # worker k's buffers
+            n = min(P, _PLAN_PIECES)
+            return (ws.get((k, "c"), 11 * n, torch.float64, dev),
+                    ws.get((k, "cm"), (5 + TY) * n, torch.float64, dev),
+                    ws.get((k, "rows"), 2 * TY * n, torch.float64, dev))
+        b_c, b_cm, b_rows = k
         sl = slice(q * _PLAN_PIECES, min(P, (q + 1) * _PLAN_PIECES))
         blk = block[sl]
         xt = torch.div(blk, T, rounding_mode="floor")
         t = (blk - xt * T).double()  # the piece's tile and x
         x = (xt % X).double()
         g = pg[sl]
-        c = coef_t.new_empty(11, g.shape[0])  # [11, n]: row by row (~3x one dim-1 gather)
+        n = g.shape[0]
+        c = b_c[:11 * n].view(11, n)  # [11, n]: row by row (~3x one dim-1 gather)
         for r in range(11):
             torch.index_select(coef_t[r], 0, g, out=c[r])
         w00, w10, w11, w20, w21, w22cz, dx0, dy0, sl1, y0_, y1_ = c
         dx = torch.addcmul(dx0, x, dx0.new_tensor(s))
         dy = torch.addcmul(dy0, t, dy0.new_tensor(s * TY))
         u0, u1 = w00 * dx, torch.addcmul(w10 * dx, w11, dy)
-        cm = c.new_empty(5 + TY, dx.shape[0])
+        cm = b_cm[:(5 + TY) * n].view(5 + TY, n)
         torch.addcmul(torch.addcmul(w22cz, w20, dx), w21, dy, out=cm[0])  # a' on row 0
         torch.mul(w21, s, out=cm[1])  # its slope per row
         torch.addcmul(u0 * u0, u1, u1, out=cm[2]).mul_(-0.5)  # h = h0 + h1 i + h2 i^2
@@ -510,7 +515,7 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
         for r in range(TY):
             torch.index_select(penalty[r], 0, code, out=cm[5 + r])
         # float64 -> working dtype: one rounding
-        ptab[sl] = _bmm(cm.T, basis, cm.new_empty(cm.shape[1], 2 * TY))
+        ptab[sl] = _bmm(cm.T, basis, b_rows[:n * 2 * TY].view(n, 2 * TY))
 
     _parallel(-(-P // _PLAN_PIECES), piece_rows, workers)
 

@@ -333,3 +333,18 @@ def test_worker_threads_match_single_thread_and_restore_threads(monkeypatch):
     _assert_close(d2, ref_d, 1e-5)
     _assert_close(d2.double()[..., None] * f2.double(), ref_d[..., None] * ref_f, 1e-5)
     assert m.grad is not None and torch.isfinite(m.grad).all()
+
+
+def test_bench_loop_reference_matches_the_equations():
+    # the benchmark's per-Gaussian loop (both box variants) is the yardstick of the speed
+    # target: it must compute the same grid as the equations
+    from gausstr.bench.voxelize import loop_voxelize
+
+    means, covs, opac, feats = random_gaussians(1, 25, 3, SMALL, seed=11, scale=(0.1, 1.0))
+    ref_d, ref_f = reference(means, covs, opac, feats, SMALL, S)
+    for boxes in ("per_gaussian", "batched"):
+        d, f = loop_voxelize(means, covs, opac, feats, SMALL, S, boxes=boxes)
+        _assert_close(d, ref_d, 1e-10)
+        _assert_close(f, ref_f, 1e-10)
+    with pytest.raises(ValueError, match="boxes"):
+        loop_voxelize(means, covs, opac, feats, SMALL, S, boxes="nope")

@@ -6,9 +6,12 @@ probabilities of random logits), the full 200 x 200 x 16 grid, memory cap 512 Mi
 cases: "large", per-axis standard deviations uniform in [0.1, 2] m, and "small", in
 [0.05, 1] m (1-sigma diameters of 0.1-2 m). ``--quick``: 200 Gaussians, the large case only.
 
-Reported per case: wall and process CPU time of ours (best of 3 runs) and of the loop
-reference (one Python iteration per Gaussian over its 3-sigma box, the way the reference
-implementation does it: :func:`loop_voxelize`; one run, float32), their ratios; the output
+Reported per case: wall and process CPU time of ours and of the loop reference (one Python
+iteration per Gaussian over its 3-sigma box, with all of that Gaussian's work inside its
+iteration, the way the reference implementation's ``splat_into_3d`` does it:
+:func:`loop_voxelize`, float32), their ratios, and the same for a lighter loop whose boxes
+are computed before it (``loop_batched_boxes``); each the best over 3 interleaved rounds
+(ours: best of 3 runs per round; the loops: 1 run per round); the output
 check "same output within 1e-5": ours (float32) against the loop reference run again in float64
 (untimed), density error relative to the max density and the features' max abs error (the
 float32 loop's own rounding exceeds 1e-5, so it cannot serve as the yardstick); the max abs
@@ -58,12 +61,22 @@ def make_gaussians(n: int = 1800, channels: int = 21, seed: int = 0, batch: int 
 
 
 def loop_voxelize(means, covariances, opacities, features=None, vol_range=OCC3D_RANGE,
-                  voxel_size=0.4, eps=1e-6):
+                  voxel_size=0.4, eps=1e-6, boxes="per_gaussian"):
     """The reference implementation's algorithm: one Python iteration per Gaussian, dense torch
     ops over its 3-sigma box (same box rule as :func:`gausstr.voxelize.voxelize`).
-    Shapes as in ``voxelize``; returns ``(density [B,X,Y,Z], features [B,X,Y,Z,C] | None)``."""
+
+    ``boxes="per_gaussian"`` (default) does all of a Gaussian's work inside its iteration, as
+    the authors' ``splat_into_3d`` does: the box from the covariance diagonal, the test
+    whether it meets the volume, clamping, the voxel index range, the inverse covariance, then
+    the Mahalanobis distances, densities and the two additions. ``boxes="batched"`` is a
+    lighter loop that computes every box (:func:`gausstr.voxelize.gaussian_boxes`) before it.
+    Both give the same voxels (boxes in float64 either way). Shapes as in ``voxelize``;
+    returns ``(density [B,X,Y,Z], features [B,X,Y,Z,C] | None)``."""
+    if boxes not in ("per_gaussian", "batched"):
+        raise ValueError(f"boxes must be 'per_gaussian' or 'batched', got {boxes!r}")
     B, N = means.shape[:2]
-    X, Y, Z = grid_shape(vol_range, voxel_size)
+    shape = grid_shape(vol_range, voxel_size)
+    X, Y, Z = shape
     dt, dev = means.dtype, means.device
     lo = torch.tensor(vol_range[:3], dtype=dt, device=dev)
     axes = [lo[a] + (torch.arange(n, dtype=dt, device=dev) + 0.5) * voxel_size
@@ -72,13 +85,28 @@ def loop_voxelize(means, covariances, opacities, features=None, vol_range=OCC3D_
     C = 0 if features is None else features.shape[-1]
     density = torch.zeros(B, X, Y, Z, dtype=dt, device=dev)
     fnum = torch.zeros(B, X, Y, Z, C, dtype=dt, device=dev)
-    i_lo, i_hi, valid = gaussian_boxes(means, covariances, vol_range, voxel_size)
-    i_lo, i_hi, valid = i_lo.tolist(), i_hi.tolist(), valid.tolist()
+    if boxes == "batched":
+        i_lo, i_hi, valid = gaussian_boxes(means, covariances, vol_range, voxel_size)
+        i_lo, i_hi, valid = i_lo.tolist(), i_hi.tolist(), valid.tolist()
+    lo64 = torch.tensor(vol_range[:3], dtype=torch.float64, device=dev)
+    hi64 = torch.tensor(vol_range[3:], dtype=torch.float64, device=dev)
+    top = torch.tensor(shape, device=dev) - 1
     for b in range(B):
         for g in range(N):
-            if not valid[b][g]:
-                continue
-            sl = tuple(slice(a, e + 1) for a, e in zip(i_lo[b][g], i_hi[b][g]))
+            if boxes == "batched":
+                if not valid[b][g]:
+                    continue
+                box = zip(i_lo[b][g], i_hi[b][g])
+            else:  # this Gaussian's box, the rule of gaussian_boxes
+                mu = means[b, g].double()
+                sigma = torch.sqrt(torch.diagonal(covariances[b, g]).double().clamp_min(0))
+                first, last = mu - 3 * sigma, mu + 3 * sigma
+                if not bool(((last >= lo64) & (first < hi64)).all()):
+                    continue
+                first = torch.floor((first.clamp(lo64, hi64) - lo64) / voxel_size).long()
+                last = torch.floor((last.clamp(lo64, hi64) - lo64) / voxel_size).long()
+                box = zip(torch.minimum(first, top).tolist(), torch.minimum(last, top).tolist())
+            sl = tuple(slice(a, e + 1) for a, e in box)
             diff = centres[sl] - means[b, g]
             prec = torch.linalg.inv(covariances[b, g])
             maha = (diff.unsqueeze(-2) @ prec @ diff.unsqueeze(-1)).squeeze(-1).squeeze(-1)
@@ -204,17 +232,26 @@ def _child_main(method, n, scale_range, cap, device):
     return {"peak_mb": round(mem, 1)}
 
 
-def _case(device, n, scale_range, cap, loop_repeats, grad):
+def _case(device, n, scale_range, cap, rounds, grad):
     means, cov, opac, probs = [t.to(device) for t in make_gaussians(n, 21,
                                                                      scale_range=scale_range)]
     i_lo, i_hi, valid = gaussian_boxes(means, cov)
     pairs = int(((i_hi - i_lo + 1).prod(-1) * valid).sum())
     res = {"scales_m": list(scale_range), "pairs": pairs}
     voxelize(means, cov, opac, probs, memory_cap_mb=cap)  # warm-up
-    t_ours, _, (d1, f1), c_ours = _measure(
-        lambda: voxelize(means, cov, opac, probs, memory_cap_mb=cap), device, 3)
-    t_loop, _, (d0, f0), c_loop = _measure(
-        lambda: loop_voxelize(means, cov, opac, probs), device, loop_repeats)
+    # interleaved rounds, the best of each method over all of them: a slow spell of the
+    # machine then hits both implementations instead of only the one running at the time
+    t_ours = c_ours = t_loop = c_loop = t_lb = c_lb = math.inf
+    for _ in range(rounds):
+        d1 = f1 = d0 = f0 = None  # (the outputs of the last round are kept)
+        t, _, (d1, f1), c = _measure(
+            lambda: voxelize(means, cov, opac, probs, memory_cap_mb=cap), device, 3)
+        t_ours, c_ours = min(t_ours, t), min(c_ours, c)
+        t, _, (d0, f0), c = _measure(lambda: loop_voxelize(means, cov, opac, probs), device, 1)
+        t_loop, c_loop = min(t_loop, t), min(c_loop, c)
+        t, _, _, c = _measure(lambda: loop_voxelize(means, cov, opac, probs, boxes="batched"),
+                              device, 1)
+        t_lb, c_lb = min(t_lb, t), min(c_lb, c)
     # float64 ground truth: ours in float64 (checked against a brute force in the tests)
     d64, f64 = voxelize(means.double(), cov.double(), opac.double(), probs.double(),
                         memory_cap_mb=cap)
@@ -235,6 +272,9 @@ def _case(device, n, scale_range, cap, loop_repeats, grad):
         "speedup": round(t_loop / t_ours, 2),
         "ours_cpu_s": round(c_ours, 4), "loop_cpu_s": round(c_loop, 4),
         "speedup_cpu_time": round(c_loop / c_ours, 2),
+        "loop_batched_boxes_s": round(t_lb, 4),
+        "speedup_vs_loop_batched_boxes": round(t_lb / t_ours, 2),
+        "loop_batched_boxes_cpu_s": round(c_lb, 4),
         "max_abs_diff_density_ours_vs_loop": float((d1 - d0).abs().max()),
         "max_abs_diff_features_ours_vs_loop": float((f1 - f0).abs().max()),
         "max_density": scale,
@@ -274,9 +314,11 @@ def run(args) -> dict:
               "load_average_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg")
               else None,
               "note": "large: per-axis std 0.1-2 m; small: 0.05-1 m (1-sigma diameters 0.1-2 m); "
-                      "times are the best of 3 runs (ours) / 1 run (loop)"}
+                      "times are the best over 3 interleaved rounds of (ours 3 runs, loop 1 "
+                      "run, loop with batched boxes 1 run); loop = per-Gaussian work inside "
+                      "each iteration as in the authors' splat_into_3d"}
     for name, sr in cases.items():
-        result[name] = _case(device, n, sr, cap, 1, grad=True)
+        result[name] = _case(device, n, sr, cap, 1 if quick else 3, grad=True)
     result["load_average_1min_end"] = (round(os.getloadavg()[0], 2)
                                        if hasattr(os, "getloadavg") else None)
     return result

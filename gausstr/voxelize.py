@@ -19,18 +19,23 @@ Each Gaussian covers its *whole* box with the full anisotropic Gaussian (no fixe
 
 Implementation. Forward (details above ``_Blocks``): the grid is cut into blocks of 8 y-rows
 x all Z of one (b, x); each Gaussian meets ``nx * ntiles`` blocks ("pieces"); pieces are
-sorted by block (a sort over ~P = 1/16 of the pairs), blocks batched by piece count, and
-each batch evaluates the exact exponent densely over its blocks' voxels, ``[TY * Z, n]``, and
-multiplies it with the pieces' ``[n, C + 1]`` of (opacity * feature, opacity): one batched
-matmul gives feature numerators and densities together, each block is normalised and
-written once. Backward (details above ``_Plan``): a Gaussian's box is enumerated as
-``nx * ny`` z-columns, along which the exponent is a quadratic in the z offset, cut into
-chunks whose working memory stays under ``memory_cap_mb`` (:func:`plan_chunks`; a huge
-Gaussian simply spans several chunks), and recomputed chunk by chunk (analytic gradients),
-so gradients to means, covariances, opacities and features cost no stored per-pair memory.
-Both respect ``memory_cap_mb`` (a block with more pieces than fit is split). Plain torch
-ops, the same code on CPU and CUDA (the CUDA path is covered by a ``cuda``-marked test that
-could not run where this was written).
+listed in block order by one sort (~P = 1/80 of the pairs for Occ3D-sized Gaussians), each
+piece's 8 row terms come from float64 per-Gaussian coefficients through one small matmul,
+blocks are batched by piece count, and each batch evaluates the exact exponent densely over
+its blocks' voxels, ``[n, TY * Z]``; the densities are ``[1, n]`` opacities times those
+weights, and the features one batched matmul of the weights, divided by the densities, with
+the pieces' ``[n, C]`` of opacity * feature; each block is written once. Backward (details
+above ``_Plan``): a Gaussian's box is enumerated as ``nx * ny`` z-columns, along which the
+exponent is a quadratic in the z offset, cut into chunks whose working memory stays under
+``memory_cap_mb`` (:func:`plan_chunks`; a huge Gaussian simply spans several chunks), and
+recomputed chunk by chunk (analytic gradients), so gradients to means, covariances, opacities
+and features cost no stored per-pair memory. Both respect ``memory_cap_mb`` (a block with
+more pieces than fit is split). Plain torch ops, the same code on CPU and CUDA (the CUDA path
+is covered by a ``cuda``-marked test that could not run where this was written); on CPU the
+exp, the small matmuls and the block writes go through numpy on the same memory (measured
+~1.5-2x faster here), with the BLAS held to one thread and the batches spread over worker
+threads, and the scratch buffers (~40 MB for Occ3D, at most ``_WORKSPACE_BYTES``) are kept
+between calls instead of being page-faulted in again on every call.
 Per-Gaussian set-up (box, Cholesky factor of ``Sigma``) runs in float64; the per-pair work runs
 in the input's dtype, with offsets taken relative to each box's first voxel so that float32
 keeps its precision far from the origin.

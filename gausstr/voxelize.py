@@ -280,25 +280,27 @@ def _padded(vals: Tensor, n_rows: int, m: int, slot: Tensor, rank: Tensor) -> Te
 #     -0.5 |W delta|^2 = h(y) - (a'(y) + b' k)^2,   h = -0.5 (u0^2 + u1^2),
 #     a' = a / sqrt(2), b' = b / sqrt(2)
 # (u0, u1, a, b as in the column kernel above; k the z offset in the box), and the box is
-# applied by h = -inf for y outside it and b' k = +inf for z outside it (exp gives exactly 0
-# there). The opacity goes into the right-hand side of the product: a block's voxels get, for
-# all its n pieces at once,
-#     [TY*Z, n] weights @ [n, C + 1] of (o * f, o)   ->   (features numerator, density),
-# a dense batched matmul (blocks batched by piece count, padded to the largest in the batch).
+# applied by h = -1e30 for y outside it and b' k = +inf for z outside it (exp gives exactly 0
+# there). A block's voxels get, for all its n pieces at once,
+#     density [1, TY*Z] = [1, n] opacities @ [n, TY*Z] weights,
+#     features [TY*Z, C] = ([n, TY*Z] weights / density)^T @ [n, C] of o * f
+# (dense batched matmuls, blocks batched by piece count, padded to the largest in the batch;
+# the division scales the weights, which is cheaper than scaling the [TY*Z, C] result).
 # Each block is written once; nothing of size [pairs, C] is materialised.
 #
-# The set-up is small: the pieces are listed (Gaussian id only) in block order by one sort of
-# ~P keys (P ~ pairs / 80 for Occ3D-sized Gaussians). Everything per piece is computed inside
-# the batches, from per-Gaussian float64 coefficients written in absolute grid indices
-# (dx = DX0 + s * x etc.), so the rows' terms are exact to float64 before they are rounded
-# once to the working dtype; the batches run in parallel on worker threads (CPU).
+# The set-up is small: the pieces are listed in block order by one sort of ~P keys (P ~
+# pairs / 80 for Occ3D-sized Gaussians); each piece's rows (a', h over the tile's TY rows)
+# come from per-Gaussian float64 coefficients written in absolute grid indices (dx = DX0 + s x
+# etc.) through one [n, 5 + TY] @ [5 + TY, 2 TY] matmul per slice of pieces (a' and h are
+# polynomials of degree 1 and 2 in the row, plus the y-range penalty), exact to float64
+# before one rounding to the working dtype. Set-up slices and batches run on worker threads
+# (CPU).
 
 _TY = 8  # y extent of a block
 _RSQRT2 = 0.5 ** 0.5
 _FILL = 0.75  # a batch's blocks have at least this fraction of its first's pieces
 _BATCH_BYTES = 8 << 20  # working set per batch (cache-sized), unless memory_cap_mb is lower
 _PLAN_PIECES = 16384  # pieces per slice of the set-up's row terms
-_NO_ROWS = 1e18  # first row of the padding Gaussian: no row of any block is inside its box
 _FAR = -1e30  # exponent of the tile rows outside a box: exp gives exactly 0 (finite, unlike
 # -inf, so that it can go through the rows' matmul)
 
@@ -307,12 +309,12 @@ class _Blocks:
     """The pieces in block order and what the batches need to evaluate them.
 
     pg ``[P + 1]`` Gaussian of each piece (the last, index P, is padding: Gaussian M);
-    coef ``[M + 1, 10]`` float64 per Gaussian: w00, w10, w11, w20', w21', w22' cz, DX0, DY0,
-    first row y0, end row y0 + ny (primes: / sqrt 2; DX0, DY0: the x / y offset from the mean
-    of voxel index 0's centre, so dx = DX0 + s x); gtab ``[M + 1, Z + C + 1]`` per Gaussian
-    (b' k [Z] with +inf outside its z-range, o f [C], o); per non-empty block, sorted by piece
-    count (descending): ids [U] block index ``(b * X + x) * T + t``, bx, bt [U] float64 (its x
-    and tile), first [U] (its first piece), count [U]."""
+    ptab ``[P + 1, 2 TY]`` each piece's rows (a' [TY], h [TY]; padding: 0, -inf); gtab
+    ``[M + 1, Z + C + 1]`` per Gaussian (b' k [Z] with +inf outside its z-range, o f [C], o;
+    padding: +inf, 0, 0); per non-empty block, sorted by piece count (descending): ids [U]
+    block index ``(b * X + x) * T + t``, first [U] (its first piece), count [U]; P, TY, T
+    (tiles per (b, x)), C; workers (threads for the batches) and ws (the :class:`_Workspace`
+    that holds ptab and the index arrays), set by voxelize."""
 
 
 class _Workspace:
@@ -451,11 +453,9 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     # and along the tile's rows i: a'(i) = a' + w21' s i, h(i) = -0.5 (u0^2 + (u1 + w11 s i)^2)
     p = params.double()
     w00, w10, w11, w20, w21, w22, cx, cy, cz = p[:, :9].unbind(1)
-    coef = torch.zeros(M + 1, 11, dtype=torch.float64, device=dev)  # last row: padding
-    coef[:M] = torch.stack([w00, w10, w11, w20 * _RSQRT2, w21 * _RSQRT2, w22 * cz * _RSQRT2,
-                            cx - s * x0.double(), cy - s * y0.double(), w11 * s,
-                            y0.double(), (y0 + ny).double()], 1)
-    coef[M, 9:] = _NO_ROWS
+    coef = torch.stack([w00, w10, w11, w20 * _RSQRT2, w21 * _RSQRT2, w22 * cz * _RSQRT2,
+                        cx - s * x0.double(), cy - s * y0.double(), w11 * s,
+                        y0.double(), (y0 + ny).double()], 1)  # [M, 11]
     # per Gaussian: b' k over the grid's z (+inf outside the box), rhs (o f, o)
     k = torch.arange(Z, device=dev)[None] - z0[:, None]  # [M, Z]
     kb = (w22 * (s * _RSQRT2))[:, None] * k.double()
@@ -481,7 +481,7 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     lo, hi = lo_hi // W1, lo_hi % W1
     penalty = torch.where((i[:, None] >= lo) & (i[:, None] < hi), 0.0,
                           _FAR).to(torch.float64)  # [TY, W1^2]
-    coef_t = coef.T.contiguous()  # [11, M + 1]: gathered columns are contiguous rows
+    coef_t = coef.T.contiguous()  # [11, M]: gathered columns are contiguous rows
     # ptab [P + 1, 2 TY]: every piece's rows (a' [TY], h [TY]); the last is the padding piece
     ws = ws if ws is not None else _Workspace()
     ptab = ws.get("ptab", (P + 1) * 2 * TY, dt, dev).view(P + 1, 2 * TY)

@@ -348,3 +348,22 @@ def test_bench_loop_reference_matches_the_equations():
         _assert_close(f, ref_f, 1e-10)
     with pytest.raises(ValueError, match="boxes"):
         loop_voxelize(means, covs, opac, feats, SMALL, S, boxes="nope")
+
+
+def test_torch_only_fallbacks_match(monkeypatch):
+    # without threadpoolctl the matmuls run on torch, without numpy also the exp and the block
+    # writes (the CUDA code path, here on CPU): same grid as the numpy path
+    import gausstr.voxelize as vox
+
+    rng = (-8.0, -8.0, -1.0, 8.0, 8.0, 5.4)
+    means, covs, opac, feats = random_gaussians(2, 50, 4, rng, seed=5, scale=(0.1, 2.0))
+    args = (means.float(), covs.float(), opac.float(), feats.float(), rng, 0.4)
+    d0, f0 = voxelize(*args)
+    monkeypatch.setattr(vox, "_BLAS_CTL", [None])
+    d1, f1 = voxelize(*args)
+    monkeypatch.setattr(vox, "_np", None)
+    d2, f2 = voxelize(*args)
+    for d, f in ((d1, f1), (d2, f2)):
+        assert torch.equal(d > 0, d0 > 0)
+        _assert_close(d, d0.double(), 1e-6)
+        _assert_close(f, f0.double(), 1e-6)

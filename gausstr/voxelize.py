@@ -876,7 +876,10 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
         vol_range: ``(x_min, y_min, z_min, x_max, y_max, z_max)`` metres.
         voxel_size: metres.
         memory_cap_mb: cap (MiB) on the per-chunk working memory (the pair temporaries), on top
-            of the outputs and the O(N) per-Gaussian tensors. Applies to forward and backward.
+            of the outputs, the O(N) per-Gaussian tensors and the O(pieces) tables (~100 bytes
+            per Gaussian x block of 8 x Z voxels: ~10 MB for 1800 Occ3D-sized Gaussians).
+            Applies to forward and backward. On CPU, up to 256 MiB of scratch buffers (~40 MB
+            for an Occ3D frame) are kept for the next call.
         mask: optional ``[B, N]`` bool; False Gaussians are left out.
         filter: also apply :func:`filter_gaussians` with ``filter_opacity`` / ``filter_scale``.
         eps: voxels with density below this get feature 0.

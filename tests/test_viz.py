@@ -12,6 +12,7 @@ from gausstr.errors import GausstrError
 from gausstr.viz import (
     NUSCENES_CAMERAS,
     UNOBSERVED_COLOR,
+    UNOBSERVED_FADE,
     bev_image,
     bev_labels,
     pca_colors,
@@ -130,13 +131,29 @@ def test_bev_labels_match_brute_force():
     np.testing.assert_array_equal(rgb, cols[lab][::-1, ::-1])
 
 
-def test_bev_mask_marks_unobserved_columns_grey():
+def test_bev_mask_fades_unobserved_occupied_columns_and_greys_unobserved_free_ones():
     sem = _scene((10, 10, 4))
+    sem[:, 0] = FREE  # an all-free column line at y index 0
     mask = np.ones(sem.shape, bool)
     mask[:, :3] = False  # y index 0..2 = the right-hand side
+    mask[5, 5, :] = False  # one occupied column, unobserved, among observed ones
     rgb = bev_image(sem, mask)
-    assert (rgb[:, -3:] == UNOBSERVED_COLOR).all()
-    assert (rgb[:, :-3] == OCC3D_COLORS[11]).all()
+    col = np.asarray(OCC3D_COLORS[11], np.float64)
+    faded = np.round(255 - UNOBSERVED_FADE * (255 - col)).astype(np.uint8)
+    assert (rgb[:, -1] == UNOBSERVED_COLOR).all()  # free and unobserved: grey
+    assert (rgb[:, -3:-1] == faded).all()  # occupied, unobserved: faded class colour
+    assert (rgb[9 - 5, 9 - 5] == faded).all()
+    observed = np.ones((10, 10), bool)
+    observed[:, -3:] = False
+    observed[4, 4] = False
+    assert (rgb[observed] == OCC3D_COLORS[11]).all()
+    # a column whose top voxel is unobserved but a lower one observed: the observed class
+    sem2 = _scene((4, 4, 4))
+    sem2[0, 0, 3] = 16
+    m2 = np.ones(sem2.shape, bool)
+    m2[0, 0, 3] = False
+    assert bev_labels(sem2, m2)[0, 0] == 11
+    assert (bev_image(sem2, m2)[3, 3] == OCC3D_COLORS[11]).all()
 
 
 def _color_pixels(a, rgb):

@@ -8,6 +8,7 @@ and call them.
 from .draw import (
     NUSCENES_CAMERAS,
     UNOBSERVED_COLOR,
+    UNOBSERVED_FADE,
     bev_image,
     bev_labels,
     pca_colors,
@@ -23,7 +24,7 @@ from .draw import (
 __all__ = [
     "plot_images", "plot_renders", "plot_bev", "plot_voxels_3d", "plot_gaussians",
     "plot_activation", "bev_labels", "bev_image", "pca_colors", "view_layout",
-    "NUSCENES_CAMERAS", "UNOBSERVED_COLOR", "cli_viz", "cli_query",
+    "NUSCENES_CAMERAS", "UNOBSERVED_COLOR", "UNOBSERVED_FADE", "cli_viz", "cli_query",
 ]
 
 

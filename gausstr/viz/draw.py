@@ -39,7 +39,8 @@ NUSCENES_CAMERAS = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK"
 # (row, col) of each camera in the 2 x 3 picture
 _GRID_POS = {"FRONT_LEFT": (0, 0), "FRONT": (0, 1), "FRONT_RIGHT": (0, 2),
              "BACK_LEFT": (1, 0), "BACK": (1, 1), "BACK_RIGHT": (1, 2)}
-UNOBSERVED_COLOR = (200, 200, 200)  # BEV columns entirely outside the visibility mask
+UNOBSERVED_COLOR = (200, 200, 200)  # BEV: free columns entirely outside the visibility mask
+UNOBSERVED_FADE = 0.4  # BEV: occupied voxels outside the mask keep this share of their colour
 _COLORS = np.asarray(OCC3D_COLORS, dtype=np.uint8)  # [18, 3]
 _GAUSS_COLORS = _COLORS.copy()
 _GAUSS_COLORS[FREE] = (170, 170, 170)  # "free" (sky) Gaussians: grey, visible on white
@@ -372,13 +373,21 @@ def bev_labels(sem, mask=None) -> np.ndarray:
 
 def bev_image(sem, mask=None) -> np.ndarray:
     """Bird's-eye RGB picture ``[X, Y, 3]`` uint8 of :func:`bev_labels`, oriented for display:
-    row 0 is the front (largest x), column 0 the left (largest y). Free columns are white;
-    with ``mask``, columns with no visible voxel are light grey (:data:`UNOBSERVED_COLOR`)."""
+    row 0 is the front (largest x), column 0 the left (largest y). Free columns are white.
+    With ``mask``, a column shows its topmost *visible* occupied voxel in full colour (what the
+    metric scores); a column with occupied voxels but none visible shows its topmost one faded
+    toward white (:data:`UNOBSERVED_FADE`: there, e.g. between the rays of a sparse camera
+    mask, the grid is not scored), and a free column with no visible voxel is light grey
+    (:data:`UNOBSERVED_COLOR`)."""
     lab = bev_labels(sem, mask)
     rgb = _COLORS[lab]
     if mask is not None:
         seen = _np(mask, "mask").astype(bool).any(axis=2)
-        rgb[~seen] = UNOBSERVED_COLOR
+        top = bev_labels(sem)
+        faded = (lab == FREE) & (top != FREE)
+        rgb[faded] = np.round(255 - UNOBSERVED_FADE * (255.0 - _COLORS[top[faded]])).astype(
+            np.uint8)
+        rgb[~seen & ~faded] = UNOBSERVED_COLOR
     return np.ascontiguousarray(rgb[::-1, ::-1])
 
 
@@ -410,8 +419,9 @@ def plot_bev(pred, gt, path, mask=None, vol_range=OCC3D_RANGE, titles=("predicti
         pred: ``[X, Y, Z]`` predicted Occ3D labels.
         gt: ``[X, Y, Z]`` ground-truth labels, or None (then only the prediction is drawn).
         path: PNG to write.
-        mask: ``[X, Y, Z]`` bool visibility mask (e.g. ``mask_camera``) applied to both grids:
-            invisible voxels are ignored, fully invisible columns grey. None: all voxels.
+        mask: ``[X, Y, Z]`` bool visibility mask (e.g. ``mask_camera``) applied to both grids
+            (:func:`bev_image`): visible voxels in full colour, occupied but invisible columns
+            faded, free invisible columns grey. None: all voxels in full colour.
         vol_range: ``(x_min, y_min, z_min, x_max, y_max, z_max)`` metres of the grid.
     Returns:
         the written path.

@@ -254,11 +254,36 @@ def test_written_masks_are_the_rig_traversal(tiny):
         sem, mc, ml = z["semantics"], z["mask_camera"].astype(bool), z["mask_lidar"].astype(bool)
     assert sem.shape == (200, 200, 16) and sem.dtype == np.uint8 and mc.shape == sem.shape
     occ = sem != FREE
-    Km = rig.scaled_intrinsics(synth_writer.MASK_RAY_SIZE)
-    org, dirs = rig.camera_rays(Km, rig.cam2ego_matrices(), synth_writer.MASK_RAY_SIZE)
-    org = np.repeat(org, dirs.shape[1] * dirs.shape[2], 0)
-    assert np.array_equal(org, synth_writer.mask_rays()[0])
-    assert np.array_equal(visibility(occ, org, dirs.reshape(-1, 3)), mc)
+    H, W = synth_writer.MASK_RAY_SIZE
+    Km = rig.scaled_intrinsics((H, W))
+    c2e = rig.cam2ego_matrices()
+    org, dirs = rig.camera_rays(Km, c2e, (H, W))
+    first, last, step = synth_writer.MASK_GROUND_ROWS
+    dist = np.arange(first, last + 1e-9, step)
+    all_org, all_dirs = synth_writer.mask_rays()
+    z_top = 0.2  # top of the ground's voxel layer [-0.2, 0.2)
+    at = 0
+    for v in range(6):
+        assert np.array_equal(all_dirs[at:at + H * W], dirs[v].reshape(-1, 3))  # pixel centres
+        assert (all_org[at:at + H * W] == org[v]).all()
+        at += H * W
+        fx, cx = Km[v, 0, 0], Km[v, 0, 2]
+        for d in dist:  # then one row per ground distance, rays evenly across the image
+            cam = all_dirs[at:] @ c2e[v, :3, :3]  # ego -> camera axes (z component 1)
+            same = np.isclose(cam[:, 1], cam[0, 1], rtol=0, atol=1e-12)  # this row's rays
+            n = int(np.argmin(same)) if not same.all() else len(same)
+            row = cam[:n]
+            np.testing.assert_allclose(row[:, 2], 1.0, atol=1e-12)
+            # the row reaches the ground layer's top at depth d ...
+            np.testing.assert_allclose(org[v, 2] - d * row[:, 1], z_top, atol=1e-9)
+            # ... its rays sit at evenly spaced pixel columns, at most the spacing apart there
+            u = fx * row[:, 0] + cx
+            np.testing.assert_allclose(u, (np.arange(n) + 0.5) * W / n, atol=1e-9)
+            assert d * (W / n) / fx <= synth_writer.MASK_GROUND_SPACING
+            assert (all_org[at:at + n] == org[v]).all()
+            at += n
+    assert at == len(all_dirs)
+    assert np.array_equal(visibility(occ, all_org, all_dirs), mc)
     assert np.array_equal(visibility(occ, rig.LIDAR2EGO[:3, 3], rig.lidar_directions()), ml)
     assert 0.05 < mc.mean() < 0.9 and ml.sum() > 1000
     # seen-and-free voxels exist everywhere around the ego, none below the ground

@@ -236,7 +236,8 @@ def ray_voxel_sequences(origins: np.ndarray, dirs: np.ndarray, shape=OCC3D_SHAPE
         origins: ``[R, 3]`` or ``[3]`` ego-frame origins (m), inside the grid; dirs ``[R, 3]``.
         stop_layer: z index of a layer known to be fully occupied (descending rays stop there).
     Returns:
-        list of int64 tensors ``[r, K]`` (chunks of rays): linear voxel indices
+        list of int32 (int64 for grids of 2^31 voxels or more) tensors ``[r, K]`` (chunks of
+        rays): linear voxel indices
         (``x * Y * Z + y * Z + z``) in traversal order, padded with ``X * Y * Z`` (a sentinel).
     """
     dims = np.array(shape, np.float64)
@@ -289,7 +290,7 @@ def ray_voxel_sequences(origins: np.ndarray, dirs: np.ndarray, shape=OCC3D_SHAPE
         ok = torch.cat([torch.ones(len(sel), 1, dtype=torch.bool), valid], 1)
         ok &= ((vox >= 0) & (vox < dims_i)).all(-1)
         lin = torch.where(ok, (vox.clamp(min=0) * strides).sum(-1), n_vox)
-        out.append(lin)
+        out.append(lin.to(torch.int32) if n_vox < 2**31 else lin)  # half the memory
     return out
 
 
@@ -335,7 +336,8 @@ def visibility(occupied: np.ndarray, origins: np.ndarray, dirs: np.ndarray,
     for lin in seqs:
         hit = occ_t[lin]
         K = lin.shape[1]
-        pos = torch.arange(K)[None]
-        first = torch.where(hit, pos, K).amin(1, keepdim=True)
-        seen[lin[pos <= first]] = True
+        # the first occupied voxel of each ray (argmax: the first maximum), else all of it
+        first = torch.where(hit.any(1), hit.to(torch.uint8).argmax(1), K - 1)[:, None]
+        pos = torch.arange(K, dtype=torch.int32)[None]
+        seen[torch.where(pos <= first, lin, n_vox).view(-1)] = True  # the rest: the sentinel
     return seen[:n_vox].reshape(shape).numpy()

@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ...classes import DEFAULT_PROMPTS, FREE, OCC3D_COLORS
+from ...classes import DEFAULT_PROMPTS, FREE, OCC3D_COLORS, OCC3D_RANGE, VOXEL_SIZE
 from ...errors import GausstrError
 from . import rig
 from .raycast import cast_rays, cull_boxes, cull_tiles, visibility, voxel_labels
@@ -55,12 +55,19 @@ from .world import FIRST_BOX_INSTANCE, Scene, generate_scene
 
 __all__ = ["SKY_DEPTH", "MAX_DEPTH", "INDEX_VERSION", "render_camera", "render_frame",
            "generate_dataset", "atomic_write", "default_val_scenes", "MASK_RAY_SIZE",
-           "mask_rays", "feature_grid", "simulate_features"]
+           "MASK_GROUND_ROWS", "MASK_GROUND_SPACING", "mask_rays", "ground_row_distances",
+           "ground_row_columns", "feature_grid", "simulate_features"]
 
 SKY_DEPTH = 100.0  # metres, written for sky / no-hit pixels in the depth estimate
 MAX_DEPTH = 100.0  # metres; hits further away count as sky
 INDEX_VERSION = 1
 MASK_RAY_SIZE = (90, 160)  # (H, W) rays per camera for mask_camera (fixed, resolution-free)
+# plus rows aimed at the ground at evenly spaced distances (first, last, step; metres along
+# the optical axis), with rays MASK_GROUND_SPACING metres apart across the image at that
+# distance: uniform rows meet the ground ever further apart (0.4 m at ~8 m, ~4 m at 30 m),
+# which left the far ground unobserved in stripes
+MASK_GROUND_ROWS = (8.0, 60.0, 0.35)
+MASK_GROUND_SPACING = 0.4
 TILE = 64  # pixels (128 above 0.5 MP); images are cast tile by tile against the boxes each sees
 INSTANCE_NORM = 0.35
 PIXEL_NOISE_NORM = 0.5
@@ -184,15 +191,54 @@ def render_camera(scene: Scene, cam2global: np.ndarray, cam2img: np.ndarray,
 
 @lru_cache(maxsize=1)
 def mask_rays() -> tuple[np.ndarray, np.ndarray]:
-    """The rays that define ``mask_camera``: ``origins [R, 3]``, ``dirs [R, 3]`` (ego frame),
-    through the pixel centres of every camera at :data:`MASK_RAY_SIZE` (R = 6 * 90 * 160)."""
+    """The rays that define ``mask_camera``: ``origins [R, 3]``, ``dirs [R, 3]`` (ego frame).
+
+    Per camera: through the pixel centres at :data:`MASK_RAY_SIZE`, then for each distance
+    ``d`` of :data:`MASK_GROUND_ROWS` the row that meets the top of the ground's voxel layer
+    at depth ``d`` (the cameras are level, so it lies ``f * (h - z_top) / d`` pixels below
+    the principal point), with :func:`ground_row_columns` rays evenly across the image."""
     Km = rig.scaled_intrinsics(MASK_RAY_SIZE)
-    org, dirs = rig.camera_rays(Km, rig.cam2ego_matrices(), MASK_RAY_SIZE)
-    org = np.repeat(org, dirs.shape[1] * dirs.shape[2], axis=0)
+    c2e = rig.cam2ego_matrices()
+    org, dirs = rig.camera_rays(Km, c2e, MASK_RAY_SIZE)
+    W = MASK_RAY_SIZE[1]
+    z_top = _ground_top()
+    origins, rays = [], []
+    for v in range(len(c2e)):
+        fx, cx = Km[v, 0, 0], Km[v, 0, 2]
+        d_v = [dirs[v].reshape(-1, 3)]
+        for d in ground_row_distances():
+            u = (np.arange(ground_row_columns(fx, W, d)) + 0.5) * (W / ground_row_columns(
+                fx, W, d))
+            cam = np.stack([(u - cx) / fx, np.full_like(u, (c2e[v, 2, 3] - z_top) / d),
+                            np.ones_like(u)], -1)
+            d_v.append(cam @ c2e[v, :3, :3].T)
+        d_v = np.concatenate(d_v)
+        rays.append(d_v)
+        origins.append(np.repeat(org[v][None], len(d_v), axis=0))
+    org = np.concatenate(origins)
     org.setflags(write=False)
-    dirs = dirs.reshape(-1, 3)
+    dirs = np.concatenate(rays)
     dirs.setflags(write=False)
     return org, dirs
+
+
+def _ground_top() -> float:
+    """z (m) of the top of the voxel layer holding the ground plane z = 0."""
+    return OCC3D_RANGE[2] + VOXEL_SIZE * (math.floor(-OCC3D_RANGE[2] / VOXEL_SIZE) + 1)
+
+
+def ground_row_distances() -> np.ndarray:
+    """Depths (m) of the extra ground rows of :func:`mask_rays`."""
+    first, last, step = MASK_GROUND_ROWS
+    return np.arange(first, last + 1e-9, step)
+
+
+def ground_row_columns(fx: float, width: int, depth: float) -> int:
+    """Rays across a ground row at ``depth`` (m) of a camera with focal length ``fx`` (px) over
+    ``width`` px: the image's width at that depth (up to 1 / cos of the half field of view
+    further at its edges) in steps of at most :data:`MASK_GROUND_SPACING` metres."""
+    half = math.atan(width / 2 / fx)
+    return int(math.ceil(2 * math.tan(half) * depth / math.cos(half) / MASK_GROUND_SPACING))
 
 
 def feature_grid(image_size: tuple[int, int], patch: int) -> tuple[int, int, int, int]:

@@ -483,17 +483,16 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
                           _FAR).to(torch.float64)  # [TY, W1^2]
     coef_t = coef.T.contiguous()  # [11, M]: gathered columns are contiguous rows
     # ptab [P + 1, 2 TY]: every piece's rows (a' [TY], h [TY]); the last is the padding piece
-    ws = ws if ws is not None else _Workspace()
     ptab = ws.get("ptab", (P + 1) * 2 * TY, dt, dev).view(P + 1, 2 * TY)
     ptab[P, :TY], ptab[P, TY:] = 0.0, -math.inf
 
-    def piece_rows(q, k):  # in slices, parallel; the slice buffers in the workspace
-        if q is None:  # worker k's buffers
+    def piece_rows(q, state):  # in slices, parallel; the slice buffers in the workspace
+        if q is None:  # state = the worker's index: its buffers
             n = min(P, _PLAN_PIECES)
-            return (ws.get((k, "c"), 11 * n, torch.float64, dev),
-                    ws.get((k, "cm"), (5 + TY) * n, torch.float64, dev),
-                    ws.get((k, "rows"), 2 * TY * n, torch.float64, dev))
-        b_c, b_cm, b_rows = k
+            return (ws.get((state, "c"), 11 * n, torch.float64, dev),
+                    ws.get((state, "cm"), (5 + TY) * n, torch.float64, dev),
+                    ws.get((state, "rows"), 2 * TY * n, torch.float64, dev))
+        b_c, b_cm, b_rows = state
         sl = slice(q * _PLAN_PIECES, min(P, (q + 1) * _PLAN_PIECES))
         blk = block[sl]
         xt = torch.div(blk, T, rounding_mode="floor")
@@ -702,7 +701,8 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
     n_pc = max((u1 - u0) * (j1 - j0) for sp in batches for u0, u1, j0, j1 in sp) if U else 0
     n_bl = max((u1 - u0) for sp in batches for u0, u1, _, _ in sp) if U else 0
 
-    def scratch(k):  # (piece rows, Gaussian rows, weights, opacities, density, features, ids)
+    def scratch(k):  # worker k's (piece rows, Gaussian rows, weights, opacities, density,
+        # features, Gaussian ids)
         dt, ws = bl.gtab.dtype, bl.ws
         return tuple(ws.get((k, i), n, t, dev) for i, (n, t) in enumerate([
             (n_pc * 2 * TY, dt), (n_pc * (Z + C1), dt), (n_pc * V, dt), (n_pc, dt),

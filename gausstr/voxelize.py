@@ -402,10 +402,11 @@ def _parallel(n: int, fn, workers: int) -> None:
 
 def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx: Tensor,
                 B: int, X: int, Y: int, Z: int, voxel_size: float, workers: int = 1,
-                ws: _Workspace | None = None) -> _Blocks:
+                ws: _Workspace | None = None, terms: bool = False) -> _Blocks:
     """Build :class:`_Blocks` from params ``[M, 12]`` (see ``_columns``), feats ``[M, C]``,
     boxes ``i_lo, dims [M, 3]`` (voxel indices) and frame index ``bidx [M]``; the pieces' row
-    terms are computed in slices on ``workers`` threads (:func:`_parallel`)."""
+    terms are computed in slices on ``workers`` threads (:func:`_parallel`). ``terms``: also
+    keep each piece's float64 (u0, u1, dx, dy) of its tile's first row (for the backward)."""
     dev, dt = params.device, params.dtype
     TY, s = _TY, float(voxel_size)
     T = -(-Y // TY)  # y tiles per (b, x)
@@ -485,6 +486,10 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     # ptab [P + 1, 2 TY]: every piece's rows (a' [TY], h [TY]); the last is the padding piece
     ptab = ws.get("ptab", (P + 1) * 2 * TY, dt, dev).view(P + 1, 2 * TY)
     ptab[P, :TY], ptab[P, TY:] = 0.0, -math.inf
+    pterm = None
+    if terms:  # [P + 1, 4] (u0, u1, dx, dy); the padding piece's are 0
+        pterm = ws.get("pterm", (P + 1) * 4, torch.float64, dev).view(P + 1, 4)
+        pterm[P] = 0.0
 
     def piece_rows(q, state):  # in slices, parallel; the slice buffers in the workspace
         if q is None:  # state = the worker's index: its buffers
@@ -520,14 +525,17 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
             torch.index_select(penalty[r], 0, code, out=cm[5 + r])
         # float64 -> working dtype: one rounding
         ptab[sl] = _bmm(cm.T, basis, b_rows[:n * 2 * TY].view(n, 2 * TY))
+        if pterm is not None:
+            for r, v in enumerate((u0, u1, dx, dy)):
+                pterm[sl, r] = v
 
     _parallel(-(-P // _PLAN_PIECES), piece_rows, workers)
 
     b = _Blocks()
     b.pg = pg
-    b.ptab, b.gtab = ptab, gtab
+    b.ptab, b.gtab, b.pterm = ptab, gtab, pterm
     b.ids, b.first, b.count = ids, first[ids], count
-    b.P, b.TY, b.T, b.C = P, TY, T, C
+    b.P, b.TY, b.T, b.C, b.s = P, TY, T, C, s
     b.workers = 1  # threads for the batches (set by voxelize)
     return b
 
@@ -633,50 +641,45 @@ except ImportError:  # pragma: no cover
     _np = None
 
 
-def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: float | None
-                    ) -> tuple[Tensor, Tensor]:
-    """``(density [n_blocks, TY * Z], features [n_blocks, TY * Z, C])`` per block: the feature
-    numerator, or with ``eps`` set the normalised features (0 where density < eps), written
-    block by block as each is completed (no pass over the whole grid afterwards).
-    Blocks are processed in batches of similar piece count whose working memory (weights,
-    gathered terms, product) stays under ``cap_bytes``; a block with more pieces than fit is
-    split over several batches (partial products added)."""
-    TY, C, C1 = bl.TY, bl.C, bl.gtab.shape[1] - Z
-    dev = bl.gtab.device
-    e = bl.gtab.element_size()
-    V = TY * Z
-    density = bl.gtab.new_zeros(n_blocks, V)
-    feats = _zeros((n_blocks, V, C), bl.gtab)
+class _Batches:
+    """Blocks in batches of similar piece count whose working memory (``per_piece`` bytes per
+    piece slot, ``per_block`` per block) stays under ``cap_bytes``; a block with more pieces
+    than fit is split over several batches ("spans"). ``spans[i]``: list of (u0, u1, j0, j1)
+    (blocks u0:u1, their pieces j0:j1); ``split[i]``; ``slots`` the piece of every slot of the
+    whole-block batches, block u's at ``off[u]:off[u] + width`` (padding: piece P); ``n_pc``
+    / ``n_bl`` the most slots / blocks of any batch."""
 
-    # working memory: weights, gathered piece / Gaussian rows and index per piece; product
-    # and normalised features per block
-    per_piece = e * (V + Z + C1 + 2 * TY + 1) + 8 * 3
-    per_block = e * V * (C + 2) + 8 * 3
-    cap_bytes = min(cap_bytes, _BATCH_BYTES)
-    counts = bl.count.tolist()
-    neg = [-c for c in counts]  # ascending, for bisect
-    U, i, batches = len(counts), 0, []
-    width = []  # per batch: (piece count of its blocks (0: a split block), its blocks)
-    split = []
-    while i < U:
-        m = counts[i]
-        if per_piece * m + per_block <= cap_bytes:
-            # blocks with at least _FILL * m pieces, as many as the budget holds
-            n_fit = max(1, (cap_bytes - per_block) // (per_piece * m + per_block))
-            j = min(bisect.bisect_right(neg, -math.ceil(_FILL * m), i), i + n_fit)
-            batches.append([(i, j, 0, m)])
-            width.append((m, j - i))
-            split.append(False)
-        else:  # one block, its pieces over several batches
-            mc = max(1, (cap_bytes - per_block) // per_piece)
-            batches.append([(i, i + 1, j, min(m, j + mc)) for j in range(0, m, mc)])
-            width.append((0, 1))
-            split.append(True)
-            j = i + 1
-        i = j
-    # the pieces of every block padded to its batch's width, one index tensor: block u's
-    # slots are [off_u, off_u + width_u), padding = piece P (zero weight)
-    if U:  # (the [S] index arrays in the workspace: no page faults)
+    def __init__(self, bl: _Blocks, cap_bytes: int, per_piece: int, per_block: int):
+        dev = bl.gtab.device
+        cap_bytes = min(cap_bytes, _BATCH_BYTES)
+        counts = bl.count.tolist()
+        neg = [-c for c in counts]  # ascending, for bisect
+        U, i = len(counts), 0
+        self.spans, self.split, width = [], [], []  # width: (slots per block or 0, blocks)
+        while i < U:
+            m = counts[i]
+            if per_piece * m + per_block <= cap_bytes:
+                # blocks with at least _FILL * m pieces, as many as the budget holds
+                n_fit = max(1, (cap_bytes - per_block) // (per_piece * m + per_block))
+                j = min(bisect.bisect_right(neg, -math.ceil(_FILL * m), i), i + n_fit)
+                self.spans.append([(i, j, 0, m)])
+                width.append((m, j - i))
+                self.split.append(False)
+            else:  # one block, its pieces over several batches
+                mc = max(1, (cap_bytes - per_block) // per_piece)
+                self.spans.append([(i, i + 1, j, min(m, j + mc)) for j in range(0, m, mc)])
+                width.append((0, 1))
+                self.split.append(True)
+                j = i + 1
+            i = j
+        self.n_pc = max((u1 - u0) * (j1 - j0) for sp in self.spans
+                        for u0, u1, j0, j1 in sp) if U else 0
+        self.n_bl = max((u1 - u0) for sp in self.spans for u0, u1, _, _ in sp) if U else 0
+        self.slots, self.off = None, []
+        if not U:
+            return
+        # the pieces of every block padded to its batch's width, one index tensor: block u's
+        # slots are [off_u, off_u + width_u) (the [S] arrays in the workspace: no page faults)
         ws = bl.ws
         w_u = torch.repeat_interleave(torch.tensor([w for w, _ in width], device=dev),
                                       torch.tensor([n for _, n in width], device=dev))
@@ -695,39 +698,59 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
         slots = torch.index_select(bl.first, 0, ru, out=ws.get("slots", S, torch.int64, dev))
         slots += rank
         slots.masked_fill_(~keep, bl.P)
-        off = off.tolist()
-    # scratch buffers reused by every batch: fresh multi-MB temporaries would each be
-    # page-faulted in again
-    n_pc = max((u1 - u0) * (j1 - j0) for sp in batches for u0, u1, j0, j1 in sp) if U else 0
-    n_bl = max((u1 - u0) for sp in batches for u0, u1, _, _ in sp) if U else 0
+        self.slots, self.off = slots, off.tolist()
 
-    def scratch(k):  # worker k's (piece rows, Gaussian rows, weights, opacities, density,
-        # features, Gaussian ids)
-        dt, ws = bl.gtab.dtype, bl.ws
-        return tuple(ws.get((k, i), n, t, dev) for i, (n, t) in enumerate([
-            (n_pc * 2 * TY, dt), (n_pc * (Z + C1), dt), (n_pc * V, dt), (n_pc, dt),
-            (n_bl * V, dt), (n_bl * V * C, dt), (n_pc, bl.pg.dtype)]))
 
-    def weights(u0: int, u1: int, idx: Tensor, buf) -> tuple[Tensor, Tensor]:
-        """(w [Ub, m, TY * Z], gathered Gaussian rows gt [Ub, m, Z + C + 1]) of the pieces
-        ``idx [Ub * m]`` of blocks u0:u1: w = exp(h - (a' + b' k)^2), in place in one buffer."""
-        s_pt, s_gt, s_w = buf[:3]
-        n = idx.numel()
-        pt = torch.index_select(bl.ptab, 0, idx, out=s_pt[:n * 2 * TY].view(n, 2 * TY))
-        g = torch.index_select(bl.pg, 0, idx, out=buf[-1][:n])  # [n] Gaussians
-        gt = torch.index_select(bl.gtab, 0, g, out=s_gt[:n * (Z + C1)].view(n, Z + C1))
-        w = torch.add(pt[:, :TY, None], gt[:, None, :Z], out=s_w[:n * V].view(n, TY, Z))
-        torch.addcmul(pt[:, TY:, None], w, w, value=-1.0, out=w)
-        _exp_(w)
-        Ub = u1 - u0
-        return w.view(Ub, n // Ub, V), gt.view(Ub, n // Ub, Z + C1)
+def _piece_weights(bl: _Blocks, Z: int, idx: Tensor, Ub: int, buf, t_out: Tensor | None = None):
+    """``(w [Ub, m, TY * Z], gt [Ub, m, Z + C + 1], g [Ub * m])`` of the pieces ``idx
+    [Ub * m]`` of ``Ub`` blocks: the weights w = exp(h - (a' + b' k)^2) (in place in one
+    buffer), the gathered Gaussian rows and the Gaussians. With ``t_out`` (``[Ub * m, TY, Z]``)
+    also t = a' + b' k there (+inf outside the z-range)."""
+    TY = bl.TY
+    V = TY * Z
+    C1 = bl.gtab.shape[1] - Z
+    s_pt, s_gt, s_w = buf[:3]
+    n = idx.numel()
+    pt = torch.index_select(bl.ptab, 0, idx, out=s_pt[:n * 2 * TY].view(n, 2 * TY))
+    g = torch.index_select(bl.pg, 0, idx, out=buf[-1][:n])  # [n] Gaussians
+    gt = torch.index_select(bl.gtab, 0, g, out=s_gt[:n * (Z + C1)].view(n, Z + C1))
+    w = torch.add(pt[:, :TY, None], gt[:, None, :Z], out=s_w[:n * V].view(n, TY, Z))
+    if t_out is not None:
+        t_out.copy_(w)
+    torch.addcmul(pt[:, TY:, None], w, w, value=-1.0, out=w)
+    _exp_(w)
+    return w.view(Ub, n // Ub, V), gt.view(Ub, n // Ub, Z + C1), g
 
-    def do_batch(spans, is_split, buf):
+
+def _scratch(bl: _Blocks, k, sizes) -> tuple:
+    """Worker ``k``'s scratch buffers of ``sizes`` (numel, dtype) from the workspace."""
+    return tuple(bl.ws.get((k, i), n, t, bl.gtab.device) for i, (n, t) in enumerate(sizes))
+
+
+def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: float | None
+                    ) -> tuple[Tensor, Tensor]:
+    """``(density [n_blocks, TY * Z], features [n_blocks, TY * Z, C])`` per block: the feature
+    numerator, or with ``eps`` set the normalised features (0 where density < eps), written
+    block by block as each is completed (no pass over the whole grid afterwards), in batches
+    (:class:`_Batches`); a split block's partial sums are added up."""
+    TY, C, C1 = bl.TY, bl.C, bl.gtab.shape[1] - Z
+    dev, dt = bl.gtab.device, bl.gtab.dtype
+    e = bl.gtab.element_size()
+    V = TY * Z
+    density = bl.gtab.new_zeros(n_blocks, V)
+    feats = _zeros((n_blocks, V, C), bl.gtab)
+    # working memory: weights, gathered piece / Gaussian rows and index per piece; product
+    # and normalised features per block
+    bt = _Batches(bl, cap_bytes, e * (V + Z + C1 + 2 * TY + 1) + 8 * 3, e * V * (C + 2) + 8 * 3)
+    n_pc, n_bl = bt.n_pc, bt.n_bl
+
+    def do_batch(i, buf):
         s_o, s_d, s_f = buf[3:6]
-        if not is_split:  # whole blocks: density, then features from the normalised weights
+        spans = bt.spans[i]
+        if not bt.split[i]:  # whole blocks: density, then features from the normalised weights
             (u0, u1, j0, j1), = spans
             Ub, mb = u1 - u0, j1 - j0
-            w, gt = weights(u0, u1, slots[off[u0]:off[u0] + Ub * mb], buf)
+            w, gt, _ = _piece_weights(bl, Z, bt.slots[bt.off[u0]:bt.off[u0] + Ub * mb], Ub, buf)
             o = s_o[:Ub * mb].view(Ub, 1, mb)
             o.copy_(gt[:, None, :, Z + C])
             d = _bmm(o, w, s_d[:Ub * V].view(Ub, 1, V)).view(Ub, V)  # density [Ub, V]
@@ -743,7 +766,8 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
         u0 = spans[0][0]
         d_acc, f_acc = density.new_zeros(1, V), density.new_zeros(1, V, C)
         for _, _, j0, j1 in spans:
-            w, gt = weights(u0, u0 + 1, torch.arange(j0, j1, device=dev) + bl.first[u0], buf)
+            idx = torch.arange(j0, j1, device=dev) + bl.first[u0]
+            w, gt, _ = _piece_weights(bl, Z, idx, 1, buf)
             d_acc += torch.bmm(gt[:, None, :, Z + C], w)[:, 0]
             if C:
                 f_acc += torch.bmm(w.transpose(1, 2), gt[:, :, Z:Z + C])
@@ -755,12 +779,15 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
             _scatter_rows(feats, ids, f_acc)
 
     def batch(i, buf):
-        if i is None:
-            return scratch(buf)
-        do_batch(batches[i], split[i], buf)
+        if i is None:  # worker buf's (piece rows, Gaussian rows, weights, opacities, density,
+            # features, Gaussian ids)
+            return _scratch(bl, buf, [
+                (n_pc * 2 * TY, dt), (n_pc * (Z + C1), dt), (n_pc * V, dt), (n_pc, dt),
+                (n_bl * V, dt), (n_bl * V * C, dt), (n_pc, bl.pg.dtype)])
+        do_batch(i, buf)
 
     # CPU with several threads: the batches on worker threads, each single-threaded
-    _parallel(len(batches), batch, bl.workers if len(batches) >= 4 else 1)
+    _parallel(len(bt.spans), batch, bl.workers if len(bt.spans) >= 4 else 1)
     return density, feats
 
 

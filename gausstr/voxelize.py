@@ -791,6 +791,121 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
     return density, feats
 
 
+def _backward_blocks(bl: _Blocks, params: Tensor, feats: Tensor, g_d: Tensor | None,
+                     g_f: Tensor | None, Z: int, cap_bytes: int, need_p: bool, need_f: bool
+                     ) -> tuple[Tensor | None, Tensor | None]:
+    """Gradients ``(g_params [M, 12], g_feats [M, C])`` (None where not needed) of the block
+    forward's outputs ``density [NB, V]`` and feature numerator ``[NB, V, C]`` from their
+    gradients ``g_d [NB, V]`` / ``g_f [NB, V, C]`` (either may be None), in the forward's
+    batches (weights recomputed, nothing per pair stored).
+
+    Per piece j and voxel v = (row i, z k) of its block, with w = exp(E) and the numerator
+    sum_j w o_j f_j: dL/d(o f)_j = sum_v w g_f[v]; dL/do_j (density part) = sum_v w g_d[v];
+    dL/dE[j, v] = G = w (o_j g_d[v] + o_j f_j . g_f[v]). With E = h_i - t_ik^2, t = a'_i +
+    b' k, h_i = -0.5 (u0^2 + (u1 + sl1 i)^2), a'_i = a' + sla i: dL/dh_i = sum_k G,
+    dL/da'_i = -2 sum_k G t, dL/db' = -2 sum_ik G t k, then the chain to (W, c) through
+    u0 = w00 dx, u1 = w10 dx + w11 dy, a' = (w20 dx + w21 dy + w22 cz) / sqrt 2,
+    sl1 = w11 s, sla = w21 s / sqrt 2, b' = w22 s / sqrt 2 (dx, dy: the tile's offsets)."""
+    TY, C, C1, s = bl.TY, bl.C, bl.gtab.shape[1] - Z, bl.s
+    dev, dt = bl.gtab.device, bl.gtab.dtype
+    e = bl.gtab.element_size()
+    V = TY * Z
+    M = params.shape[0]
+    use_f = C and g_f is not None
+    bt = _Batches(bl, cap_bytes, e * (3 * V + Z + C1 + 4 * TY + 2 * C + 16) + 8 * 8,
+                  e * V * (C + 1) + 8 * 3)
+    n_pc, n_bl = bt.n_pc, bt.n_bl
+    pad_p = torch.cat([params.detach(), params.new_zeros(1, params.shape[1])])  # [M + 1, 12]
+    pad_f = torch.cat([feats.detach(), feats.new_zeros(1, C)])  # [M + 1, C]
+    # z offsets in each Gaussian's box, finite everywhere (t, not w, needs them)
+    krel = torch.arange(Z, device=dev, dtype=dt)[None] - pad_p[:, 10:11]  # [M + 1, Z]
+    i = torch.arange(TY, device=dev, dtype=dt)
+    mom = torch.stack([torch.ones_like(i), i, i * i], 1)  # [TY, 3]: sums of i^0, i^1, i^2
+    r2 = _RSQRT2
+    acc = {}  # per worker: (g_params [M + 1, 10], g_feats [M + 1, C])
+
+    def do_span(span, buf, k):
+        s_t, s_gd, s_gf, s_a, s_g = buf[6:11]
+        gp_acc, gf_acc = acc[k]
+        u0, u1, j0, j1 = span
+        Ub, mb = u1 - u0, j1 - j0
+        n = Ub * mb
+        idx = (bt.slots[bt.off[u0]:bt.off[u0] + n] if not bt.split[bt.batch_of[u0]]
+               else torch.arange(j0, j1, device=dev) + bl.first[u0])
+        t = s_t[:n * V].view(n, TY, Z)
+        w, gt, g = _piece_weights(bl, Z, idx, Ub, buf, t_out=t if need_p else None)
+        ids = bl.ids[u0:u1]
+        o = gt[..., Z + C]  # [Ub, m]
+        G = None
+        if use_f:
+            gfb = torch.index_select(g_f, 0, ids, out=s_gf[:Ub * V * C].view(Ub, V, C))
+            A = torch.bmm(w, gfb, out=s_a[:n * C].view(Ub, mb, C))  # sum_v w g_f [Ub, m, C]
+            f_g = pad_f[g].view(Ub, mb, C)
+            if need_f:
+                gf_acc.index_add_(0, g, (A * o[..., None]).view(n, C))
+            if need_p:
+                go = (A * f_g).sum(-1)  # [Ub, m]
+                # o f . g_f[v] for every voxel: [Ub, m, C] @ [Ub, C, V]
+                G = torch.bmm(gt[..., Z:Z + C], gfb.transpose(1, 2),
+                              out=s_g[:n * V].view(Ub, mb, V))
+        if not need_p:
+            return
+        if g_d is not None:
+            gdb = torch.index_select(g_d, 0, ids, out=s_gd[:Ub * V].view(Ub, V))
+            go_d = torch.bmm(w, gdb[..., None])[..., 0]  # sum_v w g_d [Ub, m]
+            go = go_d if G is None else go + go_d
+            od = o[..., None] * gdb[:, None, :]
+            G = od if G is None else G.add_(od)
+        elif G is None:  # nothing flows back
+            return
+        G.mul_(w)  # dL/dE [Ub, m, V]
+        G3 = G.view(n, TY, Z)
+        Gh = G3.sum(2)  # [n, TY]
+        # (t = +inf outside the z-range, where G = 0: the NaN of inf * 0 is set to 0)
+        Gt = torch.nan_to_num_(t.mul_(G3), nan=0.0)
+        Ga = Gt.sum(2).mul_(-2.0)  # dL/da'_i [n, TY]
+        Gb = (Gt.sum(1) * krel[g]).sum(1).mul_(-2.0)  # dL/db' [n]
+        S = Gh @ mom  # [n, 3]: sum_i G_h i^0, i^1, i^2
+        Aa = Ga @ mom[:, :2]  # [n, 2]
+        pt = bl.pterm.index_select(0, idx).to(dt)  # [n, 4] u0, u1, dx, dy
+        pu0, pu1, dx, dy = pt.unbind(1)
+        p = pad_p[g]
+        w00, w10, w11, w20, w21, w22, cz = p[:, 0], p[:, 1], p[:, 2], p[:, 3], p[:, 4], \
+            p[:, 5], p[:, 8]
+        sl1 = w11 * s
+        gu0 = -pu0 * S[:, 0]
+        gu1 = -(pu1 * S[:, 0] + sl1 * S[:, 1])
+        gsl1 = -(pu1 * S[:, 1] + sl1 * S[:, 2])
+        ga, gsla = Aa[:, 0], Aa[:, 1]
+        vals = torch.stack([
+            gu0 * dx, gu1 * dx, gu1 * dy + gsl1 * s,
+            ga * dx * r2, ga * dy * r2 + gsla * (s * r2), ga * cz * r2 + Gb * (s * r2),
+            gu0 * w00 + gu1 * w10 + ga * w20 * r2, gu1 * w11 + ga * w21 * r2, ga * w22 * r2,
+            go.reshape(n)], 1)
+        gp_acc.index_add_(0, g, vals)
+
+    def batch(i, buf):
+        if i is None:  # worker buf's scratch and gradient accumulators
+            acc[buf] = (params.new_zeros(M + 1, 10), feats.new_zeros(M + 1, C))
+            return _scratch(bl, buf, [
+                (n_pc * 2 * TY, dt), (n_pc * (Z + C1), dt), (n_pc * V, dt), (1, dt), (1, dt),
+                (1, dt), (n_pc * V, dt), (n_bl * V, dt), (n_bl * V * C, dt), (n_pc * C, dt),
+                (n_pc * V, dt), (n_pc, bl.pg.dtype)]) + (buf,)
+        *bufs, k = buf
+        for span in bt.spans[i]:
+            do_span(span, bufs, k)
+
+    bt.batch_of = {sp[0][0]: i for i, sp in enumerate(bt.spans)}
+    _parallel(len(bt.spans), batch, bl.workers if len(bt.spans) >= 4 else 1)
+    g_params = g_feats = None
+    if need_p:
+        g_params = params.new_zeros(params.shape)
+        g_params[:, :10] = sum(a[0] for a in acc.values())[:M]  # z0, nz: no gradient
+    if need_f:
+        g_feats = sum(a[1] for a in acc.values())[:M]
+    return g_params, g_feats
+
+
 class _VoxelizeFn(torch.autograd.Function):
     """(params [M, 12], feats [M, C]) -> (density [B, X, Y, Z], feature numerator
     [B, X, Y, Z, C]); forward by blocks (:func:`_forward_blocks`), backward by recomputing the
@@ -809,12 +924,15 @@ class _VoxelizeFn(torch.autograd.Function):
             density = density.view(B, X, Yp, Z)[:, :, :Y].contiguous()
             fnum = fnum.view(B, X, Yp, Z, C)[:, :, :Y].contiguous()
         ctx.plan = plan
+        ctx.shape, ctx.cap_bytes = shape, cap_bytes
         ctx.save_for_backward(params, feats)
         return density, fnum
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, g_density: Tensor, g_fnum: Tensor):
+        if _BLOCK_BACKWARD:
+            return _VoxelizeFn._backward_by_blocks(ctx, g_density, g_fnum)
         params, feats = ctx.saved_tensors
         plan: _Plan = ctx.plan
         s = plan.voxel_size
@@ -864,6 +982,38 @@ class _VoxelizeFn(torch.autograd.Function):
                 g_a * p[:, 5], g_o], 1)
             g_params[:, :10].index_add_(0, g, vals)  # z0, nz: no gradient
         return g_params, g_feats, None, None, None, None, None
+
+    @staticmethod
+    def _backward_by_blocks(ctx, g_density: Tensor | None, g_fnum: Tensor | None):
+        params, feats = ctx.saved_tensors
+        plan: _Plan = ctx.plan
+        B, X, Y, Z = ctx.shape
+        need_p, need_f = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        M, C = params.shape[0], feats.shape[1]
+        none = (None,) * 5
+        if not M:
+            return (torch.zeros_like(params) if need_p else None,
+                    torch.zeros_like(feats) if need_f else None) + none
+        with _one_thread(params.device) as ot, _workspace() as ws:
+            bl = _block_plan(params.detach(), feats.detach(), plan.i_lo, plan.dims, plan.bidx,
+                             B, X, Y, Z, plan.voxel_size, ot.workers, ws, terms=True)
+            bl.workers, bl.ws = ot.workers, ws
+            Yp, NB, V = bl.T * bl.TY, B * X * bl.T, bl.TY * Z
+            g_d = g_f = None  # as blocks; padded to whole tiles only when Y needs it
+            if g_density is not None:
+                g_d = (g_density if Yp == Y else torch.nn.functional.pad(
+                    g_density, (0, 0, 0, Yp - Y))).reshape(NB, V)
+            if C and g_fnum is not None:
+                g_f = (g_fnum if Yp == Y else torch.nn.functional.pad(
+                    g_fnum, (0, 0, 0, 0, 0, Yp - Y))).reshape(NB, V, C)
+            g_params, g_feats = _backward_blocks(bl, params, feats, g_d, g_f, Z,
+                                                 ctx.cap_bytes, need_p, need_f)
+        if need_f and g_feats is None:
+            g_feats = torch.zeros_like(feats)
+        return (g_params, g_feats) + none
+
+
+_BLOCK_BACKWARD = True
 
 
 # ------------------------------------------------------------------------------ public API
@@ -977,6 +1127,7 @@ def _voxelize(means, covariances, opacities, features, vol_range, voxel_size, me
                          int(memory_cap_mb * 2**20))
     plan = _Plan(torch.cumsum(ncols, 0) - ncols, ncols, dims[:, 1], rowbase, i_lo[:, 2],
                  dims[:, 2], chunks, float(voxel_size), B * X * Y, Y, Z)
+    plan.i_lo, plan.dims, plan.bidx = i_lo, dims, bidx  # for the block backward
 
     with _workspace() as ws:
         blocks = (_block_plan(params.detach(), feats.detach(), i_lo, dims, bidx, B, X, Y, Z,

@@ -323,16 +323,23 @@ def test_worker_threads_match_single_thread_and_restore_threads(monkeypatch):
                           memory_cap_mb=0.5)
         assert len(started) == 2 and torch.get_num_threads() == 2
         m = means.float().requires_grad_()
-        d3, _ = voxelize(m, covs.float(), opac.float(), feats.float(), rng, 0.4,
-                         memory_cap_mb=0.5)
-        d3.sum().backward()
-        assert len(started) == 4 and torch.get_num_threads() == 2
+        d3, f3 = voxelize(m, covs.float(), opac.float(), feats.float(), rng, 0.4,
+                          memory_cap_mb=0.5)
+        (d3.sum() + f3.square().sum()).backward()  # the backward's batches on workers too
+        assert len(started) == 6 and torch.get_num_threads() == 2
+        torch.set_num_threads(1)
+        m1 = means.float().requires_grad_()
+        d4, f4 = voxelize(m1, covs.float(), opac.float(), feats.float(), rng, 0.4,
+                          memory_cap_mb=0.5)
+        (d4.sum() + f4.square().sum()).backward()
+        assert len(started) == 6 and torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
     assert torch.equal(d1, d2) and torch.equal(f1, f2) and torch.equal(d1, d3.detach())
     _assert_close(d2, ref_d, 1e-5)
     _assert_close(d2.double()[..., None] * f2.double(), ref_d[..., None] * ref_f, 1e-5)
     assert m.grad is not None and torch.isfinite(m.grad).all()
+    _assert_close(m.grad, m1.grad.double(), 1e-5)  # per-worker sums: same up to rounding
 
 
 def test_bench_loop_reference_matches_the_equations():
@@ -367,3 +374,53 @@ def test_torch_only_fallbacks_match(monkeypatch):
         assert torch.equal(d > 0, d0 > 0)
         _assert_close(d, d0.double(), 1e-6)
         _assert_close(f, f0.double(), 1e-6)
+
+
+def _dense_autograd(means, covs, opac, feats, vol_range, s, eps=1e-6):
+    """Gradient reference: every Gaussian on every voxel in plain torch ops (float64),
+    differentiated by autograd; each Gaussian's 3-sigma box (the module docstring's rule,
+    written out again here) as a constant mask."""
+    lo = torch.tensor(vol_range[:3], dtype=torch.float64)
+    hi = torch.tensor(vol_range[3:], dtype=torch.float64)
+    n = [int(round((vol_range[a + 3] - vol_range[a]) / s)) for a in range(3)]
+    axes = [lo[a] + (torch.arange(n[a], dtype=torch.float64) + 0.5) * s for a in range(3)]
+    centres = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1)  # [X, Y, Z, 3]
+    idx = torch.stack(torch.meshgrid(*[torch.arange(k) for k in n], indexing="ij"), -1)
+    sym = 0.5 * (covs + covs.transpose(-1, -2))
+    sd = sym.detach().diagonal(dim1=-2, dim2=-1).sqrt()
+    a, b = means.detach() - 3 * sd, means.detach() + 3 * sd
+    valid = ((b >= lo) & (a < hi)).all(-1)  # [B, N]
+    top = torch.tensor(n) - 1
+    i0 = torch.minimum(torch.floor((a.clamp(lo, hi) - lo) / s).long(), top)
+    i1 = torch.minimum(torch.floor((b.clamp(lo, hi) - lo) / s).long(), top)
+    inside = ((idx >= i0[:, :, None, None, None]) & (idx <= i1[:, :, None, None, None])).all(-1)
+    inside &= valid[:, :, None, None, None]  # [B, N, X, Y, Z]
+    diff = centres - means[:, :, None, None, None, :]
+    prec = torch.linalg.inv(sym)
+    maha = torch.einsum("bnxyzi,bnij,bnxyzj->bnxyz", diff, prec, diff)
+    w = opac[:, :, None, None, None] * torch.exp(-0.5 * maha) * inside
+    dens = w.sum(1)
+    num = torch.einsum("bnxyz,bnc->bxyzc", w, feats)
+    ok = dens >= eps
+    return dens, torch.where(ok[..., None], num / torch.where(ok, dens, 1.0)[..., None], 0.0)
+
+
+@pytest.mark.parametrize("cap", [512, 0.02])
+def test_gradients_match_dense_autograd(cap):
+    # random sizes / rotations, centres on and beyond the faces, Y = 13 (a partial 8-row
+    # tile): every input's gradient equals autograd through the dense float64 reference
+    vr = (-2.0, -2.6, -0.8, 2.0, 2.6, 1.2)  # 10 x 13 x 5 voxels
+    means, covs, opac, feats = random_gaussians(2, 12, 3, vr, seed=21, scale=(0.1, 1.0))
+    g = torch.Generator().manual_seed(5)
+    r_d = torch.randn(2, 10, 13, 5, generator=g, dtype=torch.float64)
+    r_f = torch.randn(2, 10, 13, 5, 3, generator=g, dtype=torch.float64)
+    grads = []
+    for fn in (lambda *x: voxelize(*x, vr, S, memory_cap_mb=cap),
+               lambda *x: _dense_autograd(*x, vr, S)):
+        inputs = [t.clone().requires_grad_() for t in (means, covs, opac, feats)]
+        d, f = fn(*inputs)
+        ((d * r_d).sum() + (f * r_f).sum()).backward()
+        grads.append([t.grad for t in inputs])
+    for name, ours, ref in zip(("means", "covariances", "opacities", "features"), *grads):
+        assert ref.abs().max() > 0, name
+        _assert_close(ours, ref, 1e-9)

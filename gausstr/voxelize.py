@@ -24,13 +24,11 @@ piece's 8 row terms come from float64 per-Gaussian coefficients through one smal
 blocks are batched by piece count, and each batch evaluates the exact exponent densely over
 its blocks' voxels, ``[n, TY * Z]``; the densities are ``[1, n]`` opacities times those
 weights, and the features one batched matmul of the weights, divided by the densities, with
-the pieces' ``[n, C]`` of opacity * feature; each block is written once. Backward (details
-above ``_Plan``): a Gaussian's box is enumerated as ``nx * ny`` z-columns, along which the
-exponent is a quadratic in the z offset, cut into chunks whose working memory stays under
-``memory_cap_mb`` (:func:`plan_chunks`; a huge Gaussian simply spans several chunks), and
-recomputed chunk by chunk (analytic gradients), so gradients to means, covariances, opacities
-and features cost no stored per-pair memory. Both respect ``memory_cap_mb`` (a block with
-more pieces than fit is split). Plain torch ops, the same code on CPU and CUDA (the CUDA path
+the pieces' ``[n, C]`` of opacity * feature; each block is written once. Backward
+(:func:`_backward_blocks`): the same blocks and batches, the weights recomputed, analytic
+gradients to means, covariances, opacities and features, so they cost no stored per-pair
+memory. Both keep each batch's working memory under ``memory_cap_mb`` (a block with more
+pieces than fit is split over several batches; a huge Gaussian simply spans many blocks). Plain torch ops, the same code on CPU and CUDA (the CUDA path
 is covered by a ``cuda``-marked test that could not run where this was written); on CPU the
 exp, the small matmuls and the block writes go through numpy on the same memory (measured
 ~1.5-2x faster here), with the BLAS held to one thread and the batches spread over worker
@@ -55,7 +53,7 @@ from .errors import GausstrError
 
 __all__ = [
     "voxelize", "filter_gaussians", "grid_shape", "voxel_centers", "gaussian_boxes",
-    "plan_chunks", "column_bytes", "DENSITY_EPS",
+    "DENSITY_EPS",
 ]
 
 DENSITY_EPS = 1e-6  # voxels with a density below this get feature 0
@@ -137,149 +135,20 @@ def filter_gaussians(means: Tensor, covariances: Tensor, opacities: Tensor,
     return (opacities.detach() > min_opacity) & inside & (6.0 * diag_min > min_scale)
 
 
-# ------------------------------------------------------------------------------ chunk planning
-
-
-def column_bytes(Z: int, num_channels: int, element_size: int = 4, backward: bool = False) -> int:
-    """Upper bound of the working memory (bytes) one z-column (one Gaussian at one (x, y) of
-    its box, padded to the grid's ``Z`` voxels) needs in a chunk: index temporaries, the
-    gathered parameters, ``[Z]`` exponents / densities / masks, the padded per-row blocks of
-    the batched products (at most 2x the columns, ``[Z]`` + ``[C]`` each) and, at worst one
-    grid row per column, the ``[Z, C]`` product block. The backward pass adds the gathered
-    gradient blocks and the per-column gradient terms."""
-    e, C = element_size, num_channels
-    b = 8 * 14 + e * (24 + 6 * Z + 2 * (Z + C) + Z * C)
-    if backward:
-        b += 8 * 2 + e * (24 + 5 * Z + 2 * Z * C + 2 * (Z + C))
-    return int(b)
-
-
-def plan_chunks(counts: Tensor, bytes_per_unit: int, memory_cap_bytes: int
-                ) -> list[tuple[int, int]]:
-    """Cut the work units of all Gaussians (``counts [M]`` units each -- here z-columns --
-    enumerated one Gaussian after the other) into consecutive ranges ``[start, end)`` of at most
-    ``memory_cap_bytes // bytes_per_unit`` units; a Gaussian with more units than that spans
-    several ranges. Returns ``[]`` when there is nothing to do.
-
-    Raises :class:`GausstrError` when the cap cannot hold a single unit.
-    """
-    per_chunk = int(memory_cap_bytes) // int(bytes_per_unit)
-    if per_chunk < 1:
-        raise GausstrError(f"memory_cap_mb={memory_cap_bytes / 2**20:g} is too small: one unit "
-                           f"of work needs {bytes_per_unit} bytes; raise the cap")
-    total = int(counts.sum()) if counts.numel() else 0
-    return [(s, min(s + per_chunk, total)) for s in range(0, total, per_chunk)]
-
-
-# ------------------------------------------------------------------------------ the kernel
-#
-# A Gaussian's box is nx x ny x nz voxels; with Sigma^-1 = W^T W (W lower triangular, the
-# inverse Cholesky factor) and delta = x - mu, the exponent is |W delta|^2. Along a z-column
-# (fixed x, y) only the last component of W delta changes, linearly in the voxel's z offset k:
-#     |W delta|^2 = A + (a + b k)^2,  A = u0^2 + u1^2,  u0 = w00 dx,  u1 = w10 dx + w11 dy,
-#     a = w20 dx + w21 dy + w22 cz,  b = w22 s,
-# with dx, dy, cz the offsets of the box's first voxel centre (in x, y: the column's) from the
-# mean. The work is organised in columns: a Gaussian has nx * ny of them, each evaluated over
-# the grid's whole Z and masked to the box's [z0, z0 + nz). The columns are cut into chunks;
-# in a chunk the density is scattered row-wise ([Z] values per index), and the features of
-# each grid row (b, x, y) are gathered as a batched product: the row's columns' densities
-# [Z, n] times their features [n, C] (rows bucketed by n, padded to a power of two), added
-# with one index_add_ of [Z, C] blocks. This writes each row once instead of materialising a
-# [pairs, C] product.
-
-
-class _Plan:
-    def __init__(self, starts: Tensor, ncols: Tensor, ny: Tensor, rowbase: Tensor, z0: Tensor,
-                 nz: Tensor, chunks: list, voxel_size: float, rows: int, Y: int, Z: int):
-        self.starts = starts  # [M] first column of each Gaussian
-        self.ends = starts + ncols  # [M]
-        self.ny = ny  # [M]
-        self.rowbase = rowbase  # [M] grid row (b, x, y) of the box's first column
-        self.z0, self.nz = z0, nz  # [M] first z index and height of the box
-        # the per-Gaussian integers every column needs, packed for one gather per chunk
-        self.ints = torch.stack([starts, ny, rowbase], 1)  # [M, 3]
-        self.chunks = chunks
-        self.voxel_size = voxel_size
-        self.rows = rows  # B * X * Y
-        self.Y, self.Z = Y, Z
-
-
-def _enumerate(plan: _Plan, start: int, end: int):
-    """Columns ``[start, end)``: (Gaussian [Q], jx [Q], jy [Q], grid row [Q])."""
-    dev = plan.ends.device
-    g0 = int(torch.searchsorted(plan.ends, torch.tensor(start, device=dev), right=True))
-    g1 = int(torch.searchsorted(plan.ends, torch.tensor(end - 1, device=dev), right=True))
-    cnt = plan.ends[g0:g1 + 1].clamp_max(end) - plan.starts[g0:g1 + 1].clamp_min(start)
-    g = torch.repeat_interleave(torch.arange(g0, g1 + 1, device=dev), cnt,
-                                output_size=end - start)
-    ints = plan.ints[g]
-    local = torch.arange(start, end, device=dev) - ints[:, 0]
-    ny = ints[:, 1]
-    jx = local // ny
-    jy = local - jx * ny
-    row = ints[:, 2] + jx * plan.Y + jy
-    return g, jx, jy, row
-
-
-def _columns(plan: _Plan, params: Tensor, g: Tensor, jx: Tensor, jy: Tensor):
-    """Per-column terms from params ``[M, 12]`` (w00, w10, w11, w20, w21, w22, cx, cy, cz,
-    opacity, z0, nz): p [Q, 12], dx, dy, u0, u1 [Q], t, k [Q, Z], exp(-0.5 |W delta|^2)
-    [Q, Z] (0 outside the box)."""
-    p = params[g]
-    dt, s = p.dtype, plan.voxel_size
-    dx = torch.addcmul(p[:, 6], jx.to(dt), p.new_tensor(s))
-    dy = torch.addcmul(p[:, 7], jy.to(dt), p.new_tensor(s))
-    u0 = p[:, 0] * dx
-    u1 = torch.addcmul(p[:, 1] * dx, p[:, 2], dy)
-    a = torch.addcmul(torch.addcmul(p[:, 3] * dx, p[:, 4], dy), p[:, 5], p[:, 8])
-    b = p[:, 5] * s
-    k = torch.arange(plan.Z, device=p.device, dtype=dt) - p[:, 10:11]  # z offset in the box
-    t = torch.addcmul(a[:, None], b[:, None], k)
-    q = torch.addcmul((u0 * u0 + u1 * u1)[:, None], t, t)
-    ez = q.mul_(-0.5).exp_()
-    ez.masked_fill_((k < 0) | (k >= p[:, 11:12]), 0.0)
-    return p, dx, dy, u0, u1, t, k, ez
-
-
-def _row_buckets(row: Tensor):
-    """Group the chunk's columns by grid row: for each bucket of rows with ``n`` columns in
-    ``(m / 2, m]`` (``m`` a power of two): (m, the rows [U], column ids [Qb], the column's row
-    slot in the bucket [Qb], its rank in its row [Qb])."""
-    Q = row.numel()
-    dev = row.device
-    order = torch.argsort(row)
-    uniq, counts = torch.unique_consecutive(row[order], return_counts=True)
-    U = uniq.numel()
-    ur = torch.repeat_interleave(torch.arange(U, device=dev), counts, output_size=Q)
-    rank = torch.arange(Q, device=dev) - (torch.cumsum(counts, 0) - counts)[ur]
-    width = torch.exp2(torch.ceil(torch.log2(counts.double()))).long().clamp_min(1)
-    width = torch.maximum(width, counts)
-    out = []
-    for m in torch.unique(width).tolist():
-        usel = (width == m).nonzero().squeeze(1)
-        slot_of = torch.full((U,), -1, dtype=torch.long, device=dev)
-        slot_of[usel] = torch.arange(usel.numel(), device=dev)
-        csel = (width[ur] == m).nonzero().squeeze(1)
-        out.append((int(m), uniq[usel], order[csel], slot_of[ur[csel]], rank[csel]))
-    return out
-
-
-def _padded(vals: Tensor, n_rows: int, m: int, slot: Tensor, rank: Tensor) -> Tensor:
-    """Scatter per-column vectors ``vals [Qb, K]`` into a zero ``[n_rows, m, K]`` block."""
-    out = vals.new_zeros(n_rows, m, vals.shape[1])
-    out[slot, rank] = vals
-    return out
-
-
 # ------------------------------------------------------------------------------ forward: blocks
 #
 # The forward pass works on grid *blocks*: ``TY`` consecutive y of one (b, x), all Z, i.e. the
 # ``TY * Z`` voxels ``[b, x, t*TY:(t+1)*TY, :]`` (contiguous in the output). A Gaussian's box
-# meets ``nx * nt`` blocks (its "pieces"; nt tiles of y). Per piece and row y the exponent along
-# z is
+# meets ``nx * nt`` blocks (its "pieces"; nt tiles of y). With Sigma^-1 = W^T W (W lower
+# triangular, the inverse Cholesky factor) and delta = x - mu, along a z-column (fixed x, y)
+# only the last component of W delta changes, linearly in the voxel's z offset k in the box:
+#     |W delta|^2 = u0^2 + u1^2 + (a + b k)^2,  u0 = w00 dx,  u1 = w10 dx + w11 dy,
+#     a = w20 dx + w21 dy + w22 cz,  b = w22 s
+# (dx, dy, cz: offsets of the column's first voxel centre from the mean), so per piece and row
+# y the exponent is
 #     -0.5 |W delta|^2 = h(y) - (a'(y) + b' k)^2,   h = -0.5 (u0^2 + u1^2),
-#     a' = a / sqrt(2), b' = b / sqrt(2)
-# (u0, u1, a, b as in the column kernel above; k the z offset in the box), and the box is
+#     a' = a / sqrt(2), b' = b / sqrt(2),
+# and the box is
 # applied by h = -1e30 for y outside it and b' k = +inf for z outside it (exp gives exactly 0
 # there). A block's voxels get, for all its n pieces at once,
 #     density [1, TY*Z] = [1, n] opacities @ [n, TY*Z] weights,
@@ -651,6 +520,10 @@ class _Batches:
 
     def __init__(self, bl: _Blocks, cap_bytes: int, per_piece: int, per_block: int):
         dev = bl.gtab.device
+        if cap_bytes < per_piece + per_block:
+            raise GausstrError(f"memory_cap_mb={cap_bytes / 2**20:g} is too small: one block "
+                               f"of work needs {(per_piece + per_block) / 2**20:.3g} MiB; "
+                               f"raise the cap")
         cap_bytes = min(cap_bytes, _BATCH_BYTES)
         counts = bl.count.tolist()
         neg = [-c for c in counts]  # ascending, for bisect
@@ -908,11 +781,12 @@ def _backward_blocks(bl: _Blocks, params: Tensor, feats: Tensor, g_d: Tensor | N
 
 class _VoxelizeFn(torch.autograd.Function):
     """(params [M, 12], feats [M, C]) -> (density [B, X, Y, Z], feature numerator
-    [B, X, Y, Z, C]); forward by blocks (:func:`_forward_blocks`), backward by recomputing the
-    z-columns chunk by chunk (``plan``)."""
+    [B, X, Y, Z, C]); forward by blocks (:func:`_forward_blocks`), backward by the same blocks
+    with the weights recomputed (:func:`_backward_blocks`; the plan rebuilt from ``geo``:
+    boxes, frames and voxel size)."""
 
     @staticmethod
-    def forward(ctx, params: Tensor, feats: Tensor, plan: _Plan, blocks: _Blocks | None,
+    def forward(ctx, params: Tensor, feats: Tensor, geo: tuple, blocks: _Blocks | None,
                 shape: tuple, cap_bytes: int, eps: float | None):
         B, X, Y, Z = shape
         C = feats.shape[1]
@@ -923,70 +797,15 @@ class _VoxelizeFn(torch.autograd.Function):
             Yp = blocks.T * blocks.TY  # Y padded to whole tiles: crop (no copy when Yp == Y)
             density = density.view(B, X, Yp, Z)[:, :, :Y].contiguous()
             fnum = fnum.view(B, X, Yp, Z, C)[:, :, :Y].contiguous()
-        ctx.plan = plan
-        ctx.shape, ctx.cap_bytes = shape, cap_bytes
+        ctx.geo, ctx.shape, ctx.cap_bytes = geo, shape, cap_bytes
         ctx.save_for_backward(params, feats)
         return density, fnum
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, g_density: Tensor, g_fnum: Tensor):
-        if _BLOCK_BACKWARD:
-            return _VoxelizeFn._backward_by_blocks(ctx, g_density, g_fnum)
+    def backward(ctx, g_density: Tensor | None, g_fnum: Tensor | None):
         params, feats = ctx.saved_tensors
-        plan: _Plan = ctx.plan
-        s = plan.voxel_size
-        C = feats.shape[1]
-        need_p, need_f = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        g_params = torch.zeros_like(params) if need_p else None
-        g_feats = torch.zeros_like(feats) if need_f else None
-        use_f = C and g_fnum is not None
-        if g_density is not None:
-            g_density = g_density.reshape(plan.rows, plan.Z)
-        if use_f:
-            g_fnum = g_fnum.reshape(plan.rows, plan.Z, C)
-        for start, end in plan.chunks:
-            g, jx, jy, row = _enumerate(plan, start, end)
-            p, dx, dy, u0, u1, t, k, ez = _columns(plan, params, g, jx, jy)
-            dens = ez * p[:, 9:10]
-            if g_density is not None:
-                gd = g_density[row]
-            else:
-                gd = torch.zeros_like(dens)
-            if use_f and (need_p or need_f):
-                for m, urows, cols, slot, rank in _row_buckets(row):
-                    n = urows.numel()
-                    gf = g_fnum[urows]  # [U, Z, C]
-                    if need_p:  # d dens: sum_c g_fnum[v, c] * feats[g, c]
-                        fp = _padded(feats[g[cols]], n, m, slot, rank)  # [U, m, C]
-                        gdf = torch.einsum("umc,uzc->umz", fp, gf)
-                        gd.index_add_(0, cols, gdf[slot, rank])
-                    if need_f:  # d feats[g]: sum_z dens[z] * g_fnum[v, z]
-                        dp = _padded(dens[cols], n, m, slot, rank)  # [U, m, Z]
-                        gfe = torch.einsum("umz,uzc->umc", dp, gf)
-                        g_feats.index_add_(0, g[cols], gfe[slot, rank])
-            if not need_p:
-                continue
-            # dens = o * exp(-0.5 (A + t^2)), t = a + b k  ->  per-column sums
-            gq = gd * dens
-            g_o = (gd * ez).sum(1)
-            g_A = -0.5 * gq.sum(1)
-            gt = -(gq * t)
-            g_a = gt.sum(1)
-            g_b = (gt * k).sum(1)
-            gu0, gu1 = 2 * u0 * g_A, 2 * u1 * g_A
-            vals = torch.stack([
-                gu0 * dx, gu1 * dx, gu1 * dy, g_a * dx, g_a * dy, g_a * p[:, 8] + g_b * s,
-                gu0 * p[:, 0] + gu1 * p[:, 1] + g_a * p[:, 3],
-                gu1 * p[:, 2] + g_a * p[:, 4],
-                g_a * p[:, 5], g_o], 1)
-            g_params[:, :10].index_add_(0, g, vals)  # z0, nz: no gradient
-        return g_params, g_feats, None, None, None, None, None
-
-    @staticmethod
-    def _backward_by_blocks(ctx, g_density: Tensor | None, g_fnum: Tensor | None):
-        params, feats = ctx.saved_tensors
-        plan: _Plan = ctx.plan
+        i_lo, dims, bidx, voxel_size = ctx.geo
         B, X, Y, Z = ctx.shape
         need_p, need_f = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         M, C = params.shape[0], feats.shape[1]
@@ -995,8 +814,8 @@ class _VoxelizeFn(torch.autograd.Function):
             return (torch.zeros_like(params) if need_p else None,
                     torch.zeros_like(feats) if need_f else None) + none
         with _one_thread(params.device) as ot, _workspace() as ws:
-            bl = _block_plan(params.detach(), feats.detach(), plan.i_lo, plan.dims, plan.bidx,
-                             B, X, Y, Z, plan.voxel_size, ot.workers, ws, terms=True)
+            bl = _block_plan(params.detach(), feats.detach(), i_lo, dims, bidx, B, X, Y, Z,
+                             voxel_size, ot.workers, ws, terms=True)
             bl.workers, bl.ws = ot.workers, ws
             Yp, NB, V = bl.T * bl.TY, B * X * bl.T, bl.TY * Z
             g_d = g_f = None  # as blocks; padded to whole tiles only when Y needs it
@@ -1011,9 +830,6 @@ class _VoxelizeFn(torch.autograd.Function):
         if need_f and g_feats is None:
             g_feats = torch.zeros_like(feats)
         return (g_params, g_feats) + none
-
-
-_BLOCK_BACKWARD = True
 
 
 # ------------------------------------------------------------------------------ public API
@@ -1101,8 +917,6 @@ def _voxelize(means, covariances, opacities, features, vol_range, voxel_size, me
     i_lo, i_hi = i_lo.reshape(-1, 3)[idx], i_hi.reshape(-1, 3)[idx]
     dims = i_hi - i_lo + 1
     bidx = idx // N
-    rowbase = bidx * (X * Y) + i_lo[:, 0] * Y + i_lo[:, 1]
-
     chol, info = torch.linalg.cholesky_ex(cov)
     if M and bool((info != 0).any()):
         bad = int(idx[(info != 0).nonzero()[0, 0]])
@@ -1122,12 +936,7 @@ def _voxelize(means, covariances, opacities, features, vol_range, voxel_size, me
         feats = torch.zeros(M, 0, dtype=dt, device=dev)
 
     needs_grad = torch.is_grad_enabled() and (params.requires_grad or feats.requires_grad)
-    ncols = dims[:, 0] * dims[:, 1]
-    chunks = plan_chunks(ncols, column_bytes(Z, C, torch.finfo(dt).bits // 8, needs_grad),
-                         int(memory_cap_mb * 2**20))
-    plan = _Plan(torch.cumsum(ncols, 0) - ncols, ncols, dims[:, 1], rowbase, i_lo[:, 2],
-                 dims[:, 2], chunks, float(voxel_size), B * X * Y, Y, Z)
-    plan.i_lo, plan.dims, plan.bidx = i_lo, dims, bidx  # for the block backward
+    geo = (i_lo, dims, bidx, float(voxel_size))  # what the backward rebuilds its plan from
 
     with _workspace() as ws:
         blocks = (_block_plan(params.detach(), feats.detach(), i_lo, dims, bidx, B, X, Y, Z,
@@ -1136,7 +945,7 @@ def _voxelize(means, covariances, opacities, features, vol_range, voxel_size, me
             blocks.workers, blocks.ws = workers, ws
         # without gradients the forward also normalises (block by block); with them the
         # normalisation is left to autograd
-        density, fnum = _VoxelizeFn.apply(params, feats, plan, blocks, (B, X, Y, Z),
+        density, fnum = _VoxelizeFn.apply(params, feats, geo, blocks, (B, X, Y, Z),
                                           int(memory_cap_mb * 2**20),
                                           None if needs_grad else eps)
     if not C:

@@ -6,11 +6,9 @@ import torch
 from gausstr.errors import GausstrError
 from gausstr.geometry import covariance
 from gausstr.voxelize import (
-    column_bytes,
     filter_gaussians,
     gaussian_boxes,
     grid_shape,
-    plan_chunks,
     voxel_centers,
     voxelize,
 )
@@ -185,20 +183,6 @@ def test_gradcheck_small_grid():
                                         fast_mode=True)
 
 
-def test_planner_respects_cap_and_covers_all_pairs():
-    counts = torch.tensor([5, 100000, 1, 3, 640000, 7])
-    bpp = column_bytes(16, 21, 4, backward=True)
-    cap = 1 << 20
-    chunks = plan_chunks(counts, bpp, cap)
-    assert chunks[0][0] == 0 and chunks[-1][1] == int(counts.sum())
-    assert all(a < b for a, b in chunks)
-    assert all(chunks[i][1] == chunks[i + 1][0] for i in range(len(chunks) - 1))
-    assert max((b - a) * bpp for a, b in chunks) <= cap
-    assert plan_chunks(torch.zeros(0, dtype=torch.long), bpp, cap) == []
-    with pytest.raises(GausstrError, match="memory_cap_mb"):
-        plan_chunks(counts, bpp, bpp - 1)
-
-
 def test_huge_gaussian_with_tiny_cap_is_exact():
     # one Gaussian covering the whole grid, cap far below its pairs' working memory
     mu = torch.tensor([[[0.0, 0.4, 0.2], [1.0, 1.0, 0.0]]], dtype=torch.float64)
@@ -208,7 +192,7 @@ def test_huge_gaussian_with_tiny_cap_is_exact():
     feats = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]], dtype=torch.float64)
     ref_d, ref_f = reference(mu, covs, opac, feats, SMALL, S)
     n_pairs = 500
-    cap_mb = 3 * column_bytes(5, 2, 8) / 2**20  # 3 columns per chunk: 34 chunks
+    cap_mb = 0.003  # ~3 pieces per batch: the big Gaussian's blocks are split over batches
     d, f = voxelize(mu, covs, opac, feats, SMALL, S, memory_cap_mb=cap_mb)
     assert (ref_d > 0).sum() == n_pairs
     _assert_close(d, ref_d, 1e-10)
@@ -424,3 +408,33 @@ def test_gradients_match_dense_autograd(cap):
     for name, ours, ref in zip(("means", "covariances", "opacities", "features"), *grads):
         assert ref.abs().max() > 0, name
         _assert_close(ours, ref, 1e-9)
+
+
+def test_blocks_split_over_batches_under_a_tiny_cap():
+    # 40 Gaussians around one point share every block they meet: with a cap of a few pieces
+    # per batch each block is split over many batches; values and gradients stay exact
+    g = torch.Generator().manual_seed(8)
+    means = 0.3 * torch.randn(1, 40, 3, generator=g, dtype=torch.float64)
+    q = torch.randn(1, 40, 4, generator=g, dtype=torch.float64)
+    covs = covariance(0.2 + 0.4 * torch.rand(1, 40, 3, generator=g, dtype=torch.float64),
+                      q / q.norm(dim=-1, keepdim=True))
+    opac = torch.rand(1, 40, generator=g, dtype=torch.float64)
+    feats = torch.randn(1, 40, 2, generator=g, dtype=torch.float64)
+    ref_d, ref_f = reference(means, covs, opac, feats, SMALL, S)
+    cap = 0.004  # ~5 of the 40 pieces of a block per batch
+    d, f = voxelize(means, covs, opac, feats, SMALL, S, memory_cap_mb=cap)
+    _assert_close(d, ref_d, 1e-10)
+    _assert_close(f, ref_f, 1e-10)
+    r_d = torch.randn(d.shape, generator=g, dtype=torch.float64)
+    r_f = torch.randn(f.shape, generator=g, dtype=torch.float64)
+    grads = []
+    for fn in (lambda *x: voxelize(*x, SMALL, S, memory_cap_mb=cap),
+               lambda *x: _dense_autograd(*x, SMALL, S)):
+        inputs = [t.clone().requires_grad_() for t in (means, covs, opac, feats)]
+        dd, ff = fn(*inputs)
+        ((dd * r_d).sum() + (ff * r_f).sum()).backward()
+        grads.append([t.grad for t in inputs])
+    for ours, ref in zip(*grads):
+        _assert_close(ours, ref, 1e-9)
+    with pytest.raises(GausstrError, match="memory_cap_mb"):
+        voxelize(means, covs, opac, feats, SMALL, S, memory_cap_mb=1e-4)

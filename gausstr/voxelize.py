@@ -272,7 +272,9 @@ def _parallel(n: int, fn, workers: int) -> None:
 def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx: Tensor,
                 B: int, X: int, Y: int, Z: int, voxel_size: float, workers: int = 1,
                 ws: _Workspace | None = None, terms: bool = False) -> _Blocks:
-    """Build :class:`_Blocks` from params ``[M, 12]`` (see ``_columns``), feats ``[M, C]``,
+    """Build :class:`_Blocks` from params ``[M, 12]`` (w00, w10, w11, w20, w21, w22, the
+    offsets cx, cy, cz of the box's first voxel centre from the mean, opacity, z0, nz; built
+    in :func:`_voxelize`), feats ``[M, C]``,
     boxes ``i_lo, dims [M, 3]`` (voxel indices) and frame index ``bidx [M]``; the pieces' row
     terms are computed in slices on ``workers`` threads (:func:`_parallel`). ``terms``: also
     keep each piece's float64 (u0, u1, dx, dy) of its tile's first row (for the backward)."""
@@ -868,7 +870,7 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
         features: ``[B, N, C]`` or None.
         vol_range: ``(x_min, y_min, z_min, x_max, y_max, z_max)`` metres.
         voxel_size: metres.
-        memory_cap_mb: cap (MiB) on the per-chunk working memory (the pair temporaries), on top
+        memory_cap_mb: cap (MiB) on the per-batch working memory (the pair temporaries), on top
             of the outputs, the O(N) per-Gaussian tensors and the O(pieces) tables (~100 bytes
             per Gaussian x block of 8 x Z voxels: ~10 MB for 1800 Occ3D-sized Gaussians).
             Applies to forward and backward. On CPU, up to 256 MiB of scratch buffers (~40 MB

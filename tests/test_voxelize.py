@@ -398,13 +398,19 @@ def test_gradients_match_dense_autograd(cap):
     g = torch.Generator().manual_seed(5)
     r_d = torch.randn(2, 10, 13, 5, generator=g, dtype=torch.float64)
     r_f = torch.randn(2, 10, 13, 5, 3, generator=g, dtype=torch.float64)
+    _assert_grads_match_dense((means, covs, opac, feats), r_d, r_f, vr, cap)
+
+
+def _assert_grads_match_dense(inputs, r_d, r_f, vol_range, cap):
+    """Gradients of sum(density * r_d) + sum(features * r_f) w.r.t. every input: voxelize
+    vs autograd through :func:`_dense_autograd`, to 1e-9 (float64)."""
     grads = []
-    for fn in (lambda *x: voxelize(*x, vr, S, memory_cap_mb=cap),
-               lambda *x: _dense_autograd(*x, vr, S)):
-        inputs = [t.clone().requires_grad_() for t in (means, covs, opac, feats)]
-        d, f = fn(*inputs)
+    for fn in (lambda *x: voxelize(*x, vol_range, S, memory_cap_mb=cap),
+               lambda *x: _dense_autograd(*x, vol_range, S)):
+        leaves = [t.clone().requires_grad_() for t in inputs]
+        d, f = fn(*leaves)
         ((d * r_d).sum() + (f * r_f).sum()).backward()
-        grads.append([t.grad for t in inputs])
+        grads.append([t.grad for t in leaves])
     for name, ours, ref in zip(("means", "covariances", "opacities", "features"), *grads):
         assert ref.abs().max() > 0, name
         _assert_close(ours, ref, 1e-9)
@@ -427,14 +433,6 @@ def test_blocks_split_over_batches_under_a_tiny_cap():
     _assert_close(f, ref_f, 1e-10)
     r_d = torch.randn(d.shape, generator=g, dtype=torch.float64)
     r_f = torch.randn(f.shape, generator=g, dtype=torch.float64)
-    grads = []
-    for fn in (lambda *x: voxelize(*x, SMALL, S, memory_cap_mb=cap),
-               lambda *x: _dense_autograd(*x, SMALL, S)):
-        inputs = [t.clone().requires_grad_() for t in (means, covs, opac, feats)]
-        dd, ff = fn(*inputs)
-        ((dd * r_d).sum() + (ff * r_f).sum()).backward()
-        grads.append([t.grad for t in inputs])
-    for ours, ref in zip(*grads):
-        _assert_close(ours, ref, 1e-9)
+    _assert_grads_match_dense((means, covs, opac, feats), r_d, r_f, SMALL, cap)
     with pytest.raises(GausstrError, match="memory_cap_mb"):
         voxelize(means, covs, opac, feats, SMALL, S, memory_cap_mb=1e-4)

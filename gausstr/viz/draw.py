@@ -349,6 +349,16 @@ def plot_renders(rendered_depth, target_depth, rendered_feat, target_feat, path,
 # --------------------------------------------------------------------------------- (c) BEV
 
 
+def _pred_gt(pred, gt) -> list:
+    """``[pred]`` or ``[pred, gt]`` as label arrays of one shape (else a clear error)."""
+    grids = [_labels(pred, "pred")]
+    if gt is not None:
+        grids.append(_labels(gt, "gt"))
+        if grids[1].shape != grids[0].shape:
+            raise GausstrError(f"pred has shape {grids[0].shape}, gt {grids[1].shape}")
+    return grids
+
+
 def bev_labels(sem, mask=None) -> np.ndarray:
     """The class of the topmost non-free voxel of every column.
 
@@ -426,11 +436,7 @@ def plot_bev(pred, gt, path, mask=None, vol_range=OCC3D_RANGE, titles=("predicti
     Returns:
         the written path.
     """
-    grids = [_labels(pred, "pred")]
-    if gt is not None:
-        grids.append(_labels(gt, "gt"))
-        if grids[1].shape != grids[0].shape:
-            raise GausstrError(f"pred has shape {grids[0].shape}, gt {grids[1].shape}")
+    grids = _pred_gt(pred, gt)
     imgs = [bev_image(g, mask) for g in grids]
     present = sorted({int(c) for g in grids for c in np.unique(bev_labels(g, mask)) if c != FREE})
     n = len(grids)
@@ -493,11 +499,7 @@ def plot_voxels_3d(pred, gt, path, mask=None, vol_range=OCC3D_RANGE, max_points:
     Returns:
         the written path.
     """
-    grids = [_labels(pred, "pred")]
-    if gt is not None:
-        grids.append(_labels(gt, "gt"))
-        if grids[1].shape != grids[0].shape:
-            raise GausstrError(f"pred has shape {grids[0].shape}, gt {grids[1].shape}")
+    grids = _pred_gt(pred, gt)
     X, Y, Z = grids[0].shape
     x0, y0, z0, x1, y1, z1 = vol_range
     vs = np.array([(x1 - x0) / X, (y1 - y0) / Y, (z1 - z0) / Z])

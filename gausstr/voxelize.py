@@ -53,7 +53,7 @@ from .errors import GausstrError
 
 __all__ = [
     "voxelize", "filter_gaussians", "grid_shape", "voxel_centers", "gaussian_boxes",
-    "DENSITY_EPS",
+    "release_scratch", "DENSITY_EPS",
 ]
 
 DENSITY_EPS = 1e-6  # voxels with a density below this get feature 0
@@ -213,6 +213,15 @@ class _Workspace:
 
 _WORKSPACE_BYTES = 256 << 20  # what one workspace keeps at most
 _FREE_WORKSPACES: list = []
+
+
+def release_scratch() -> int:
+    """Free the scratch buffers :func:`voxelize` keeps between calls on CPU (at most 256 MiB
+    per kept workspace, ~40 MB after an Occ3D frame; the next call allocates them again).
+    Returns the bytes released."""
+    n = sum(ws.nbytes() for ws in _FREE_WORKSPACES)
+    _FREE_WORKSPACES.clear()
+    return n
 
 
 class _workspace:
@@ -874,7 +883,8 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
             of the outputs, the O(N) per-Gaussian tensors and the O(pieces) tables (~100 bytes
             per Gaussian x block of 8 x Z voxels: ~10 MB for 1800 Occ3D-sized Gaussians).
             Applies to forward and backward. On CPU, up to 256 MiB of scratch buffers (~40 MB
-            for an Occ3D frame) are kept for the next call.
+            for an Occ3D frame) are kept for the next call (:func:`release_scratch` frees
+            them).
         mask: optional ``[B, N]`` bool; False Gaussians are left out.
         filter: also apply :func:`filter_gaussians` with ``filter_opacity`` / ``filter_scale``.
         eps: voxels with density below this get feature 0.

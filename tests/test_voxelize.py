@@ -9,6 +9,7 @@ from gausstr.voxelize import (
     filter_gaussians,
     gaussian_boxes,
     grid_shape,
+    release_scratch,
     voxel_centers,
     voxelize,
 )
@@ -436,3 +437,12 @@ def test_blocks_split_over_batches_under_a_tiny_cap():
     _assert_grads_match_dense((means, covs, opac, feats), r_d, r_f, SMALL, cap)
     with pytest.raises(GausstrError, match="memory_cap_mb"):
         voxelize(means, covs, opac, feats, SMALL, S, memory_cap_mb=1e-4)
+
+
+def test_scratch_is_kept_between_calls_and_can_be_released():
+    means, covs, opac, feats = random_gaussians(1, 30, 3, SMALL, seed=2)
+    release_scratch()
+    d1, f1 = voxelize(means, covs, opac, feats, SMALL, S)
+    assert release_scratch() > 0 and release_scratch() == 0
+    d2, f2 = voxelize(means, covs, opac, feats, SMALL, S)  # fresh buffers: same grid
+    assert torch.equal(d1, d2) and torch.equal(f1, f2)

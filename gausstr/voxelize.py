@@ -257,6 +257,7 @@ def _parallel(n: int, fn, workers: int) -> None:
     def worker(k):
         try:
             torch.set_num_threads(1)
+            torch.set_grad_enabled(False)  # (thread-local; the kernels never record a graph)
             state = fn(None, k)
             while True:
                 with lock:
@@ -676,12 +677,15 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
 
 
 def _backward_blocks(bl: _Blocks, params: Tensor, feats: Tensor, g_d: Tensor | None,
-                     g_f: Tensor | None, Z: int, cap_bytes: int, need_p: bool, need_f: bool
-                     ) -> tuple[Tensor | None, Tensor | None]:
+                     g_f: Tensor | None, Z: int, cap_bytes: int, need_p: bool, need_f: bool,
+                     norm: tuple | None = None) -> tuple[Tensor | None, Tensor | None]:
     """Gradients ``(g_params [M, 12], g_feats [M, C])`` (None where not needed) of the block
     forward's outputs ``density [NB, V]`` and feature numerator ``[NB, V, C]`` from their
     gradients ``g_d [NB, V]`` / ``g_f [NB, V, C]`` (either may be None), in the forward's
-    batches (weights recomputed, nothing per pair stored).
+    batches (weights recomputed, nothing per pair stored). With ``norm = (inv [NB, V],
+    features [NB, V, C])`` the features output was normalised, f = numerator * inv (inv =
+    1 / density, 0 below eps), and ``g_f`` is its gradient: per block it becomes
+    g_numerator = g_f * inv and g_density - inv * sum_c g_f f.
 
     Per piece j and voxel v = (row i, z k) of its block, with w = exp(E) and the numerator
     sum_j w o_j f_j: dL/d(o f)_j = sum_v w g_f[v]; dL/do_j (density part) = sum_v w g_d[v];
@@ -697,7 +701,7 @@ def _backward_blocks(bl: _Blocks, params: Tensor, feats: Tensor, g_d: Tensor | N
     M = params.shape[0]
     use_f = C and g_f is not None
     bt = _Batches(bl, cap_bytes, e * (3 * V + Z + C1 + 4 * TY + 2 * C + 16) + 8 * 8,
-                  e * V * (C + 1) + 8 * 3)
+                  e * V * (2 * C + 2) + 8 * 3)
     n_pc, n_bl = bt.n_pc, bt.n_bl
     pad_p = torch.cat([params.detach(), params.new_zeros(1, params.shape[1])])  # [M + 1, 12]
     pad_f = torch.cat([feats.detach(), feats.new_zeros(1, C)])  # [M + 1, C]
@@ -709,7 +713,7 @@ def _backward_blocks(bl: _Blocks, params: Tensor, feats: Tensor, g_d: Tensor | N
     acc = {}  # per worker: (g_params [M + 1, 10], g_feats [M + 1, C])
 
     def do_span(span, buf, k):
-        s_t, s_gd, s_gf, s_a, s_g = buf[6:11]
+        s_t, s_gd, s_gf, s_a, s_g, s_fo = buf[6:12]
         gp_acc, gf_acc = acc[k]
         u0, u1, j0, j1 = span
         Ub, mb = u1 - u0, j1 - j0
@@ -720,9 +724,18 @@ def _backward_blocks(bl: _Blocks, params: Tensor, feats: Tensor, g_d: Tensor | N
         w, gt, g = _piece_weights(bl, Z, idx, Ub, buf, t_out=t if need_p else None)
         ids = bl.ids[u0:u1]
         o = gt[..., Z + C]  # [Ub, m]
-        G = None
+        G = gfb = gdb = None
         if use_f:
             gfb = torch.index_select(g_f, 0, ids, out=s_gf[:Ub * V * C].view(Ub, V, C))
+        if g_d is not None:
+            gdb = torch.index_select(g_d, 0, ids, out=s_gd[:Ub * V].view(Ub, V))
+        if norm is not None and gfb is not None:  # through f = numerator * inv
+            inv_b = norm[0][ids]  # [Ub, V]
+            f_b = torch.index_select(norm[1], 0, ids, out=s_fo[:Ub * V * C].view(Ub, V, C))
+            corr = (gfb * f_b).sum(-1).mul_(inv_b)
+            gdb = corr.neg_() if gdb is None else gdb.sub_(corr)
+            gfb.mul_(inv_b[..., None])
+        if gfb is not None:
             A = torch.bmm(w, gfb, out=s_a[:n * C].view(Ub, mb, C))  # sum_v w g_f [Ub, m, C]
             f_g = pad_f[g].view(Ub, mb, C)
             if need_f:
@@ -734,8 +747,7 @@ def _backward_blocks(bl: _Blocks, params: Tensor, feats: Tensor, g_d: Tensor | N
                               out=s_g[:n * V].view(Ub, mb, V))
         if not need_p:
             return
-        if g_d is not None:
-            gdb = torch.index_select(g_d, 0, ids, out=s_gd[:Ub * V].view(Ub, V))
+        if gdb is not None:
             go_d = torch.bmm(w, gdb[..., None])[..., 0]  # sum_v w g_d [Ub, m]
             go = go_d if G is None else go + go_d
             od = o[..., None] * gdb[:, None, :]
@@ -774,7 +786,8 @@ def _backward_blocks(bl: _Blocks, params: Tensor, feats: Tensor, g_d: Tensor | N
             return _scratch(bl, buf, [
                 (n_pc * 2 * TY, dt), (n_pc * (Z + C1), dt), (n_pc * V, dt), (1, dt), (1, dt),
                 (1, dt), (n_pc * V, dt), (n_bl * V, dt), (n_bl * V * C, dt), (n_pc * C, dt),
-                (n_pc * V, dt), (n_pc, bl.pg.dtype)]) + (buf,)
+                (n_pc * V, dt), (n_bl * V * C if norm is not None else 1, dt),
+                (n_pc, bl.pg.dtype)]) + (buf,)
         *bufs, k = buf
         for span in bt.spans[i]:
             do_span(span, bufs, k)
@@ -791,31 +804,31 @@ def _backward_blocks(bl: _Blocks, params: Tensor, feats: Tensor, g_d: Tensor | N
 
 
 class _VoxelizeFn(torch.autograd.Function):
-    """(params [M, 12], feats [M, C]) -> (density [B, X, Y, Z], feature numerator
-    [B, X, Y, Z, C]); forward by blocks (:func:`_forward_blocks`), backward by the same blocks
-    with the weights recomputed (:func:`_backward_blocks`; the plan rebuilt from ``geo``:
-    boxes, frames and voxel size)."""
+    """(params [M, 12], feats [M, C]) -> (density [B, X, Y, Z], features [B, X, Y, Z, C],
+    normalised: 0 where density < eps); forward by blocks (:func:`_forward_blocks`),
+    backward by the same blocks with the weights recomputed (:func:`_backward_blocks`; the
+    plan rebuilt from ``geo``: boxes, frames and voxel size)."""
 
     @staticmethod
     def forward(ctx, params: Tensor, feats: Tensor, geo: tuple, blocks: _Blocks | None,
-                shape: tuple, cap_bytes: int, eps: float | None):
+                shape: tuple, cap_bytes: int, eps: float):
         B, X, Y, Z = shape
         C = feats.shape[1]
         if blocks is None:  # nothing in the volume
-            density, fnum = params.new_zeros(B, X, Y, Z), params.new_zeros(B, X, Y, Z, C)
+            density, fout = params.new_zeros(B, X, Y, Z), params.new_zeros(B, X, Y, Z, C)
         else:
-            density, fnum = _forward_blocks(blocks, B * X * blocks.T, Z, cap_bytes, eps)
+            density, fout = _forward_blocks(blocks, B * X * blocks.T, Z, cap_bytes, eps)
             Yp = blocks.T * blocks.TY  # Y padded to whole tiles: crop (no copy when Yp == Y)
             density = density.view(B, X, Yp, Z)[:, :, :Y].contiguous()
-            fnum = fnum.view(B, X, Yp, Z, C)[:, :, :Y].contiguous()
-        ctx.geo, ctx.shape, ctx.cap_bytes = geo, shape, cap_bytes
-        ctx.save_for_backward(params, feats)
-        return density, fnum
+            fout = fout.view(B, X, Yp, Z, C)[:, :, :Y].contiguous()
+        ctx.geo, ctx.shape, ctx.cap_bytes, ctx.eps = geo, shape, cap_bytes, eps
+        ctx.save_for_backward(params, feats, density, fout)
+        return density, fout
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, g_density: Tensor | None, g_fnum: Tensor | None):
-        params, feats = ctx.saved_tensors
+    def backward(ctx, g_density: Tensor | None, g_fout: Tensor | None):
+        params, feats, density, fout = (t.detach() for t in ctx.saved_tensors)
         i_lo, dims, bidx, voxel_size = ctx.geo
         B, X, Y, Z = ctx.shape
         need_p, need_f = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
@@ -829,15 +842,21 @@ class _VoxelizeFn(torch.autograd.Function):
                              voxel_size, ot.workers, ws, terms=True)
             bl.workers, bl.ws = ot.workers, ws
             Yp, NB, V = bl.T * bl.TY, B * X * bl.T, bl.TY * Z
-            g_d = g_f = None  # as blocks; padded to whole tiles only when Y needs it
-            if g_density is not None:
-                g_d = (g_density if Yp == Y else torch.nn.functional.pad(
-                    g_density, (0, 0, 0, Yp - Y))).reshape(NB, V)
-            if C and g_fnum is not None:
-                g_f = (g_fnum if Yp == Y else torch.nn.functional.pad(
-                    g_fnum, (0, 0, 0, 0, 0, Yp - Y))).reshape(NB, V, C)
+
+            def blocks(x, tail):  # [B, X, Y, Z, *tail] -> [NB, V, *tail], padded to tiles
+                if Yp != Y:
+                    x = torch.nn.functional.pad(x, (0, 0) * (len(tail) + 1) + (0, Yp - Y))
+                return x.reshape(NB, V, *tail)
+
+            g_d = None if g_density is None else blocks(g_density, ())
+            g_f = norm = None
+            if C and g_fout is not None:
+                g_f = blocks(g_fout, (C,))
+                d = blocks(density, ())
+                inv = torch.where(d >= ctx.eps, d.reciprocal(), 0.0)
+                norm = (inv, blocks(fout, (C,)))
             g_params, g_feats = _backward_blocks(bl, params, feats, g_d, g_f, Z,
-                                                 ctx.cap_bytes, need_p, need_f)
+                                                 ctx.cap_bytes, need_p, need_f, norm)
         if need_f and g_feats is None:
             g_feats = torch.zeros_like(feats)
         return (g_params, g_feats) + none
@@ -947,7 +966,6 @@ def _voxelize(means, covariances, opacities, features, vol_range, voxel_size, me
     else:
         feats = torch.zeros(M, 0, dtype=dt, device=dev)
 
-    needs_grad = torch.is_grad_enabled() and (params.requires_grad or feats.requires_grad)
     geo = (i_lo, dims, bidx, float(voxel_size))  # what the backward rebuilds its plan from
 
     with _workspace() as ws:
@@ -955,16 +973,7 @@ def _voxelize(means, covariances, opacities, features, vol_range, voxel_size, me
                               float(voxel_size), workers, ws) if M else None)
         if blocks is not None:
             blocks.workers, blocks.ws = workers, ws
-        # without gradients the forward also normalises (block by block); with them the
-        # normalisation is left to autograd
-        density, fnum = _VoxelizeFn.apply(params, feats, geo, blocks, (B, X, Y, Z),
-                                          int(memory_cap_mb * 2**20),
-                                          None if needs_grad else eps)
-    if not C:
-        return density, None
-    if not needs_grad:
-        return density, fnum
-    ok = density >= eps
-    inv = torch.where(ok, 1.0 / torch.where(ok, density, 1.0), torch.zeros((), dtype=dt,
-                                                                             device=dev))
-    return density, fnum * inv[..., None]
+        # the features normalised block by block (the backward knows how)
+        density, fout = _VoxelizeFn.apply(params, feats, geo, blocks, (B, X, Y, Z),
+                                          int(memory_cap_mb * 2**20), eps)
+    return density, (fout if C else None)

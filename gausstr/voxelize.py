@@ -822,13 +822,15 @@ class _VoxelizeFn(torch.autograd.Function):
             density = density.view(B, X, Yp, Z)[:, :, :Y].contiguous()
             fout = fout.view(B, X, Yp, Z, C)[:, :, :Y].contiguous()
         ctx.geo, ctx.shape, ctx.cap_bytes, ctx.eps = geo, shape, cap_bytes, eps
-        ctx.save_for_backward(params, feats, density, fout)
+        # (the outputs are recomputed in the backward, not saved: no 54 MB kept per call, and
+        # callers may modify them in place)
+        ctx.save_for_backward(params, feats)
         return density, fout
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, g_density: Tensor | None, g_fout: Tensor | None):
-        params, feats, density, fout = (t.detach() for t in ctx.saved_tensors)
+        params, feats = (t.detach() for t in ctx.saved_tensors)
         i_lo, dims, bidx, voxel_size = ctx.geo
         B, X, Y, Z = ctx.shape
         need_p, need_f = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
@@ -852,9 +854,8 @@ class _VoxelizeFn(torch.autograd.Function):
             g_f = norm = None
             if C and g_fout is not None:
                 g_f = blocks(g_fout, (C,))
-                d = blocks(density, ())
-                inv = torch.where(d >= ctx.eps, d.reciprocal(), 0.0)
-                norm = (inv, blocks(fout, (C,)))
+                d, f = _forward_blocks(bl, NB, Z, ctx.cap_bytes, ctx.eps)  # the outputs again
+                norm = (torch.where(d >= ctx.eps, d.reciprocal(), 0.0), f)
             g_params, g_feats = _backward_blocks(bl, params, feats, g_d, g_f, Z,
                                                  ctx.cap_bytes, need_p, need_f, norm)
         if need_f and g_feats is None:

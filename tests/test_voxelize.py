@@ -311,13 +311,13 @@ def test_worker_threads_match_single_thread_and_restore_threads(monkeypatch):
         d3, f3 = voxelize(m, covs.float(), opac.float(), feats.float(), rng, 0.4,
                           memory_cap_mb=0.5)
         (d3.sum() + f3.square().sum()).backward()  # the backward's batches on workers too
-        assert len(started) == 6 and torch.get_num_threads() == 2
+        assert len(started) == 8 and torch.get_num_threads() == 2  # (+ the forward again)
         torch.set_num_threads(1)
         m1 = means.float().requires_grad_()
         d4, f4 = voxelize(m1, covs.float(), opac.float(), feats.float(), rng, 0.4,
                           memory_cap_mb=0.5)
         (d4.sum() + f4.square().sum()).backward()
-        assert len(started) == 6 and torch.get_num_threads() == 1
+        assert len(started) == 8 and torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
     assert torch.equal(d1, d2) and torch.equal(f1, f2) and torch.equal(d1, d3.detach())
@@ -446,3 +446,19 @@ def test_scratch_is_kept_between_calls_and_can_be_released():
     assert release_scratch() > 0 and release_scratch() == 0
     d2, f2 = voxelize(means, covs, opac, feats, SMALL, S)  # fresh buffers: same grid
     assert torch.equal(d1, d2) and torch.equal(f1, f2)
+
+
+def test_outputs_may_be_modified_in_place_before_backward():
+    means, covs, opac, feats = random_gaussians(1, 15, 3, SMALL, seed=9, scale=(0.2, 1.0))
+    m = means.clone().requires_grad_()
+    r = torch.randn(1, 10, 10, 5, 3, generator=torch.Generator().manual_seed(1),
+                    dtype=torch.float64)
+    d, f = voxelize(m, covs, opac, feats, SMALL, S)
+    loss = (d * 2).sum() + (f * r).sum()  # (saves neither d nor f)
+    d.mul_(0)
+    f.zero_()  # voxelize's backward does not read the returned tensors either
+    loss.backward()
+    m2 = means.clone().requires_grad_()
+    d2, f2 = voxelize(m2, covs, opac, feats, SMALL, S)
+    ((d2 * 2).sum() + (f2 * r).sum()).backward()
+    assert torch.equal(m.grad, m2.grad) and m.grad.abs().max() > 0

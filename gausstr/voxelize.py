@@ -421,22 +421,18 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     return b
 
 
-def _zeros(shape: tuple, like: Tensor, empty: bool = False) -> Tensor:
-    """``torch.zeros(shape)`` (``empty``: ``torch.empty``) like ``like``. A large CPU buffer is
+def _zeros(shape: tuple, like: Tensor) -> Tensor:
+    """``torch.zeros(shape)`` like ``like``. A large CPU buffer is
     allocated by numpy, which asks the kernel for transparent huge pages (madvise): on Linux
     the first touch of the ~54 MB Occ3D feature grid then costs ~6 ms instead of ~25 ms of
     4 KiB page faults."""
     n = math.prod(shape) * like.element_size()
     if like.device.type == "cpu" and n >= 4 << 20 and like.dtype in (torch.float32,
                                                                      torch.float64):
-        try:
-            import numpy as np
-        except ImportError:  # optional: plain torch.zeros without it
-            pass
-        else:
-            dt = np.float32 if like.dtype == torch.float32 else np.float64
-            return torch.from_numpy((np.empty if empty else np.zeros)(shape, dt))
-    return like.new_empty(shape) if empty else like.new_zeros(shape)
+        if _np is not None:  # (without numpy: plain torch.zeros)
+            dt = _np.float32 if like.dtype == torch.float32 else _np.float64
+            return torch.from_numpy(_np.zeros(shape, dt))
+    return like.new_zeros(shape)
 
 
 class _one_thread:

@@ -74,7 +74,8 @@ class ModelConfig:
     neck_channels: int = 256
     num_layers: int = 3
     num_queries: int = 300  # per view
-    num_heads: int = 8
+    num_heads: int = 8  # heads of the deformable cross-attention
+    self_attn_heads: int = 0  # heads of the decoder's self-attention (0: same as num_heads)
     num_levels: int = 4
     num_points: int = 4
     ffn_dim: int = 2048
@@ -82,7 +83,8 @@ class ModelConfig:
     global_self_attention: bool = False  # False: self-attention within each view (published)
     reapply_regression: bool = True  # official head quirk, see REFERENCE.md
     depth_max: float = 51.2  # metres; depth maps are clamped to this
-    scale_range: float = 15.0  # scale = (1 + scale_range * sigmoid) * d * scale_factor / f_x
+    # scale = (1 + scale_range * sigmoid) * s * scale_factor / f_x, s = the sampled depth
+    scale_range: float = 15.0
     scale_factor: float = 7.5
     scale_focal: str = "original"  # f_x of the scale rule: original cam2img (authors) | augmented
     pca_dim: int = 128  # 0 disables the PCA reduction of the feature loss

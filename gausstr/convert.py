@@ -21,8 +21,9 @@ official parameter structure, see ``shared/official/state_dict_keys_*.tsv``):
 * ``gauss_heads.N.voxelizer.{grid_coords, vol_range}``: dropped (``cfg.vocab`` holds the grid).
 
 Anything else, a missing key or a shape mismatch is a :class:`GausstrError` listing the keys.
-Architecture sizes are read from the shapes (:func:`infer_model_config`); the preset supplies
-the rest (attention heads vs points, image size, vocabulary settings, ...).
+Architecture sizes are read from the shapes (:func:`infer_model_config`); the preset and
+``KEY=VALUE`` overrides supply the rest (attention heads vs points, the self-attention's heads
+``model.self_attn_heads``, which no shape stores, image size, vocabulary settings, ...).
 """
 
 from __future__ import annotations
@@ -258,7 +259,9 @@ def infer_model_config(sd: dict, cfg: Config, input_size=None, patch_size=None) 
     ``neck_channels``, ``embed_dim`` and ``num_queries`` (``query_embeds.weight [Q, E]``),
     ``num_layers`` (``decoder.layers.N``), ``ffn_dim``, ``num_points`` given the preset's
     ``num_heads`` and 4 levels (``attention_weights [heads * levels * points, E]``: only the
-    product is stored, so the preset's heads are kept when they divide it), ``seg_classes`` /
+    product is stored, so the preset's heads are kept when they divide it; the
+    self-attention's ``self_attn_heads`` is not in any shape and stays the preset's, pinned to
+    its old value when ``num_heads`` has to change), ``seg_classes`` /
     ``pca_dim`` (``segment_head``; none: 0); with ``backbone.*``: ``feature_source=dinov2`` and
     ``vit.{embed_dim, depth, num_registers, patch_size, pretrained_size, mlp_ratio}`` (ViT heads:
     the preset's, else ``embed_dim // 64`` as in DINOv2). A key the rules need but the dict lacks
@@ -295,6 +298,9 @@ def infer_model_config(sd: dict, cfg: Config, input_size=None, patch_size=None) 
         heads = m.num_heads
         if hp % heads or m.embed_dim % heads:
             heads = next((h for h in (8, 4, 2, 1, 16) if hp % h == 0 and m.embed_dim % h == 0), 1)
+            if not m.self_attn_heads and m.embed_dim % m.num_heads == 0:
+                # the self-attention's heads are a setting of their own: keep the preset's
+                put(m, "self_attn_heads", m.num_heads, "self-attention keeps the preset's heads")
             put(m, "num_heads", heads, "preset's heads do not divide the attention shapes")
         put(m, "num_points", hp // heads, "attention_weights rows / (heads x levels)")
     s0 = _shape(sd, "gauss_heads.0.segment_head.layers.0.weight")
@@ -452,6 +458,14 @@ def from_official(path_or_state_dict, preset=None, input_size=None, patch_size=N
                            f"'{cfg.name}' reads precomputed features: use --preset "
                            "gausstr_talk2dino")
     notes = infer_model_config(off, cfg, input_size, patch_size)
+    m = cfg.model
+    if m.feature_source == "dinov2" and not has_bb and m.vit.embed_dim != m.feature_dim:
+        raise GausstrError(
+            f"{info['where']}: its neck reads {m.feature_dim}-channel features but the preset's "
+            f"DINOv2 (model.vit.embed_dim) gives {m.vit.embed_dim}: to run it on precomputed "
+            "features pass --set model.feature_source=precomputed (Python: "
+            "overrides=['model.feature_source=precomputed']), or set model.vit.* to the ViT "
+            "the weights were trained with")
     try:
         model = build_model(cfg, load_backbone=not has_bb)
     except GausstrError as e:

@@ -93,14 +93,19 @@ class FFN(nn.Module):
 
 
 class DecoderLayer(nn.Module):
-    """cross-attn -> LN -> self-attn -> LN -> FFN -> LN (each sub-layer residual)."""
+    """cross-attn -> LN -> self-attn -> LN -> FFN -> LN (each sub-layer residual).
+
+    ``num_heads`` is the deformable cross-attention's head count, ``self_attn_heads`` the
+    self-attention's (the authors configure the two separately; None: ``num_heads``).
+    """
 
     def __init__(self, embed_dim: int, num_heads: int, num_levels: int, num_points: int,
-                 ffn_dim: int, dropout: float, value_dim: int | None = None):
+                 ffn_dim: int, dropout: float, value_dim: int | None = None,
+                 self_attn_heads: int | None = None):
         super().__init__()
         self.cross_attn = MSDeformAttn(embed_dim, num_heads, num_levels, num_points,
                                        value_dim=value_dim, dropout=dropout)
-        self.self_attn = SelfAttention(embed_dim, num_heads)
+        self.self_attn = SelfAttention(embed_dim, self_attn_heads or num_heads)
         self.ffn = FFN(embed_dim, ffn_dim)
         self.norms = nn.ModuleList(nn.LayerNorm(embed_dim) for _ in range(3))
 
@@ -136,15 +141,19 @@ class GaussTRDecoder(nn.Module):
     on *detached* as ``ref_{i+1}``. The query position of every layer is
     ``ref_point_head(sine_encoding(ref_i))``. Every layer's output goes through the shared
     final LayerNorm ``norm``.
+
+    ``num_heads``: heads of the deformable cross-attention; ``self_attn_heads``: heads of the
+    self-attention (None: ``num_heads``).
     """
 
     def __init__(self, num_layers: int = 3, embed_dim: int = 256, num_heads: int = 8,
                  num_levels: int = 4, num_points: int = 4, ffn_dim: int = 2048,
                  dropout: float = 0.1, value_dim: int | None = None,
-                 global_self_attention: bool = False):
+                 global_self_attention: bool = False, self_attn_heads: int | None = None):
         super().__init__()
         self.layers = nn.ModuleList(
-            DecoderLayer(embed_dim, num_heads, num_levels, num_points, ffn_dim, dropout, value_dim)
+            DecoderLayer(embed_dim, num_heads, num_levels, num_points, ffn_dim, dropout,
+                         value_dim, self_attn_heads)
             for _ in range(num_layers))
         self.pos_feats = embed_dim // 2  # 128 per axis for the paper's 256
         self.ref_point_head = MLP(2 * self.pos_feats, embed_dim, embed_dim, 2)
@@ -173,8 +182,10 @@ class GaussTRDecoder(nn.Module):
             reg_branches: one regression MLP per layer (``E -> 3``: du, dv, dd).
         Returns:
             ``(hidden, refined, deltas)``, one entry per layer: ``hidden [B*V, Q, E]`` the normed
-            outputs, ``refined [B*V, Q, 2]`` the refined points (not detached), ``deltas
-            [B*V, Q, 3]`` the regression outputs on the un-normed outputs.
+            outputs, ``refined [B*V, Q, 2]`` the refined points, *detached* as the authors'
+            decoder hands them on (no gradient reaches the decoder's regression through the
+            points), ``deltas [B*V, Q, 3]`` the regression outputs on the un-normed outputs
+            (with their graph: ``dd`` is used when the head does not regress again).
         """
         hidden, refined, deltas = [], [], []
         ref = reference_points
@@ -184,8 +195,8 @@ class GaussTRDecoder(nn.Module):
                           self.global_self_attention)
             delta = reg(query)
             new_ref = (delta[..., :2] + inverse_sigmoid(ref)).sigmoid()
-            hidden.append(self.norm(query))
-            refined.append(new_ref)
-            deltas.append(delta)
             ref = new_ref.detach()
+            hidden.append(self.norm(query))
+            refined.append(ref)
+            deltas.append(delta)
         return hidden, refined, deltas

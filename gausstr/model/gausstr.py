@@ -3,8 +3,8 @@ heads -> (training) splatting + self-supervised losses / (inference) voxelised o
 occupancy.
 
 Module / parameter names follow the authors' model (``neck``, ``decoder``, ``query_embeds``,
-``gauss_heads``; see ``shared/official/state_dict_keys_*.tsv``) so their weights map 1:1; the
-frozen DINOv2 lives under ``backbone.vit`` (its own key layout is dinov2's).
+``gauss_heads``) so their weights map 1:1; the frozen DINOv2 lives under ``backbone.vit`` (its
+own key layout is dinov2's).
 
 Loss names returned by ``model(batch)``: ``feat_i`` (5 x cosine feature loss), ``depth_i``
 (SILog + 0.2 L1) and, with ``model.seg_classes > 0``, ``seg_i`` (auxiliary cross-entropy), for
@@ -83,28 +83,37 @@ class GaussTR(nn.Module):
         if m.embed_dim % m.num_heads:
             raise GausstrError(f"model.embed_dim={m.embed_dim} is not divisible by "
                                f"model.num_heads={m.num_heads}")
+        if m.self_attn_heads < 0 or (m.self_attn_heads and m.embed_dim % m.self_attn_heads):
+            raise GausstrError(f"model.self_attn_heads={m.self_attn_heads}: must divide "
+                               f"model.embed_dim={m.embed_dim} (0: same as model.num_heads)")
         self.backbone = None
         if m.feature_source == "dinov2":
             v = m.vit
             if v.embed_dim != m.feature_dim or v.patch_size != m.patch_size:
                 raise GausstrError(
                     f"model.vit (embed_dim {v.embed_dim}, patch {v.patch_size}) does not match "
-                    f"model.feature_dim={m.feature_dim} / model.patch_size={m.patch_size}; "
-                    "make them equal")
+                    f"model.feature_dim={m.feature_dim} / model.patch_size={m.patch_size}: set "
+                    "model.vit.embed_dim / model.vit.patch_size to the features' width and patch, "
+                    "or model.feature_source=precomputed to read the features from disk instead "
+                    "of running the DINOv2 backbone")
             vit = DinoVisionTransformer(v.embed_dim, v.depth, v.num_heads, v.mlp_ratio,
                                         v.patch_size, v.num_registers, v.pretrained_size,
                                         v.interpolate_antialias, v.interpolate_offset)
             self.backbone = DINOv2Backbone(vit)
         self.neck = SimpleFPN(m.feature_dim, m.neck_channels)
-        self.decoder = GaussTRDecoder(m.num_layers, m.embed_dim, m.num_heads, m.num_levels,
-                                      m.num_points, m.ffn_dim, m.dropout,
-                                      value_dim=m.neck_channels,
-                                      global_self_attention=m.global_self_attention)
+        self.decoder = GaussTRDecoder(
+            num_layers=m.num_layers, embed_dim=m.embed_dim, num_heads=m.num_heads,
+            num_levels=m.num_levels, num_points=m.num_points, ffn_dim=m.ffn_dim,
+            dropout=m.dropout, value_dim=m.neck_channels,
+            global_self_attention=m.global_self_attention,
+            self_attn_heads=m.self_attn_heads or m.num_heads)
         self.query_embeds = nn.Embedding(m.num_queries, m.embed_dim)
         seg_in = m.pca_dim if m.pca_dim > 0 else m.feature_dim
         self.gauss_heads = nn.ModuleList(
-            GaussianHead(m.embed_dim, m.feature_dim, m.seg_classes, seg_in, m.depth_max,
-                         m.scale_range, m.scale_factor, m.reapply_regression, m.scale_focal)
+            GaussianHead(embed_dim=m.embed_dim, feature_dim=m.feature_dim,
+                         seg_classes=m.seg_classes, seg_in_dim=seg_in, depth_max=m.depth_max,
+                         scale_range=m.scale_range, scale_factor=m.scale_factor,
+                         reapply_regression=m.reapply_regression, scale_focal=m.scale_focal)
             for _ in range(m.num_layers))
         # optional timing of the renderer calls (seconds), filled when a dict is set here
         self.profile: dict | None = None
@@ -218,10 +227,12 @@ class GaussTR(nn.Module):
                                "(batch.seg; set data.seg_dir) or set model.seg_classes=0")
         losses = {}
         with _no_autocast(feats.device):
-            basis = L.pca_basis(feats, m.pca_dim) if m.pca_dim > 0 else None
-            target = L.upsample_features(L.project_features(feats, basis, dim=1), (H, W))
             depth = batch.depth.flatten(0, 1).float()
             for i, (g, head) in enumerate(zip(gaussians, self.gauss_heads)):
+                # every layer draws its own (random) PCA basis of the same targets, as the
+                # authors' heads do; it feeds the layer's targets, renders and seg head
+                basis = L.pca_basis(feats, m.pca_dim) if m.pca_dim > 0 else None
+                target = L.upsample_features(L.project_features(feats, basis, dim=1), (H, W))
                 out = self.render(batch, g, L.project_features(g.features, basis))
                 rendered = out.features.flatten(0, 1)  # [B*V, q, H, W]
                 losses[f"feat_{i}"] = L.feature_loss(rendered, target, m.feat_loss_weight)

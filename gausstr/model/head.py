@@ -43,8 +43,10 @@ class GaussianHead(nn.Module):
         seg_classes: classes of the auxiliary segmentation head (0: none).
         seg_in_dim: input width of that head (the PCA width of the rendered features).
         depth_max: depth maps are clamped to this before sampling (metres).
-        scale_range, scale_factor: ``scale = (1 + scale_range * sigmoid(MLP)) * d *
-            scale_factor / f_x``.
+        scale_range, scale_factor: ``scale = (1 + scale_range * sigmoid(MLP)) * s *
+            scale_factor / f_x`` with ``s`` the depth map sampled at the point (clamped to
+            ``depth_max``), *not* the refined depth ``s * (1 + dd)`` that places the mean (the
+            authors' rule).
         reapply_regression: the authors' quirk: apply ``regress_head`` once more, on the
             layer's *normed* output, to the point the decoder already refined (its ``dd`` is
             then the one used). False: the decoder's own refinement and ``dd`` are used.
@@ -76,7 +78,9 @@ class GaussianHead(nn.Module):
         """
         Args:
             hidden: ``[B, V, Q, E]`` the layer's normed output.
-            refined: ``[B, V, Q, 2]`` the decoder's refined points (normalised ``(x, y)``).
+            refined: ``[B, V, Q, 2]`` the decoder's refined points (normalised ``(x, y)``);
+                detached here whatever the caller passes, as in the authors' decoder, so no
+                gradient reaches the decoder through the head's points.
             delta: ``[B, V, Q, 3]`` the decoder's regression output ``(du, dv, dd)``.
             depth: ``[B, V, H, W]`` depth maps (metres).
             cam2img, cam2ego, img_aug_mat: ``[B, V, 4, 4]`` cameras (see ``gausstr.geometry``).
@@ -87,6 +91,7 @@ class GaussianHead(nn.Module):
         """
         B, V, Q, _ = hidden.shape
         H, W = image_size
+        refined = refined.detach()
         if self.reapply_regression:
             delta = self.regress_head(hidden)
             points = (delta[..., :2] + inverse_sigmoid(refined)).sigmoid()
@@ -107,7 +112,8 @@ class GaussianHead(nn.Module):
                                       else img_aug_mat.float())[..., 0, 0]
         else:
             fx = cam2img[..., 0, 0].float()
-        unit = (d * self.scale_factor / fx[..., None]).clamp(min=1e-6)  # [B, V, Q]
+        # the sampled depth d0, not the refined d (the authors' rule)
+        unit = (d0 * self.scale_factor / fx[..., None]).clamp(min=1e-6)  # [B, V, Q]
         scales = (1 + self.scale_range * self.scale_head(hidden).float().sigmoid()) * unit[..., None]
         quats = rotmat_to_quat(cam2ego[..., :3, :3].float())[:, :, None].expand(B, V, Q, 4)
         cov = covariance(scales, quats)

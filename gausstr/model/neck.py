@@ -1,7 +1,7 @@
 """ViTDet's simple feature pyramid on the single stride-p VFM feature map.
 
 Parameter names and shapes follow the authors' model (``scale_convs``, ``lateral_convs``,
-``fpn_convs``; see ``shared/official/state_dict_keys_*.tsv``), so their weights map 1:1.
+``fpn_convs``, each conv's norm ``norm_layer``), so their weights map 1:1.
 """
 
 from __future__ import annotations
@@ -13,7 +13,13 @@ __all__ = ["LayerNorm2d", "ConvNorm", "SimpleFPN"]
 
 
 class LayerNorm2d(nn.Module):
-    """LayerNorm over the channels of ``[B, C, H, W]`` (eps 1e-6, as ViTDet)."""
+    """LayerNorm over the channels of ``[B, C, H, W]``:
+    ``weight * (x - mean_C) / sqrt(var_C + eps) + bias`` (biased variance).
+
+    The class default eps is ViTDet's 1e-6; every norm of :class:`SimpleFPN` uses 1e-5, as the
+    authors' neck does (it builds its norms through mmcv's ``build_norm_layer``, whose eps 1e-5
+    overrides the class default).
+    """
 
     def __init__(self, channels: int, eps: float = 1e-6):
         super().__init__()
@@ -31,10 +37,10 @@ class LayerNorm2d(nn.Module):
 class ConvNorm(nn.Module):
     """Convolution without bias followed by :class:`LayerNorm2d` (no activation)."""
 
-    def __init__(self, cin: int, cout: int, kernel: int):
+    def __init__(self, cin: int, cout: int, kernel: int, eps: float = 1e-5):
         super().__init__()
         self.conv = nn.Conv2d(cin, cout, kernel, padding=kernel // 2, bias=False)
-        self.norm_layer = LayerNorm2d(cout)
+        self.norm_layer = LayerNorm2d(cout, eps)
 
     def forward(self, x: Tensor) -> Tensor:
         return self.norm_layer(self.conv(x))
@@ -47,23 +53,29 @@ class SimpleFPN(nn.Module):
     Args:
         in_channels: width ``C`` of the VFM map (must be divisible by 4).
         out_channels: width of every pyramid level.
+        norm_eps: eps of every LayerNorm2d (1e-5: the authors' neck).
     """
 
-    def __init__(self, in_channels: int = 768, out_channels: int = 256):
+    NORM_EPS = 1e-5
+
+    def __init__(self, in_channels: int = 768, out_channels: int = 256,
+                 norm_eps: float = NORM_EPS):
         super().__init__()
         c = in_channels
         if c % 4:
             raise ValueError(f"SimpleFPN needs in_channels divisible by 4, got {c}")
         self.scale_convs = nn.ModuleList([
-            nn.Sequential(nn.ConvTranspose2d(c, c // 2, 2, 2), LayerNorm2d(c // 2), nn.GELU(),
+            nn.Sequential(nn.ConvTranspose2d(c, c // 2, 2, 2), LayerNorm2d(c // 2, norm_eps), nn.GELU(),
                           nn.ConvTranspose2d(c // 2, c // 4, 2, 2)),
             nn.ConvTranspose2d(c, c // 2, 2, 2),
             nn.Identity(),
             nn.MaxPool2d(kernel_size=2, stride=2),
         ])
         level_in = [c // 4, c // 2, c, c]
-        self.lateral_convs = nn.ModuleList([ConvNorm(ci, out_channels, 1) for ci in level_in])
-        self.fpn_convs = nn.ModuleList([ConvNorm(out_channels, out_channels, 3) for _ in level_in])
+        self.lateral_convs = nn.ModuleList([ConvNorm(ci, out_channels, 1, norm_eps)
+                                            for ci in level_in])
+        self.fpn_convs = nn.ModuleList([ConvNorm(out_channels, out_channels, 3, norm_eps)
+                                        for _ in level_in])
 
     def forward(self, x: Tensor) -> list[Tensor]:
         """``x [N, C, h, w]`` -> 4 maps ``[N, out, 4h, 4w]``, ``[N, out, 2h, 2w]``,

@@ -20,6 +20,7 @@ from typing import Any, Union
 
 import yaml
 
+from .classes import OCC3D_RANGE
 from .errors import ConfigError
 
 __all__ = [
@@ -30,8 +31,6 @@ __all__ = [
 
 PRESET_DIR = Path(__file__).resolve().parent / "configs"
 
-# Occ3D-nuScenes volume: x_min, y_min, z_min, x_max, y_max, z_max (metres).
-OCC3D_RANGE = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)
 
 
 @dataclass

@@ -416,7 +416,8 @@ def _map_state_dict(off: dict, model, where: str) -> tuple[dict, Tensor | None, 
 
 
 def from_official(path_or_state_dict, preset=None, input_size=None, patch_size=None,
-                  overrides=(), unknown: str = "placeholder", return_info: bool = False):
+                  overrides=(), unknown: str = "placeholder", return_info: bool = False,
+                  load_backbone: bool = True):
     """Build a gausstr model from an official checkpoint.
 
     Args:
@@ -429,12 +430,15 @@ def from_official(path_or_state_dict, preset=None, input_size=None, patch_size=N
         overrides: ``KEY=VALUE`` config overrides applied to the preset.
         unknown: see :func:`read_official`.
         return_info: also return a dict of notes (changed sizes, dropped keys, placeholders).
+        load_backbone: a DINOv2 checkpoint without ``backbone.*`` loads its ViT from
+            ``cfg.model.vit.checkpoint`` now (a missing file raises); False leaves the ViT
+            random (for converting the weights only, as ``gausstr convert`` does).
     Returns:
         ``(model, cfg, prototypes [K, C] float32, prompts)`` (+ ``info``); the model is in eval
-        mode on the CPU; without ``backbone.*`` in a DINOv2 checkpoint its ViT weights come from
-        ``cfg.model.vit.checkpoint`` at the first forward pass.
+        mode on the CPU.
     """
     from .model import build_model
+    from .model.backbone import load_dinov2_weights
 
     off, info = read_official(path_or_state_dict, unknown)
     meta = info["meta"] if isinstance(info["meta"], dict) else {}
@@ -467,10 +471,12 @@ def from_official(path_or_state_dict, preset=None, input_size=None, patch_size=N
             "overrides=['model.feature_source=precomputed']), or set model.vit.* to the ViT "
             "the weights were trained with")
     try:
-        model = build_model(cfg, load_backbone=not has_bb)
+        model = build_model(cfg, load_backbone=False)
     except GausstrError as e:
         raise GausstrError(f"{info['where']}: the sizes read from its shapes do not build a "
                            f"model: {e}") from None
+    if load_backbone and not has_bb and model.backbone is not None and m.vit.checkpoint:
+        load_dinov2_weights(model.backbone.vit, m.vit.checkpoint)
     ours, protos, dropped = _map_state_dict(off, model, info["where"])
     model.load_state_dict(ours, strict=False)
     model.eval()
@@ -494,8 +500,11 @@ def convert_official(source, preset, out, input_size=None, patch_size=None, over
     (with the DINOv2 weights when the official file carried them). Returns ``(path, info)``."""
     from .model.checkpoint import save_checkpoint
 
+    # the weights only: a ViT left out of the official file stays out (it loads from
+    # model.vit.checkpoint when the saved checkpoint is used)
     model, cfg, protos, prompts, info = from_official(source, preset, input_size, patch_size,
-                                                      overrides, unknown, return_info=True)
+                                                      overrides, unknown, return_info=True,
+                                                      load_backbone=False)
     src = str(source) if isinstance(source, (str, os.PathLike)) else "<state dict>"
     extra = {"converted_from": src, "conversion_notes": list(info["notes"]),
              "official_placeholders": list(info["placeholders"])}

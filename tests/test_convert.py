@@ -25,9 +25,8 @@ from gausstr.model import build_model
 from gausstr.model.backbone import DinoVisionTransformer
 from gausstr.model.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 
-OFFICIAL = Path(__file__).resolve().parents[2] / "shared" / "official"
-if not OFFICIAL.is_dir():
-    OFFICIAL = Path("/work/shared/official")
+# the authors' state-dict layouts (key, shape, param / buffer), vendored from their model
+OFFICIAL = Path(__file__).resolve().parent / "data" / "official"
 
 
 @pytest.fixture(autouse=True)
@@ -167,9 +166,10 @@ def test_talk2dino_with_and_without_its_dinov2_backbone(tmp_path):
     shapes = _tsv("talk2dino")
     off = _random_state_dict(shapes)
     # without the backbone: converts; the ViT then comes from model.vit.checkpoint
-    model, cfg, protos, prompts = from_official(off, "gausstr_talk2dino")
+    with pytest.raises(GausstrError, match="DINOv2 checkpoint not found"):
+        from_official(off, "gausstr_talk2dino")  # the preset's ViT file is not here
+    model, cfg, protos, prompts = from_official(off, "gausstr_talk2dino", load_backbone=False)
     assert cfg.model.feature_source == "dinov2" and protos.shape == (21, 768)
-    assert model.backbone.pending_checkpoint == cfg.model.vit.checkpoint
     out = tmp_path / "t2d.pt"
     main(["convert", "--official", str(_save_official(tmp_path, off)[0]), "--preset",
           "gausstr_talk2dino", "--out", str(out)])

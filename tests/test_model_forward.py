@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import math
 import subprocess
 import sys
@@ -15,7 +16,7 @@ from gausstr.bench.model import synthetic_batch
 from gausstr.errors import GausstrError
 from gausstr.model import Gaussians, GaussTR, build_model, count_parameters
 
-# the authors' trainable parameter counts (shared/official/state_dict_keys_*.tsv, params only)
+# the authors' trainable parameter counts (tests/data/official/state_dict_keys_*.tsv, params)
 OFFICIAL_PARAMS = {"gausstr_talk2dino": 15_947_605, "gausstr_featup": 13_743_203}
 
 TINY = ["model.feature_dim=64", "model.neck_channels=32", "model.embed_dim=32",
@@ -33,32 +34,30 @@ def _one_thread():
 
 
 def _official_shapes(name: str) -> dict:
-    tsv = Path(__file__).resolve().parents[1].parent / "shared" / "official" / \
+    """The authors' trainable parameters (name -> shape), from the vendored key lists."""
+    tsv = Path(__file__).resolve().parent / "data" / "official" / \
         f"state_dict_keys_{name.split('_', 1)[1]}.tsv"
-    if not tsv.is_file():
-        tsv = Path("/work/shared/official") / tsv.name
-    if not tsv.is_file():
-        return {}
     rows = [ln.rstrip("\n").split("\t") for ln in tsv.read_text().splitlines()
             if ln and not ln.startswith("#")]
-    return {k: tuple(eval(s)) for k, s, kind in rows if kind == "param"}  # noqa: S307
+    return {k: tuple(ast.literal_eval(s)) for k, s, kind in rows if kind == "param"}
 
 
 @pytest.mark.parametrize("name", ["gausstr_talk2dino", "gausstr_featup"])
 def test_presets_build_the_papers_models(name):
-    model = build_model(gausstr.load_config(name))
+    cfg = gausstr.load_config(name)
+    if cfg.model.vit.checkpoint:  # the DINOv2 weights load at build time, or it raises
+        with pytest.raises(GausstrError, match="DINOv2 checkpoint not found"):
+            build_model(cfg)
+    model = build_model(cfg, load_backbone=False)
     assert count_parameters(model) == OFFICIAL_PARAMS[name]
     ours = {k: tuple(p.shape) for k, p in model.named_parameters() if p.requires_grad}
-    official = _official_shapes(name)
-    if official:  # same names and shapes: the authors' weights map 1:1
-        assert ours == official
+    assert ours == _official_shapes(name)  # same names and shapes: their weights map 1:1
     if name == "gausstr_talk2dino":
         vit = model.backbone.vit
         assert count_parameters(model, trainable_only=False) - count_parameters(model) == \
             sum(p.numel() for p in vit.parameters())
         assert vit.pos_embed.shape == (1, 1 + 37 * 37, 768) and len(vit.blocks) == 12
         assert not any(p.requires_grad for p in vit.parameters())
-        assert model.backbone.pending_checkpoint  # weights load at first use (file not here)
     else:
         assert model.backbone is None
         assert model.gauss_heads[0].segment_head.layers[1].out_features == 26
@@ -179,11 +178,11 @@ def test_user_errors_are_gausstr_errors():
     with pytest.raises(GausstrError, match="num_levels"):
         build_model(gausstr.load_config("demo", ["model.num_levels=3"]))
     t2d = gausstr.load_config("gausstr_talk2dino", ["model.vit.depth=1", "data.image_size=[28,56]"])
-    m2 = build_model(t2d)
+    with pytest.raises(GausstrError, match="DINOv2 checkpoint not found"):
+        build_model(t2d)  # the ViT weights load at build time (the preset's file is not here)
+    m2 = build_model(t2d, load_backbone=False)
     with pytest.raises(GausstrError, match="images"):
         m2(synthetic_batch(t2d, num_views=1, images=False))
-    with pytest.raises(GausstrError, match="DINOv2 checkpoint not found"):
-        m2(synthetic_batch(t2d, num_views=1))
     with pytest.raises(GausstrError, match="patch"):
         build_model(gausstr.load_config("gausstr_talk2dino", ["model.patch_size=16"]))
 

@@ -113,22 +113,47 @@ def synthetic_batch(cfg: Config, batch_size: int = 1, num_views: int = 6, image_
     return b.to(device)
 
 
+class _RenderTimer:
+    """Times ``model.render`` calls (forward only, seconds) while installed on the instance."""
+
+    def __init__(self, model, device: str):
+        self.model, self.sync = model, device.startswith("cuda")
+        self.seconds = 0.0
+
+    def __enter__(self):
+        inner = self.model.render
+
+        def timed(*args, **kwargs):
+            if self.sync:
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            out = inner(*args, **kwargs)
+            if self.sync:
+                torch.cuda.synchronize()
+            self.seconds += time.perf_counter() - t0
+            return out
+
+        self.model.render = timed  # an instance attribute shadows the method
+        return self
+
+    def __exit__(self, *exc):
+        del self.model.render
+
+
 def _step(model, batch, device: str, backward: bool) -> tuple[float, float]:
-    model.profile = {}
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    losses = model(batch)
-    total = sum(losses.values())
-    if backward:
-        total.backward()
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-    dt = time.perf_counter() - t0
+    with _RenderTimer(model, device) as timer:
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        losses = model(batch)
+        total = sum(losses.values())
+        if backward:
+            total.backward()
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        dt = time.perf_counter() - t0
     model.zero_grad(set_to_none=True)
-    render_s = model.profile.get("render_s", 0.0)
-    model.profile = None
-    return dt, render_s
+    return dt, timer.seconds
 
 
 def _render_alone(model, batch, device: str, reps: int) -> dict:

@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..errors import GausstrError
+from .weights import check_state_dict
 
 __all__ = ["DinoVisionTransformer", "DINOv2Backbone", "load_dinov2_weights",
            "IMAGENET_MEAN", "IMAGENET_STD"]
@@ -202,7 +203,8 @@ def load_dinov2_weights(vit: DinoVisionTransformer, source: str | Path | dict) -
         if not path.is_file():
             raise GausstrError(f"DINOv2 checkpoint not found: {path} (download "
                                "dinov2_vitb14_reg4_pretrain.pth from facebookresearch/dinov2 and "
-                               "set model.vit.checkpoint to its path)")
+                               "set model.vit.checkpoint to its path; model.vit.checkpoint= "
+                               "(empty) builds a random ViT)")
         try:
             sd = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as e:  # noqa: BLE001 - any unreadable file is the user's to fix
@@ -211,21 +213,10 @@ def load_dinov2_weights(vit: DinoVisionTransformer, source: str | Path | dict) -
     sd = _unwrap_state_dict(sd)
     if sd and all(k.startswith("backbone.") for k in sd):
         sd = {k[len("backbone."):]: v for k, v in sd.items()}
-    own = vit.state_dict()
-    for k, v in own.items():
-        if k not in sd:
-            raise GausstrError(f"DINOv2 checkpoint {where} has no key '{k}' (expected the "
-                               "dinov2_vitb14_reg4 layout; check model.vit.* matches the "
-                               "checkpoint)")
-        if tuple(sd[k].shape) != tuple(v.shape):
-            raise GausstrError(f"DINOv2 checkpoint {where}: key '{k}' has shape "
-                               f"{tuple(sd[k].shape)}, the model expects {tuple(v.shape)} "
-                               "(check model.vit.* against the checkpoint)")
-    extra = [k for k in sd if k not in own]
-    if extra:
-        raise GausstrError(f"DINOv2 checkpoint {where} has unexpected key '{extra[0]}' "
-                           f"({len(extra)} in all; wrong architecture in model.vit.*?)")
-    vit.load_state_dict({k: sd[k] for k in own}, strict=True)
+    check_state_dict(vit.state_dict(), sd, f"DINOv2 checkpoint {where}",
+                     "expected facebookresearch/dinov2's dinov2_vitb14_reg4 key layout; check "
+                     "that model.vit.* matches the checkpoint")
+    vit.load_state_dict(sd, strict=True)
 
 
 class DINOv2Backbone(nn.Module):
@@ -240,16 +231,9 @@ class DINOv2Backbone(nn.Module):
         self.vit = vit
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-        self.pending_checkpoint: str | None = None  # a checkpoint to load before first use
-        self._register_load_state_dict_pre_hook(self._weights_arrive)
         for p in self.vit.parameters():
             p.requires_grad_(False)
         self.vit.eval()
-
-    def _weights_arrive(self, state_dict, prefix, *args) -> None:
-        # loading ViT weights through the parent's state dict supersedes the pending file
-        if any(k.startswith(prefix + "vit.") for k in state_dict):
-            self.pending_checkpoint = None
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -260,14 +244,8 @@ class DINOv2Backbone(nn.Module):
     def patch_size(self) -> int:
         return self.vit.patch_size
 
-    def ensure_loaded(self) -> None:
-        if self.pending_checkpoint is not None:
-            load_dinov2_weights(self.vit, self.pending_checkpoint)
-            self.pending_checkpoint = None
-
     @torch.no_grad()
     def forward(self, images: Tensor) -> Tensor:
         """``images [N, 3, H, W]`` RGB in [0, 1] -> ``[N, C, H/p, W/p]`` unit-norm features."""
-        self.ensure_loaded()
         x = (images.to(self.mean.dtype) - self.mean) / self.std
         return F.normalize(self.vit(x), dim=1)

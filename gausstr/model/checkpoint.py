@@ -26,6 +26,7 @@ from torch import Tensor
 from ..checkpointing import atomic_torch_save
 from ..config import Config, config_from_dict, config_to_dict
 from ..errors import GausstrError
+from .weights import check_state_dict
 
 __all__ = ["FORMAT", "save_checkpoint", "load_checkpoint", "load_weights", "read_checkpoint"]
 
@@ -114,21 +115,9 @@ def load_weights(model, state_dict: dict, where: str = "checkpoint",
     """Load ``state_dict`` into ``model`` strictly; a missing / unexpected key or a shape
     mismatch raises :class:`GausstrError` naming the key (a checkpoint made with another
     config / preset)."""
-    own = model.state_dict()
-    for k, v in own.items():
-        if k not in state_dict:
-            if allow_missing_backbone and k.startswith("backbone."):
-                continue
-            raise GausstrError(f"{where} has no weight '{k}': it was made with a different "
-                               "model config (another preset?)")
-        if tuple(state_dict[k].shape) != tuple(v.shape):
-            raise GausstrError(f"{where}: weight '{k}' has shape {tuple(state_dict[k].shape)}, "
-                               f"this model expects {tuple(v.shape)}: the checkpoint was made "
-                               "with a different model config (another preset?)")
-    extra = [k for k in state_dict if k not in own]
-    if extra:
-        raise GausstrError(f"{where} has unexpected weight '{extra[0]}' ({len(extra)} in all): "
-                           "it was made with a different model config (another preset?)")
+    check_state_dict(model.state_dict(), state_dict, where,
+                     "it was made with a different model config (another preset?)",
+                     skip_prefix="backbone." if allow_missing_backbone else None)
     model.load_state_dict({k: v for k, v in state_dict.items()}, strict=False)
 
 

@@ -13,7 +13,6 @@ every decoder layer ``i = 0 .. num_layers - 1``; the training objective is their
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import torch
@@ -115,8 +114,6 @@ class GaussTR(nn.Module):
                          scale_range=m.scale_range, scale_factor=m.scale_factor,
                          reapply_regression=m.reapply_regression, scale_focal=m.scale_focal)
             for _ in range(m.num_layers))
-        # optional timing of the renderer calls (seconds), filled when a dict is set here
-        self.profile: dict | None = None
 
     # ------------------------------------------------------------------ inputs
 
@@ -198,9 +195,6 @@ class GaussTR(nn.Module):
         r = self.cfg.model.render
         feats = gaussians.features if features is None else features
         dev = gaussians.means.device
-        if self.profile is not None and dev.type == "cuda":
-            torch.cuda.synchronize(dev)
-        t0 = time.perf_counter()
         with _no_autocast(dev):
             out = rasterize(gaussians.means, gaussians.quats, gaussians.scales,
                             gaussians.opacities, feats.float(), batch.cam2img, batch.cam2ego,
@@ -208,10 +202,6 @@ class GaussTR(nn.Module):
                             near=r.near, far=r.far, backend=r.backend,
                             covars=gaussians.covariances, tile_size=r.tile_size,
                             chunk_tiles=r.chunk_tiles, chunk_channels=r.chunk_channels)
-        if self.profile is not None:
-            if dev.type == "cuda":
-                torch.cuda.synchronize(dev)
-            self.profile["render_s"] = self.profile.get("render_s", 0.0) + time.perf_counter() - t0
         return out
 
     # ------------------------------------------------------------------ training
@@ -311,18 +301,14 @@ def build_model(cfg: Config, load_backbone: bool = True) -> GaussTR:
     """Build the GaussTR network described by ``cfg.model`` (random init, Deformable DETR /
     PyTorch default initialisations).
 
-    With ``model.feature_source=dinov2`` and ``model.vit.checkpoint`` set, the DINOv2 weights
-    are loaded from that file now if it exists, else at the first forward pass (a missing file
-    then raises :class:`GausstrError`); an empty ``checkpoint`` keeps a random ViT (tests).
-    ``load_backbone=False`` never loads it (the weights come from a GaussTR checkpoint).
+    With ``model.feature_source=dinov2`` the frozen DINOv2 weights load now, from the local
+    file ``model.vit.checkpoint`` (facebookresearch/dinov2's key layout); a missing or
+    mismatching file raises :class:`GausstrError`. An empty ``checkpoint`` keeps a random ViT
+    (tests, benchmarks); ``load_backbone=False`` leaves it random too, for callers that load
+    the ViT weights themselves (a GaussTR checkpoint that includes them).
     """
-    from pathlib import Path
-
     model = GaussTR(cfg)
     ckpt = cfg.model.vit.checkpoint
     if model.backbone is not None and ckpt and load_backbone:
-        if Path(ckpt).is_file():
-            load_dinov2_weights(model.backbone.vit, ckpt)
-        else:
-            model.backbone.pending_checkpoint = ckpt
+        load_dinov2_weights(model.backbone.vit, ckpt)
     return model

@@ -1,5 +1,5 @@
-"""RayIoU (gausstr.ray_iou): the voxel walk against a brute-force marcher, hand-made grids,
-the metric's extremes, SparseOcc's origin rule and `gausstr eval --ray-iou` end to end."""
+"""RayIoU (gausstr.metrics.ray_iou): the voxel walk against a brute-force marcher, hand-made
+grids, the metric's extremes, SparseOcc's origin rule and `gausstr eval --ray-iou` end to end."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import torch
 from gausstr.classes import FREE, OCC3D_RANGE
 from gausstr.errors import GausstrError
 from gausstr.metrics import RayIoU
-from gausstr.ray_iou import (
+from gausstr.metrics.ray_iou import (
     lidar_pitches,
     lidar_rays,
     ray_origins,

@@ -1,4 +1,4 @@
-"""``gausstr bench ray_iou``: time per sample of RayIoU (``gausstr.ray_iou``).
+"""``gausstr bench ray_iou``: time per sample of RayIoU (``gausstr.metrics.ray_iou``).
 
 Set-up: a street-like Occ3D ground truth ``[200, 200, 16]`` (road / sidewalk / terrain floor,
 building and vegetation walls along both sides, 40 random cars, trucks, pedestrians and
@@ -20,7 +20,7 @@ import time
 import torch
 
 from ..classes import FREE
-from ..ray_iou import RayIoU, lidar_rays
+from ..metrics.ray_iou import RayIoU, lidar_rays
 from . import peak_rss_mb
 
 __all__ = ["run", "street_grids"]

@@ -8,7 +8,7 @@
 - :func:`score_predictions` scores any method's saved ``<token>.npz`` against Occ3D labels.
 
 With ``ray_iou=True`` (``gausstr eval --ray-iou``) each also reports SparseOcc's RayIoU
-(``gausstr.ray_iou``; origins from the sample index's lidar poses) beside mIoU.
+(``gausstr.metrics.ray_iou``; origins from the sample index's lidar poses) beside mIoU.
 
 Every file is written atomically (temporary name + rename): an interrupted run leaves complete
 prediction files and no metric file.
@@ -231,7 +231,7 @@ def evaluate(cfg: Config | None = None, checkpoint: str | os.PathLike | None = N
         save_pred: also write each frame's prediction ``<token>.npz`` here.
         mask: ``camera`` | ``lidar`` | ``both`` | ``none`` (default ``cfg.eval.mask``).
         out: write the result as JSON here (atomically).
-        ray_iou: also compute RayIoU (``gausstr.ray_iou.RayIoU``; needs the index's poses).
+        ray_iou: also compute RayIoU (``gausstr.metrics.RayIoU``; needs the index's poses).
     Returns:
         ``OccupancyMetric.compute()``'s dict (percent) plus ``method``, ``split``, ``index``;
         with ``ray_iou``: ``ray_iou``, ``ray_iou@1``, ``ray_iou@2``, ``ray_iou@4`` (percent)
@@ -330,7 +330,7 @@ def predict(checkpoint: str | os.PathLike, index: str | os.PathLike, split: str 
 def _ray_setup(index, split: str, dev: torch.device):
     """A ``RayIoU`` casting on ``dev`` and the ray origins of every sample of ``split``."""
     from ..data import load_index
-    from ..ray_iou import RayIoU, split_ray_origins
+    from ..metrics.ray_iou import RayIoU, split_ray_origins
 
     return RayIoU(device=dev), split_ray_origins(load_index(index, split))
 
@@ -401,7 +401,7 @@ def score_predictions(pred_dir: str | os.PathLike, gt_root: str | os.PathLike | 
         if index is None:
             raise GausstrError("--ray-iou needs the sample index (--index): the ray origins "
                                "come from its lidar poses")
-        from ..ray_iou import RayIoU, split_ray_origins
+        from ..metrics.ray_iou import RayIoU, split_ray_origins
 
         origins = split_ray_origins(samples)
         ray = RayIoU(device=resolve_device(device, None))
@@ -450,7 +450,7 @@ def cli_eval(args) -> int:
         print(format_table([(res["method"], res)],
                            title=f"Occ3D, split '{res.get('split')}', {res['num_samples']} frames"))
         if "ray" in res:
-            from ..ray_iou import format_ray_table
+            from ..metrics.ray_iou import format_ray_table
 
             print(format_ray_table(res["ray"]))
         if out is not None:

@@ -31,13 +31,15 @@ voxel (0, 0, 0)); neither case arises for origins inside the grid.
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
 
-from .classes import FREE, NUM_CLASSES, OCC3D_CLASSES, OCC3D_RANGE, VOXEL_SIZE
-from .errors import GausstrError
+from ..classes import FREE, NUM_CLASSES, OCC3D_CLASSES, OCC3D_RANGE, VOXEL_SIZE
+from ..distributed import all_reduce_sum
+from ..errors import GausstrError
+from .labels import check_label_range, label_pair, to_tensor
 
 __all__ = [
     "RayIoU", "lidar_rays", "lidar_pitches", "traverse", "ray_origins", "split_ray_origins",
@@ -270,13 +272,8 @@ def _walk(flat, shape, o, d, lo, vs, free, max_steps, ids, labels, dist, voxel) 
 # the metric
 
 
-def _to_tensor(x: Any, name: str) -> torch.Tensor:
-    if isinstance(x, torch.Tensor):
-        return x.detach()
-    if isinstance(x, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(x))
-    raise GausstrError(f"RayIoU: '{name}' must be a numpy array or a torch tensor, got "
-                       f"{type(x).__name__}")
+def _tensor(x, name: str) -> torch.Tensor:
+    return to_tensor(x, name, "RayIoU", cpu=False)
 
 
 class RayIoU:
@@ -322,19 +319,17 @@ class RayIoU:
         """Cast one sample: ``pred`` / ``gt`` ``[X, Y, Z]``, ``origins`` ``[O, 3]``. Returns
         ``(pred_label, pred_dist, gt_label, gt_dist)``, each ``[O * 15840]`` (CPU; dist in
         metres), before the ground-truth hit filter."""
-        p = _to_tensor(pred, "pred")
-        g = _to_tensor(gt, "gt")
+        p = _tensor(pred, "pred")
+        g = _tensor(gt, "gt")
         dev = self.device or p.device
         grids = torch.stack([p.to(dev).long(), g.to(dev).long()])
-        lab, dist, _ = traverse(grids, _to_tensor(origins, "origins"), self.rays(dev),
+        lab, dist, _ = traverse(grids, _tensor(origins, "origins"), self.rays(dev),
                                 dtype=self.dtype)
         lab, dist = lab.reshape(2, -1).cpu(), dist.reshape(2, -1).cpu()
         return lab[0], dist[0], lab[1], dist[1]
 
     def update(self, pred, gt, origins) -> None:
         """Add samples (see the class docstring for the shapes)."""
-        from .metrics import label_pair  # (metrics re-exports this module)
-
         p, g = label_pair(pred, gt, "RayIoU", cpu=False)
         if p.dim() == 3:
             p, g = p[None], g[None]
@@ -346,15 +341,11 @@ class RayIoU:
             raise GausstrError(f"RayIoU: {p.shape[0]} samples but {len(origins)} origin sets; "
                                "pass one [O, 3] tensor of origins per sample")
         for b in range(p.shape[0]):
-            o = _to_tensor(origins[b], "origins")
+            o = _tensor(origins[b], "origins")
             if o.dim() != 2 or o.shape[-1] != 3:
                 raise GausstrError(f"RayIoU: origins must be [O, 3] metres per sample, got "
                                    f"{list(o.shape)}")
-            lo = min(int(p[b].min()), int(g[b].min()))
-            hi = max(int(p[b].max()), int(g[b].max()))
-            if lo < 0 or hi >= NUM_CLASSES:
-                raise GausstrError(f"RayIoU: labels must lie in 0..{NUM_CLASSES - 1}, found "
-                                   f"values in [{lo}, {hi}]")
+            check_label_range(p[b], g[b], "RayIoU")
             self.num_samples += 1
             if o.shape[0] == 0:
                 continue
@@ -383,16 +374,8 @@ class RayIoU:
     def all_reduce(self) -> RayIoU:
         """Sum the counts over the ranks of the default ``torch.distributed`` group (no-op when
         it is not initialised); returns self."""
-        import torch.distributed as dist
-
-        if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
-            return self
-        dev = torch.device("cuda", torch.cuda.current_device()) \
-            if dist.get_backend() == "nccl" else torch.device("cpu")
-        buf = torch.cat([self.gt_count, self.pred_count, self.tp.reshape(-1),
-                         torch.tensor([self.num_samples, self.num_rays])]).to(dev)
-        dist.all_reduce(buf)
-        buf = buf.cpu()
+        buf = all_reduce_sum(torch.cat([self.gt_count, self.pred_count, self.tp.reshape(-1),
+                                        torch.tensor([self.num_samples, self.num_rays])]))
         K = NUM_CLASSES
         self.gt_count, self.pred_count = buf[:K].clone(), buf[K:2 * K].clone()
         self.tp = buf[2 * K:-2].reshape(len(self.thresholds), K).clone()

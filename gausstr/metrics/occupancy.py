@@ -21,13 +21,14 @@ import json
 import math
 import os
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
-from .classes import FREE, NUM_CLASSES, OCC3D_CLASSES, OTHER_FLAT, OTHERS, PAPER_COLUMNS
-from .errors import GausstrError
+from ..classes import FREE, NUM_CLASSES, OCC3D_CLASSES, OTHER_FLAT, OTHERS, PAPER_COLUMNS
+from ..distributed import all_reduce_sum
+from ..errors import GausstrError
+from .labels import check_label_range, label_pair, to_tensor
 
 __all__ = [
     "OccupancyMetric", "MASK_MODES", "SEMANTIC_CLASSES", "PEER_CLASSES", "metrics_from_confusion",
@@ -40,38 +41,6 @@ PEER_CLASSES = [c for c in SEMANTIC_CLASSES if c not in (OTHERS, OTHER_FLAT)]  #
 
 PROTOCOL_17 = "mIoU over 17 classes 0..16 (GaussTR protocol)"
 PROTOCOL_15 = "mIoU over 15 classes, without others/other_flat (SelfOcc/OccNeRF/GaussianOcc protocol)"
-
-
-def _to_tensor(x: Any, name: str, who: str = "metric", cpu: bool = True) -> torch.Tensor:
-    if isinstance(x, torch.Tensor):
-        return x.detach().cpu() if cpu else x.detach()
-    if isinstance(x, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(x))
-    raise GausstrError(f"{who}: '{name}' must be a numpy array or a torch tensor, "
-                       f"got {type(x).__name__}")
-
-
-def label_pair(pred, gt, who: str = "metric", cpu: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
-    """Check and convert a prediction / ground-truth pair of Occ3D label grids.
-
-    Args:
-        pred, gt: integer class ids 0..17, ``[B, X, Y, Z]`` or ``[X, Y, Z]``, numpy or torch.
-        who: the name errors start with; cpu: move tensors to the CPU.
-    Returns:
-        ``(pred, gt)`` as tensors of the same shape; a :class:`GausstrError` otherwise.
-    """
-    p = _to_tensor(pred, "pred", who, cpu)
-    g = _to_tensor(gt, "gt", who, cpu)
-    if p.shape != g.shape:
-        raise GausstrError(f"{who}: prediction shape {list(p.shape)} differs from ground "
-                           f"truth shape {list(g.shape)}")
-    if p.dim() not in (3, 4):
-        raise GausstrError(f"{who}: labels must be [B, X, Y, Z] or [X, Y, Z], got "
-                           f"{list(p.shape)}")
-    if p.is_floating_point() or g.is_floating_point() or p.dtype == torch.bool:
-        raise GausstrError(f"{who}: labels must be integer class ids 0..17 (got "
-                           f"{p.dtype} / {g.dtype}); take the argmax first")
-    return p, g
 
 
 def metrics_from_confusion(conf: np.ndarray | torch.Tensor) -> dict:
@@ -139,7 +108,7 @@ class OccupancyMetric:
             if m is None:
                 raise GausstrError(f"metric: mask '{self.mask}' needs '{name}' (pass it to "
                                    f"update(), or use OccupancyMetric(mask='none'))")
-            m = _to_tensor(m, name)
+            m = to_tensor(m, name)
             if m.shape != shape:
                 raise GausstrError(f"metric: '{name}' has shape {list(m.shape)}, labels have "
                                    f"{list(shape)}")
@@ -165,11 +134,7 @@ class OccupancyMetric:
         else:
             p, g = p.reshape(-1), g.reshape(-1)
         if p.numel():
-            lo = min(int(p.min()), int(g.min()))
-            hi = max(int(p.max()), int(g.max()))
-            if lo < 0 or hi >= NUM_CLASSES:
-                raise GausstrError(f"metric: labels must lie in 0..{NUM_CLASSES - 1}, found "
-                                   f"values in [{lo}, {hi}]")
+            check_label_range(p, g)
             self.confusion += torch.bincount(g * NUM_CLASSES + p, minlength=NUM_CLASSES ** 2
                                              ).view(NUM_CLASSES, NUM_CLASSES)
         self.num_samples += n
@@ -185,17 +150,8 @@ class OccupancyMetric:
     def all_reduce(self) -> OccupancyMetric:
         """Sum the counts over all ranks of the default ``torch.distributed`` group (no-op when
         it is not initialised). Every rank ends with the global counts; returns self."""
-        import torch.distributed as dist
-
-        if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
-            return self
-        backend = dist.get_backend()
-        dev = torch.device("cuda", torch.cuda.current_device()) if backend == "nccl" \
-            else torch.device("cpu")
-        buf = torch.cat([self.confusion.reshape(-1),
-                         torch.tensor([self.num_samples], dtype=torch.int64)]).to(dev)
-        dist.all_reduce(buf)
-        buf = buf.cpu()
+        buf = all_reduce_sum(torch.cat([
+            self.confusion.reshape(-1), torch.tensor([self.num_samples], dtype=torch.int64)]))
         self.confusion = buf[:-1].reshape(NUM_CLASSES, NUM_CLASSES).clone()
         self.num_samples = int(buf[-1])
         return self
@@ -277,7 +233,3 @@ def write_json(path: str | os.PathLike, results: dict) -> Path:
     os.replace(tmp, path)
     return path
 
-
-from .ray_iou import RayIoU  # noqa: E402  (RayIoU lives in gausstr.ray_iou; exported here)
-
-__all__ += ["RayIoU"]

@@ -10,9 +10,9 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from gausstr.checkpointing import load_train_state
 from gausstr.config import load_config
 from gausstr.engine import train
+from gausstr.engine.train_state import load_train_state
 from gausstr.metrics import OccupancyMetric
 from tests import test_engine as E
 from tests.test_engine import Toy, ToyData, tiny_overrides, toy_cfg, toy_collate

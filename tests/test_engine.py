@@ -10,10 +10,10 @@ import pytest
 import torch
 from torch import nn
 
-from gausstr.checkpointing import list_checkpoints, load_train_state
 from gausstr.config import load_config
 from gausstr.engine import lr_factor, train
 from gausstr.engine.train import EpochSampler
+from gausstr.engine.train_state import list_checkpoints, load_train_state
 from gausstr.errors import GausstrError
 
 

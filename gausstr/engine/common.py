@@ -8,9 +8,9 @@ from pathlib import Path
 import torch
 from torch.utils.data import Dataset
 
-from ..checkpointing import seed_everything
 from ..config import Config, config_to_dict
 from ..errors import GausstrError
+from ..seeding import seed_everything
 
 __all__ = [
     "data_api", "open_dataset", "resolve_device", "SeededDataset", "list_items", "model_config_diff", "check_index",

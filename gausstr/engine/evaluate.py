@@ -27,11 +27,11 @@ import torch
 from torch.utils.data import DataLoader
 
 from .. import distributed as D
-from ..checkpointing import derive_seed, seed_everything
 from ..classes import OCC3D_SHAPE
 from ..config import Config, load_config
 from ..errors import GausstrError
 from ..metrics import OccupancyMetric, format_table, write_json
+from ..seeding import derive_seed, seed_everything
 from .common import (
     SeededDataset,
     check_index,

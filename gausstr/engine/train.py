@@ -24,20 +24,9 @@ import torch
 from torch.utils.data import DataLoader
 
 from .. import distributed as D
-from ..checkpointing import (
-    FORMAT,
-    atomic_torch_save,
-    checkpoint_path,
-    derive_seed,
-    list_checkpoints,
-    newest_valid_checkpoint,
-    prune_checkpoints,
-    rng_state,
-    seed_everything,
-    set_rng_state,
-)
 from ..config import Config, config_from_dict, config_to_dict, save_config
 from ..errors import GausstrError
+from ..seeding import derive_seed, rng_state, seed_everything, set_rng_state
 from .common import (
     SeededDataset,
     check_index,
@@ -47,6 +36,12 @@ from .common import (
     model_config_diff,
     open_dataset,
     resolve_device,
+)
+from .train_state import (
+    checkpoint_path,
+    list_checkpoints,
+    newest_valid_checkpoint,
+    save_train_state,
 )
 
 __all__ = ["train", "cli_train", "lr_factor", "EpochSampler", "final_checkpoint_path"]
@@ -288,15 +283,13 @@ def _train(cfg, out, resume, dev, di, model, dataset, collate_fn, progress, fina
 
     def save_state(step: int) -> None:
         if di.is_main:
-            atomic_torch_save({
-                "format": FORMAT, "model": _trainable_state(model),
-                "optimizer": opt.state_dict(),
+            save_train_state(out, {
+                "model": _trainable_state(model), "optimizer": opt.state_dict(),
                 "scheduler": sched.state_dict(), "scaler": scaler.state_dict(),
                 "step": step, "epoch": step // spe, "step_in_epoch": step % spe,
                 "steps_per_epoch": spe, "global_batch": global_batch,
                 "world_size": di.world_size, "rng": rng_state(), "config": config_to_dict(cfg),
-            }, checkpoint_path(out, step))
-            prune_checkpoints(out, tc.keep_checkpoints)
+            }, keep=tc.keep_checkpoints)
         D.barrier()
 
     model.train()

@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from ..checkpointing import atomic_torch_save
+from ..atomic import atomic_torch_save
 from ..config import Config, config_from_dict, config_to_dict
 from ..errors import GausstrError
 

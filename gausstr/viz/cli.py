@@ -177,7 +177,7 @@ def cli_viz(args) -> int:
     gt = batch.occ[0] if batch.occ is not None else None
     pred = None
     if model is not None:
-        from ..checkpointing import seed_everything
+        from ..seeding import seed_everything
         from ..vocab import Vocabulary
 
         protos, prompts = _prototypes(cfg, ck_protos, ck_prompts)
@@ -359,8 +359,8 @@ def _slug(prompt: str) -> str:
 
 def cli_query(args) -> int:
     """``gausstr query``: one activation picture per ``--prompt`` into ``--out``."""
-    from ..checkpointing import seed_everything
     from ..engine.common import resolve_device
+    from ..seeding import seed_everything
     from ..vocab import load_prototypes
     from . import draw
 

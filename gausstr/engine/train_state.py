@@ -1,0 +1,99 @@
+"""Training states: the engine's resumable checkpoints (written atomically, read back
+newest-valid first).
+
+A training checkpoint (``<run>/checkpoints/step_00000123.pt``) is one ``torch.save`` dict that
+``torch.load(weights_only=True)`` can read back: model and optimizer state dicts, the lr
+scheduler's state, the step / epoch / position in the epoch, the RNG states of torch (CPU and
+CUDA), numpy and python's ``random`` as plain tensors and lists, and the config as a dict.
+It is written with :func:`gausstr.atomic.atomic_torch_save` (temporary file + rename), so a kill
+at any moment leaves either the old set of checkpoints or the new one, never a half-written file
+under the final name. RNG states come from :mod:`gausstr.seeding`. The model-only checkpoint
+used for evaluation is ``gausstr.model.checkpoint.save_checkpoint``'s format, not this one.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import warnings
+from pathlib import Path
+
+import torch
+
+from ..atomic import atomic_torch_save
+from ..errors import GausstrError
+
+__all__ = [
+    "FORMAT", "save_train_state", "checkpoint_path", "list_checkpoints", "load_train_state",
+    "newest_valid_checkpoint", "prune_checkpoints",
+]
+
+FORMAT = "gausstr-train-state-v1"
+_NAME = re.compile(r"^step_(\d{8,})\.pt$")
+
+
+def checkpoint_path(run_dir: str | os.PathLike, step: int) -> Path:
+    """``<run_dir>/checkpoints/step_<step, 8 digits>.pt``."""
+    return Path(run_dir) / "checkpoints" / f"step_{step:08d}.pt"
+
+
+def save_train_state(run_dir: str | os.PathLike, state: dict, keep: int = 0) -> Path:
+    """Write ``state`` (a dict with ``step`` and the keys :func:`load_train_state` checks; its
+    ``format`` is set here) as ``run_dir``'s checkpoint of that step, atomically, then keep only
+    the ``keep`` newest (``keep <= 0``: all). Returns its path."""
+    path = atomic_torch_save({"format": FORMAT, **state}, checkpoint_path(run_dir, state["step"]))
+    prune_checkpoints(run_dir, keep)
+    return path
+
+
+def list_checkpoints(run_dir: str | os.PathLike) -> list[tuple[int, Path]]:
+    """``(step, path)`` of the training checkpoints in ``run_dir``, newest first."""
+    d = Path(run_dir) / "checkpoints"
+    if not d.is_dir():
+        return []
+    found = []
+    for p in d.iterdir():
+        m = _NAME.match(p.name)
+        if m:
+            found.append((int(m.group(1)), p))
+    return sorted(found, reverse=True)
+
+
+def load_train_state(path: str | os.PathLike) -> dict:
+    """Load and check one training checkpoint; raises :class:`GausstrError` when it is
+    unreadable (truncated, corrupt) or not a gausstr training state."""
+    path = Path(path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated zip, bad pickle, ...
+        raise GausstrError(f"checkpoint {path} is corrupt or unreadable "
+                           f"({type(e).__name__}: {str(e).splitlines()[0][:120]})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise GausstrError(f"{path} is not a gausstr training checkpoint (expected format "
+                           f"{FORMAT}); for model checkpoints use `gausstr eval --checkpoint`")
+    for key in ("model", "optimizer", "scheduler", "step", "epoch", "step_in_epoch", "config"):
+        if key not in state:
+            raise GausstrError(f"training checkpoint {path} lacks '{key}'")
+    return state
+
+
+def newest_valid_checkpoint(run_dir: str | os.PathLike) -> tuple[Path, dict] | None:
+    """The newest training checkpoint of ``run_dir`` that loads, and its state; corrupt ones
+    are skipped with a warning. ``None`` when there is none."""
+    for _, path in list_checkpoints(run_dir):
+        try:
+            return path, load_train_state(path)
+        except GausstrError as e:
+            warnings.warn(f"skipping {e}", stacklevel=2)
+    return None
+
+
+def prune_checkpoints(run_dir: str | os.PathLike, keep: int) -> None:
+    """Delete all but the ``keep`` newest training checkpoints (``keep <= 0``: keep all)."""
+    if keep <= 0:
+        return
+    for _, path in list_checkpoints(run_dir)[keep:]:
+        try:
+            path.unlink()
+        except FileNotFoundError:
+            pass

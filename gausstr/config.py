@@ -3,7 +3,9 @@
 ``load_config("demo")`` reads ``gausstr/configs/demo.yaml`` (the repository's ``configs/``
 folder); ``load_config("path/to/run.yaml")`` reads any file. A YAML file may start from another
 with ``base: <preset or path>``. Overrides are ``"section.key=value"`` strings whose values are
-parsed as YAML (``model.num_queries=200``, ``train.lr_steps=[16]``, ``data.root=/data``).
+parsed as YAML (``model.num_queries=200``, ``train.lr_steps=[16]``, ``data.root=/data``);
+:func:`with_overrides` applies the same to a loaded config. :func:`model_config_diff` names the
+architecture keys in which two configs differ (is a checkpoint the network a config describes?).
 
 Every key is checked: an unknown key, a value of the wrong type or a missing file raises
 :class:`gausstr.errors.ConfigError` naming the key or the path.
@@ -24,8 +26,8 @@ from .errors import ConfigError
 
 __all__ = [
     "Config", "ModelConfig", "RenderConfig", "VocabConfig", "DataConfig", "TrainConfig",
-    "EvalConfig", "load_config", "config_from_dict", "config_to_dict", "save_config",
-    "preset_names", "PRESET_DIR",
+    "EvalConfig", "load_config", "with_overrides", "model_config_diff", "config_from_dict",
+    "config_to_dict", "save_config", "preset_names", "PRESET_DIR",
 ]
 
 PRESET_DIR = Path(__file__).resolve().parent / "configs"
@@ -308,37 +310,101 @@ def config_to_dict(cfg: Config) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def _apply_override(data: dict, item: str) -> None:
+def _parse_override(item: str) -> tuple[str, Any]:
+    """``"a.b=value"`` -> ``("a.b", value parsed as YAML)``."""
     if "=" not in item:
         raise ConfigError(f"override '{item}' must look like section.key=value")
     key, raw = item.split("=", 1)
-    key = key.strip()
     try:
         value = yaml.safe_load(raw) if raw.strip() != "" else ""
     except yaml.YAMLError:
         value = raw
+    return key.strip(), value
+
+
+def _key_fields(key: str, item: str) -> list[tuple[str, Any]]:
+    """``[(field name, field type), ...]`` along the dotted ``key`` from :class:`Config` (the
+    last one a value, the others sections); a :class:`ConfigError` naming the key otherwise."""
     parts = key.split(".")
     if not all(parts):
         raise ConfigError(f"override '{item}': bad key '{key}'")
-    node = data
+    fields = []
     cls: Any = Config
     for i, p in enumerate(parts):
-        names = {f.name: f for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else {}
+        names = {f.name for f in dataclasses.fields(cls)}
         if p not in names:
             raise ConfigError(f"unknown config key '{key}' (no '{p}' in "
                               f"'{'.'.join(parts[:i]) or 'config'}'; known: "
                               f"{', '.join(sorted(names)) or 'none'})")
         tp = typing.get_type_hints(cls)[p]
-        if i == len(parts) - 1:
-            if dataclasses.is_dataclass(tp):
-                raise ConfigError(f"override '{key}' names a whole section; set its keys instead")
-            node[p] = value
+        if i == len(parts) - 1 and dataclasses.is_dataclass(tp):
+            raise ConfigError(f"override '{key}' names a whole section; set its keys instead")
+        if i < len(parts) - 1 and not dataclasses.is_dataclass(tp):
+            raise ConfigError(f"unknown config key '{key}' ('{'.'.join(parts[:i + 1])}' is "
+                              "not a section)")
+        fields.append((p, tp))
+        cls = tp
+    return fields
+
+
+def _apply_override(data: dict, item: str) -> None:
+    key, value = _parse_override(item)
+    *sections, (name, _) = _key_fields(key, item)
+    node = data
+    for section, _ in sections:
+        node = node.setdefault(section, {})
+    node[name] = value
+
+
+def _replace(node: Any, names: list[str], value: Any) -> Any:
+    first, rest = names[0], names[1:]
+    return dataclasses.replace(node, **{first: _replace(getattr(node, first), rest, value)
+                                        if rest else value})
+
+
+def with_overrides(cfg: Config, *overrides: str | tuple[str, Any]) -> Config:
+    """A copy of ``cfg`` with ``overrides`` applied (``cfg`` itself is left as it is).
+
+    Each override is a ``"section.key=value"`` string as for :func:`load_config` (the value
+    parsed as YAML), or a ``("section.key", value)`` pair whose value is used as given (a path,
+    say, that YAML would read otherwise). Values are checked like a config file's: an unknown key
+    or a wrong type raises :class:`ConfigError` naming the key.
+    ``with_overrides(cfg, ("data.index", "data/other"))`` is ``cfg`` on another dataset."""
+    for item in overrides:
+        key, value = item if isinstance(item, tuple) else _parse_override(item)
+        fields = _key_fields(key, f"{key}={value}")
+        value = _check_type(value, fields[-1][1], key)
+        cfg = _replace(cfg, [name for name, _ in fields], value)
+    return cfg
+
+
+# model keys that may differ between a checkpoint and the config used to run it
+_MODEL_KEYS_FREE = {"render", "dropout", "vit.checkpoint"}
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
         else:
-            if not dataclasses.is_dataclass(tp):
-                raise ConfigError(f"unknown config key '{key}' ('{'.'.join(parts[:i + 1])}' is "
-                                  "not a section)")
-            node = node.setdefault(p, {})
-            cls = tp
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def model_config_diff(a: Config, b: Config) -> list[str]:
+    """``"model.key: a vs b"`` for every architecture key of ``model`` that differs between
+    two configs (render settings, dropout and the backbone's file path excluded): empty when a
+    checkpoint trained with ``a`` is the network ``b`` describes."""
+    fa = _flatten(config_to_dict(a)["model"])
+    fb = _flatten(config_to_dict(b)["model"])
+    diffs = []
+    for k in sorted(set(fa) | set(fb)):
+        if k.split(".")[0] in _MODEL_KEYS_FREE or k in _MODEL_KEYS_FREE:
+            continue
+        if fa.get(k) != fb.get(k):
+            diffs.append(f"model.{k}: {fa.get(k)!r} vs {fb.get(k)!r}")
+    return diffs
 
 
 def load_config(name_or_path: str | Path = "demo", overrides: typing.Iterable[str] = ()) -> Config:

@@ -16,7 +16,8 @@ Pipeline of :func:`predict_occupancy` (REFERENCE.md, "Open-vocabulary inference"
 
 Text prototype files (agreed format): a ``.pt`` holding ``{"prototypes": float32 [K, C],
 "prompts": list[str], "model": str}`` (``torch.load(weights_only=True)``), or a bare ``[K, C]``
-tensor in a ``.pt`` / ``.npy`` (then the prompts are given separately).
+tensor in a ``.pt`` / ``.npy`` (then the prompts are given separately). Which prototypes a run
+uses (its config's file, a checkpoint's, the dataset's) is decided by :func:`resolve_prototypes`.
 
 User prompt groups: YAML (:meth:`Vocabulary.from_yaml`) -- a list of ``{label: <Occ3D label
 int or name>, prompts: [...]}`` (optionally under a top-level ``groups:`` key) -- or strings
@@ -37,9 +38,9 @@ from .classes import DEFAULT_GROUP_LABELS, DEFAULT_GROUPS, FREE, OCC3D_CLASSES
 from .errors import GausstrError
 
 __all__ = [
-    "Vocabulary", "load_prototypes", "save_prototypes", "prompt_probabilities",
-    "denoise_prompts", "merge_groups", "labels_from_probabilities", "predict_occupancy",
-    "prompt_activations", "parse_label",
+    "Vocabulary", "load_prototypes", "save_prototypes", "resolve_prototypes",
+    "prompt_probabilities", "denoise_prompts", "merge_groups", "labels_from_probabilities",
+    "predict_occupancy", "prompt_activations", "parse_label",
 ]
 
 _LABEL_ALIASES = {"sky": FREE, "empty": FREE, "person": 7, "road": 11, "cone": 8}
@@ -292,6 +293,50 @@ def save_prototypes(path: str | os.PathLike, prototypes: Tensor, prompts: Sequen
     else:
         torch.save({"prototypes": t, "prompts": prompts, "model": str(model)}, tmp)
     os.replace(tmp, p)
+
+
+def resolve_prototypes(cfg=None, checkpoint: tuple | None = None, checkpoint_cfg=None
+                       ) -> tuple[Tensor | None, list[str] | None, str | None]:
+    """The text prototypes a run uses: the package's one precedence rule, first found wins.
+
+    1. the run config's file ``cfg.vocab.prototypes``, when that key is set (a missing file is
+       an error, never a silent fallback);
+    2. the prototypes a model checkpoint carries, ``checkpoint = (prototypes, prompts)``;
+    3. for a training state, which carries none: those of its own config ``checkpoint_cfg``
+       (its ``vocab.prototypes``, else its dataset's ``prototypes.pt``);
+    4. the run dataset's ``<cfg.data.index>/prototypes.pt``, when it exists.
+
+    Args:
+        cfg: the run's :class:`gausstr.config.Config` (None: rules 1 and 4 do not apply).
+        checkpoint: ``(prototypes [K, C] | None, prompts | None)`` of a checkpoint, or None.
+        checkpoint_cfg: the config of that checkpoint.
+    Returns:
+        ``(prototypes [K, C] float32, prompts | None, source)``, source being the file read or
+        ``"checkpoint"``; ``(None, None, None)`` when no rule finds any.
+    """
+    if cfg is not None and cfg.vocab.prototypes:
+        return _prototypes_file(Path(cfg.vocab.prototypes), configured=True)
+    if checkpoint is not None and checkpoint[0] is not None:
+        protos, prompts = checkpoint
+        return torch.as_tensor(protos, dtype=torch.float32), prompts, "checkpoint"
+    if checkpoint_cfg is not None:
+        found = resolve_prototypes(checkpoint_cfg)
+        if found[0] is not None:
+            return found
+    if cfg is not None:
+        return _prototypes_file(Path(cfg.data.index) / "prototypes.pt", configured=False)
+    return None, None, None
+
+
+def _prototypes_file(path: Path, configured: bool):
+    if not path.is_file():
+        if configured:
+            raise GausstrError(f"text prototypes '{path}' not found (config vocab.prototypes); "
+                               "make them with `gausstr prepare text` or leave the key empty "
+                               "to use the dataset's prototypes.pt")
+        return None, None, None
+    protos, prompts = load_prototypes(path)
+    return protos, prompts, str(path)
 
 
 # ------------------------------------------------------------------------------ decision steps

@@ -11,8 +11,9 @@ Image augmentation (REFERENCE.md): resize by ``cfg.data.resize`` (PIL bilinear, 
 (horizontally centred; a uniformly random horizontal offset when ``train`` and
 ``cfg.data.random_crop``), then an optional horizontal flip (``train`` and ``cfg.data.flip``,
 probability 0.5). Each view draws its own crop offset and flip from torch's global RNG (seeded
-per worker by the DataLoader, see :func:`build_dataloader`). The map is recorded as
-``img_aug_mat`` (4x4; ``uv_aug = A[:2, :2] @ uv + A[:2, 3]``, pixel centres at +0.5).
+per item or per worker by the DataLoader, see :func:`gausstr.data.build_dataloader`).
+The map is recorded as ``img_aug_mat`` (4x4; ``uv_aug = A[:2, :2] @ uv + A[:2, 3]``, pixel
+centres at +0.5).
 
 * depth (and ``seg``) maps are resampled with *nearest* neighbour through the same map
   (values are never blended across depth edges; pixels outside the original image get 0); a
@@ -47,7 +48,7 @@ from ..errors import GausstrError
 from .batch import Batch
 from .index import load_index, read_index_meta, resolve
 
-__all__ = ["OccDataset", "collate", "build_dataloader", "augmentation_matrix"]
+__all__ = ["OccDataset", "collate", "augmentation_matrix"]
 
 
 def augmentation_matrix(orig_size: tuple[int, int], resize: float, out_size: tuple[int, int],
@@ -419,42 +420,3 @@ def collate(items: list[dict]) -> Batch:
                  occ=stack("occ"), mask_camera=stack("mask_camera"),
                  mask_lidar=stack("mask_lidar"), tokens=[it["token"] for it in items],
                  meta=[it["meta"] for it in items])
-
-
-def _worker_init(worker_id: int) -> None:
-    seed = torch.initial_seed() % 2**32  # differs per worker and epoch, derived from the loader
-    np.random.seed(seed)
-    import random
-    random.seed(seed)
-
-
-def build_dataloader(cfg, split: str, train: bool, distributed: bool = False,
-                     batch_size: int | None = None, **dataset_kw):
-    """DataLoader of :class:`OccDataset` batches (:class:`Batch` via :func:`collate`).
-
-    Training shuffles (seeded by ``cfg.seed``); evaluation keeps the index order. With
-    ``distributed`` a :class:`torch.utils.data.DistributedSampler` (seed ``cfg.seed``) splits
-    the samples over the processes; call ``loader.sampler.set_epoch(epoch)`` every epoch. The
-    random augmentation draws from torch's RNG, which the DataLoader seeds per worker from its
-    own generator (seeded by ``cfg.seed``), so runs are reproducible for a fixed worker count.
-    Batch size: ``batch_size`` or ``cfg.data.batch_size`` (training) / ``cfg.eval.batch_size``.
-    """
-    ds = OccDataset(cfg, split, train, **dataset_kw)
-    bs = batch_size or (cfg.data.batch_size if train else cfg.eval.batch_size)
-    sampler = None
-    if distributed:
-        import torch.distributed as dist
-
-        if not (dist.is_available() and dist.is_initialized()):
-            raise GausstrError("build_dataloader(distributed=True) needs an initialised "
-                               "torch.distributed process group (launch with torchrun)")
-        sampler = torch.utils.data.DistributedSampler(ds, shuffle=train, seed=cfg.seed)
-    gen = torch.Generator()
-    gen.manual_seed(int(cfg.seed) + (0 if train else 1))
-    workers = int(cfg.data.num_workers)
-    return torch.utils.data.DataLoader(
-        ds, batch_size=bs, shuffle=(train and sampler is None), sampler=sampler,
-        num_workers=workers, collate_fn=collate, worker_init_fn=_worker_init,
-        generator=gen, drop_last=False, persistent_workers=False)
-
-

@@ -520,12 +520,11 @@ def to_official(source, out=None, prototypes: Tensor | None = None, prompts=None
     if isinstance(source, (str, os.PathLike)):
         model, cfg, protos, prm = load_checkpoint(source)
         inc = bool(read_checkpoint(source).get("includes_backbone", True))
-        prototypes = protos if prototypes is None else prototypes
-        prompts = prm if prompts is None else prompts
-        if prototypes is None:  # an engine training state: its config's / dataset's
-            from .engine.common import find_prototypes
+        if prototypes is None:  # the checkpoint's own (a training state: its config's)
+            from .vocab import resolve_prototypes
 
-            prototypes, prompts, _ = find_prototypes(cfg)
+            prototypes, prm, _ = resolve_prototypes(checkpoint=(protos, prm), checkpoint_cfg=cfg)
+        prompts = prm if prompts is None else prompts
     else:
         model, cfg, inc = source, source.cfg, True
     if prototypes is None:

@@ -16,13 +16,12 @@ Re-running with the same ``--out`` reuses the data and resumes training.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
 
-from .config import Config, load_config, save_config
+from .config import Config, load_config, save_config, with_overrides
 from .errors import GausstrError
 
 __all__ = ["run_demo", "cli_demo", "DEMO_DATA", "QUICK_DATA"]
@@ -87,7 +86,7 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
                                        patch=cfg.model.patch_size, seed=cfg.seed)))
         tmp.replace(data_dir / "demo_data.json")
     timings["data_s"] = time.perf_counter() - t0
-    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, index=str(data_dir)))
+    cfg = with_overrides(cfg, ("data.index", str(data_dir)))
     save_config(cfg, out / "config.yaml")
 
     # 2. train ----------------------------------------------------------------------------

@@ -380,11 +380,12 @@ def test_unproject_baseline_against_a_brute_force_lift(plane_world):
     import numpy as np
 
     from gausstr.baselines import unproject_baseline, vocab_prototypes
-    from gausstr.engine.common import data_api, find_prototypes, open_dataset
+    from gausstr.data import collate, open_dataset
+    from gausstr.vocab import resolve_prototypes
 
     cfg = load_config("demo", tiny_overrides(plane_world))
-    b = data_api()[1]([open_dataset(cfg, "val", False)[0]])
-    P, prompts, _ = find_prototypes(cfg)
+    b = collate([open_dataset(cfg, "val", False)[0]])
+    P, prompts, _ = resolve_prototypes(cfg)
     P, labels = vocab_prototypes(P, prompts, cfg)
     got = unproject_baseline(b, P, labels)[0].numpy()
     # reference: float64, per view: nearest prompt of the bilinearly upsampled cosine scores,

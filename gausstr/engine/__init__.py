@@ -10,6 +10,11 @@ Plain functions (for scripts and ``gausstr demo``):
 - ``load_model(path, cfg=None) -> (model, cfg, prototypes, prompts)``.
 
 CLI handlers: ``cli_train``, ``cli_eval``, ``cli_predict``.
+
+Modules: ``train`` (the training run, as named steps: resume point, optimiser, one training
+step, logging, saving state), ``evaluate`` (a checkpoint, baseline or saved predictions over a
+split), ``train_state`` (the resumable training checkpoints). Processes and devices:
+``gausstr.distributed``; seeds: ``gausstr.seeding``; data loaders: ``gausstr.data``.
 """
 
 from .evaluate import (

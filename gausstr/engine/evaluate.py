@@ -24,25 +24,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
 
 from .. import distributed as D
 from ..classes import OCC3D_SHAPE
-from ..config import Config, load_config
+from ..config import Config, load_config, model_config_diff, with_overrides
+from ..data import build_dataloader, open_dataset
 from ..errors import GausstrError
 from ..metrics import OccupancyMetric, format_table, write_json
 from ..seeding import derive_seed, seed_everything
-from .common import (
-    SeededDataset,
-    check_index,
-    data_api,
-    find_prototypes,
-    list_items,
-    model_config_diff,
-    open_dataset,
-    replace_section,
-    resolve_device,
-)
+from ..vocab import Vocabulary, resolve_prototypes
 
 __all__ = [
     "evaluate", "predict", "score_predictions", "load_model", "save_prediction", "cli_eval",
@@ -75,8 +65,8 @@ def load_model(path: str | os.PathLike, cfg: Config | None = None,
         raise GausstrError(f"checkpoint '{path}' cannot be loaded as a gausstr model "
                            f"({type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''})"
                            ) from None
-    if protos is None:  # a training state: the prototypes of its config / dataset
-        protos, prompts, _ = find_prototypes(ckpt_cfg)
+    # a model checkpoint's own prototypes; a training state's: those of its config / dataset
+    protos, prompts, _ = resolve_prototypes(checkpoint=(protos, prompts), checkpoint_cfg=ckpt_cfg)
     if cfg is not None:
         diff = model_config_diff(ckpt_cfg, cfg)
         if diff:
@@ -124,10 +114,20 @@ def _load_npz(path: Path, keys: tuple[str, ...], what: str) -> dict:
 # running a method over a split
 
 
-def _eval_cfg(cfg: Config, index: str | None) -> Config:
-    if index is not None:
-        cfg = replace_section(cfg, "data", index=str(index))
-    return cfg
+def _with_index(cfg: Config, index: str | os.PathLike | None) -> Config:
+    """``cfg`` on the sample index ``index`` (None: its own ``data.index``)."""
+    return with_overrides(cfg, ("data.index", str(index))) if index is not None else cfg
+
+
+def _checkpoint_method(checkpoint, cfg: Config | None, index, dev: torch.device):
+    """``(run config, method)`` of a checkpoint: the config is ``cfg`` (default: the
+    checkpoint's own) on ``index``; the method is the model on ``dev`` predicting Occ3D labels
+    ``[B, 200, 200, 16]`` with the text prototypes :func:`gausstr.vocab.resolve_prototypes`
+    picks."""
+    model, ckpt_cfg, protos, prompts = load_model(checkpoint, cfg)
+    cfg = _with_index(cfg or ckpt_cfg, index)
+    protos, prompts, _ = resolve_prototypes(cfg, checkpoint=(protos, prompts))
+    return cfg, _model_method(model, protos, prompts, cfg, dev)
 
 
 def _run_split(cfg: Config, split: str, method, dev: torch.device, metric: OccupancyMetric | None,
@@ -136,16 +136,13 @@ def _run_split(cfg: Config, split: str, method, dev: torch.device, metric: Occup
     """Run ``method(batch) -> [B, X, Y, Z]`` over this rank's share of ``split``; returns the
     number of frames done by this rank. ``ray_metric`` (a ``RayIoU``) is updated too, with the
     origins ``ray_origins[token]``."""
-    check_index(cfg)
     ds = open_dataset(cfg, split, train=False, require_occ=need_gt)
-    collate = data_api()[1]
     di = D.info()
     mine = list(range(di.rank, len(ds), di.world_size))
     bs = max(1, cfg.eval.batch_size)
     batches = [[(i, derive_seed(cfg.seed, 4, i)) for i in mine[j:j + bs]]
                for j in range(0, len(mine), bs)]
-    loader = DataLoader(SeededDataset(ds), batch_sampler=batches, collate_fn=list_items,
-                        num_workers=cfg.data.num_workers)
+    loader = build_dataloader(cfg, dataset=ds, batches=batches)
     from tqdm import tqdm
 
     done = 0
@@ -153,8 +150,7 @@ def _run_split(cfg: Config, split: str, method, dev: torch.device, metric: Occup
                disable=not (progress and di.is_main))
     try:
         with torch.no_grad():
-            for keys, items in zip(batches, loader):
-                batch = collate(items)
+            for keys, batch in zip(batches, loader):
                 if need_gt and batch.occ is None:
                     raise GausstrError(f"split '{split}' of {cfg.data.index} has no Occ3D ground "
                                        "truth; use `gausstr predict` to only write predictions")
@@ -169,8 +165,8 @@ def _run_split(cfg: Config, split: str, method, dev: torch.device, metric: Occup
                 if save_pred is not None:
                     for t, s in zip(batch.tokens, sem):
                         save_prediction(save_pred, t, s)
-                done += len(items)
-                bar.update(len(items) * di.world_size)
+                done += batch.batch_size
+                bar.update(batch.batch_size * di.world_size)
     except KeyboardInterrupt:
         kept = (f"; the {done} predictions in {save_pred} are complete files"
                 if save_pred is not None and done else "")
@@ -186,8 +182,6 @@ def _model_method(model, protos, prompts, cfg, dev):
         raise GausstrError("no text prototypes: the checkpoint has none, vocab.prototypes is "
                            f"empty and {cfg.data.index}/prototypes.pt does not exist; give "
                            "--set vocab.prototypes=FILE")
-    from ..vocab import Vocabulary
-
     vocab = Vocabulary.from_config(cfg.vocab)
     protos = vocab.select(torch.as_tensor(protos, dtype=torch.float32), prompts).to(dev)
     model.to(dev)
@@ -204,7 +198,7 @@ def _baseline_method(name, cfg, dev):
     if name == "free":
         return lambda batch: free_baseline(batch)
     if name == "unproject":
-        protos, prompts, _ = find_prototypes(cfg)
+        protos, prompts, _ = resolve_prototypes(cfg)
         if protos is None:
             raise GausstrError("the 'unproject' baseline needs text prototypes: set "
                                f"vocab.prototypes or put prototypes.pt in {cfg.data.index}")
@@ -241,7 +235,7 @@ def evaluate(cfg: Config | None = None, checkpoint: str | os.PathLike | None = N
     if sum(chosen) != 1:
         raise GausstrError("evaluate: give exactly one of --checkpoint, --baseline or --pred-dir")
     if pred_dir is not None:
-        c = _eval_cfg(cfg, index) if cfg is not None else None
+        c = _with_index(cfg, index) if cfg is not None else None
         res = score_predictions(pred_dir, gt_root=gt_root,
                                 index=index or (c.data.index if c is not None and
                                                 gt_root is None else None),
@@ -252,21 +246,13 @@ def evaluate(cfg: Config | None = None, checkpoint: str | os.PathLike | None = N
             write_json(out, res)
         return res
 
-    dev = resolve_device(device, cfg)
-    was_init = torch.distributed.is_available() and torch.distributed.is_initialized()
-    D.setup(dev)
-    try:
+    dev = D.resolve_device(device, cfg)
+    with D.session(dev):
         if checkpoint is not None:
-            model, ckpt_cfg, protos, prompts = load_model(checkpoint, cfg)
-            cfg = _eval_cfg(cfg or ckpt_cfg, index)
-            if cfg.vocab.prototypes or protos is None:
-                p2, pr2, _ = find_prototypes(cfg)
-                if p2 is not None:
-                    protos, prompts = p2, pr2
-            method = _model_method(model, protos, prompts, cfg, dev)
+            cfg, method = _checkpoint_method(checkpoint, cfg, index, dev)
             name = f"GaussTR ({Path(checkpoint).name})"
         else:
-            cfg = _eval_cfg(cfg or load_config("demo"), index)
+            cfg = _with_index(cfg or load_config("demo"), index)
             method = _baseline_method(baseline, cfg, dev)
             name = f"baseline: {baseline}"
         split = split or cfg.data.val_split
@@ -275,8 +261,7 @@ def evaluate(cfg: Config | None = None, checkpoint: str | os.PathLike | None = N
         _run_split(cfg, split, method, dev, metric,
                    str(save_pred) if save_pred is not None else None, progress,
                    f"eval {name}", need_gt=True, ray_metric=ray, ray_origins=origins)
-        metric.all_reduce()
-        res = metric.compute()
+        res = metric.all_reduce().compute()
         if ray is not None:
             _add_ray(res, ray.all_reduce())
         res.update(method=name, split=split, index=str(cfg.data.index),
@@ -285,9 +270,6 @@ def evaluate(cfg: Config | None = None, checkpoint: str | os.PathLike | None = N
             write_json(out, res)
         D.barrier()
         return res
-    finally:
-        if not was_init:
-            D.cleanup()
 
 
 def predict(checkpoint: str | os.PathLike, index: str | os.PathLike, split: str = "val",
@@ -296,17 +278,9 @@ def predict(checkpoint: str | os.PathLike, index: str | os.PathLike, split: str 
     """Write ``<out>/<token>.npz`` (``semantics`` uint8 ``[200, 200, 16]``) for every frame of
     ``split`` in the sample index ``index`` (ground truth not needed), then
     ``<out>/predictions.json`` listing them. Returns ``out``."""
-    dev = resolve_device(device, cfg)
-    was_init = torch.distributed.is_available() and torch.distributed.is_initialized()
-    D.setup(dev)
-    try:
-        model, ckpt_cfg, protos, prompts = load_model(checkpoint, cfg)
-        cfg = _eval_cfg(cfg or ckpt_cfg, str(index))
-        if cfg.vocab.prototypes or protos is None:
-            p2, pr2, _ = find_prototypes(cfg)
-            if p2 is not None:
-                protos, prompts = p2, pr2
-        method = _model_method(model, protos, prompts, cfg, dev)
+    dev = D.resolve_device(device, cfg)
+    with D.session(dev):
+        cfg, method = _checkpoint_method(checkpoint, cfg, index, dev)
         out = Path(out)
         _run_split(cfg, split, method, dev, None, str(out), progress, "predict",
                    need_gt=False)
@@ -318,9 +292,6 @@ def predict(checkpoint: str | os.PathLike, index: str | os.PathLike, split: str 
                                        "split": split, "tokens": tokens}, indent=1))
             os.replace(tmp, out / "predictions.json")
         return out
-    finally:
-        if not was_init:
-            D.cleanup()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -404,7 +375,7 @@ def score_predictions(pred_dir: str | os.PathLike, gt_root: str | os.PathLike | 
         from ..metrics.ray_iou import RayIoU, split_ray_origins
 
         origins = split_ray_origins(samples)
-        ray = RayIoU(device=resolve_device(device, None))
+        ray = RayIoU(device=D.resolve_device(device, None))
     from tqdm import tqdm
 
     try:

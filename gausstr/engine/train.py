@@ -18,25 +18,17 @@ import os
 import sys
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from torch.utils.data import DataLoader
 
 from .. import distributed as D
-from ..config import Config, config_from_dict, config_to_dict, save_config
+from ..config import Config, config_from_dict, config_to_dict, model_config_diff, save_config
+from ..data import build_dataloader, collate, open_dataset
 from ..errors import GausstrError
 from ..seeding import derive_seed, rng_state, seed_everything, set_rng_state
-from .common import (
-    SeededDataset,
-    check_index,
-    data_api,
-    find_prototypes,
-    list_items,
-    model_config_diff,
-    open_dataset,
-    resolve_device,
-)
+from ..vocab import resolve_prototypes
 from .train_state import (
     checkpoint_path,
     list_checkpoints,
@@ -52,6 +44,357 @@ FINAL_NAME = "model.pt"
 def final_checkpoint_path(run_dir: str | os.PathLike) -> Path:
     """Where :func:`train` writes the model-only checkpoint for evaluation."""
     return Path(run_dir) / FINAL_NAME
+
+
+# ---------------------------------------------------------------------------------------------
+# the run
+
+
+def train(cfg: Config, out_dir: str | os.PathLike | None = None, resume: bool = False,
+          device: str | None = None, *, model: torch.nn.Module | None = None, dataset=None,
+          collate_fn=None, progress: bool = True, final_checkpoint: bool = True) -> Path:
+    """Train ``cfg`` into the run directory ``out_dir`` (default ``runs/<cfg.name>``).
+
+    Writes ``config.yaml``, ``log.jsonl`` (one JSON record per logged step: step, epoch, lr,
+    losses, grad norm, it/s), ``tb/`` (TensorBoard, when installed), ``checkpoints/step_N.pt``
+    (full training state, atomically, every ``train.checkpoint_interval`` steps and at each
+    epoch end) and finally ``model.pt`` (model-only, ``gausstr.model.checkpoint`` format, with
+    the text prototypes). ``resume=True`` continues from the newest readable checkpoint.
+    Under ``torchrun`` each process trains its share with DDP; rank 0 writes the files.
+
+    ``model`` / ``dataset`` / ``collate_fn`` replace ``build_model(cfg)`` /
+    ``OccDataset(cfg, train_split)`` / ``gausstr.data.collate`` (tests, custom data).
+    Returns the path of the final model checkpoint (``final_checkpoint=False``: no ``model.pt``
+    is written and the last training checkpoint's path is returned).
+    """
+    out = Path(out_dir) if out_dir is not None else Path("runs") / cfg.name
+    tc = cfg.train
+    dev = D.resolve_device(device, cfg)
+    with D.session(dev) as di:
+        _check_batch_settings(cfg)
+        if dataset is None:
+            dataset = open_dataset(cfg, cfg.data.train_split, train=True)
+        collate_fn = collate_fn or collate
+        plan = _plan(cfg, len(dataset), di.world_size)
+        state, state_path = _resume_point(out, resume, cfg, plan, di.is_main)
+
+        seed_everything(cfg.seed)
+        if model is None:
+            from ..model import build_model
+
+            model = build_model(cfg)
+        model.to(dev)
+        opt = _Optimiser.build(model, tc, plan.steps_per_epoch, dev)
+        start = _restore(state, state_path, model, opt) if state is not None else 0
+        net = model
+        if di.distributed:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            net = DDP(model, device_ids=[dev.index] if dev.type == "cuda" else None)
+
+        log = _RunLog(out, cfg, start, plan.total, state_path, di.is_main, progress)
+        fb = tc.forward_batch or cfg.data.batch_size
+        model.train()
+        step = start
+        try:
+            while step < plan.total:  # one pass per epoch (a resumed one from its middle)
+                epoch, first = divmod(step, plan.steps_per_epoch)
+                stop = min(plan.steps_per_epoch, first + (plan.total - step))
+                sampler = EpochSampler(plan.frames, epoch, cfg.seed, di.rank, di.world_size,
+                                       cfg.data.batch_size, tc.accumulate, first, stop)
+                items = iter(build_dataloader(cfg, dataset=dataset, batches=sampler,
+                                              collate_fn=list))  # collated per forward pass
+                for s in range(first, stop):
+                    passes = _forward_passes(items, sampler, s, fb, cfg.seed)
+                    losses, grad_norm, lr = _train_step(net, opt, passes, collate_fn, dev,
+                                                        plan.per_rank, di.distributed)
+                    step += 1
+                    _check_finite(losses, step, opt)
+                    log.step(step, epoch, losses, grad_norm, lr,
+                             record=step % max(1, tc.log_interval) == 0 or step == plan.total
+                             or step == start + 1)
+                    if (step % max(1, tc.checkpoint_interval) == 0 or s + 1 == plan.steps_per_epoch
+                            or step == plan.total):
+                        _save_state(out, step, model, opt, plan, cfg, di)
+                del items
+        finally:
+            log.close()
+
+        if not final_checkpoint:
+            return checkpoint_path(out, step)
+        final = final_checkpoint_path(out)
+        if di.is_main:
+            _save_final(final, model, cfg, step)
+        D.barrier()
+        return final
+
+
+# ---------------------------------------------------------------------------------------------
+# the steps of a run, in order
+
+
+def _check_batch_settings(cfg: Config) -> None:
+    if cfg.train.accumulate < 1 or cfg.data.batch_size < 1 or cfg.train.forward_batch < 0:
+        raise GausstrError("train.accumulate and data.batch_size must be >= 1 and "
+                           "train.forward_batch >= 0")
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """How the training split divides into optimizer steps."""
+
+    frames: int  # in the training split
+    per_rank: int  # frames per process and step: data.batch_size x train.accumulate
+    global_batch: int  # frames per step over all processes
+    steps_per_epoch: int  # the incomplete tail of an epoch is dropped
+    total: int  # steps of the run: train.epochs x steps_per_epoch, at most train.max_iters
+
+
+def _plan(cfg: Config, frames: int, world_size: int) -> _Plan:
+    tc = cfg.train
+    per_rank = cfg.data.batch_size * tc.accumulate
+    global_batch = world_size * per_rank
+    spe = frames // global_batch
+    if spe == 0:
+        raise GausstrError(f"the training split has {frames} frames, fewer than one global "
+                           f"batch of {global_batch} (processes x data.batch_size x "
+                           "train.accumulate); use more data or a smaller batch")
+    total = tc.epochs * spe
+    if tc.max_iters > 0:
+        total = min(total, tc.max_iters)
+    return _Plan(frames, per_rank, global_batch, spe, total)
+
+
+def _resume_point(run_dir: Path, resume: bool, cfg: Config, plan: _Plan, is_main: bool
+                  ) -> tuple[dict | None, Path | None]:
+    """``(training state, its path)`` to continue from -- with ``resume`` the newest readable
+    one in ``run_dir`` -- or ``(None, None)`` to start afresh. Refuses a fresh run into a used
+    directory and a state that does not fit this launch."""
+    existing = list_checkpoints(run_dir)
+    if not resume:
+        if existing or final_checkpoint_path(run_dir).exists():
+            raise GausstrError(f"run directory {run_dir} already holds a run; pass --resume to "
+                               "continue it or choose another --out")
+        return None, None
+    found = newest_valid_checkpoint(run_dir)
+    if found is None:
+        if is_main and existing:
+            print(f"gausstr train: no readable checkpoint in {run_dir}; starting from scratch",
+                  file=sys.stderr)
+        return None, None
+    path, state = found
+    _check_resume_compat(cfg, state, path, plan)
+    return state, path
+
+
+def _check_resume_compat(cfg: Config, state: dict, path: Path, plan: _Plan) -> None:
+    try:
+        saved = config_from_dict(state["config"])
+    except GausstrError as e:
+        raise GausstrError(f"checkpoint {path} holds an unreadable config ({e})") from None
+    diff = model_config_diff(saved, cfg)
+    if diff:
+        raise GausstrError(f"cannot resume: {path} was trained with config '{saved.name}', "
+                           f"whose model differs from '{cfg.name}' ({'; '.join(diff[:3])}); "
+                           "resume with the same config or choose a new --out")
+    if int(state.get("global_batch", plan.global_batch)) != plan.global_batch:
+        raise GausstrError(f"cannot resume: {path} used a global batch of "
+                           f"{state['global_batch']} frames, this launch has {plan.global_batch} "
+                           "(processes x data.batch_size x train.accumulate); keep it equal")
+    if int(state.get("steps_per_epoch", plan.steps_per_epoch)) != plan.steps_per_epoch:
+        raise GausstrError(f"cannot resume: {path} had {state['steps_per_epoch']} steps per "
+                           f"epoch, the data now gives {plan.steps_per_epoch}; use the same "
+                           "dataset and batch")
+
+
+@dataclass
+class _Optimiser:
+    """AdamW over the trainable parameters, its lr schedule (:func:`lr_factor` per step) and
+    the mixed-precision loss scaler (active for float16 only)."""
+
+    params: list
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    scaler: torch.amp.GradScaler
+    amp_dtype: torch.dtype | None  # autocast dtype; None: full precision
+    grad_clip: float  # max gradient norm; <= 0: no clipping
+
+    @classmethod
+    def build(cls, model, tc, steps_per_epoch: int, dev: torch.device) -> _Optimiser:
+        params = [p for p in model.parameters() if p.requires_grad]
+        opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, tc, steps_per_epoch))
+        amp_dtype = _amp_dtype(dev, tc.amp)
+        scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
+        return cls(params, opt, sched, scaler, amp_dtype, tc.grad_clip)
+
+    def state_dict(self) -> dict:
+        return {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                "scaler": self.scaler.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        if state.get("scaler"):
+            self.scaler.load_state_dict(state["scaler"])
+
+
+def _restore(state: dict, path: Path, model, opt: _Optimiser) -> int:
+    """Load a training state into ``model`` / ``opt`` and the RNGs; returns its step."""
+    _load_trainable(model, state["model"], path)
+    opt.load_state_dict(state)
+    if "rng" in state:
+        set_rng_state(state["rng"])
+    return int(state["step"])
+
+
+def _forward_passes(items, sampler: EpochSampler, step_in_epoch: int, forward_batch: int,
+                    seed: int) -> list[tuple[list, int]]:
+    """This process's frames of one optimizer step, drawn from the loader iterator ``items``
+    (``train.accumulate`` batches), cut into forward passes of ``forward_batch`` frames:
+    ``[(items, seed of the pass)]``, a pass seeded by the epoch position of its first frame."""
+    passes = []
+    for a in range(sampler.acc):
+        got, pos = next(items), sampler.positions(step_in_epoch, a)
+        passes += [(got[c:c + forward_batch], derive_seed(seed, 3, sampler.epoch, pos[c]))
+                   for c in range(0, len(got), forward_batch)]
+    return passes
+
+
+def _train_step(net, opt: _Optimiser, passes: list, collate_fn, dev: torch.device,
+                per_rank: int, distributed: bool) -> tuple[dict[str, float], float, float]:
+    """One optimizer step on this process's frames of the step.
+
+    ``passes``: ``[(items, seed)]`` (:func:`_forward_passes`), one forward pass each; the
+    gradients accumulate over the passes (DDP synchronises on the last), each pass's loss
+    weighted by its share of the ``per_rank`` frames. Returns ``(losses {name: weighted sum
+    over the passes}, gradient norm before clipping, lr of the step)``.
+    """
+    opt.optimizer.zero_grad(set_to_none=True)
+    sums: dict[str, float] = {}
+    for i, (items, seed) in enumerate(passes):
+        b = collate_fn(items)
+        b = b.to(dev) if hasattr(b, "to") else b
+        seed_everything(seed)
+        sync = net.no_sync() if distributed and i < len(passes) - 1 else contextlib.nullcontext()
+        with sync:
+            amp = torch.autocast(dev.type, dtype=opt.amp_dtype) if opt.amp_dtype \
+                else contextlib.nullcontext()
+            with amp:
+                losses = net(b)
+                loss = sum(losses.values())
+            w = len(items) / per_rank
+            opt.scaler.scale(loss.float() * w).backward()
+        for name, v in losses.items():
+            sums[name] = sums.get(name, 0.0) + float(v.detach()) * w
+    opt.scaler.unscale_(opt.optimizer)
+    grad_norm = torch.nn.utils.clip_grad_norm_(
+        opt.params, opt.grad_clip if opt.grad_clip > 0 else float("inf"))
+    lr = opt.optimizer.param_groups[0]["lr"]
+    opt.scaler.step(opt.optimizer)
+    opt.scaler.update()
+    opt.scheduler.step()
+    return sums, float(grad_norm), lr
+
+
+def _check_finite(losses: dict[str, float], step: int, opt: _Optimiser) -> None:
+    """Stop a diverged run (under float16 the loss scaler skips non-finite steps itself)."""
+    total = sum(losses.values())
+    if not math.isfinite(total) and opt.amp_dtype != torch.float16:
+        raise GausstrError(f"training diverged: the loss is {total} at step {step}; lower "
+                           "train.lr or check the data")
+
+
+class _RunLog:
+    """What a run reports: the progress bar, and on rank 0 ``config.yaml``, ``log.jsonl`` and
+    TensorBoard (when installed). Resumed (``resumed_from`` a state), the log keeps its records
+    up to ``start``."""
+
+    def __init__(self, run_dir: Path, cfg: Config, start: int, total: int,
+                 resumed_from: Path | None, is_main: bool, progress: bool):
+        self.jsonl = self.tb = None
+        if is_main:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            save_config(cfg, run_dir / "config.yaml")
+            self.jsonl = _JsonlLog(run_dir / "log.jsonl",
+                                   keep_upto=start if resumed_from is not None else None)
+            self.tb = _tensorboard(run_dir, start)
+            if resumed_from is not None:
+                print(f"gausstr train: resuming {resumed_from} at step {start}/{total}",
+                      file=sys.stderr)
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, initial=start, desc=f"train {cfg.name}", unit="it",
+                        disable=not (progress and is_main), dynamic_ncols=True, file=sys.stderr)
+        self.t_last, self.steps_since = time.perf_counter(), 0
+
+    def step(self, step: int, epoch: int, losses: dict[str, float], grad_norm: float, lr: float,
+             record: bool) -> None:
+        """After optimizer step ``step`` (``losses`` of this process). With ``record`` (on all
+        ranks at once: the losses are averaged over them) one record goes to the logs."""
+        self.steps_since += 1
+        self.bar.update(1)
+        self.bar.set_postfix(loss=f"{sum(losses.values()):.4f}", lr=f"{lr:.2e}")
+        if not record:
+            return
+        names = sorted(losses)
+        mean = D.all_reduce_mean(torch.tensor([losses[x] for x in names], dtype=torch.float64))
+        now = time.perf_counter()
+        rec = {"step": step, "epoch": epoch, "lr": lr, "loss": float(mean.sum()),
+               **{x: float(v) for x, v in zip(names, mean)}, "grad_norm": grad_norm,
+               "it_s": self.steps_since / max(now - self.t_last, 1e-9), "time": time.time()}
+        self.t_last, self.steps_since = now, 0
+        if self.jsonl is not None:
+            self.jsonl.write(rec)
+        if self.tb is not None:
+            for key, v in rec.items():
+                if key not in ("step", "time", "epoch"):
+                    self.tb.add_scalar(f"train/{key}", v, step)
+
+    def close(self) -> None:
+        self.bar.close()
+        if self.jsonl is not None:
+            self.jsonl.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _save_state(run_dir: Path, step: int, model, opt: _Optimiser, plan: _Plan, cfg: Config,
+                di: D.DistInfo) -> None:
+    """Rank 0 writes the training state after ``step`` (keeping ``train.keep_checkpoints``);
+    every rank waits for it."""
+    if di.is_main:
+        spe = plan.steps_per_epoch
+        save_train_state(run_dir, {
+            "model": _trainable_state(model), **opt.state_dict(),
+            "step": step, "epoch": step // spe, "step_in_epoch": step % spe,
+            "steps_per_epoch": spe, "global_batch": plan.global_batch,
+            "world_size": di.world_size, "rng": rng_state(), "config": config_to_dict(cfg),
+        }, keep=cfg.train.keep_checkpoints)
+    D.barrier()
+
+
+def _save_final(path: Path, model, cfg: Config, step: int) -> None:
+    """The model-only checkpoint (``gausstr.model.checkpoint`` format) with the run's text
+    prototypes, written atomically."""
+    from ..model.checkpoint import save_checkpoint
+
+    protos, prompts, src = resolve_prototypes(cfg)
+    if protos is None:
+        warnings.warn("no text prototypes found (vocab.prototypes empty and no prototypes.pt in "
+                      "the index); the checkpoint is saved without them", stacklevel=2)
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
+    try:
+        save_checkpoint(tmp, model, cfg, prototypes=protos, prompts=prompts,
+                        extra={"step": step, "prototypes_from": src or ""})
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+# ---------------------------------------------------------------------------------------------
+# pieces
 
 
 def lr_factor(step: int, tcfg, steps_per_epoch: int) -> float:
@@ -143,243 +486,6 @@ def _amp_dtype(device: torch.device, enabled: bool):
     return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
 
 
-def _build_dataset(cfg: Config):
-    check_index(cfg)
-    return open_dataset(cfg, cfg.data.train_split, train=True), data_api()[1]
-
-
-def _collate_to(collate_fn, items, device):
-    b = collate_fn(items)
-    return b.to(device) if hasattr(b, "to") else b
-
-
-def _check_resume_compat(cfg: Config, state: dict, path: Path, global_batch: int) -> None:
-    try:
-        saved = config_from_dict(state["config"])
-    except GausstrError as e:
-        raise GausstrError(f"checkpoint {path} holds an unreadable config ({e})") from None
-    diff = model_config_diff(saved, cfg)
-    if diff:
-        raise GausstrError(f"cannot resume: {path} was trained with config '{saved.name}', "
-                           f"whose model differs from '{cfg.name}' ({'; '.join(diff[:3])}); "
-                           "resume with the same config or choose a new --out")
-    if int(state.get("global_batch", global_batch)) != global_batch:
-        raise GausstrError(f"cannot resume: {path} used a global batch of "
-                           f"{state['global_batch']} frames, this launch has {global_batch} "
-                           "(processes x data.batch_size x train.accumulate); keep it equal")
-
-
-def train(cfg: Config, out_dir: str | os.PathLike | None = None, resume: bool = False,
-          device: str | None = None, *, model: torch.nn.Module | None = None, dataset=None,
-          collate_fn=None, progress: bool = True, final_checkpoint: bool = True) -> Path:
-    """Train ``cfg`` into the run directory ``out_dir`` (default ``runs/<cfg.name>``).
-
-    Writes ``config.yaml``, ``log.jsonl`` (one JSON record per logged step: step, epoch, lr,
-    losses, grad norm, it/s), ``tb/`` (TensorBoard, when installed), ``checkpoints/step_N.pt``
-    (full training state, atomically, every ``train.checkpoint_interval`` steps and at each
-    epoch end) and finally ``model.pt`` (model-only, ``gausstr.model.checkpoint`` format, with
-    the text prototypes). ``resume=True`` continues from the newest readable checkpoint.
-    Under ``torchrun`` each process trains its share with DDP; rank 0 writes the files.
-
-    ``model`` / ``dataset`` / ``collate_fn`` replace ``build_model(cfg)`` /
-    ``OccDataset(cfg, train_split)`` / ``gausstr.data.collate`` (tests, custom data).
-    Returns the path of the final model checkpoint (``final_checkpoint=False``: no ``model.pt``
-    is written and the last training checkpoint's path is returned).
-    """
-    out = Path(out_dir) if out_dir is not None else Path("runs") / cfg.name
-    dev = resolve_device(device, cfg)
-    was_init = torch.distributed.is_available() and torch.distributed.is_initialized()
-    dist_info = D.setup(dev)
-    try:
-        return _train(cfg, out, resume, dev, dist_info, model, dataset, collate_fn, progress,
-                      final_checkpoint)
-    finally:
-        if not was_init:
-            D.cleanup()
-
-
-def _train(cfg, out, resume, dev, di, model, dataset, collate_fn, progress, final_ckpt) -> Path:
-    tc = cfg.train
-    if tc.accumulate < 1 or cfg.data.batch_size < 1 or tc.forward_batch < 0:
-        raise GausstrError("train.accumulate and data.batch_size must be >= 1 and "
-                           "train.forward_batch >= 0")
-    if dataset is None:
-        dataset, default_collate = _build_dataset(cfg)
-        collate_fn = collate_fn or default_collate
-    if collate_fn is None:
-        collate_fn = data_api()[1]
-    n = len(dataset)
-    per_rank = cfg.data.batch_size * tc.accumulate
-    global_batch = di.world_size * per_rank
-    spe = n // global_batch
-    if spe == 0:
-        raise GausstrError(f"the training split has {n} frames, fewer than one global batch of "
-                           f"{global_batch} (processes x data.batch_size x train.accumulate); "
-                           "use more data or a smaller batch")
-    total = tc.epochs * spe
-    if tc.max_iters > 0:
-        total = min(total, tc.max_iters)
-
-    # ---- run directory: refuse to mix runs, pick the resume point
-    existing = list_checkpoints(out)
-    state = ckpt_path = None
-    if resume:
-        found = newest_valid_checkpoint(out)
-        if found is not None:
-            ckpt_path, state = found
-            _check_resume_compat(cfg, state, ckpt_path, global_batch)
-        elif di.is_main and existing:
-            print(f"gausstr train: no readable checkpoint in {out}; starting from scratch",
-                  file=sys.stderr)
-    elif existing or final_checkpoint_path(out).exists():
-        raise GausstrError(f"run directory {out} already holds a run; pass --resume to continue "
-                           "it or choose another --out")
-    start = int(state["step"]) if state is not None else 0
-    if state is not None and int(state.get("steps_per_epoch", spe)) != spe:
-        raise GausstrError(f"cannot resume: {ckpt_path} had {state['steps_per_epoch']} steps per "
-                           f"epoch, the data now gives {spe}; use the same dataset and batch")
-
-    # ---- model, optimizer, schedule
-    seed_everything(cfg.seed)
-    if model is None:
-        from ..model import build_model
-
-        model = build_model(cfg)
-    model.to(dev)
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, tc, spe))
-    amp_dtype = _amp_dtype(dev, tc.amp)
-    scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
-    if state is not None:
-        _load_trainable(model, state["model"], ckpt_path)
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        if "scaler" in state and state["scaler"]:
-            scaler.load_state_dict(state["scaler"])
-        if "rng" in state:
-            set_rng_state(state["rng"])
-    net = model
-    if di.distributed:
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
-        net = DDP(model, device_ids=[dev.index] if dev.type == "cuda" else None)
-
-    # ---- outputs (rank 0)
-    log = tb = None
-    if di.is_main:
-        out.mkdir(parents=True, exist_ok=True)
-        save_config(cfg, out / "config.yaml")
-        log = _JsonlLog(out / "log.jsonl", keep_upto=start if state is not None else None)
-        tb = _tensorboard(out, start)
-        if state is not None:
-            print(f"gausstr train: resuming {ckpt_path} at step {start}/{total}",
-                  file=sys.stderr)
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, initial=start, desc=f"train {cfg.name}", unit="it",
-               disable=not (progress and di.is_main), dynamic_ncols=True, file=sys.stderr)
-    fb = tc.forward_batch or cfg.data.batch_size
-
-    def save_state(step: int) -> None:
-        if di.is_main:
-            save_train_state(out, {
-                "model": _trainable_state(model), "optimizer": opt.state_dict(),
-                "scheduler": sched.state_dict(), "scaler": scaler.state_dict(),
-                "step": step, "epoch": step // spe, "step_in_epoch": step % spe,
-                "steps_per_epoch": spe, "global_batch": global_batch,
-                "world_size": di.world_size, "rng": rng_state(), "config": config_to_dict(cfg),
-            }, keep=tc.keep_checkpoints)
-        D.barrier()
-
-    model.train()
-    step = start
-    t_log = time.perf_counter()
-    n_since = 0
-    try:
-        while step < total:
-            epoch, k = divmod(step, spe)
-            stop = min(spe, k + (total - step))
-            sampler = EpochSampler(n, epoch, cfg.seed, di.rank, di.world_size,
-                                   cfg.data.batch_size, tc.accumulate, k, stop)
-            loader = DataLoader(SeededDataset(dataset), batch_sampler=sampler,
-                                collate_fn=list_items, num_workers=cfg.data.num_workers)
-            it = iter(loader)
-            for s in range(k, stop):
-                opt.zero_grad(set_to_none=True)
-                sums: dict[str, float] = {}
-                chunks = []
-                for a in range(tc.accumulate):
-                    items = next(it)
-                    pos = sampler.positions(s, a)
-                    chunks += [(items[c:c + fb], pos[c]) for c in range(0, len(items), fb)]
-                for ci, (sub, p0) in enumerate(chunks):
-                    b = _collate_to(collate_fn, sub, dev)
-                    seed_everything(derive_seed(cfg.seed, 3, epoch, p0))
-                    last = ci == len(chunks) - 1
-                    sync = net.no_sync() if (di.distributed and not last) \
-                        else contextlib.nullcontext()
-                    with sync:
-                        amp = torch.autocast(dev.type, dtype=amp_dtype) if amp_dtype \
-                            else contextlib.nullcontext()
-                        with amp:
-                            losses = net(b)
-                            loss = sum(losses.values())
-                        w = len(sub) / per_rank
-                        scaler.scale(loss.float() * w).backward()
-                    for name, v in losses.items():
-                        sums[name] = sums.get(name, 0.0) + float(v.detach()) * w
-                scaler.unscale_(opt)
-                gnorm = torch.nn.utils.clip_grad_norm_(
-                    params, tc.grad_clip if tc.grad_clip > 0 else float("inf"))
-                lr = opt.param_groups[0]["lr"]
-                scaler.step(opt)
-                scaler.update()
-                sched.step()
-                step += 1
-                n_since += 1
-                total_loss = sum(sums.values())
-                if not math.isfinite(total_loss) and amp_dtype != torch.float16:
-                    raise GausstrError(f"training diverged: the loss is {total_loss} at step "
-                                       f"{step}; lower train.lr or check the data")
-                bar.update(1)
-                bar.set_postfix(loss=f"{total_loss:.4f}", lr=f"{lr:.2e}")
-                if step % max(1, tc.log_interval) == 0 or step == total or step == start + 1:
-                    names = sorted(sums)
-                    vec = D.all_reduce_mean(torch.tensor([sums[x] for x in names],
-                                                         dtype=torch.float64))
-                    now = time.perf_counter()
-                    rec = {"step": step, "epoch": epoch, "lr": lr,
-                           "loss": float(vec.sum()),
-                           **{x: float(v) for x, v in zip(names, vec)},
-                           "grad_norm": float(gnorm), "it_s": n_since / max(now - t_log, 1e-9),
-                           "time": time.time()}
-                    t_log, n_since = now, 0
-                    if log is not None:
-                        log.write(rec)
-                    if tb is not None:
-                        for key, v in rec.items():
-                            if key not in ("step", "time", "epoch"):
-                                tb.add_scalar(f"train/{key}", v, step)
-                if step % max(1, tc.checkpoint_interval) == 0 or s + 1 == spe or step == total:
-                    save_state(step)
-            del it, loader
-    finally:
-        bar.close()
-        if log is not None:
-            log.close()
-        if tb is not None:
-            tb.close()
-
-    if not final_ckpt:
-        return checkpoint_path(out, step)
-    final = final_checkpoint_path(out)
-    if di.is_main:
-        _save_final(final, model, cfg, step)
-    D.barrier()
-    return final
-
-
 def _frozen_prefixes(model) -> tuple[str, ...]:
     """Top-level submodules whose parameters are all frozen (the DINOv2 backbone): training
     states leave them out (they are rebuilt from ``model.vit.checkpoint``)."""
@@ -404,24 +510,6 @@ def _load_trainable(model, sd: dict, path) -> None:
         key = (bad or unexpected)[0]
         raise GausstrError(f"cannot resume from {path}: its weights do not fit this model "
                            f"('{key}' {'missing' if bad else 'unexpected'}); another config?")
-
-
-def _save_final(path: Path, model, cfg: Config, step: int) -> None:
-    """The model-only checkpoint (``gausstr.model.checkpoint`` format), written atomically."""
-    from ..model.checkpoint import save_checkpoint
-
-    protos, prompts, src = find_prototypes(cfg)
-    if protos is None:
-        warnings.warn("no text prototypes found (vocab.prototypes empty and no prototypes.pt in "
-                      "the index); the checkpoint is saved without them", stacklevel=2)
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
-    try:
-        save_checkpoint(tmp, model, cfg, prototypes=protos, prompts=prompts,
-                        extra={"step": step, "prototypes_from": str(src) if src else ""})
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def cli_train(args) -> int:

@@ -24,7 +24,8 @@ def to_tensor(x: Any, name: str, who: str = "metric", cpu: bool = True) -> torch
                        f"got {type(x).__name__}")
 
 
-def label_pair(pred, gt, who: str = "metric", cpu: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+def label_pair(pred, gt, who: str = "metric", cpu: bool = True
+               ) -> tuple[torch.Tensor, torch.Tensor]:
     """Check and convert a prediction / ground-truth pair of Occ3D label grids.
 
     Args:

@@ -26,7 +26,6 @@ it, or the command fails naming the prompt and that option.
 
 from __future__ import annotations
 
-import dataclasses
 import re
 from pathlib import Path
 
@@ -61,8 +60,10 @@ def resolve_sample(tokens: list[str], sample: str | int) -> int:
 
 def _with_data(cfg, index: str | None, split: str | None):
     """``cfg`` with ``data.index`` set to ``index`` (when given), and the split to use."""
+    from ..config import with_overrides
+
     if index:
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, index=str(index)))
+        cfg = with_overrides(cfg, ("data.index", str(index)))
     return cfg, (split or cfg.data.val_split)
 
 
@@ -70,8 +71,7 @@ def load_sample(cfg, split: str, sample: str | int):
     """``(Batch of one frame, index dict of the sample)`` for ``sample`` (token or position) of
     ``split`` of the index ``cfg.data.index`` (network-input size, test-time crop). Ground truth
     is optional (``batch.occ`` is None without it)."""
-    from ..data import OccDataset, collate
-    from ..engine.common import check_index
+    from ..data import OccDataset, check_index, collate
 
     check_index(cfg)
     ds = OccDataset(cfg, split, train=False, require_occ=False)
@@ -90,15 +90,12 @@ def _load_model(path, device, cfg=None):
 
 
 def _prototypes(cfg, ckpt_protos, ckpt_prompts):
-    """``(prototypes [K, C], prompts | None)`` as evaluation picks them: the config's
-    ``vocab.prototypes`` when set, else the checkpoint's, else the index's ``prototypes.pt``."""
-    from ..engine.common import find_prototypes
+    """``(prototypes [K, C], prompts | None)`` as evaluation picks them
+    (:func:`gausstr.vocab.resolve_prototypes`): the config's ``vocab.prototypes`` when set, else
+    the checkpoint's, else the index's ``prototypes.pt``."""
+    from ..vocab import resolve_prototypes
 
-    if ckpt_protos is not None and not cfg.vocab.prototypes:
-        return torch.as_tensor(ckpt_protos, dtype=torch.float32), ckpt_prompts
-    protos, prompts, _ = find_prototypes(cfg)
-    if protos is None and ckpt_protos is not None:
-        return torch.as_tensor(ckpt_protos, dtype=torch.float32), ckpt_prompts
+    protos, prompts, _ = resolve_prototypes(cfg, checkpoint=(ckpt_protos, ckpt_prompts))
     if protos is None:
         raise GausstrError(f"no text prototypes: the checkpoint holds none and neither "
                            f"vocab.prototypes nor {Path(cfg.data.index) / 'prototypes.pt'} "
@@ -151,7 +148,7 @@ def _names(entry, num_views):
 def cli_viz(args) -> int:
     """``gausstr viz``: the pictures of one sample into ``--out`` (paths printed)."""
     from ..config import load_config
-    from ..engine.common import resolve_device
+    from ..distributed import resolve_device
     from . import draw
 
     out = Path(args.out)
@@ -359,7 +356,7 @@ def _slug(prompt: str) -> str:
 
 def cli_query(args) -> int:
     """``gausstr query``: one activation picture per ``--prompt`` into ``--out``."""
-    from ..engine.common import resolve_device
+    from ..distributed import resolve_device
     from ..seeding import seed_everything
     from ..vocab import load_prototypes
     from . import draw

@@ -1,7 +1,14 @@
 import pytest
 
 import gausstr
-from gausstr.config import config_from_dict, config_to_dict, load_config, preset_names
+from gausstr.config import (
+    config_from_dict,
+    config_to_dict,
+    load_config,
+    model_config_diff,
+    preset_names,
+    with_overrides,
+)
 from gausstr.errors import ConfigError
 
 
@@ -28,6 +35,31 @@ def test_overrides_are_typed():
     assert cfg.model.render.near == 0.5
     assert load_config("demo", ["train.lr=1"]).train.lr == 1.0
     assert load_config("demo", ["train.lr=5e-4"]).train.lr == 5e-4  # YAML 1.1 reads a string
+
+
+def test_with_overrides_copies_and_checks():
+    cfg = load_config("demo")
+    new = with_overrides(cfg, "model.num_queries=7", ("data.index", "runs/x: #1"),
+                         "model.render.near=0.5")
+    assert (new.model.num_queries, new.data.index, new.model.render.near) == (7, "runs/x: #1", 0.5)
+    assert cfg.model.num_queries != 7 and cfg.data.index != "runs/x: #1"  # cfg left as it was
+    assert new.train == cfg.train and new.model.vit == cfg.model.vit
+    assert with_overrides(cfg) == cfg
+    with pytest.raises(ConfigError, match=r"model\.no_such_key"):
+        with_overrides(cfg, "model.no_such_key=1")
+    with pytest.raises(ConfigError, match=r"model\.num_queries"):
+        with_overrides(cfg, ("model.num_queries", "many"))
+    with pytest.raises(ConfigError, match="whole section"):
+        with_overrides(cfg, "model.render=1")
+
+
+def test_model_config_diff_names_architecture_keys_only():
+    cfg = load_config("demo")
+    assert model_config_diff(cfg, with_overrides(cfg, "model.dropout=0.5",
+                                                 "model.render.backend=torch",
+                                                 "data.index=elsewhere")) == []
+    assert model_config_diff(cfg, with_overrides(cfg, "model.num_layers=1")) == [
+        f"model.num_layers: {cfg.model.num_layers!r} vs 1"]
 
 
 @pytest.mark.parametrize("bad,name", [

@@ -17,6 +17,7 @@ from gausstr.vocab import (
     merge_groups,
     predict_occupancy,
     prompt_activations,
+    resolve_prototypes,
     save_prototypes,
 )
 
@@ -253,6 +254,36 @@ def test_prototype_file_round_trip(tmp_path):
     assert torch.equal(t4, t) and pr4 is None
     save_prototypes(tmp_path / "x.npy", t, None)
     assert torch.equal(load_prototypes(tmp_path / "x.npy")[0], t)
+
+
+def test_resolve_prototypes_precedence(tmp_path):
+    """config file > checkpoint's > training state's config > run dataset's prototypes.pt."""
+    run_idx, ck_idx = tmp_path / "run_index", tmp_path / "ck_index"
+    files = {}
+    for name, path in (("config", tmp_path / "cfg.pt"), ("run", run_idx / "prototypes.pt"),
+                       ("ck_cfg", ck_idx / "prototypes.pt")):
+        files[name] = torch.randn(3, 4)
+        save_prototypes(path, files[name], [f"{name}{i}" for i in range(3)])
+    stored = (torch.randn(3, 4), ["s0", "s1", "s2"])
+    with_file = load_config("demo", [f"vocab.prototypes={tmp_path / 'cfg.pt'}",
+                                     f"data.index={run_idx}"])
+    plain = load_config("demo", [f"data.index={run_idx}"])
+    ck_cfg = load_config("demo", [f"data.index={ck_idx}"])
+
+    p, prompts, src = resolve_prototypes(with_file, stored, ck_cfg)
+    assert torch.equal(p, files["config"]) and prompts[0] == "config0" and src.endswith("cfg.pt")
+    p, prompts, src = resolve_prototypes(plain, stored, ck_cfg)
+    assert torch.equal(p, stored[0]) and prompts == stored[1] and src == "checkpoint"
+    p, prompts, _ = resolve_prototypes(plain, (None, None), ck_cfg)
+    assert torch.equal(p, files["ck_cfg"]) and prompts[0] == "ck_cfg0"
+    p, prompts, src = resolve_prototypes(plain, (None, None))
+    assert torch.equal(p, files["run"]) and src == str(run_idx / "prototypes.pt")
+    assert resolve_prototypes(load_config("demo", [f"data.index={tmp_path}"])) == (None, None,
+                                                                                  None)
+    assert resolve_prototypes() == (None, None, None)
+    missing = load_config("demo", [f"vocab.prototypes={tmp_path / 'nope.pt'}"])
+    with pytest.raises(GausstrError, match=r"nope\.pt.*vocab\.prototypes"):
+        resolve_prototypes(missing, stored)  # a configured file never falls back silently
 
 
 def test_prototype_file_errors(tmp_path):

@@ -15,7 +15,6 @@ Re-running with the same ``--out`` reuses the data and resumes training.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -114,16 +113,17 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
     # 4. pictures -------------------------------------------------------------------------
     t0 = time.perf_counter()
     _log("4/4 pictures and an open-vocabulary query")
-    from .viz import cli_query, cli_viz
+    from .viz import draw_sample, query
 
     pics = out / "pictures"
-    cli_viz(argparse.Namespace(checkpoint=str(ckpt), sample="0", index=str(data_dir),
-                               split=cfg.data.val_split, out=str(pics), device="cpu", cfg=cfg))
+    for path in draw_sample(pics, checkpoint=ckpt, cfg=cfg, sample=0, split=cfg.data.val_split,
+                            device="cpu"):
+        print(path)
     qdir = out / "query"
     try:
-        cli_query(argparse.Namespace(checkpoint=str(ckpt), sample="0", prompt=QUERY_PROMPTS,
-                                     index=str(data_dir), split=cfg.data.val_split,
-                                     out=str(qdir), device="cpu", cfg=cfg, prototypes=None))
+        for path in query(QUERY_PROMPTS, qdir, checkpoint=ckpt, cfg=cfg, sample=0,
+                          split=cfg.data.val_split, device="cpu"):
+            print(path)
     except GausstrError as e:  # the query is a bonus; the demo's result stands without it
         _log(f"query skipped: {e}")
     timings["pictures_s"] = time.perf_counter() - t0

@@ -308,7 +308,7 @@ def test_voxels_3d_full_grid(tmp_path):
 
 
 def test_resolve_sample():
-    from gausstr.viz.cli import resolve_sample
+    from gausstr.viz.pictures import resolve_sample
 
     toks = ["a1", "b2", "7"]
     assert resolve_sample(toks, "b2") == 1
@@ -323,7 +323,7 @@ def test_resolve_sample():
 
 def test_text_prototypes_known_new_and_unknown():
     from gausstr.data.synth.text import FALLBACK_MODEL, fallback_embedding
-    from gausstr.viz.cli import text_prototypes
+    from gausstr.viz.pictures import text_prototypes
 
     protos = torch.randn(3, 384)
     prompts = ["car", "road", "Traffic Light"]
@@ -343,7 +343,7 @@ def test_text_prototypes_known_new_and_unknown():
 
 
 def test_gaussian_classes_follow_groups():
-    from gausstr.viz.cli import gaussian_classes
+    from gausstr.viz.pictures import gaussian_classes
     from gausstr.vocab import Vocabulary
 
     vocab = Vocabulary([["car"], ["building", "pole"], ["sky"]], [4, 15, FREE])
@@ -365,7 +365,7 @@ def test_query_maps_light_up_where_the_prompt_is():
     from gausstr.geometry import covariance
     from gausstr.model.gaussians import Gaussians
     from gausstr.render import rasterize
-    from gausstr.viz.cli import query_maps
+    from gausstr.viz.pictures import query_maps
 
     H, W = 24, 48
     K = torch.eye(4)[None, None].clone()
@@ -401,7 +401,7 @@ def test_query_maps_light_up_where_the_prompt_is():
     assert float(bev[:, :50].max()) == 0.0  # behind the car: free, no activation
     # the bird's-eye map is the softmax of gausstr.vocab.prompt_activations (cosine), free
     # voxels zeroed, max over z
-    from gausstr.viz.cli import QUERY_TEMPERATURE
+    from gausstr.viz.pictures import QUERY_TEMPERATURE
     from gausstr.vocab import prompt_activations
     from gausstr.voxelize import voxelize
 
@@ -521,3 +521,70 @@ def test_cli_query_unknown_prompt_without_encoder(tiny_run, tmp_path, capsys):
     assert main(["query", "--checkpoint", str(ck), "--prototypes", str(tmp_path / "none.pt"),
                  "--prompt", "car", "--sample", "0"]) == 2
     assert "none.pt" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------- Python API
+
+
+def test_python_api_writes_what_the_cli_writes(tiny_run, tmp_path):
+    """draw_sample / query are what `gausstr viz` / `gausstr query` run: same files, same bytes."""
+    from gausstr.cli import main
+    from gausstr.viz import draw_sample, query
+
+    idx, ck = tiny_run
+    assert main(["viz", "--checkpoint", str(ck), "--split", "val", "--out",
+                 str(tmp_path / "cli"), "--device", "cpu"]) == 0
+    got = draw_sample(tmp_path / "api", checkpoint=ck, split="val", device="cpu")
+    assert [p.name for p in got] == ["images.png", "renders.png", "gaussians.png", "bev.png",
+                                     "voxels_3d.png"]
+    for p in got:
+        assert p.parent == tmp_path / "api"
+        assert p.read_bytes() == (tmp_path / "cli" / p.name).read_bytes(), p.name
+    assert main(["query", "--checkpoint", str(ck), "--sample", "0", "--split", "val",
+                 "--prompt", "traffic light", "--out", str(tmp_path / "qcli"),
+                 "--device", "cpu"]) == 0
+    got = query("traffic light", tmp_path / "qapi", checkpoint=ck, split="val", device="cpu")
+    assert [p.name for p in got] == ["query_traffic_light.png"]
+    assert got[0].read_bytes() == (tmp_path / "qcli" / got[0].name).read_bytes()
+
+
+def test_draw_and_query_batch_in_memory(tiny_run, tmp_path):
+    from gausstr.engine.evaluate import load_model
+    from gausstr.viz import camera_names, draw_batch, load_sample, query_batch
+
+    idx, ck = tiny_run
+    model, cfg, protos, prompts = load_model(ck)
+    batch, entry = load_sample(cfg, "val", 0)
+    names = camera_names(entry, batch.num_views)
+    assert names is None or len(names) == batch.num_views
+    # inputs and ground truth only
+    got = draw_batch(batch, tmp_path / "gt", cfg, names=names)
+    assert [p.name for p in got] == ["images.png", "bev.png", "voxels_3d.png"]
+    with pytest.raises(GausstrError, match="prototypes"):
+        draw_batch(batch, tmp_path / "x", cfg, model=model)
+    # prototypes named in another order than the vocabulary's: selected by name
+    perm = torch.arange(len(prompts)).flip(0)
+    got = draw_batch(batch, tmp_path / "pred", cfg, model=model, prototypes=protos[perm],
+                     prompts=[prompts[i] for i in perm], names=names, token="t")
+    assert {p.name for p in got} == {"images.png", "renders.png", "gaussians.png", "bev.png",
+                                     "voxels_3d.png"}
+    got = query_batch(model, batch, ["Car", prompts[0]], tmp_path / "q", cfg,
+                      prototypes=protos, prompts=prompts, names=names)
+    assert [p.name for p in got] == ["query_car.png", f"query_{prompts[0].replace(' ', '_')}.png"]
+    assert all(p.stat().st_size > 1000 for p in got)
+    with pytest.raises(GausstrError, match="fire hydrant"):
+        query_batch(model, batch, ["fire hydrant"], tmp_path / "q", cfg, prototypes=protos,
+                    prompts=prompts)
+    assert not list(tmp_path.rglob("*.tmp"))
+
+
+def test_viz_imports_light():
+    """`import gausstr.viz` (the drawing functions) does not load torch; the API names do."""
+    import subprocess
+    import sys
+
+    code = ("import sys, gausstr.viz as v; a = 'torch' in sys.modules; v.draw_sample; "
+            "print(a, 'torch' in sys.modules, sorted(set(v.__all__) - set(dir(v))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == ["False", "True", "[]"]

@@ -1,8 +1,14 @@
 """Pictures of what GaussTR sees and predicts (matplotlib, PNG, no display needed).
 
-Drawing functions (:mod:`gausstr.viz.draw`) work on plain arrays / tensors; the CLI handlers
-``gausstr viz`` and ``gausstr query`` (:mod:`gausstr.viz.cli`) load a sample (and a checkpoint)
-and call them.
+* :mod:`gausstr.viz.draw`: drawing functions on plain arrays / tensors, one PNG each;
+* :mod:`gausstr.viz.pictures`: one sample's pictures and open-vocabulary queries, from files
+  (:func:`draw_sample`, :func:`query`) or from a model and a batch in memory
+  (:func:`draw_batch`, :func:`query_batch`);
+* :mod:`gausstr.viz.cli`: the ``gausstr viz`` / ``gausstr query`` handlers, argparse adapters of
+  :func:`draw_sample` / :func:`query`.
+
+The drawing functions import nothing heavy; the rest (torch, the model, the data) loads on first
+use of its names.
 """
 
 from .draw import (
@@ -21,22 +27,29 @@ from .draw import (
     view_layout,
 )
 
+# name -> submodule that defines it, imported on first access (PEP 562)
+_LAZY = {
+    "draw_sample": "pictures", "draw_batch": "pictures", "query": "pictures",
+    "query_batch": "pictures", "load_sample": "pictures", "camera_names": "pictures",
+    "QUERY_TEMPERATURE": "pictures", "cli_viz": "cli", "cli_query": "cli",
+}
+
 __all__ = [
     "plot_images", "plot_renders", "plot_bev", "plot_voxels_3d", "plot_gaussians",
     "plot_activation", "bev_labels", "bev_image", "pca_colors", "view_layout",
-    "NUSCENES_CAMERAS", "UNOBSERVED_COLOR", "UNOBSERVED_FADE", "cli_viz", "cli_query",
+    "NUSCENES_CAMERAS", "UNOBSERVED_COLOR", "UNOBSERVED_FADE", *_LAZY,
 ]
 
 
-def cli_viz(args) -> int:
-    """``gausstr viz`` (see :func:`gausstr.viz.cli.cli_viz`)."""
-    from .cli import cli_viz as _f
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
 
-    return _f(args)
+        value = getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def cli_query(args) -> int:
-    """``gausstr query`` (see :func:`gausstr.viz.cli.cli_query`)."""
-    from .cli import cli_query as _f
-
-    return _f(args)
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))

@@ -1,0 +1,576 @@
+"""Pictures of one sample and open-vocabulary queries: the Python API behind ``gausstr viz`` and
+``gausstr query`` (the CLI handlers in :mod:`gausstr.viz.cli` only translate their arguments).
+
+Two levels, each writing PNGs (atomically: a temporary name in the same folder, then a rename)
+and returning the written paths, in the order they were drawn:
+
+* from files: :func:`draw_sample` and :func:`query` load a checkpoint (``model.pt`` or a
+  training state), one sample of a split of a sample index, and call
+* in memory: :func:`draw_batch` and :func:`query_batch`, for a model and a one-frame
+  :class:`gausstr.data.Batch` already at hand.
+
+:func:`draw_batch` writes into ``out_dir``:
+
+* ``images.png``        the input images (nuScenes layout), when the batch has images;
+* ``renders.png``       rendered depth / PCA-coloured features next to their targets (with a
+  model, when the batch has depth targets);
+* ``gaussians.png``     the Gaussians' centres coloured by their class (with a model);
+* ``bev.png``           bird's-eye class maps, prediction next to ground truth;
+* ``voxels_3d.png``     3D voxel rendering, prediction next to ground truth.
+
+Without a model only the inputs and the ground truth are drawn. The visibility mask of the
+evaluation (``cfg.eval.mask``) is applied to both grids, so the pictures show the voxels the
+metric scores.
+
+:func:`query_batch` writes ``query_<prompt>.png`` per prompt (``<prompt>`` lower-cased, runs of
+other characters than letters and digits replaced by ``_``): the prompt's activation over each
+image and a bird's-eye activation map (see :func:`query_maps`). A prompt is scored against the
+whole vocabulary (the known prompts plus the queried ones) by a softmax over the cosine
+similarities of the Gaussians' features to the prototypes. :func:`query` finds the queried
+prompts' prototypes: a prompt outside the known prompts (the vocabulary's, plus the synthetic
+index's ``prototypes_all.pt``) is embedded with the text encoder the prototypes came from when
+that is the synthetic world's sentence encoder (or its hashed fallback,
+:mod:`gausstr.data.synth.text`); otherwise pass ``prototypes=FILE`` holding it, or it fails
+naming the prompt and that option.
+
+Both levels seed the global RNGs with ``cfg.seed`` right before the forward pass (the decoder's
+reference points are random), so a sample gives the same Gaussians, and the same pictures,
+every run and in both commands.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from ..classes import DEFAULT_PROMPTS
+from ..errors import GausstrError
+
+__all__ = ["draw_sample", "draw_batch", "query", "query_batch", "load_sample", "resolve_sample",
+           "camera_names", "text_prototypes", "gaussian_classes", "query_maps",
+           "QUERY_TEMPERATURE"]
+
+QUERY_TEMPERATURE = 50.0  # softmax temperature on cosine similarities (CLIP uses 100)
+
+
+# --------------------------------------------------------------------------------- loading
+
+
+def resolve_sample(tokens: list[str], sample: str | int) -> int:
+    """Position of ``sample`` (a token, or a position ``0 <= i < len``, negative from the end)
+    in ``tokens``; a :class:`GausstrError` naming the split size otherwise."""
+    s = str(sample).strip()
+    if s in tokens:
+        return tokens.index(s)
+    if re.fullmatch(r"-?\d+", s):
+        i = int(s)
+        if -len(tokens) <= i < len(tokens):
+            return i % len(tokens)
+        raise GausstrError(f"--sample {s}: the split has {len(tokens)} samples (give 0.."
+                           f"{len(tokens) - 1} or a sample token)")
+    near = ", ".join(tokens[:3]) + (" ..." if len(tokens) > 3 else "")
+    raise GausstrError(f"--sample '{s}' is neither a sample token of the split nor a position "
+                       f"(it has {len(tokens)} samples: {near})")
+
+
+def _with_data(cfg, index: str | Path | None, split: str | None):
+    """``cfg`` with ``data.index`` set to ``index`` (when given), and the split to use."""
+    if index:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, index=str(index)))
+    return cfg, (split or cfg.data.val_split)
+
+
+def load_sample(cfg, split: str, sample: str | int):
+    """``(Batch of one frame, index dict of the sample)`` for ``sample`` (token or position) of
+    ``split`` of the index ``cfg.data.index`` (network-input size, test-time crop). Ground truth
+    is optional (``batch.occ`` is None without it)."""
+    from ..data import OccDataset, collate
+    from ..engine.common import check_index
+
+    check_index(cfg)
+    ds = OccDataset(cfg, split, train=False, require_occ=False)
+    i = resolve_sample([str(e["token"]) for e in ds.samples], sample)
+    return collate([ds[i]]), ds.samples[i]
+
+
+def camera_names(entry, num_views: int) -> list[str] | None:
+    """The ``num_views`` camera names of a sample index entry (its ``cams``' ``name``), or None
+    when the entry has no camera list of that length (the views are then taken to be in the
+    nuScenes order, :data:`gausstr.viz.NUSCENES_CAMERAS`)."""
+    cams = entry.get("cams") if isinstance(entry, dict) else None
+    if cams and len(cams) == num_views:
+        return [str(c.get("name", f"view {i}")) for i, c in enumerate(cams)]
+    return None
+
+
+def _load_model(path, device, cfg=None):
+    """``(model in eval mode on device, its config, prototypes | None, prompts | None)`` of a
+    model checkpoint or a training state (``gausstr.engine.evaluate.load_model``); with ``cfg``
+    the checkpoint must be the same network."""
+    from ..engine.evaluate import load_model
+
+    model, ck_cfg, protos, prompts = load_model(path, cfg)
+    return model.to(device).eval(), ck_cfg, protos, prompts
+
+
+def _select_prototypes(cfg, ckpt_protos, ckpt_prompts):
+    """Which text prototypes win, for both :func:`draw_sample` and :func:`query` (the one place
+    that decides it): ``(prototypes [K, C], prompts | None)`` as evaluation picks them, the
+    config's ``vocab.prototypes`` when set, else the checkpoint's, else the index's
+    ``prototypes.pt``."""
+    from ..engine.common import find_prototypes
+
+    if ckpt_protos is not None and not cfg.vocab.prototypes:
+        return torch.as_tensor(ckpt_protos, dtype=torch.float32), ckpt_prompts
+    protos, prompts, _ = find_prototypes(cfg)
+    if protos is None and ckpt_protos is not None:
+        return torch.as_tensor(ckpt_protos, dtype=torch.float32), ckpt_prompts
+    if protos is None:
+        raise GausstrError(f"no text prototypes: the checkpoint holds none and neither "
+                           f"vocab.prototypes nor {Path(cfg.data.index) / 'prototypes.pt'} "
+                           "exists (make them with `gausstr prepare text`)")
+    return protos, prompts
+
+
+def _model_device(model) -> torch.device:
+    p = next(iter(model.parameters()), None)
+    return p.device if p is not None else torch.device("cpu")
+
+
+# --------------------------------------------------------------------------------- classes
+
+
+def gaussian_classes(features, prototypes, vocab, prompts=None):
+    """Occ3D class of every Gaussian: argmax over the prompt groups (max over each group's
+    prompts) of its softmax over prompts, as :func:`gausstr.vocab.predict_occupancy` decides
+    voxels (no denoising, no density threshold).
+
+    Args:
+        features: ``[..., M, C]`` Gaussian features; prototypes: ``[K, C]``.
+        vocab: :class:`gausstr.vocab.Vocabulary`.
+        prompts: the ``K`` prompt names of ``prototypes`` (None: ``vocab.prompts`` in order).
+    Returns:
+        ``[..., M]`` int64 Occ3D labels (17 = free for "sky"), on the CPU.
+    """
+    from ..vocab import merge_groups, prompt_probabilities
+
+    protos = vocab.select(prototypes, prompts)
+    best = merge_groups(prompt_probabilities(features, protos), vocab).argmax(-1)
+    return torch.as_tensor(vocab.group_labels, dtype=torch.int64)[best.cpu()]
+
+
+def _mask(batch, mode: str):
+    mc, ml = batch.mask_camera, batch.mask_lidar
+    if mode == "camera":
+        return mc[0] if mc is not None else None
+    if mode == "lidar":
+        return ml[0] if ml is not None else None
+    if mode == "both":
+        if mc is None or ml is None:
+            return mc[0] if mc is not None else (ml[0] if ml is not None else None)
+        return mc[0] & ml[0]
+    return None
+
+
+# --------------------------------------------------------------------------------- sample pictures
+
+
+def draw_batch(batch, out_dir: str | Path, cfg, *, model=None, prototypes=None,
+               prompts: Sequence[str] | None = None, names: Sequence[str] | None = None,
+               token: str | None = None) -> list[Path]:
+    """The pictures of one frame (module docstring: which files) into ``out_dir``.
+
+    Args:
+        batch: a one-frame :class:`gausstr.data.Batch` (``B = 1``, network-input size ``H x W``;
+            any device, moved to the model's): ``images`` ``[1, V, 3, H, W]`` RGB in [0, 1],
+            ``depth`` ``[1, V, H, W]`` metres, ``occ`` ``[1, X, Y, Z]`` Occ3D labels and the
+            masks ``[1, X, Y, Z]``, each optional.
+        out_dir: folder to write into (created when missing); files of the same names are
+            replaced.
+        cfg: the run's :class:`gausstr.config.Config`: ``vocab`` (groups, grid ``vol_range`` in
+            metres), ``eval.mask`` (camera | lidar | both | none), ``model.depth_max``
+            (metres; depth targets at or beyond it are sky, drawn as no value) and ``seed``.
+        model: a GaussTR model in eval mode, or None (inputs and ground truth only).
+        prototypes: ``[K, C]`` text prototypes in the model's feature space; required with a
+            model.
+        prompts: the ``K`` prompt names of ``prototypes`` (case-insensitive; None: they are the
+            vocabulary's ``cfg.vocab`` prompts in order).
+        names: the ``V`` camera names (placement in the 2 x 3 layout and titles; None: the
+            nuScenes order), e.g. :func:`camera_names` of the sample's index entry.
+        token: the sample token, for the titles.
+    Returns:
+        the written PNG paths, in the order images, renders, gaussians, bev, voxels_3d (those
+        drawn).
+    Raises:
+        GausstrError: the batch has neither images nor ground truth and there is no model;
+            a model without prototypes; prototypes that miss a prompt of the vocabulary.
+    """
+    from . import draw
+
+    out = Path(out_dir)
+    V = batch.num_views
+    written = []
+    if batch.images is not None:
+        written.append(draw.plot_images(batch.images[0], out / "images.png", names=names,
+                                        title=f"sample {token}" if token else None))
+    mask = _mask(batch, cfg.eval.mask)
+    gt = batch.occ[0] if batch.occ is not None else None
+    pred = None
+    if model is not None:
+        from ..checkpointing import seed_everything
+        from ..vocab import Vocabulary
+
+        if prototypes is None:
+            raise GausstrError("draw_batch with a model needs its text prototypes [K, C]")
+        dev = _model_device(model)
+        vocab = Vocabulary.from_config(cfg.vocab)
+        # rows in the vocabulary's prompt order
+        protos = vocab.select(torch.as_tensor(prototypes, dtype=torch.float32), prompts).to(dev)
+        b = batch.to(dev)
+        seed_everything(cfg.seed)  # the reference points are random: same picture every run
+        with torch.no_grad():
+            prediction = model.predict(b, protos, vocab)
+            g = prediction.gaussians
+            pred = prediction.semantics[0].cpu()
+            if batch.depth is not None:
+                r = model.render(b, g)
+                # the VFM targets: the batch's precomputed maps or the frozen backbone's
+                feats = model.extract_features(b).unflatten(0, (1, V))  # [1, V, C, h, w]
+                # as in training: targets at or beyond model.depth_max (sky) have no value
+                dmax = float(cfg.model.depth_max)
+                td = torch.where(batch.depth[0] < dmax, batch.depth[0], 0.0)
+                written.append(draw.plot_renders(r.depth[0], td, r.features[0],
+                                                 feats[0], out / "renders.png",
+                                                 names=names, depth_max=dmax))
+        labels = gaussian_classes(g.features[0], protos, vocab)
+        written.append(draw.plot_gaussians(
+            g.means[0], labels, out / "gaussians.png", opacities=g.opacities[0],
+            vol_range=cfg.vocab.vol_range,
+            title=f"Gaussians of sample {token}" if token else None))
+    vr = tuple(cfg.vocab.vol_range)
+    if pred is not None or gt is not None:
+        grids = [x for x in (pred, gt) if x is not None]
+        titles = (["prediction"] if pred is not None else []) + \
+                 (["ground truth"] if gt is not None else [])
+        second = grids[1] if len(grids) > 1 else None
+        written.append(draw.plot_bev(grids[0], second, out / "bev.png", mask=mask,
+                                     vol_range=vr, titles=titles))
+        written.append(draw.plot_voxels_3d(grids[0], second, out / "voxels_3d.png", mask=mask,
+                                           vol_range=vr, titles=titles))
+    if not written:
+        raise GausstrError(f"sample {token} has neither images nor ground truth to draw; give "
+                           "a checkpoint (--checkpoint) to draw predictions")
+    return written
+
+
+def draw_sample(out_dir: str | Path, *, checkpoint: str | Path | None = None, cfg=None,
+                sample: str | int = 0, index: str | Path | None = None,
+                split: str | None = None, device: str | None = None) -> list[Path]:
+    """The pictures of one sample of a split (``gausstr viz``): loads it (and the checkpoint)
+    and calls :func:`draw_batch`.
+
+    Args:
+        out_dir: folder to write into (created when missing).
+        checkpoint: a gausstr checkpoint (``model.pt`` or a training state), or None: inputs
+            and ground truth only.
+        cfg: the config for data / vocab / eval settings (with a checkpoint it must describe the
+            same network); None: the checkpoint's own, or the ``demo`` preset without one.
+        sample: the sample's token, or its position in the split (negative from the end).
+        index: the sample index directory (None: ``cfg.data.index``).
+        split: the split (None: ``cfg.data.val_split``).
+        device: ``cpu``, ``cuda``, ``cuda:N`` or ``auto`` for the model (None: ``cfg.device``,
+            else auto); without a checkpoint everything runs on the CPU.
+    Returns:
+        the written PNG paths (see :func:`draw_batch`).
+    Raises:
+        GausstrError: a missing checkpoint / index / prototypes, an unknown sample, or nothing
+            to draw.
+    """
+    from ..config import load_config
+    from ..engine.common import resolve_device
+
+    model = ck_protos = ck_prompts = None
+    if checkpoint:
+        dev = resolve_device(device, cfg)
+        model, ck_cfg, ck_protos, ck_prompts = _load_model(checkpoint, dev, cfg)
+        # data / vocab / eval settings from the given config, else the checkpoint's own
+        cfg = cfg or ck_cfg
+    else:
+        cfg = cfg or load_config("demo")
+    cfg, split = _with_data(cfg, index, split)
+    batch, entry = load_sample(cfg, split, sample)
+    protos = prompts = None
+    if model is not None:
+        protos, prompts = _select_prototypes(cfg, ck_protos, ck_prompts)
+    return draw_batch(batch, out_dir, cfg, model=model, prototypes=protos, prompts=prompts,
+                      names=camera_names(entry, batch.num_views), token=str(entry["token"]))
+
+
+# --------------------------------------------------------------------------------- query
+
+
+def _prototype_model(path) -> str | None:
+    """The ``model`` field of a prototypes ``.pt`` dict (None for bare tensors / other files)."""
+    p = Path(path)
+    if p.suffix != ".pt" or not p.is_file():
+        return None
+    try:
+        d = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 - unreadable: no model name
+        return None
+    return str(d.get("model")) if isinstance(d, dict) and d.get("model") else None
+
+
+def text_prototypes(queries: list[str], prototypes, prompts, model_name: str | None,
+                    source: str = "the prototypes"):
+    """Prototypes ``[Q, C]`` of ``queries``: their rows in ``prototypes`` when the prompt is
+    known (case-insensitive), else their embedding by the synthetic world's text encoder when
+    ``model_name`` is that encoder (or its hashed fallback).
+
+    Raises:
+        GausstrError: a prompt is unknown and no encoder for ``model_name`` is available.
+    """
+    known = {p.lower().strip(): i for i, p in enumerate(prompts or [])}
+    rows, missing = [], []
+    for q in queries:
+        i = known.get(q.lower().strip())
+        rows.append(None if i is None else prototypes[i].float())
+        if i is None:
+            missing.append(q)
+    if missing:
+        from ..data.synth import text as synth_text
+
+        backend = {synth_text.REAL_MODEL: "real", synth_text.FALLBACK_MODEL: "fallback"}.get(
+            model_name or "")
+        if backend is None:
+            raise GausstrError(
+                f"prompt(s) {', '.join(repr(m) for m in missing)} not in the vocabulary of "
+                f"{source} ({', '.join(prompts or []) or 'no prompt names'}) and no text encoder "
+                f"is known for its model ({model_name or 'unnamed'}); give --prototypes FILE "
+                "with their text embeddings (e.g. from `gausstr prepare text`)")
+        try:
+            emb, used = synth_text.encode_text(missing, backend=backend)
+        except ImportError as e:
+            raise GausstrError(f"prompt(s) {missing} need the text encoder {model_name}: {e}") \
+                from None
+        emb = torch.from_numpy(emb)
+        if emb.shape[1] != prototypes.shape[1]:
+            raise GausstrError(f"the text encoder {used} gives {emb.shape[1]}-d embeddings, the "
+                               f"prototypes are {prototypes.shape[1]}-d")
+        it = iter(emb)
+        rows = [r if r is not None else next(it) for r in rows]
+    return torch.stack(rows)
+
+
+def query_maps(model, batch, gaussians, prototypes, query_idx: list[int], cfg,
+               temperature: float = QUERY_TEMPERATURE):
+    """Per-prompt activation of one frame, in the images and in bird's-eye view.
+
+    The activation of prompt ``k`` at a place is its softmax probability over the whole
+    vocabulary of ``temperature x`` the (weighted mean) cosine similarity between the Gaussians
+    there and the prototypes: cosines are independent of the features' norms, which the
+    self-supervised losses leave free, and the temperature makes the winner visible (a plain
+    softmax of dot products is close to uniform for unit-scale features).
+
+    * images: every Gaussian's cosines to the ``K`` prototypes are rendered like features
+      (alpha-composited), divided by the pixel's alpha (a weighted mean), soft-maxed over
+      ``K`` and multiplied by alpha, so pixels with nothing rendered are 0;
+    * bird's-eye: :func:`gausstr.vocab.prompt_activations` (``mode="cosine"``: the density-
+      weighted mean cosine per voxel; computed here in the same voxelisation as the density),
+      soft-maxed over ``K``, 0 in free voxels (density <= ``cfg.vocab.density_threshold``),
+      max over z.
+
+    Args:
+        model: the GaussTR model (its ``render`` splats into the batch's cameras).
+        batch: a one-frame :class:`Batch` on the model's device.
+        gaussians: its :class:`Gaussians` (``B = 1``).
+        prototypes: ``[K, C]`` the whole vocabulary, queried prompts included.
+        query_idx: rows of ``prototypes`` that are the ``Q`` queried prompts.
+        cfg: the run's config (``vocab`` section: grid, density threshold).
+    Returns:
+        ``(image maps [Q, V, H, W], bird's-eye maps [Q, X, Y])`` in [0, 1], on the CPU.
+    """
+    import torch.nn.functional as F
+
+    from ..voxelize import voxelize
+
+    vc = cfg.vocab
+    protos = prototypes.to(gaussians.features.device).float()
+    cos = F.normalize(gaussians.features.float(), dim=-1) @ F.normalize(protos, dim=-1).T
+    r = model.render(batch, gaussians, features=cos)  # [1, V, K, H, W]
+    alpha = r.alpha[0].clamp(0, 1)  # [V, H, W]
+    mean_cos = r.features[0] / alpha.clamp_min(1e-6)[:, None]
+    img = torch.softmax(temperature * mean_cos, dim=1)[:, query_idx] * alpha[:, None]
+    # one voxelisation gives both the density and the density-weighted mean cosines, i.e.
+    # exactly gausstr.vocab.prompt_activations(gaussians, prototypes, vc, mode="cosine")
+    density, act = voxelize(gaussians.means, gaussians.covariances, gaussians.opacities, cos,
+                            vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
+                            memory_cap_mb=vc.memory_cap_mb, filter=vc.filter_gaussians,
+                            filter_opacity=vc.filter_opacity, filter_scale=vc.filter_scale)
+    act = act[0]  # [X, Y, Z, K]
+    occupied = (density[0] > vc.density_threshold).to(act.dtype)
+    p = torch.softmax(temperature * act, dim=-1)[..., query_idx] * occupied[..., None]
+    bev = p.amax(dim=2).permute(2, 0, 1)  # [Q, X, Y]
+    return img.permute(1, 0, 2, 3).clamp(0, 1).cpu(), bev.clamp(0, 1).cpu()
+
+
+def _index_extras(cfg, dim: int, prompts: list[str]):
+    """``(prototypes [E, C], prompts)`` of the index's ``prototypes_all.pt`` (the synthetic
+    world's extra prompts, e.g. "traffic light") not in ``prompts``; None when there are none."""
+    path = Path(cfg.data.index) / "prototypes_all.pt"
+    if not path.is_file():
+        return None
+    from ..vocab import load_prototypes
+
+    try:
+        t, names = load_prototypes(path)
+    except GausstrError:
+        return None
+    t = torch.as_tensor(t, dtype=torch.float32)
+    if names is None or t.ndim != 2 or t.shape[1] != dim:
+        return None
+    have = {p.lower().strip() for p in prompts}
+    keep = [i for i, n in enumerate(names) if n.lower().strip() not in have]
+    return (t[keep], [names[i] for i in keep]) if keep else None
+
+
+def _slug(prompt: str) -> str:
+    s = re.sub(r"[^A-Za-z0-9]+", "_", prompt.strip()).strip("_").lower()
+    return s or "prompt"
+
+
+def query_batch(model, batch, queries: Sequence[str], out_dir: str | Path, cfg, *,
+                prototypes, prompts: Sequence[str], names: Sequence[str] | None = None,
+                temperature: float = QUERY_TEMPERATURE) -> list[Path]:
+    """One activation picture per queried prompt of one frame (:func:`query_maps`, drawn by
+    :func:`gausstr.viz.plot_activation`) into ``out_dir``.
+
+    Args:
+        model: a GaussTR model in eval mode.
+        batch: a one-frame :class:`gausstr.data.Batch` (``B = 1``; any device, moved to the
+            model's); its ``images`` ``[1, V, 3, H, W]`` are drawn under the activation (black
+            without them).
+        queries: the ``Q`` prompts to draw, each one of ``prompts`` (case-insensitive).
+        out_dir: folder to write ``query_<prompt>.png`` into (created when missing; files of
+            the same names are replaced).
+        cfg: the run's config: ``vocab`` (grid ``vol_range`` in metres, voxel size, density
+            threshold) and ``seed``.
+        prototypes: ``[K, C]`` text prototypes of the whole vocabulary in the model's feature
+            space, the queried prompts included (the softmax runs over all ``K``).
+        prompts: the ``K`` prompt names of ``prototypes`` (``""`` for a row without a name).
+        names: the ``V`` camera names (placement and titles; None: the nuScenes order).
+        temperature: softmax temperature on the cosine similarities.
+    Returns:
+        the ``Q`` written PNG paths, in the order of ``queries``; each picture's colour scale
+        runs from 0 to its largest activation (the colour bar shows the values).
+    Raises:
+        GausstrError: a query is not one of ``prompts``.
+    """
+    from ..checkpointing import seed_everything
+    from . import draw
+
+    if len(prompts) != prototypes.shape[0]:
+        raise GausstrError(f"{len(prompts)} prompts for {prototypes.shape[0]} prototype rows")
+    pos = {str(p).lower().strip(): i for i, p in enumerate(prompts)}
+    missing = [q for q in queries if not q.strip() or q.lower().strip() not in pos]
+    if missing:
+        raise GausstrError(f"queried prompt(s) {missing} are not among the prototypes' prompts "
+                           f"({', '.join(prompts)}); embed them first (see gausstr.viz.query)")
+    q_idx = [pos[q.lower().strip()] for q in queries]
+    dev = _model_device(model)
+    b = batch.to(dev)
+    seed_everything(cfg.seed)  # the same Gaussians as `gausstr viz` draws
+    with torch.no_grad():
+        g = model.gaussians(b)[-1]
+        img_maps, bev_maps = query_maps(model, b, g, torch.as_tensor(prototypes), q_idx, cfg,
+                                        temperature=temperature)
+    out = Path(out_dir)
+    vr = tuple(cfg.vocab.vol_range)
+    return [draw.plot_activation(batch.images[0] if batch.images is not None else None, im, bev,
+                                 q, out / f"query_{_slug(q)}.png", names=names, vol_range=vr)
+            for q, im, bev in zip(queries, img_maps, bev_maps)]
+
+
+def query(queries: Sequence[str] | str, out_dir: str | Path, *, checkpoint: str | Path,
+          cfg=None, sample: str | int = 0, index: str | Path | None = None,
+          split: str | None = None, device: str | None = None,
+          prototypes: str | Path | None = None,
+          temperature: float = QUERY_TEMPERATURE) -> list[Path]:
+    """Where in one sample are the ``queries`` (``gausstr query``): loads the checkpoint and the
+    sample, finds the queries' text prototypes (module docstring) and calls
+    :func:`query_batch`.
+
+    Args:
+        queries: the text prompts (one string or several); repeats differing only in case or
+            surrounding spaces are drawn once.
+        out_dir: folder to write ``query_<prompt>.png`` into (created when missing).
+        checkpoint: a gausstr checkpoint (``model.pt`` or a training state).
+        cfg: the config for data / vocab settings (it must describe the checkpoint's network);
+            None: the checkpoint's own.
+        sample: the sample's token, or its position in the split (negative from the end).
+        index: the sample index directory (None: ``cfg.data.index``).
+        split: the split (None: ``cfg.data.val_split``).
+        device: ``cpu``, ``cuda``, ``cuda:N`` or ``auto`` (None: ``cfg.device``, else auto).
+        prototypes: a text prototypes file (``.pt`` with ``prompts``) holding the queried
+            prompts; it replaces the vocabulary (None: the checkpoint's / dataset's prototypes,
+            plus the index's ``prototypes_all.pt`` and the synthetic world's encoder for
+            prompts outside them).
+        temperature: softmax temperature on the cosine similarities.
+    Returns:
+        the written PNG paths, one per distinct query, in query order.
+    Raises:
+        GausstrError: a missing checkpoint / index / prototypes file, an unknown sample, an
+            empty prompt, or a prompt with no prototype and no known text encoder.
+    """
+    from ..engine.common import resolve_device
+    from ..vocab import load_prototypes
+
+    dev = resolve_device(device, cfg)
+    model, ck_cfg, ck_protos, ck_prompts = _load_model(checkpoint, dev, cfg)
+    cfg = cfg or ck_cfg
+    cfg, split = _with_data(cfg, index, split)
+    extra = prototypes
+    if extra:
+        if not Path(extra).is_file():
+            raise GausstrError(f"--prototypes '{extra}' not found")
+        protos, prompts = load_prototypes(extra)
+        protos = torch.as_tensor(protos, dtype=torch.float32)
+        model_name, source = _prototype_model(extra), str(extra)
+        if prompts is None:
+            raise GausstrError(f"--prototypes '{extra}' has no prompt names (save it as a .pt "
+                               "dict with 'prompts', see gausstr.vocab.save_prototypes)")
+    else:
+        protos, prompts = _select_prototypes(cfg, ck_protos, ck_prompts)
+        model_name = _prototype_model(cfg.vocab.prototypes) if cfg.vocab.prototypes else \
+            _prototype_model(Path(cfg.data.index) / "prototypes.pt")
+        source = "the checkpoint" if ck_protos is not None else "the dataset's prototypes"
+    if prompts is None and protos.shape[0] == len(DEFAULT_PROMPTS):
+        prompts = list(DEFAULT_PROMPTS)  # a bare [21, C] tensor: the default prompts in order
+    prompts = list(prompts) if prompts is not None else []
+    if isinstance(queries, str):
+        queries = [queries]
+    queries = list({q.lower().strip(): q.strip() for q in list(queries)[::-1]}.values())[::-1]
+    if not queries or not all(queries):
+        raise GausstrError("--prompt must be a non-empty text, e.g. --prompt 'traffic light'")
+    # look-up table: the vocabulary's prompts, plus the dataset's extra prompts when it has them
+    look_protos, look_prompts = protos, prompts
+    if not extra:
+        more = _index_extras(cfg, protos.shape[1], prompts)
+        if more is not None:
+            look_protos = torch.cat([protos.float(), more[0]])
+            look_prompts = prompts + more[1]
+    q_protos = text_prototypes(queries, look_protos, look_prompts, model_name, source)
+    # the whole vocabulary: the known prompts, then queried prompts that are new
+    known = {p.lower().strip() for p in prompts}
+    new = [(q, e) for q, e in zip(queries, q_protos) if q.lower().strip() not in known]
+    all_protos = torch.cat([protos.float()] + [e[None] for _, e in new]) if new else protos.float()
+    # rows of a bare prototype tensor have no names: they are never a queried prompt
+    all_prompts = prompts + [""] * (protos.shape[0] - len(prompts)) + [q for q, _ in new]
+    batch, entry = load_sample(cfg, split, sample)
+    return query_batch(model, batch, queries, out_dir, cfg, prototypes=all_protos,
+                       prompts=all_prompts, names=camera_names(entry, batch.num_views),
+                       temperature=temperature)

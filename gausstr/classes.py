@@ -1,4 +1,5 @@
-"""Occ3D-nuScenes label space, colours and the default prompt vocabulary (REFERENCE.md)."""
+"""Occ3D-nuScenes label space, colours and the default prompt vocabulary (the authors' 16
+prompt groups, 21 prompts, and the Occ3D label each group maps to)."""
 
 from __future__ import annotations
 

@@ -12,20 +12,20 @@ import argparse
 import importlib
 import sys
 
-from .errors import GausstrError, NotYetAvailable
+from .errors import GausstrError
 
-# subcommand -> (handler "module:function", one-line help, issue that builds it)
+# subcommand -> (handler "module:function", one-line help)
 COMMANDS = {
-    "demo": ("gausstr.demo:cli_demo", "generate synthetic data, train, evaluate and draw: the whole method in one command", 7),
-    "synth": ("gausstr.data.synth:cli_synth", "write a synthetic surround-view driving dataset (images, depth, features, Occ3D labels)", 6),
-    "train": ("gausstr.engine:cli_train", "self-supervised training of a config (CPU, one GPU or torchrun)", 7),
-    "eval": ("gausstr.engine:cli_eval", "Occ3D mIoU / IoU of a checkpoint, a baseline or saved predictions", 7),
-    "predict": ("gausstr.engine:cli_predict", "write occupancy predictions (<token>.npz) for a split", 7),
-    "query": ("gausstr.viz:cli_query", "open-vocabulary query: where in the scene is 'traffic light'?", 7),
-    "viz": ("gausstr.viz:cli_viz", "PNG pictures of inputs, renders, predictions and ground truth", 7),
-    "prepare": ("gausstr.prepare:cli_prepare", "prepare real data: nuScenes index, depth, VFM features, text prototypes", 8),
-    "bench": ("gausstr.bench:cli_bench", "benchmarks (JSON on stdout): render, voxelize, model, synth, ...", 3),
-    "convert": ("gausstr.convert:cli_convert", "convert the authors' released checkpoints to gausstr (and back)", 11),
+    "demo": ("gausstr.demo:cli_demo", "generate synthetic data, train, evaluate and draw: the whole method in one command"),
+    "synth": ("gausstr.data.synth:cli_synth", "write a synthetic surround-view driving dataset (images, depth, features, Occ3D labels)"),
+    "train": ("gausstr.engine:cli_train", "self-supervised training of a config (CPU, one GPU or torchrun)"),
+    "eval": ("gausstr.engine:cli_eval", "Occ3D mIoU / IoU of a checkpoint, a baseline or saved predictions"),
+    "predict": ("gausstr.engine:cli_predict", "write occupancy predictions (<token>.npz) for a split"),
+    "query": ("gausstr.viz:cli_query", "open-vocabulary query: where in the scene is 'traffic light'?"),
+    "viz": ("gausstr.viz:cli_viz", "PNG pictures of inputs, renders, predictions and ground truth"),
+    "prepare": ("gausstr.prepare:cli_prepare", "prepare real data: nuScenes index, depth, VFM features, text prototypes"),
+    "bench": ("gausstr.bench:cli_bench", "benchmarks (JSON on stdout): render, voxelize, model, synth, ..."),
+    "convert": ("gausstr.convert:cli_convert", "convert the authors' released checkpoints to gausstr (and back)"),
 }
 
 
@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="store_true", help="print the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     subs = {name: sub.add_parser(name, help=help_, description=help_)
-            for name, (_, help_, _) in COMMANDS.items()}
+            for name, (_, help_) in COMMANDS.items()}
 
     p = subs["demo"]
     p.add_argument("--out", default="gausstr_demo", help="output directory (default: gausstr_demo)")
@@ -144,19 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _handler(command: str):
-    target, _, issue = COMMANDS[command]
-    mod_name, fn_name = target.split(":")
-    try:
-        mod = importlib.import_module(mod_name)
-    except ModuleNotFoundError as e:
-        if e.name and (e.name == mod_name or mod_name.startswith(e.name + ".")):
-            raise NotYetAvailable(f"'gausstr {command}' is not built yet (issue {issue}); "
-                                  f"missing module {mod_name}") from None
-        raise
-    fn = getattr(mod, fn_name, None)
-    if fn is None:
-        raise NotYetAvailable(f"'gausstr {command}' is not built yet (issue {issue})")
-    return fn
+    """The handler ``fn(args) -> int`` of ``command``, its module imported now."""
+    mod_name, fn_name = COMMANDS[command][0].split(":")
+    return getattr(importlib.import_module(mod_name), fn_name)
 
 
 def main(argv: list[str] | None = None) -> int:

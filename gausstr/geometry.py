@@ -1,6 +1,7 @@
 """Camera geometry: pixels <-> ego-frame points, rotations and covariances.
 
-Conventions (shared by the whole package, see ``REFERENCE.md``):
+Conventions (shared by the whole package; the frames are nuScenes', the matrix names those of
+the authors' implementation):
 
 * Ego frame: metres, x forward, y left, z up.
 * Camera frame (OpenCV): x right, y down, z forward (the optical axis); ``depth`` is the

@@ -33,3 +33,16 @@ def test_every_config_command_validates(cmd, capsys):
 def test_missing_config_file(capsys):
     assert main(["train", "--config", "/nonexistent/x.yaml"]) == 2
     assert "/nonexistent/x.yaml" in capsys.readouterr().err
+
+
+def test_every_handler_exists():
+    """Each subcommand's handler (and each prepare step's main) imports and is callable."""
+    import importlib
+
+    from gausstr.cli import _handler
+    from gausstr.prepare import STEPS
+
+    for name in COMMANDS:
+        assert callable(_handler(name)), name
+    for step, (mod, _) in STEPS.items():
+        assert callable(importlib.import_module(f"gausstr.prepare.{mod}").main), step

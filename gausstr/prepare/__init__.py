@@ -9,17 +9,17 @@ from __future__ import annotations
 
 import importlib
 
-from ..errors import GausstrError, NotYetAvailable
+from ..errors import GausstrError
 
 __all__ = ["cli_prepare", "STEPS"]
 
-# step -> (module, one-line help, issue that builds it)
+# step -> (module, one-line help)
 STEPS = {
-    "nuscenes": ("nuscenes", "nuScenes JSON tables + Occ3D gts -> the gausstr sample index", 8),
-    "depth": ("depth", "metric depth maps (Metric3D v2) for every camera image of an index", 9),
-    "features": ("features", "VFM patch feature maps for every camera image of an index", 9),
-    "text": ("text", "text prototypes for a prompt vocabulary (CLIP / Talk2DINO)", 9),
-    "masks": ("masks", "Grounded-SAM 2 auxiliary segmentation masks", 9),
+    "nuscenes": ("nuscenes", "nuScenes JSON tables + Occ3D gts -> the gausstr sample index"),
+    "depth": ("depth", "metric depth maps (Metric3D v2) for every camera image of an index"),
+    "features": ("features", "VFM patch feature maps for every camera image of an index"),
+    "text": ("text", "text prototypes for a prompt vocabulary (CLIP / Talk2DINO)"),
+    "masks": ("masks", "Grounded-SAM 2 auxiliary segmentation masks"),
 }
 
 
@@ -29,12 +29,5 @@ def cli_prepare(args) -> int:
         listing = "; ".join(f"{k}: {v[1]}" for k, v in STEPS.items())
         raise GausstrError(f"gausstr prepare needs one of: {listing}"
                            if what is None else f"unknown prepare step '{what}' ({listing})")
-    mod_name, _, issue = STEPS[what]
-    try:
-        mod = importlib.import_module(f"{__name__}.{mod_name}")
-    except ModuleNotFoundError as e:
-        if e.name == f"{__name__}.{mod_name}":
-            raise NotYetAvailable(f"'gausstr prepare {what}' is not built yet (issue {issue})") \
-                from None
-        raise
+    mod = importlib.import_module(f"{__name__}.{STEPS[what][0]}")
     return int(mod.main(list(args.rest)) or 0)

@@ -82,7 +82,7 @@ class ModelConfig:
     ffn_dim: int = 2048
     dropout: float = 0.1
     global_self_attention: bool = False  # False: self-attention within each view (published)
-    reapply_regression: bool = True  # official head quirk, see REFERENCE.md
+    reapply_regression: bool = True  # the authors' quirk: regress_head once more on the normed output (model/head.py)
     depth_max: float = 51.2  # metres; depth maps are clamped to this
     # scale = (1 + scale_range * sigmoid) * s * scale_factor / f_x, s = the sampled depth
     scale_range: float = 15.0
@@ -102,7 +102,7 @@ class VocabConfig:
     """Open-vocabulary inference: prompts, text prototypes and the occupancy decision."""
 
     prototypes: str = ""  # file of text prototypes [K, C] (.pt / .npy); "" -> the dataset's
-    # [] -> REFERENCE.md's 16 groups; else a list of {label, prompts} mappings or "a|b=label"
+    # [] -> the authors' 16 groups (gausstr.classes.DEFAULT_GROUPS); else a list of {label, prompts} mappings or "a|b=label"
     # strings, or one YAML path (see gausstr.vocab.Vocabulary.from_config)
     groups: list = field(default_factory=list)
     vol_range: list = field(default_factory=lambda: list(OCC3D_RANGE))

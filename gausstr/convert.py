@@ -8,8 +8,8 @@ rebuilt; every other class (mmengine's ``HistoryBuffer`` / ``MessageHub``, numpy
 arrays, ...) becomes an inert :class:`Opaque` placeholder (or, with ``unknown="refuse"``, a
 :class:`GausstrError` naming it). No module named in the file is ever imported.
 
-Key mapping official -> gausstr (:func:`official_to_ours`; our modules were built with the
-official parameter structure, see ``shared/official/state_dict_keys_*.tsv``):
+Key mapping official -> gausstr (:func:`official_to_ours`; our modules have the official
+parameter names and shapes, so most keys map 1:1):
 
 * ``neck.*``, ``decoder.*`` (``layers.N.{cross_attn, self_attn.attn (packed in_proj),
   ffn.layers, norms}``, ``ref_point_head``, ``norm``), ``query_embeds.weight``,

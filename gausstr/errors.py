@@ -12,7 +12,3 @@ class GausstrError(Exception):
 
 class ConfigError(GausstrError, ValueError):
     """A bad config: unknown key, wrong type, missing file."""
-
-
-class NotYetAvailable(GausstrError):
-    """A feature whose issue has not landed yet."""

@@ -1,6 +1,6 @@
 """Open-vocabulary semantics: prompt groups, text prototypes and the occupancy decision.
 
-Pipeline of :func:`predict_occupancy` (REFERENCE.md, "Open-vocabulary inference"), per frame:
+Pipeline of :func:`predict_occupancy` (the authors' open-vocabulary inference), per frame:
 
 1. every Gaussian's prompt probabilities ``softmax(f_G . T^T)`` over the ``K`` prompts;
 2. optional Talk2DINO pre-filter (``cfg.filter_gaussians``: opacity > ``filter_opacity``,
@@ -111,7 +111,7 @@ class Vocabulary:
 
     @classmethod
     def default(cls) -> Vocabulary:
-        """REFERENCE.md's 16 groups (21 prompts) and their Occ3D labels."""
+        """The authors' 16 prompt groups (21 prompts) and their Occ3D labels."""
         return cls([list(g) for g in DEFAULT_GROUPS], list(DEFAULT_GROUP_LABELS))
 
     @classmethod

@@ -6,7 +6,7 @@ index's ``depth_path``, e.g. the simulated estimate or Metric3D's; float ``.npy`
 metres), the precomputed VFM features (``feature_path``, ``.npy`` ``[C, h0, w0]``), and the
 Occ3D labels of the sample.
 
-Image augmentation (REFERENCE.md): resize by ``cfg.data.resize`` (PIL bilinear, to
+Image augmentation (the authors' pipeline): resize by ``cfg.data.resize`` (PIL bilinear, to
 ``round(W0 * r) x round(H0 * r)``), crop the bottom-aligned window of ``cfg.data.image_size``
 (horizontally centred; a uniformly random horizontal offset when ``train`` and
 ``cfg.data.random_crop``), then an optional horizontal flip (``train`` and ``cfg.data.flip``,

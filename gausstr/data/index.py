@@ -1,6 +1,6 @@
 """The sample index: one JSON file that lists every sample with its calibration and files.
 
-Written by ``gausstr synth`` (synthetic world) and ``gausstr prepare`` (nuScenes, issue 8). A
+Written by ``gausstr synth`` (synthetic world) and ``gausstr prepare nuscenes`` (nuScenes). A
 directory ``DIR`` holds either ``DIR/index.json``::
 
     {"format": "gausstr-index", "version": 1, "dataset": "...", "camera_names": [...],

@@ -1,4 +1,4 @@
-"""The Occ3D-nuScenes occupancy metric (REFERENCE.md, "Data and metric").
+"""The Occ3D-nuScenes occupancy metric as GaussTR and the Occ3D benchmark compute it.
 
 A confusion matrix ``[18, 18]`` (rows: ground truth, columns: prediction, int64 voxel counts) is
 accumulated over the voxels selected by a visibility mask (camera by default). From it:

@@ -1,6 +1,6 @@
-"""Self-supervised losses of GaussTR (REFERENCE.md): PCA-reduced cosine feature loss, mmseg
-SILog + L1 depth loss, optional auxiliary segmentation cross-entropy. Every loss is NaN-safe:
-an empty valid mask contributes 0."""
+"""Self-supervised losses of GaussTR, as the authors train it: PCA-reduced cosine feature loss,
+mmseg SILog + L1 depth loss, optional auxiliary segmentation cross-entropy. Every loss is
+NaN-safe: an empty valid mask contributes 0."""
 
 from __future__ import annotations
 

@@ -6,7 +6,9 @@ Official checkpoint file: a ``torch.save``d dict ``{"meta", "state_dict", "messa
 unpickler* (:func:`read_official`): only tensors, storages, dtypes and plain containers are
 rebuilt; every other class (mmengine's ``HistoryBuffer`` / ``MessageHub``, numpy scalars and
 arrays, ...) becomes an inert :class:`Opaque` placeholder (or, with ``unknown="refuse"``, a
-:class:`GausstrError` naming it). No module named in the file is ever imported.
+:class:`GausstrError` naming it). No module named in the file is ever imported, and state
+(pickle BUILD, item assignment) is only set on the file's own containers and placeholders, so
+a crafted file cannot alter a function or class of torch / gausstr (:mod:`gausstr.safe_pickle`).
 
 Key mapping official -> gausstr (:func:`official_to_ours`; our modules were built with the
 official parameter structure, see ``shared/official/state_dict_keys_*.tsv``):
@@ -28,11 +30,8 @@ Architecture sizes are read from the shapes (:func:`infer_model_config`); the pr
 
 from __future__ import annotations
 
-import io
 import os
-import pickle
 import re
-import types
 from collections import OrderedDict
 from pathlib import Path
 
@@ -42,6 +41,7 @@ from torch import Tensor
 from .classes import DEFAULT_PROMPTS
 from .config import Config, config_from_dict, config_to_dict, load_config
 from .errors import GausstrError
+from .safe_pickle import Opaque, checkpoint_policy, load_error_reason, pickle_module
 
 __all__ = ["Opaque", "read_official", "infer_model_config", "official_to_ours", "ours_to_official",
            "from_official", "convert_official", "to_official", "cli_convert", "OFFICIAL_FORMAT"]
@@ -50,111 +50,14 @@ OFFICIAL_FORMAT = "mmengine"  # what ``to_official`` writes: {"meta", "state_dic
 
 # ----------------------------------------------------------------------------- restricted pickle
 
-# globals an official checkpoint needs, and nothing else (module, name)
-_ALLOWED = {
-    ("collections", "OrderedDict"), ("collections", "defaultdict"),
-    ("builtins", "set"), ("builtins", "frozenset"), ("builtins", "slice"),
-    ("builtins", "complex"), ("builtins", "bytearray"), ("builtins", "list"),
-    ("builtins", "dict"), ("builtins", "tuple"), ("builtins", "int"), ("builtins", "float"),
-    ("builtins", "str"), ("builtins", "bool"), ("builtins", "bytes"),
-    ("torch._utils", "_rebuild_tensor"), ("torch._utils", "_rebuild_tensor_v2"),
-    ("torch._utils", "_rebuild_tensor_v3"), ("torch._utils", "_rebuild_parameter"),
-    ("torch._utils", "_rebuild_parameter_with_state"), ("torch", "Size"), ("torch", "device"),
-    ("torch.nn.parameter", "Parameter"), ("_codecs", "encode"),  # protocol-2 bytes
-}
-_TORCH_DTYPES = {name for name in dir(torch) if isinstance(getattr(torch, name, None), torch.dtype)}
 
-
-class Opaque:
-    """Inert stand-in for a class the restricted unpickler does not rebuild.
-
-    ``module`` / ``name`` say what it replaced; ``args`` / ``state`` / ``items`` keep the pickled
-    data (plain containers, tensors or other placeholders) for inspection. Never executes
-    anything of the original class.
-    """
-
-    module = "?"
-    name = "?"
-
-    def __new__(cls, *args, **kwargs):
-        obj = super().__new__(cls)
-        obj.args, obj.state, obj.items = args, None, []
-        return obj
-
-    def __init__(self, *args, **kwargs):
-        pass
-
-    def __setstate__(self, state):
-        self.state = state
-
-    def __setitem__(self, key, value):
-        self.items.append((key, value))
-
-    def append(self, value):
-        self.items.append(value)
-
-    def extend(self, values):
-        self.items.extend(values)
-
-    def __repr__(self) -> str:
-        return f"<placeholder for {self.module}.{self.name}>"
-
-
-def _reconstructor(cls, base, state=None):
-    """Safe ``copyreg._reconstructor`` (protocol 0/1 objects): placeholders only."""
-    if isinstance(cls, type) and issubclass(cls, Opaque):
-        obj = cls()
-        obj.state = state
-        return obj
-    raise GausstrError(f"official checkpoint: copyreg._reconstructor of {cls!r} refused")
-
-
-def _rebuild_from_type_v2(func, new_type, args, state):
-    """Safe ``torch._tensor._rebuild_from_type_v2``: rebuilds with an allowed ``func`` and
-    keeps plain tensors / parameters (a foreign tensor subclass becomes a plain tensor)."""
-    if not callable(func) or (isinstance(func, type) and issubclass(func, Opaque)):
-        return func(*args) if callable(func) else func
-    ret = func(*args)
-    if new_type is torch.nn.Parameter and isinstance(ret, Tensor):
-        return torch.nn.Parameter(ret, requires_grad=ret.requires_grad)
-    return ret
-
-
-def _make_pickle_module(unknown: str, seen: list[str]):
+def _make_pickle_module(unknown: str, seen: list[str], what: str = "official checkpoint"):
     """A module object for ``torch.load(pickle_module=...)`` whose Unpickler only rebuilds
-    the allowed globals; the others become :class:`Opaque` subclasses (``unknown="placeholder"``,
-    their dotted names appended to ``seen``) or raise (``unknown="refuse"``)."""
-    cache: dict[tuple[str, str], type] = {}
-
-    class RestrictedUnpickler(pickle.Unpickler):
-        def find_class(self, module, name):
-            if (module, name) in _ALLOWED or (module == "torch" and name in _TORCH_DTYPES):
-                return super().find_class(module, name)  # already-imported torch / stdlib
-            if (module, name) == ("copyreg", "_reconstructor"):
-                return _reconstructor
-            if (module, name) == ("torch._tensor", "_rebuild_from_type_v2"):
-                return _rebuild_from_type_v2
-            dotted = f"{module}.{name}"
-            if unknown == "refuse":
-                raise GausstrError(f"official checkpoint holds an object of class '{dotted}', "
-                                   "which the restricted reader does not rebuild (use "
-                                   "unknown='placeholder' to read it as an inert placeholder)")
-            if (module, name) not in cache:
-                cache[(module, name)] = type(f"Opaque[{dotted}]", (Opaque,),
-                                             {"module": module, "name": name})
-                seen.append(dotted)
-            return cache[(module, name)]
-
-    def load(f, **kwargs):
-        return RestrictedUnpickler(f, **kwargs).load()
-
-    def loads(data, **kwargs):
-        return load(io.BytesIO(data), **kwargs)
-
-    mod = types.ModuleType("gausstr_restricted_pickle")
-    mod.Unpickler = RestrictedUnpickler
-    mod.load, mod.loads = load, loads
-    return mod
+    tensors, storages, dtypes and plain containers (:func:`gausstr.safe_pickle.checkpoint_policy`);
+    the other classes become :class:`Opaque` subclasses (``unknown="placeholder"``, their
+    dotted names appended to ``seen``) or raise (``unknown="refuse"``). State (pickle BUILD) is
+    only set on the file's own containers and placeholders."""
+    return pickle_module(checkpoint_policy(what, unknown, seen))
 
 
 def read_official(source, unknown: str = "placeholder") -> tuple[OrderedDict, dict]:
@@ -180,13 +83,13 @@ def read_official(source, unknown: str = "placeholder") -> tuple[OrderedDict, di
             raise GausstrError(f"official checkpoint not found: {path}")
         try:
             obj = torch.load(path, map_location="cpu", weights_only=False,
-                             pickle_module=_make_pickle_module(unknown, seen))
+                             pickle_module=_make_pickle_module(unknown, seen,
+                                                               f"official checkpoint {path}"))
         except GausstrError:
             raise
         except Exception as e:  # noqa: BLE001 - corrupt / truncated / not a torch file
             raise GausstrError(f"cannot read official checkpoint {path}: "
-                               f"{str(e).splitlines()[0][:200] if str(e) else type(e).__name__}"
-                               ) from None
+                               f"{load_error_reason(e)}") from None
     else:
         obj = source
     if not isinstance(obj, dict):

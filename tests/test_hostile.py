@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import io
+import os
 import pickle
 import struct
 import zipfile
@@ -25,6 +26,7 @@ import torch
 from gausstr.cli import main
 from gausstr.convert import Opaque, read_official
 from gausstr.errors import GausstrError
+from gausstr.safe_pickle import load_info_pickle
 
 from .test_convert import _save_official
 
@@ -209,3 +211,145 @@ def test_legitimate_checkpoints_still_load(tmp_path, protocol):
     got, info = read_official(path2)
     assert torch.equal(got["w"], sd2["w"]) and f"{mod_name}.MessageHub" in info["placeholders"]
     assert torch._utils._rebuild_tensor_v2.__defaults__ == (None,)
+
+
+# ----------------------------------------------------------------------------- mmdet3d infos
+
+
+def _info(n: int = 2) -> dict:
+    rng = np.random.default_rng(0)
+    return {"metainfo": OrderedDict(version="v1.0-mini", classes=("car", "bus")),
+            "data_list": [{"token": f"t{i}", "sample_idx": i, "timestamp": np.float64(1.5 + i),
+                           "ego2global": rng.normal(size=(4, 4)),
+                           "num": np.int64(3), "valid": np.array([True, False]),
+                           "names": np.array(["car", "bus"]), "f32": np.ones(3, np.float32),
+                           "fortran": np.asfortranarray(rng.normal(size=(2, 3))),
+                           "images": {"CAM_FRONT": {"cam2img": [[1.0, 0, 0], [0, 1, 0]]}}}
+                          for i in range(n)]}
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b)
+    if isinstance(a, dict):
+        return type(a) is type(b) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(map(_same, a, b))
+    return type(a) is type(b) and a == b
+
+
+@pytest.mark.parametrize("protocol", [0, 1, 2, 3, 4, 5])
+def test_info_files_read_like_pickle(tmp_path, protocol):
+    data = _info()
+    path = tmp_path / "nuscenes_infos_train.pkl"
+    path.write_bytes(pickle.dumps(data, protocol=protocol))
+    got = load_info_pickle(path)
+    assert _same(data, got)
+    assert np.dtype("f8").byteorder == "="
+
+
+class _Shell:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+class _Attr:
+    pass
+
+
+INFO_HOSTILE = {
+    "os.system": lambda m: pickle.dumps({"data_list": [_Shell(m)]}),
+    "builtins.eval": lambda m: pickle.dumps({"data_list": [eval]}),  # noqa: S307 - the global
+    "a foreign class": lambda m: pickle.dumps({"data_list": [_Attr()]}),
+    "numpy.load": lambda m: pickle.dumps({"data_list": [np.load]}),
+    "torch tensor": lambda m: pickle.dumps({"data_list": [torch.ones(1)]}),
+    "BUILD on numpy.ndarray": lambda m: (
+        pickle.PROTO + b"\x02" + _global("numpy", "ndarray") + _dict(x=TRUE) + pickle.BUILD
+        + pickle.STOP),
+    # numpy.dtype("f8", copy=False) would be the shared dtype object; give it big-endian state
+    "dtype singleton": lambda m: (
+        pickle.PROTO + b"\x02" + _global("numpy", "dtype") + _str("f8") + pickle.NEWFALSE
+        + pickle.NEWFALSE + pickle.TUPLE3 + pickle.REDUCE
+        + pickle.dumps((3, ">", None, None, None, -1, -1, 0), protocol=2)[2:-1] + pickle.BUILD
+        + pickle.STOP),
+}
+INFO_NAMES = {"os.system": os.system.__module__ + ".system", "builtins.eval": "builtins.eval",
+              "a foreign class": f"{__name__}._Attr", "numpy.load": f"{np.load.__module__}.load",
+              "torch tensor": "'torch.",
+              "BUILD on numpy.ndarray": "class numpy.ndarray", "dtype singleton": None}
+
+
+@pytest.mark.parametrize("case", list(INFO_HOSTILE))
+def test_hostile_info_file_is_refused_by_name(tmp_path, case):
+    marker = tmp_path / "pwned"
+    path = tmp_path / "nuscenes_infos_train.pkl"
+    path.write_bytes(INFO_HOSTILE[case](marker))
+    name = INFO_NAMES[case]
+    if name is None:  # numpy's own BUILD on a dtype: on a fresh copy, the shared one untouched
+        got = load_info_pickle(path)
+        assert isinstance(got, np.dtype) and got.kind == "f"
+        assert np.dtype("f8").byteorder == "=" and np.zeros(1).dtype.str == "<f8"
+        return
+    with pytest.raises(GausstrError, match="info file") as err:
+        load_info_pickle(path)
+    assert name in str(err.value) and str(path) in str(err.value)
+    assert not marker.exists()
+
+
+def _prepare(tmp_path, data, capsys, raw: bytes | None = None):
+    root = tmp_path / "root"
+    root.mkdir(exist_ok=True)
+    pkl = tmp_path / "nuscenes_infos_train.pkl"
+    pkl.write_bytes(raw if raw is not None else pickle.dumps(data))
+    rc = main(["prepare", "nuscenes", "--dataroot", str(root), "--out", str(tmp_path / "idx"),
+               "--from-mmdet3d-infos", str(pkl)])
+    return rc, capsys.readouterr().err, pkl
+
+
+@pytest.mark.parametrize("data,message", [
+    ({"metainfo": {}, "data_list": []}, "holds no samples"),
+    ({"metainfo": {}, "data_list": [1]}, "not in the mmdet3d v2 layout"),
+    ({"data_list": [{"token": "t", "scene_idx": "s"}]}, "key 'ego2global'"),
+    ({"data_list": [{"token": "t", "scene_idx": "s", "ego2global": [[1, 2], [3]]}]},
+     "not in the mmdet3d v2 layout"),
+    ([1, 2], "is not an mmdet3d v2 info file"),
+])
+def test_unusable_info_file_exits_2_naming_it(tmp_path, capsys, data, message):
+    rc, err, pkl = _prepare(tmp_path, data, capsys)
+    assert rc == 2 and message in err and str(pkl) in err and err.count("\n") == 1
+    assert err.startswith("gausstr prepare: error: ")
+    assert not (tmp_path / "idx" / "index.json").exists()
+
+
+def test_skip_missing_that_leaves_nothing_is_an_error(tmp_path, capsys):
+    eye = np.eye(4).tolist()
+    cams = {c: {"img_path": f"{c}.jpg", "cam2img": eye, "cam2ego": eye, "lidar2cam": eye}
+            for c in ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK",
+                      "CAM_BACK_LEFT", "CAM_BACK_RIGHT")}
+    data = {"data_list": [{"token": "t0", "scene_idx": "scene-1", "timestamp": 1.0,
+                           "ego2global": eye, "images": cams}]}
+    root = tmp_path / "root"
+    root.mkdir()
+    pkl = tmp_path / "nuscenes_infos_train.pkl"
+    pkl.write_bytes(pickle.dumps(data))
+    rc = main(["prepare", "nuscenes", "--dataroot", str(root), "--out", str(tmp_path / "idx"),
+               "--from-mmdet3d-infos", str(pkl), "--skip-missing"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "the index would be empty" in err
+    assert not (tmp_path / "idx" / "index.json").exists()
+
+
+def test_info_file_cli_runs_no_code(tmp_path, capsys):
+    marker = tmp_path / "pwned"
+    rc, err, pkl = _prepare(tmp_path, None, capsys, raw=pickle.dumps({"data_list": [
+        _Shell(marker)]}))
+    assert rc == 2 and not marker.exists() and "system" in err and str(pkl) in err
+    rc, err, _ = _prepare(tmp_path, None, capsys, raw=b"\x80\x04truncated")
+    assert rc == 2 and "cannot read mmdet3d info file" in err
+    from gausstr.prepare.nuscenes import _parser
+
+    text = " ".join(_parser().format_help().split())
+    assert "arbitrary code" not in text and "restricted unpickler" in text

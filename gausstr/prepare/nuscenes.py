@@ -186,19 +186,33 @@ def build_samples(tables: dict, occ_rel, depth_dir=None, feature_dir=None) -> di
 
 def samples_from_infos(path: Path, occ_rel, depth_dir=None, feature_dir=None) -> list[dict]:
     """Samples of one mmdet3d v2 info ``.pkl`` (``{"metainfo", "data_list"}``) extended with
-    ``scene_token`` / ``scene_idx`` (scene name) as the reference's. Unpickles the file:
-    only call this on files you trust."""
-    import pickle
+    ``scene_token`` / ``scene_idx`` (scene name) as the reference's. The file is read with the
+    restricted unpickler (:func:`gausstr.safe_pickle.load_info_pickle`: dicts, lists, numbers,
+    strings and numpy arrays only; any other object is refused by name, no code runs); a file
+    with no samples is an error."""
+    from ..safe_pickle import load_info_pickle
 
-    try:
-        with open(path, "rb") as f:
-            data = pickle.load(f)  # noqa: S301 - explicit opt-in (--from-mmdet3d-infos)
-    except (OSError, pickle.UnpicklingError, EOFError) as e:
-        raise GausstrError(f"cannot read the mmdet3d info file {path}: {e}") from None
+    data = load_info_pickle(path, f"mmdet3d info file {path}")
     items = data.get("data_list") if isinstance(data, dict) else None
     if not isinstance(items, list):
         raise GausstrError(f"{path} is not an mmdet3d v2 info file (no 'data_list'; convert old "
                            f"infos with mmdet3d's update_infos_to_v2, or use the JSON tables)")
+    if not items:
+        raise GausstrError(f"mmdet3d info file {path} holds no samples (its 'data_list' is "
+                           "empty): nothing to index")
+    try:
+        samples = _samples_of_items(path, items, occ_rel, depth_dir, feature_dir)
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError,
+            np.linalg.LinAlgError) as e:
+        what = f"key {e}" if isinstance(e, KeyError) else f"{type(e).__name__}: {e}"
+        raise GausstrError(f"mmdet3d info file {path}: a sample is not in the mmdet3d v2 layout "
+                           f"({what}); expected token, scene_idx, ego2global, lidar_points, "
+                           f"images.<camera>.{{img_path, cam2img, cam2ego, lidar2cam}}"
+                           ) from None
+    return samples
+
+
+def _samples_of_items(path, items, occ_rel, depth_dir, feature_dir) -> list[dict]:
     samples = []
     for it in items:
         tok = it.get("token") or it.get("sample_idx")
@@ -304,8 +318,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--from-mmdet3d-infos", nargs="+", default=None, metavar="PKL",
                    help="convert mmdet3d v2 info .pkl files (nuscenes_infos_train.pkl / _val.pkl,"
                         " split taken from the file name) instead of reading the JSON tables. "
-                        "WARNING: .pkl files are unpickled, and unpickling can run arbitrary "
-                        "code: only use files you trust")
+                        "They are read with a restricted unpickler (dicts, lists, numbers, "
+                        "strings, numpy arrays): any other object is refused, no code runs")
     return p
 
 
@@ -365,6 +379,10 @@ def main(argv: list[str]) -> int:
                                f"was written)")
         for line in lines:
             print(f"skipped {line}")
+        if not any(splits.values()):
+            raise GausstrError(f"every sample has missing files, so the index would be empty "
+                               f"(nothing was written); check --occ-root {occ_root} and "
+                               f"--dataroot {dataroot}")
 
     first = next((s for v in splits.values() for s in v), None)
     image_size = (first["cams"][0].get("image_size") if first else None) or [900, 1600]

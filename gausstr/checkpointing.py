@@ -118,8 +118,10 @@ def load_train_state(path: str | os.PathLike) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated zip, bad pickle, ...
+        from .safe_pickle import load_error_reason
+
         raise GausstrError(f"checkpoint {path} is corrupt or unreadable "
-                           f"({type(e).__name__}: {str(e).splitlines()[0][:120]})") from None
+                           f"({type(e).__name__}: {load_error_reason(e)})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise GausstrError(f"{path} is not a gausstr training checkpoint (expected format "
                            f"{FORMAT}); for model checkpoints use `gausstr eval --checkpoint`")

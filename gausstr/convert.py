@@ -79,6 +79,10 @@ def read_official(source, unknown: str = "placeholder") -> tuple[OrderedDict, di
     if isinstance(source, (str, os.PathLike)):
         path = Path(source)
         where = str(path)
+        if path.is_dir():
+            inside = sorted(p.name for p in path.glob("*.pth"))[:3]
+            raise GausstrError(f"official checkpoint {path} is a directory, not a checkpoint "
+                               "file" + (f" (it holds {', '.join(inside)})" if inside else ""))
         if not path.is_file():
             raise GausstrError(f"official checkpoint not found: {path}")
         try:

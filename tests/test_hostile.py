@@ -24,9 +24,13 @@ import pytest
 import torch
 
 from gausstr.cli import main
+from gausstr.config import load_config
 from gausstr.convert import Opaque, read_official
 from gausstr.errors import GausstrError
-from gausstr.safe_pickle import load_info_pickle
+from gausstr.model import build_model
+from gausstr.model.attention import MSDeformAttn
+from gausstr.model.checkpoint import read_checkpoint
+from gausstr.safe_pickle import load_error_reason, load_info_pickle
 
 from .test_convert import _save_official
 
@@ -353,3 +357,113 @@ def test_info_file_cli_runs_no_code(tmp_path, capsys):
 
     text = " ".join(_parser().format_help().split())
     assert "arbitrary code" not in text and "restricted unpickler" in text
+
+
+# ----------------------------------------------------------------------------- messages
+
+
+class _Deque:
+    pass
+
+
+WEIGHTS_ONLY = {
+    "os.system": (lambda: _Shell("x"), os.system.__module__ + ".system"),
+    "collections.deque": (lambda: __import__("collections").deque([1]), "collections.deque"),
+    "a numpy scalar": (lambda: np.float64(1.0), np.float64(0).__reduce__()[0].__module__
+                       + ".scalar"),
+    "a test class": (_Deque, f"{__name__}._Deque"),
+}
+
+
+@pytest.mark.parametrize("case", list(WEIGHTS_ONLY))
+def test_weights_only_refusal_names_the_global(tmp_path, capsys, case):
+    make, name = WEIGHTS_ONLY[case]
+    path = tmp_path / "model.pt"
+    torch.save({"format": "gausstr-model-v1", "config": {}, "state_dict": {},
+                "extra": {"x": make()}}, path)
+    with pytest.raises(GausstrError) as err:
+        read_checkpoint(path)
+    assert f"'{name}'" in str(err.value) and "weights-only" in str(err.value)
+    assert main(["eval", "--checkpoint", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"'{name}'" in err and err.count("\n") == 1
+    from gausstr.checkpointing import load_train_state
+
+    with pytest.raises(GausstrError, match="corrupt or unreadable") as err:
+        load_train_state(path)
+    assert f"'{name}'" in str(err.value)
+
+
+def test_load_error_reason_keeps_other_errors_short():
+    assert load_error_reason(RuntimeError("\n\nPytorchStreamReader failed\nmore")) == \
+        "PytorchStreamReader failed"
+    assert load_error_reason(EOFError()) == "EOFError"
+
+
+@pytest.mark.parametrize("patch", [0, -3])
+def test_synth_patch_must_be_positive(tmp_path, capsys, patch):
+    assert main(["synth", "--out", str(tmp_path / "d"), "--patch", str(patch)]) == 2
+    err = capsys.readouterr().err
+    assert f"--patch {patch}: the patch must be a positive number of pixels" in err
+    assert "at least" not in err
+
+
+@pytest.mark.parametrize("override,message", [
+    ("model.embed_dim=-1", "model.embed_dim=-1: must be positive"),
+    ("model.embed_dim=0", "model.embed_dim=0: must be positive"),
+    ("model.num_heads=0", "model.num_heads=0: must be positive"),
+    ("model.num_heads=-2", "model.num_heads=-2: must be positive"),
+    ("model.num_queries=-1", "model.num_queries=-1: must be positive"),
+    ("model.pca_dim=-1", "model.pca_dim=-1: must be 0 or more"),
+    ("model.embed_dim=100", "not divisible by model.num_heads=8"),
+])
+def test_model_sizes_must_be_positive(override, message):
+    with pytest.raises(GausstrError) as err:
+        build_model(load_config("gausstr_featup", [override]))
+    assert message in str(err.value)
+
+
+@pytest.mark.parametrize("kwargs,message", [
+    ({"embed_dim": -1}, "embed_dim must be positive, got -1"),
+    ({"num_heads": 0}, "num_heads must be positive, got 0"),
+    ({"embed_dim": 30}, "not divisible"),
+])
+def test_attention_sizes_must_be_positive(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        MSDeformAttn(**kwargs)
+
+
+@pytest.mark.parametrize("layout,give,suggest", [
+    (["model.pt", "checkpoints/step_00000010.pt"], "run", "run/model.pt"),
+    (["checkpoints/step_00000010.pt", "checkpoints/step_00000020.pt"], "run",
+     "run/checkpoints/step_00000020.pt"),
+    (["model.pt", "checkpoints/step_00000010.pt"], "run/checkpoints",
+     "run/checkpoints/step_00000010.pt"),
+    (["notes.txt"], "run", None),
+    ([], "run/checkpoints", None),
+])
+def test_directory_given_as_checkpoint(tmp_path, capsys, layout, give, suggest):
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    for rel in layout:
+        (run / rel).write_bytes(b"x")
+    target = tmp_path / give
+    assert main(["eval", "--checkpoint", str(target)]) == 2
+    err = capsys.readouterr().err
+    assert f"checkpoint {target} is a directory, not a checkpoint file" in err
+    assert "not found" not in err and err.count("\n") == 1
+    if suggest:
+        assert f"did you mean {tmp_path / suggest}?" in err
+    else:
+        assert "did you mean" not in err
+    with pytest.raises(GausstrError, match="is a directory"):
+        read_checkpoint(target)
+
+
+def test_directory_given_as_official_checkpoint(tmp_path, capsys):
+    (tmp_path / "ckpts").mkdir()
+    (tmp_path / "ckpts" / "epoch_24.pth").write_bytes(b"x")
+    assert main(["convert", "--official", str(tmp_path / "ckpts"), "--preset",
+                 "gausstr_featup", "--out", str(tmp_path / "o.pt")]) == 2
+    err = capsys.readouterr().err
+    assert "is a directory, not a checkpoint file (it holds epoch_24.pth)" in err

@@ -62,11 +62,9 @@ def load_model(path: str | os.PathLike, cfg: Config | None = None,
 
     When ``cfg`` is given, its model section must describe the same network as the
     checkpoint's; otherwise a :class:`GausstrError` names the differing keys."""
-    from ..model.checkpoint import load_checkpoint
+    from ..model.checkpoint import checkpoint_file, load_checkpoint
 
-    path = Path(path)
-    if not path.is_file():
-        raise GausstrError(f"checkpoint '{path}' not found")
+    path = checkpoint_file(path)  # missing, or a directory: says so
     try:
         model, ckpt_cfg, protos, prompts = load_checkpoint(path, map_location=map_location)
     except GausstrError:

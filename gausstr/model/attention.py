@@ -76,6 +76,10 @@ class MSDeformAttn(nn.Module):
     def __init__(self, embed_dim: int = 256, num_heads: int = 8, num_levels: int = 4,
                  num_points: int = 4, value_dim: int | None = None, dropout: float = 0.1):
         super().__init__()
+        for name, value in (("embed_dim", embed_dim), ("num_heads", num_heads),
+                            ("num_levels", num_levels), ("num_points", num_points)):
+            if value < 1:
+                raise ValueError(f"{name} must be positive, got {value}")
         if embed_dim % num_heads:
             raise ValueError(f"embed_dim {embed_dim} is not divisible by num_heads {num_heads}")
         self.embed_dim, self.num_heads = embed_dim, num_heads

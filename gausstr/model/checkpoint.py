@@ -23,11 +23,13 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from ..checkpointing import atomic_torch_save
+from ..checkpointing import atomic_torch_save, list_checkpoints
 from ..config import Config, config_from_dict, config_to_dict
 from ..errors import GausstrError
+from ..safe_pickle import load_error_reason
 
-__all__ = ["FORMAT", "save_checkpoint", "load_checkpoint", "load_weights", "read_checkpoint"]
+__all__ = ["FORMAT", "save_checkpoint", "load_checkpoint", "load_weights", "read_checkpoint",
+           "checkpoint_file"]
 
 FORMAT = "gausstr-model-v1"
 _TRAIN_FORMAT = "gausstr-train-state-v1"
@@ -84,17 +86,31 @@ def save_checkpoint(path: str | os.PathLike, model, cfg: Config | None = None,
     return atomic_torch_save(obj, path)
 
 
-def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
-    """The checkpoint's dict (model or training-state format, normalised to the model format's
-    keys). A missing, corrupt or foreign file raises :class:`GausstrError`."""
+def checkpoint_file(path: str | os.PathLike) -> Path:
+    """``path`` if it is a file; a missing path raises :class:`GausstrError`, and so does a
+    directory, naming the checkpoint inside it to pass instead (a training run's ``model.pt``,
+    else its newest ``checkpoints/step_N.pt``)."""
     path = Path(path)
+    if path.is_dir():
+        found = ([(0, path / "model.pt")] if (path / "model.pt").is_file() else
+                 list_checkpoints(path) or
+                 (list_checkpoints(path.parent) if path.name == "checkpoints" else []))
+        hint = f"; did you mean {found[0][1]}?" if found else ""
+        raise GausstrError(f"checkpoint {path} is a directory, not a checkpoint file{hint}")
     if not path.is_file():
         raise GausstrError(f"checkpoint not found: {path}")
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
+    """The checkpoint's dict (model or training-state format, normalised to the model format's
+    keys). A missing, corrupt or foreign file (or a directory) raises :class:`GausstrError`."""
+    path = checkpoint_file(path)
     try:
         obj = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - truncated / corrupt / not a torch file
         raise GausstrError(f"cannot read checkpoint {path} (corrupt or not a gausstr "
-                           f"checkpoint): {str(e).splitlines()[0][:200]}") from None
+                           f"checkpoint): {load_error_reason(e)}") from None
     if not isinstance(obj, dict) or obj.get("format") not in (FORMAT, _TRAIN_FORMAT):
         fmt = obj.get("format") if isinstance(obj, dict) else type(obj).__name__
         raise GausstrError(f"{path} is not a gausstr model checkpoint (format {fmt!r}, expected "

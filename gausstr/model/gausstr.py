@@ -80,6 +80,14 @@ class GaussTR(nn.Module):
         if m.feature_source not in ("precomputed", "dinov2"):
             raise GausstrError(f"model.feature_source={m.feature_source!r}: use 'precomputed' "
                                "(features in the batch) or 'dinov2' (frozen ViT on the images)")
+        sizes = ("feature_dim", "patch_size", "embed_dim", "neck_channels", "num_layers",
+                 "num_queries", "num_heads", "num_points", "ffn_dim")
+        for name in sizes:
+            if getattr(m, name) < 1:
+                raise GausstrError(f"model.{name}={getattr(m, name)}: must be positive")
+        for name in ("pca_dim", "seg_classes"):
+            if getattr(m, name) < 0:
+                raise GausstrError(f"model.{name}={getattr(m, name)!r}: must be 0 or more")
         if m.embed_dim % m.num_heads:
             raise GausstrError(f"model.embed_dim={m.embed_dim} is not divisible by "
                                f"model.num_heads={m.num_heads}")

@@ -352,7 +352,9 @@ def _generate(out, scenes, frames, seed, image_size, patch, val_scenes, progress
     H, W = (int(image_size[0]), int(image_size[1]))
     if scenes < 1 or frames < 1:
         raise GausstrError(f"--scenes and --frames must be >= 1 (got {scenes}, {frames})")
-    if H < patch or W < patch or patch < 1:
+    if patch < 1:
+        raise GausstrError(f"--patch {patch}: the patch must be a positive number of pixels")
+    if H < patch or W < patch:
         raise GausstrError(f"--image-size {H} {W} must be at least --patch {patch} pixels")
     nval = default_val_scenes(scenes) if val_scenes is None else int(val_scenes)
     if not 0 <= nval <= scenes:

@@ -38,6 +38,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from .atomic import atomic_torch_save
 from .classes import DEFAULT_PROMPTS
 from .config import Config, config_from_dict, config_to_dict, load_config
 from .errors import GausstrError
@@ -489,15 +490,7 @@ def to_official(source, out=None, prototypes: Tensor | None = None, prompts=None
                     "gausstr_prompts": list(prompts) if prompts is not None else None},
            "state_dict": sd}
     if out is not None:
-        path = Path(out)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        try:
-            torch.save(obj, tmp)
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
+        atomic_torch_save(obj, out)
     return obj
 
 

@@ -20,6 +20,7 @@ import sys
 import time
 from pathlib import Path
 
+from .atomic import atomic_write_text
 from .config import Config, load_config, save_config, with_overrides
 from .errors import GausstrError
 
@@ -80,10 +81,9 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
         generate_dataset(data_dir, scenes=spec["scenes"], frames=spec["frames"], seed=cfg.seed,
                          image_size=image_size, patch=cfg.model.patch_size,
                          val_scenes=spec["val_scenes"])
-        tmp = data_dir / "demo_data.json.tmp"
-        tmp.write_text(json.dumps(dict(spec, image_size=list(image_size),
-                                       patch=cfg.model.patch_size, seed=cfg.seed)))
-        tmp.replace(data_dir / "demo_data.json")
+        atomic_write_text(data_dir / "demo_data.json",
+                          json.dumps(dict(spec, image_size=list(image_size),
+                                          patch=cfg.model.patch_size, seed=cfg.seed)))
     timings["data_s"] = time.perf_counter() - t0
     cfg = with_overrides(cfg, ("data.index", str(data_dir)))
     save_config(cfg, out / "config.yaml")
@@ -155,9 +155,7 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
         "- real data: `gausstr prepare nuscenes ...` then `gausstr train --config "
         "gausstr_talk2dino` (see README)",
     ]
-    tmp = out / "report.md.tmp"
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(out / "report.md")
+    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
     print(f"\nDemo finished in {timings['total_s']:.0f} s: the trained model {verdict} the "
           f"free baseline. Report: {out / 'report.md'}; pictures: {pics}, {qdir}.")
     print("Next: " + lines[-3][2:].strip("`"))

@@ -34,6 +34,7 @@ from typing import Iterable, Sequence
 import torch
 from torch import Tensor
 
+from .atomic import atomic_write
 from .classes import DEFAULT_GROUP_LABELS, DEFAULT_GROUPS, FREE, OCC3D_CLASSES
 from .errors import GausstrError
 
@@ -283,16 +284,13 @@ def save_prototypes(path: str | os.PathLike, prototypes: Tensor, prompts: Sequen
         if len(prompts) != t.shape[0]:
             raise GausstrError(f"save_prototypes: {len(prompts)} prompts for {t.shape[0]} rows")
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".tmp")
-    if p.suffix == ".npy":
-        import numpy as np
+    with atomic_write(p) as f:
+        if p.suffix == ".npy":
+            import numpy as np
 
-        with open(tmp, "wb") as f:
             np.save(f, t.numpy())
-    else:
-        torch.save({"prototypes": t, "prompts": prompts, "model": str(model)}, tmp)
-    os.replace(tmp, p)
+        else:
+            torch.save({"prototypes": t, "prompts": prompts, "model": str(model)}, f)
 
 
 def resolve_prototypes(cfg=None, checkpoint: tuple | None = None, checkpoint_cfg=None

@@ -34,6 +34,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from ..atomic import atomic_write
 from ..errors import GausstrError
 
 __all__ = ["ImageItem", "collect_images", "parse_shard", "effective_shard", "shard_items",
@@ -231,10 +232,6 @@ def autocast(device: str, fp16: bool):
 # ---------------------------------------------------------------------------------- outputs
 
 
-def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
 def npy_complete(path: Path) -> bool:
     """True when ``path`` is a readable ``.npy`` whose size matches its header (a truncated
     file is not complete)."""
@@ -268,28 +265,16 @@ def output_complete(path: Path) -> bool:
 
 def save_npy(path: Path, arr: np.ndarray) -> None:
     """Write ``arr`` to ``path`` atomically (hidden temporary file, then rename)."""
-    tmp = _tmp(path)
-    try:
-        with open(tmp, "wb") as f:
-            np.save(f, np.ascontiguousarray(arr))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_write(path) as f:
+        np.save(f, np.ascontiguousarray(arr))
 
 
 def save_png(path: Path, arr: np.ndarray) -> None:
     """Write a ``uint8 [H, W]`` map as a greyscale PNG atomically."""
     from PIL import Image
 
-    tmp = _tmp(path)
-    try:
-        Image.fromarray(np.ascontiguousarray(arr, dtype=np.uint8), mode="L").save(tmp,
-                                                                                 format="PNG")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_write(path) as f:
+        Image.fromarray(np.ascontiguousarray(arr, dtype=np.uint8), mode="L").save(f, format="PNG")
 
 
 # ---------------------------------------------------------------------------------- the loop

@@ -38,11 +38,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
+from ..atomic import atomic_write_text
 from ..errors import GausstrError
 from .common import (
     add_common_args,
@@ -221,7 +221,5 @@ def main(argv: list[str]) -> int:
                 "image_size": list(out_size), "norm": None if is_dino else args.norm,
                 "pooled_to_stride": stride, "grids": meta}
         out = Path(args.out) / "features.json"
-        tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(info, indent=1) + "\n")
-        tmp.replace(out)
+        atomic_write_text(out, json.dumps(info, indent=1) + "\n")
     return report(summary, "features", args.out, shard)

@@ -33,11 +33,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
+from ..atomic import atomic_write_text
 from ..errors import GausstrError
 from .nuscenes_splits import SPLITS, VERSION_SPLITS
 
@@ -394,15 +394,8 @@ def main(argv: list[str]) -> int:
              "features": {"dir": (str(Path(args.feature_dir).resolve())
                                   if args.feature_dir else None)},
              "splits": splits}
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = out / f".index.json.tmp{os.getpid()}"
-    try:
-        # compact: v1.0-trainval is ~34k samples (pretty-printing would triple the size)
-        tmp.write_text(json.dumps(index, separators=(",", ":")))
-        os.replace(tmp, out / "index.json")
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    # compact: v1.0-trainval is ~34k samples (pretty-printing would triple the size)
+    atomic_write_text(out / "index.json", json.dumps(index, separators=(",", ":")))
     counts = ", ".join(f"{k}: {len(v)}" for k, v in splits.items())
     print(f"wrote {out / 'index.json'} ({counts} samples)")
     return 0

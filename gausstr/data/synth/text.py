@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ...atomic import atomic_write
 from ...classes import DEFAULT_PROMPTS
 
 __all__ = [
@@ -104,10 +105,8 @@ def _encode_real(prompts: list[str], use_cache: bool) -> np.ndarray:
             cache[f"{key}|{p}"] = np.asarray(e, dtype=np.float32)
         if use_cache:
             try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
-                np.savez(tmp, **cache)
-                os.replace(tmp, path)
+                with atomic_write(path) as f:
+                    np.savez(f, **cache)
             except OSError:
                 pass
     return np.stack([cache[n] for n in names]).astype(np.float32)

@@ -39,13 +39,13 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import sys
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
+from ...atomic import atomic_write, atomic_write_text
 from ...classes import DEFAULT_PROMPTS, FREE, OCC3D_COLORS, OCC3D_RANGE, VOXEL_SIZE
 from ...errors import GausstrError
 from . import rig
@@ -80,32 +80,16 @@ def default_val_scenes(scenes: int) -> int:
     return 0 if scenes < 2 else max(1, scenes // 4)
 
 
-def atomic_write(path: Path, write) -> None:
-    """Call ``write(tmp_path)`` then rename the temporary file to ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def _save_npy(path: Path, arr: np.ndarray) -> None:
-    def w(tmp):
-        with open(tmp, "wb") as f:
-            np.save(f, arr)
-    atomic_write(path, w)
+    with atomic_write(path) as f:
+        np.save(f, arr)
 
 
 def _save_png(path: Path, arr: np.ndarray) -> None:
     from PIL import Image
 
-    def w(tmp):
-        Image.fromarray(arr).save(tmp, format="PNG")
-    atomic_write(path, w)
+    with atomic_write(path) as f:
+        Image.fromarray(arr).save(f, format="PNG")
 
 
 def _hash_noise(cells: np.ndarray, salt: int) -> np.ndarray:
@@ -309,10 +293,9 @@ def _mat(a: np.ndarray) -> list:
 def _save_prototypes(path: Path, emb: np.ndarray, prompts: list[str], model: str) -> None:
     import torch
 
-    def w(tmp):
+    with atomic_write(path) as f:
         torch.save({"prototypes": torch.as_tensor(np.asarray(emb, np.float32)),
-                    "prompts": list(prompts), "model": model}, tmp)
-    atomic_write(path, w)
+                    "prompts": list(prompts), "model": model}, f)
 
 
 def generate_dataset(out, scenes: int = 8, frames: int = 5, seed: int = 0,
@@ -408,12 +391,10 @@ def _generate(out, scenes, frames, seed, image_size, patch, val_scenes, progress
                              "feature_stride": [patch, patch], "feature_origin": [u0, v0]})
             occ_rel = f"gts/{scene.name}/{token}/labels.npz"
 
-            def wz(tmp, fr=fr):
-                with open(tmp, "wb") as f:
-                    np.savez_compressed(f, semantics=fr["semantics"],
-                                        mask_lidar=fr["mask_lidar"].astype(np.uint8),
-                                        mask_camera=fr["mask_camera"].astype(np.uint8))
-            atomic_write(out / occ_rel, wz)
+            with atomic_write(out / occ_rel) as f:
+                np.savez_compressed(f, semantics=fr["semantics"],
+                                    mask_lidar=fr["mask_lidar"].astype(np.uint8),
+                                    mask_camera=fr["mask_camera"].astype(np.uint8))
             splits[split].append({
                 "token": token, "scene_token": scene_token, "scene_name": scene.name,
                 "timestamp": ts, "frame": fi, "occ_path": occ_rel,
@@ -436,7 +417,5 @@ def _generate(out, scenes, frames, seed, image_size, patch, val_scenes, progress
         "splits": splits,
     }
 
-    def wi(tmp):
-        tmp.write_text(json.dumps(index, indent=1))
-    atomic_write(index_path, wi)
+    atomic_write_text(index_path, json.dumps(index, indent=1))
     return index

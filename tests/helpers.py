@@ -1,7 +1,9 @@
-"""Small shared builders for the tests: random cameras and augmentations."""
+"""Small shared builders for the tests: random cameras and augmentations, a thread-count
+context."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
@@ -47,3 +49,14 @@ def random_aug(batch_shape=(2, 3), dtype=torch.float64, generator=None):
     A[..., 2, 2] = 1
     A[..., 3, 3] = 1
     return A
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """torch's intra-op thread count set to ``n`` inside the block (restored after)."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)

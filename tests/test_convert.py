@@ -29,12 +29,7 @@ from gausstr.model.checkpoint import load_checkpoint, read_checkpoint, save_chec
 OFFICIAL = Path(__file__).resolve().parent / "data" / "official"
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def _tsv(name: str) -> OrderedDict:

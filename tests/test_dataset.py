@@ -12,7 +12,9 @@ from gausstr.data import Batch, OccDataset, build_dataloader, collate, load_inde
 from gausstr.data.dataset import augmentation_matrix
 from gausstr.errors import GausstrError
 from gausstr.geometry import project, unproject
-from tests.test_synth import make_tiny, one_thread  # noqa: F401 (autouse fixture)
+from tests.test_synth import make_tiny
+
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 @pytest.fixture(scope="session")

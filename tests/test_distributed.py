@@ -18,7 +18,7 @@ from tests import test_engine as E
 from tests.test_engine import Toy, ToyData, tiny_overrides, toy_cfg, toy_collate
 
 plane_world = E.plane_world  # fixtures shared with test_engine
-_single_thread = E._single_thread
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 REAL = ("data.batch_size=1", "train.max_iters=2")
 

@@ -1,7 +1,7 @@
 """Training loop, checkpointing and resume (a tiny stand-in model), then the real pipeline
 (`demo` model at tiny size on a tiny synthetic dataset): train -> eval / predict / baselines."""
 
-import contextlib
+import functools
 import json
 import math
 import warnings
@@ -15,24 +15,10 @@ from gausstr.engine import lr_factor, train
 from gausstr.engine.train import EpochSampler
 from gausstr.engine.train_state import list_checkpoints, load_train_state
 from gausstr.errors import GausstrError
+from tests.helpers import torch_threads
 
-
-@contextlib.contextmanager
-def one_thread():
-    """Run torch single-threaded: on the shared 2-core test machine two threads per process
-    contend and make these small models many times slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
-
-
-@pytest.fixture(autouse=True)
-def _single_thread():
-    with one_thread():
-        yield
+one_thread = functools.partial(torch_threads, 1)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -24,13 +24,7 @@ TINY = ["model.feature_dim=64", "model.neck_channels=32", "model.embed_dim=32",
         "data.image_size=[32,64]"]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: on the shared 2-core box, 2 threads contend and run ~10x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def _official_shapes(name: str) -> dict:

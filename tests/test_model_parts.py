@@ -19,14 +19,7 @@ from gausstr.model.losses import depth_loss, feature_loss, pca_basis, seg_loss, 
 from gausstr.model.neck import SimpleFPN
 from tests.helpers import random_cameras
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: on the shared 2-core box, 2 threads contend and run ~10x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def brute_msda(value, shapes, loc, weights):

@@ -24,13 +24,7 @@ from gausstr.metrics.ray_iou import (
 VS = 0.4
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    """One torch thread: two threads contend on the shared 2-core box (many times slower)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def march(grid, lo, o, d, h):

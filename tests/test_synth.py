@@ -43,13 +43,7 @@ def tiny(tmp_path_factory) -> Path:
     return make_tiny(tmp_path_factory.getbasetemp())
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Many small tensor ops: one thread beats two on the shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def _samples(root):

@@ -345,7 +345,7 @@ def test_bench_loop_reference_matches_the_equations():
 def test_torch_only_fallbacks_match(monkeypatch):
     # without threadpoolctl the matmuls run on torch, without numpy also the exp and the block
     # writes (the CUDA code path, here on CPU): same grid as the numpy path
-    import gausstr.voxelize as vox
+    import gausstr.voxelize._cpu as vox
 
     rng = (-8.0, -8.0, -1.0, 8.0, 8.0, 5.4)
     means, covs, opac, feats = random_gaussians(2, 50, 4, rng, seed=5, scale=(0.1, 2.0))

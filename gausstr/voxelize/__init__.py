@@ -244,8 +244,6 @@ def _voxelize(means, covariances, opacities, features, vol_range, voxel_size, me
     with _workspace() as ws:
         blocks = (_block_plan(params.detach(), feats.detach(), i_lo, dims, bidx, B, X, Y, Z,
                               float(voxel_size), workers, ws) if M else None)
-        if blocks is not None:
-            blocks.workers, blocks.ws = workers, ws
         # the features normalised block by block (the backward knows how)
         density, fout = _VoxelizeFn.apply(params, feats, geo, blocks, (B, X, Y, Z),
                                           int(memory_cap_mb * 2**20), eps)

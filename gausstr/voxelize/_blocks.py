@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import bisect
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -59,16 +60,28 @@ _FAR = -1e30  # exponent of the tile rows outside a box: exp gives exactly 0 (fi
 # -inf, so that it can go through the rows' matmul)
 
 
+@dataclass(frozen=True, eq=False)
 class _Blocks:
-    """The pieces in block order and what the batches need to evaluate them.
+    """The pieces in block order and what the batches need to evaluate them (built by
+    :func:`_block_plan`). M Gaussians, P pieces, U non-empty blocks; block index
+    ``(b * X + x) * T + t``."""
 
-    pg ``[P + 1]`` Gaussian of each piece (the last, index P, is padding: Gaussian M);
-    ptab ``[P + 1, 2 TY]`` each piece's rows (a' [TY], h [TY]; padding: 0, -inf); gtab
-    ``[M + 1, Z + C + 1]`` per Gaussian (b' k [Z] with +inf outside its z-range, o f [C], o;
-    padding: +inf, 0, 0); per non-empty block, sorted by piece count (descending): ids [U]
-    block index ``(b * X + x) * T + t``, first [U] (its first piece), count [U]; P, TY, T
-    (tiles per (b, x)), C; workers (threads for the batches) and ws (the :class:`_Workspace`
-    that holds ptab and the index arrays), set by voxelize."""
+    pg: Tensor  # [P + 1] Gaussian of each piece; the last (index P) is padding: Gaussian M
+    ptab: Tensor  # [P + 1, 2 TY] each piece's rows: a' [TY], h [TY] (padding: 0, -inf)
+    gtab: Tensor  # [M + 1, Z + C + 1] per Gaussian: b' k [Z] (+inf outside its z-range), o f
+    # [C], o (padding: +inf, 0, 0)
+    pterm: Tensor | None  # [P + 1, 4] float64 u0, u1, dx, dy of each piece's first tile row
+    # (for the backward; else None)
+    ids: Tensor  # [U] the non-empty blocks, sorted by piece count (descending)
+    first: Tensor  # [U] each one's first piece
+    count: Tensor  # [U] each one's number of pieces
+    P: int  # pieces
+    TY: int  # y rows per block
+    T: int  # y tiles per (b, x)
+    C: int  # feature channels
+    s: float  # voxel size (metres)
+    workers: int  # threads for the batches (:func:`_parallel`)
+    ws: _Workspace  # holds ptab, pterm, the index arrays and the batches' scratch
 
 
 def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx: Tensor,
@@ -204,56 +217,60 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
 
     _parallel(-(-P // _PLAN_PIECES), piece_rows, workers)
 
-    b = _Blocks()
-    b.pg = pg
-    b.ptab, b.gtab, b.pterm = ptab, gtab, pterm
-    b.ids, b.first, b.count = ids, first[ids], count
-    b.P, b.TY, b.T, b.C, b.s = P, TY, T, C, s
-    b.workers = 1  # threads for the batches (set by voxelize)
-    return b
+    return _Blocks(pg=pg, ptab=ptab, gtab=gtab, pterm=pterm, ids=ids, first=first[ids],
+                   count=count, P=P, TY=TY, T=T, C=C, s=s, workers=workers, ws=ws)
 
 
+@dataclass(frozen=True, eq=False)
 class _Batches:
-    """Blocks in batches of similar piece count whose working memory (``per_piece`` bytes per
-    piece slot, ``per_block`` per block) stays under ``cap_bytes``; a block with more pieces
-    than fit is split over several batches ("spans"). ``spans[i]``: list of (u0, u1, j0, j1)
-    (blocks u0:u1, their pieces j0:j1); ``split[i]``; ``slots`` the piece of every slot of the
-    whole-block batches, block u's at ``off[u]:off[u] + width`` (padding: piece P); ``n_pc``
-    / ``n_bl`` the most slots / blocks of any batch."""
+    """Blocks in batches of similar piece count whose working memory stays under a cap (built
+    by :func:`_batches`); a block with more pieces than fit is split over several batches
+    ("spans")."""
 
-    def __init__(self, bl: _Blocks, cap_bytes: int, per_piece: int, per_block: int):
-        dev = bl.gtab.device
-        if cap_bytes < per_piece + per_block:
-            raise GausstrError(f"memory_cap_mb={cap_bytes / 2**20:g} is too small: one block "
-                               f"of work needs {(per_piece + per_block) / 2**20:.3g} MiB; "
-                               f"raise the cap")
-        cap_bytes = min(cap_bytes, _BATCH_BYTES)
-        counts = bl.count.tolist()
-        neg = [-c for c in counts]  # ascending, for bisect
-        U, i = len(counts), 0
-        self.spans, self.split, width = [], [], []  # width: (slots per block or 0, blocks)
-        while i < U:
-            m = counts[i]
-            if per_piece * m + per_block <= cap_bytes:
-                # blocks with at least _FILL * m pieces, as many as the budget holds
-                n_fit = max(1, (cap_bytes - per_block) // (per_piece * m + per_block))
-                j = min(bisect.bisect_right(neg, -math.ceil(_FILL * m), i), i + n_fit)
-                self.spans.append([(i, j, 0, m)])
-                width.append((m, j - i))
-                self.split.append(False)
-            else:  # one block, its pieces over several batches
-                mc = max(1, (cap_bytes - per_block) // per_piece)
-                self.spans.append([(i, i + 1, j, min(m, j + mc)) for j in range(0, m, mc)])
-                width.append((0, 1))
-                self.split.append(True)
-                j = i + 1
-            i = j
-        self.n_pc = max((u1 - u0) * (j1 - j0) for sp in self.spans
-                        for u0, u1, j0, j1 in sp) if U else 0
-        self.n_bl = max((u1 - u0) for sp in self.spans for u0, u1, _, _ in sp) if U else 0
-        self.slots, self.off = None, []
-        if not U:
-            return
+    spans: list  # per batch: list of (u0, u1, j0, j1): blocks u0:u1, their pieces j0:j1
+    split: list  # per batch: whether it is one block split over several spans
+    batch_of: dict  # block u0 of a batch's first span -> that batch's index
+    slots: Tensor | None  # [S] the piece of every slot of the whole-block batches, block u's
+    # at off[u]:off[u] + width (padding: piece P); None without blocks
+    off: list  # [U] each block's first slot
+    n_pc: int  # the most piece slots of any span
+    n_bl: int  # the most blocks of any span
+
+
+def _batches(bl: _Blocks, cap_bytes: int, per_piece: int, per_block: int) -> _Batches:
+    """:class:`_Batches` of ``bl``'s blocks whose working memory (``per_piece`` bytes per
+    piece slot, ``per_block`` per block) stays under ``cap_bytes`` (and ``_BATCH_BYTES``)."""
+    dev = bl.gtab.device
+    if cap_bytes < per_piece + per_block:
+        raise GausstrError(f"memory_cap_mb={cap_bytes / 2**20:g} is too small: one block "
+                           f"of work needs {(per_piece + per_block) / 2**20:.3g} MiB; "
+                           f"raise the cap")
+    cap_bytes = min(cap_bytes, _BATCH_BYTES)
+    counts = bl.count.tolist()
+    neg = [-c for c in counts]  # ascending, for bisect
+    U, i = len(counts), 0
+    spans, split, width = [], [], []  # width: (slots per block or 0, blocks)
+    while i < U:
+        m = counts[i]
+        if per_piece * m + per_block <= cap_bytes:
+            # blocks with at least _FILL * m pieces, as many as the budget holds
+            n_fit = max(1, (cap_bytes - per_block) // (per_piece * m + per_block))
+            j = min(bisect.bisect_right(neg, -math.ceil(_FILL * m), i), i + n_fit)
+            spans.append([(i, j, 0, m)])
+            width.append((m, j - i))
+            split.append(False)
+        else:  # one block, its pieces over several batches
+            mc = max(1, (cap_bytes - per_block) // per_piece)
+            spans.append([(i, i + 1, j, min(m, j + mc)) for j in range(0, m, mc)])
+            width.append((0, 1))
+            split.append(True)
+            j = i + 1
+        i = j
+    n_pc = max((u1 - u0) * (j1 - j0) for sp in spans for u0, u1, j0, j1 in sp) if U else 0
+    n_bl = max((u1 - u0) for sp in spans for u0, u1, _, _ in sp) if U else 0
+    batch_of = {sp[0][0]: i for i, sp in enumerate(spans)}
+    slots, off = None, []
+    if U:
         # the pieces of every block padded to its batch's width, one index tensor: block u's
         # slots are [off_u, off_u + width_u) (the [S] arrays in the workspace: no page faults)
         ws = bl.ws
@@ -274,7 +291,9 @@ class _Batches:
         slots = torch.index_select(bl.first, 0, ru, out=ws.get("slots", S, torch.int64, dev))
         slots += rank
         slots.masked_fill_(~keep, bl.P)
-        self.slots, self.off = slots, off.tolist()
+        off = off.tolist()
+    return _Batches(spans=spans, split=split, batch_of=batch_of, slots=slots, off=off,
+                    n_pc=n_pc, n_bl=n_bl)
 
 
 def _piece_weights(bl: _Blocks, Z: int, idx: Tensor, Ub: int, buf, t_out: Tensor | None = None):
@@ -317,7 +336,7 @@ def _forward_blocks(bl: _Blocks, n_blocks: int, Z: int, cap_bytes: int, eps: flo
     feats = _zeros((n_blocks, V, C), bl.gtab)
     # working memory: weights, gathered piece / Gaussian rows and index per piece; product
     # and normalised features per block
-    bt = _Batches(bl, cap_bytes, e * (V + Z + C1 + 2 * TY + 1) + 8 * 3, e * V * (C + 2) + 8 * 3)
+    bt = _batches(bl, cap_bytes, e * (V + Z + C1 + 2 * TY + 1) + 8 * 3, e * V * (C + 2) + 8 * 3)
     n_pc, n_bl = bt.n_pc, bt.n_bl
 
     def do_batch(i, buf):
@@ -391,7 +410,7 @@ def _backward_blocks(bl: _Blocks, params: Tensor, feats: Tensor, g_d: Tensor | N
     V = TY * Z
     M = params.shape[0]
     use_f = C and g_f is not None
-    bt = _Batches(bl, cap_bytes, e * (3 * V + Z + C1 + 4 * TY + 2 * C + 16) + 8 * 8,
+    bt = _batches(bl, cap_bytes, e * (3 * V + Z + C1 + 4 * TY + 2 * C + 16) + 8 * 8,
                   e * V * (2 * C + 2) + 8 * 3)
     n_pc, n_bl = bt.n_pc, bt.n_bl
     pad_p = torch.cat([params.detach(), params.new_zeros(1, params.shape[1])])  # [M + 1, 12]
@@ -483,7 +502,6 @@ def _backward_blocks(bl: _Blocks, params: Tensor, feats: Tensor, g_d: Tensor | N
         for span in bt.spans[i]:
             do_span(span, bufs, k)
 
-    bt.batch_of = {sp[0][0]: i for i, sp in enumerate(bt.spans)}
     _parallel(len(bt.spans), batch, bl.workers if len(bt.spans) >= 4 else 1)
     g_params = g_feats = None
     if need_p:
@@ -533,7 +551,6 @@ class _VoxelizeFn(torch.autograd.Function):
         with _one_thread(params.device) as ot, _workspace() as ws:
             bl = _block_plan(params.detach(), feats.detach(), i_lo, dims, bidx, B, X, Y, Z,
                              voxel_size, ot.workers, ws, terms=True)
-            bl.workers, bl.ws = ot.workers, ws
             Yp, NB, V = bl.T * bl.TY, B * X * bl.T, bl.TY * Z
 
             def blocks(x, tail):  # [B, X, Y, Z, *tail] -> [NB, V, *tail], padded to tiles

@@ -342,23 +342,20 @@ def test_bench_loop_reference_matches_the_equations():
         loop_voxelize(means, covs, opac, feats, SMALL, S, boxes="nope")
 
 
-def test_torch_only_fallbacks_match(monkeypatch):
-    # without threadpoolctl the matmuls run on torch, without numpy also the exp and the block
-    # writes (the CUDA code path, here on CPU): same grid as the numpy path
-    import gausstr.voxelize._cpu as vox
+def test_without_threadpoolctl_the_matmuls_run_on_torch(monkeypatch):
+    # without threadpoolctl (or when it cannot inspect the process) the BLAS cannot be held to
+    # one thread, so the matmuls run on torch instead of numpy: same grid
+    import gausstr.voxelize._cpu as cpu
 
     rng = (-8.0, -8.0, -1.0, 8.0, 8.0, 5.4)
     means, covs, opac, feats = random_gaussians(2, 50, 4, rng, seed=5, scale=(0.1, 2.0))
     args = (means.float(), covs.float(), opac.float(), feats.float(), rng, 0.4)
     d0, f0 = voxelize(*args)
-    monkeypatch.setattr(vox, "_BLAS_CTL", [None])
+    monkeypatch.setattr(cpu, "_BLAS_CTL", [None])
     d1, f1 = voxelize(*args)
-    monkeypatch.setattr(vox, "_np", None)
-    d2, f2 = voxelize(*args)
-    for d, f in ((d1, f1), (d2, f2)):
-        assert torch.equal(d > 0, d0 > 0)
-        _assert_close(d, d0.double(), 1e-6)
-        _assert_close(f, f0.double(), 1e-6)
+    assert torch.equal(d1 > 0, d0 > 0)
+    _assert_close(d1, d0.double(), 1e-6)
+    _assert_close(f1, f0.double(), 1e-6)
 
 
 def _dense_autograd(means, covs, opac, feats, vol_range, s, eps=1e-6):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -109,9 +110,8 @@ def _zeros(shape: tuple, like: Tensor) -> Tensor:
     n = math.prod(shape) * like.element_size()
     if like.device.type == "cpu" and n >= 4 << 20 and like.dtype in (torch.float32,
                                                                      torch.float64):
-        if _np is not None:  # (without numpy: plain torch.zeros)
-            dt = _np.float32 if like.dtype == torch.float32 else _np.float64
-            return torch.from_numpy(_np.zeros(shape, dt))
+        dt = np.float32 if like.dtype == torch.float32 else np.float64
+        return torch.from_numpy(np.zeros(shape, dt))
     return like.new_zeros(shape)
 
 
@@ -167,9 +167,9 @@ def _exp_(x: Tensor) -> Tensor:
     """In-place exp. On CPU through numpy (same memory): its vectorised exp is ~2x torch's
     here, and unlike torch's it does not slow down ~5x on the -inf arguments that mark the
     voxels outside the boxes (exp(-inf) = 0 exactly in both)."""
-    if x.device.type == "cpu" and _np is not None:
+    if x.device.type == "cpu":
         a = x.numpy()
-        _np.exp(a, out=a)
+        np.exp(a, out=a)
         return x
     return x.exp_()
 
@@ -178,22 +178,15 @@ def _bmm(a: Tensor, b: Tensor, out: Tensor) -> Tensor:
     """``out [..., n, k] = a [..., n, m] @ b [..., m, k]`` (batched or 2-D). On CPU through
     numpy's BLAS: ~1.6x torch's batched matmul for these many small float32 products, ~2x
     for the set-up's skinny float64 one (measured here)."""
-    if _np is not None and a.device.type == "cpu" and _blas_controller() is not None:
-        _np.matmul(a.numpy(), b.numpy(), out=out.numpy())
+    if a.device.type == "cpu" and _blas_controller() is not None:
+        np.matmul(a.numpy(), b.numpy(), out=out.numpy())
         return out
     return torch.matmul(a, b, out=out)
 
 
 def _scatter_rows(dst: Tensor, ids: Tensor, src: Tensor) -> None:
     """``dst[ids] = src`` along dim 0 (CPU: numpy's row copies, ~1.5x ``index_copy_``)."""
-    if _np is not None and dst.device.type == "cpu":
+    if dst.device.type == "cpu":
         dst.numpy()[ids.numpy()] = src.numpy()
     else:
         dst.index_copy_(0, ids, src)
-
-
-try:  # numpy is a dependency; the fallback keeps the module importable without it
-    import numpy as _np
-except ImportError:  # pragma: no cover
-    _np = None
-

@@ -19,8 +19,7 @@ from gausstr.vocab import (
     prompt_activations,
     save_prototypes,
 )
-
-from .test_voxelize import reference
+from gausstr.voxelize.reference import loop_voxelize as reference
 
 SMALL = [-2.0, -2.0, -0.8, 2.0, 2.0, 0.8]  # 10 x 10 x 4 voxels of 0.4 m
 

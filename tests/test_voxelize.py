@@ -13,51 +13,10 @@ from gausstr.voxelize import (
     voxel_centers,
     voxelize,
 )
+from gausstr.voxelize.reference import loop_voxelize
 
 SMALL = (-2.0, -1.6, -0.8, 2.0, 2.4, 1.2)  # 10 x 10 x 5 voxels of 0.4 m
 S = 0.4
-
-
-def reference(means, covs, opac, feats, vol_range, s, eps=1e-6):
-    """Written from the equations, one Gaussian at a time, float64, independent of the code
-    under test: box per axis from clamp(mu -/+ 3 sigma), upper index clipped to n - 1, a box
-    missing [lo, hi) contributes nothing; Sigma^-1 by matrix inverse."""
-    lo = [float(v) for v in vol_range[:3]]
-    hi = [float(v) for v in vol_range[3:]]
-    n = [int(round((hi[a] - lo[a]) / s)) for a in range(3)]
-    B, N = means.shape[:2]
-    C = 0 if feats is None else feats.shape[-1]
-    dens = torch.zeros(B, *n, dtype=torch.float64)
-    num = torch.zeros(B, *n, C, dtype=torch.float64)
-    for b in range(B):
-        for g in range(N):
-            mu = means[b, g].double()
-            sig = covs[b, g].double()
-            sig = 0.5 * (sig + sig.T)
-            rng, miss = [], False
-            for a in range(3):
-                sd = math.sqrt(float(sig[a, a]))
-                x0, x1 = float(mu[a]) - 3 * sd, float(mu[a]) + 3 * sd
-                miss |= x1 < lo[a] or x0 >= hi[a]
-                x0, x1 = min(max(x0, lo[a]), hi[a]), min(max(x1, lo[a]), hi[a])
-                i0 = min(math.floor((x0 - lo[a]) / s), n[a] - 1)
-                i1 = min(math.floor((x1 - lo[a]) / s), n[a] - 1)
-                rng.append(torch.arange(i0, i1 + 1, dtype=torch.float64))
-            if miss:
-                continue
-            ii = torch.stack(torch.meshgrid(*rng, indexing="ij"), -1)
-            x = torch.tensor(lo, dtype=torch.float64) + (ii + 0.5) * s
-            d = x - mu
-            maha = torch.einsum("...i,ij,...j->...", d, torch.linalg.inv(sig), d)
-            v = float(opac[b, g]) * torch.exp(-0.5 * maha)
-            sl = tuple(slice(int(r[0]), int(r[-1]) + 1) for r in rng)
-            dens[(b, *sl)] += v
-            if C:
-                num[(b, *sl)] += v[..., None] * feats[b, g].double()
-    if not C:
-        return dens, None
-    ok = dens >= eps
-    return dens, torch.where(ok[..., None], num / dens.clamp_min(eps)[..., None], 0.0)
 
 
 def random_gaussians(B, N, C, vol_range, seed, scale=(0.05, 1.2), margin=1.5):
@@ -90,7 +49,7 @@ def _assert_close(out, ref, rtol):
 @pytest.mark.parametrize("dtype,rtol", [(torch.float32, 1e-5), (torch.float64, 1e-10)])
 def test_matches_reference_random(dtype, rtol):
     means, covs, opac, feats = random_gaussians(2, 40, 3, SMALL, seed=1)
-    ref_d, ref_f = reference(means, covs, opac, feats, SMALL, S)
+    ref_d, ref_f = loop_voxelize(means, covs, opac, feats, SMALL, S)
     assert ref_d.abs().sum() > 0
     for cap in (512, 0.2):  # one chunk / many chunks (Gaussians split across chunks)
         d, f = voxelize(means.to(dtype), covs.to(dtype), opac.to(dtype), feats.to(dtype),
@@ -109,7 +68,7 @@ def test_matches_reference_occ3d_grid():
     rng = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)
     means, covs, opac, feats = random_gaussians(1, 12, 4, rng, seed=2, scale=(0.1, 2.0))
     means[0, 4] = torch.tensor([39.9, -39.9, 5.39], dtype=torch.float64)  # at a corner
-    ref_d, ref_f = reference(means, covs, opac, feats, rng, 0.4)
+    ref_d, ref_f = loop_voxelize(means, covs, opac, feats, rng, 0.4)
     d, f = voxelize(means.float(), covs.float(), opac.float(), feats.float(), rng, 0.4)
     assert d.shape == (1, 200, 200, 16) and f.shape == (1, 200, 200, 16, 4)
     _assert_close(d, ref_d, 1e-5)
@@ -191,7 +150,7 @@ def test_huge_gaussian_with_tiny_cap_is_exact():
     covs = covs.double()[None]
     opac = torch.tensor([[0.5, 0.9]], dtype=torch.float64)
     feats = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]], dtype=torch.float64)
-    ref_d, ref_f = reference(mu, covs, opac, feats, SMALL, S)
+    ref_d, ref_f = loop_voxelize(mu, covs, opac, feats, SMALL, S)
     n_pairs = 500
     cap_mb = 0.003  # ~3 pieces per batch: the big Gaussian's blocks are split over batches
     d, f = voxelize(mu, covs, opac, feats, SMALL, S, memory_cap_mb=cap_mb)
@@ -272,8 +231,8 @@ def test_exact_zero_outside_boxes_and_partial_y_tiles():
                             torch.diag(torch.tensor([0.3, 0.1, 0.2]))])[None].to(dt)
         opac = torch.tensor([[0.8, 0.6]], dtype=dt)
         feats = torch.tensor([[[1.0, 2.0], [3.0, -1.0]]], dtype=dt)
-        ref_d, ref_f = reference(mu.double(), covs.double(), opac.double(), feats.double(),
-                                 vr, S)
+        ref_d, ref_f = loop_voxelize(mu.double(), covs.double(), opac.double(), feats.double(),
+                                     vr, S)
         d, f = voxelize(mu, covs, opac, feats, vr, S)
         assert d.shape == (1, 10, 13, 5) and f.shape == (1, 10, 13, 5, 2)
         assert torch.equal(d > 0, ref_d > 0)
@@ -289,7 +248,7 @@ def test_worker_threads_match_single_thread_and_restore_threads(monkeypatch):
 
     rng = (-8.0, -8.0, -1.0, 8.0, 8.0, 5.4)
     means, covs, opac, feats = random_gaussians(1, 60, 5, rng, seed=7, scale=(0.1, 2.0))
-    ref_d, ref_f = reference(means, covs, opac, feats, rng, 0.4)
+    ref_d, ref_f = loop_voxelize(means, covs, opac, feats, rng, 0.4)
     started = []
 
     class Spy(threading.Thread):
@@ -328,12 +287,11 @@ def test_worker_threads_match_single_thread_and_restore_threads(monkeypatch):
 
 
 def test_bench_loop_reference_matches_the_equations():
-    # the benchmark's per-Gaussian loop (both box variants) is the yardstick of the speed
-    # target: it must compute the same grid as the equations
-    from gausstr.bench.voxelize import loop_voxelize
-
+    # the per-Gaussian loop (both box variants) is the tests' reference and the benchmark's
+    # yardstick of the speed target: it must compute the same grid as the equations, written
+    # out densely (every Gaussian on every voxel) in _dense_autograd
     means, covs, opac, feats = random_gaussians(1, 25, 3, SMALL, seed=11, scale=(0.1, 1.0))
-    ref_d, ref_f = reference(means, covs, opac, feats, SMALL, S)
+    ref_d, ref_f = _dense_autograd(means, covs, opac, feats, SMALL, S)
     for boxes in ("per_gaussian", "batched"):
         d, f = loop_voxelize(means, covs, opac, feats, SMALL, S, boxes=boxes)
         _assert_close(d, ref_d, 1e-10)
@@ -359,9 +317,10 @@ def test_without_threadpoolctl_the_matmuls_run_on_torch(monkeypatch):
 
 
 def _dense_autograd(means, covs, opac, feats, vol_range, s, eps=1e-6):
-    """Gradient reference: every Gaussian on every voxel in plain torch ops (float64),
-    differentiated by autograd; each Gaussian's 3-sigma box (the module docstring's rule,
-    written out again here) as a constant mask."""
+    """The equations, densely: every Gaussian on every voxel in plain torch ops (float64),
+    differentiable by autograd; each Gaussian's 3-sigma box (gausstr.voxelize's rule, written
+    out again here) as a constant mask. The yardstick of the loop reference and of the
+    gradients."""
     lo = torch.tensor(vol_range[:3], dtype=torch.float64)
     hi = torch.tensor(vol_range[3:], dtype=torch.float64)
     n = [int(round((vol_range[a + 3] - vol_range[a]) / s)) for a in range(3)]
@@ -424,7 +383,7 @@ def test_blocks_split_over_batches_under_a_tiny_cap():
                       q / q.norm(dim=-1, keepdim=True))
     opac = torch.rand(1, 40, generator=g, dtype=torch.float64)
     feats = torch.randn(1, 40, 2, generator=g, dtype=torch.float64)
-    ref_d, ref_f = reference(means, covs, opac, feats, SMALL, S)
+    ref_d, ref_f = loop_voxelize(means, covs, opac, feats, SMALL, S)
     cap = 0.004  # ~5 of the 40 pieces of a block per batch
     d, f = voxelize(means, covs, opac, feats, SMALL, S, memory_cap_mb=cap)
     _assert_close(d, ref_d, 1e-10)

@@ -1,42 +1,73 @@
 """Exact, chunked, differentiable voxelization of 3D Gaussians into a dense grid.
 
-Every Gaussian ``g`` (centre ``mu``, covariance ``Sigma``, opacity ``o``) adds
+Inputs (``B`` frames of ``N`` Gaussians, ``C`` feature channels):
 
-    o * exp(-0.5 * (x - mu)^T Sigma^-1 (x - mu))
+- ``means [B, N, 3]``: centres ``mu`` (metres, in the frame of ``vol_range``);
+- ``covariances [B, N, 3, 3]``: ``Sigma``, symmetric positive definite (metres^2), used as
+  ``(Sigma + Sigma^T) / 2``;
+- ``opacities [B, N]``: ``o`` (unitless, usually in [0, 1]);
+- ``features [B, N, C]`` or None: ``f`` (any unit; GaussTR's are prompt probabilities);
+- ``vol_range = (x_min, y_min, z_min, x_max, y_max, z_max)`` (metres): the volume; per axis
+  ``lo``, ``hi``;
+- ``voxel_size`` ``s`` (metres): ``n = round((hi - lo) / s)`` voxels per axis
+  (:func:`grid_shape`: ``(X, Y, Z) = (200, 200, 16)`` for Occ3D), voxel ``i``'s centre at
+  ``x = lo + (i + 0.5) * s`` (:func:`voxel_centers`).
 
-to the centres ``x = lo + (i + 0.5) * s`` of the voxels inside its 3-sigma box, and the voxel's
-feature is the density-weighted mean of the Gaussians' features. The box is, per axis
-(``sigma = sqrt(diag Sigma)``, ``clamp`` to ``[lo, hi]`` of the volume, ``n`` voxels on the axis)::
+Every Gaussian ``g`` adds
+
+    w_g(x) = o_g * exp(-0.5 * (x - mu_g)^T Sigma_g^-1 (x - mu_g))
+
+to the centres ``x`` of the voxels inside its 3-sigma box, and the outputs are
+
+    density [B, X, Y, Z]:       D(x) = sum_g w_g(x)
+    features [B, X, Y, Z, C]:   F(x) = sum_g w_g(x) f_g / D(x)   (0 where D(x) < eps)
+
+the density and the density-weighted mean of the features, in the dtype of ``means``. The box
+is, per axis (``sigma = sqrt(diag Sigma)``, ``clamp`` to ``[lo, hi]`` of the volume, ``n``
+voxels on the axis)::
 
     i_lo = floor((clamp(mu - 3 sigma) - lo) / s)
     i_hi = min(floor((clamp(mu + 3 sigma) - lo) / s), n - 1)
 
-both inclusive. The upper index is clipped to ``n - 1`` because a bound clamped to the max face
-``hi`` lands on ``floor((hi - lo) / s) = n``, one past the last voxel (this is what the reference's
-Python slice ``i_lo:i_hi + 1`` does implicitly). A Gaussian whose box misses the half-open volume
-``[lo, hi)`` on any axis (``mu + 3 sigma < lo`` or ``mu - 3 sigma >= hi``) contributes nothing.
-Each Gaussian covers its *whole* box with the full anisotropic Gaussian (no fixed neighbourhood).
+both inclusive (:func:`gaussian_boxes`). The upper index is clipped to ``n - 1`` because a
+bound clamped to the max face ``hi`` lands on ``floor((hi - lo) / s) = n``, one past the last
+voxel (this is what the reference's Python slice ``i_lo:i_hi + 1`` does implicitly). A Gaussian
+whose box misses the half-open volume ``[lo, hi)`` on any axis (``mu + 3 sigma < lo`` or
+``mu - 3 sigma >= hi``) contributes nothing. Each Gaussian covers its *whole* box with the full
+anisotropic Gaussian (no fixed neighbourhood).
 
-Implementation. Forward (details above ``_Blocks``): the grid is cut into blocks of 8 y-rows
-x all Z of one (b, x); each Gaussian meets ``nx * ntiles`` blocks ("pieces"); pieces are
-listed in block order by one sort (~P = 1/80 of the pairs for Occ3D-sized Gaussians), each
-piece's 8 row terms come from float64 per-Gaussian coefficients through one small matmul,
-blocks are batched by piece count, and each batch evaluates the exact exponent densely over
-its blocks' voxels, ``[n, TY * Z]``; the densities are ``[1, n]`` opacities times those
-weights, and the features one batched matmul of the weights, divided by the densities, with
-the pieces' ``[n, C]`` of opacity * feature; each block is written once. Backward
-(:func:`_backward_blocks`): the same blocks and batches, the weights recomputed, analytic
-gradients to means, covariances, opacities and features, so they cost no stored per-pair
-memory. Both keep each batch's working memory under ``memory_cap_mb`` (a block with more
-pieces than fit is split over several batches; a huge Gaussian simply spans many blocks). Plain torch ops, the same code on CPU and CUDA (the CUDA path
-is covered by a ``cuda``-marked test that could not run where this was written); on CPU the
-exp, the small matmuls and the block writes go through numpy on the same memory (measured
-~1.5-2x faster here), with the BLAS held to one thread and the batches spread over worker
-threads, and the scratch buffers (~40 MB for Occ3D, at most ``_WORKSPACE_BYTES``) are kept
-between calls instead of being page-faulted in again on every call.
-Per-Gaussian set-up (box, Cholesky factor of ``Sigma``) runs in float64; the per-pair work runs
-in the input's dtype, with offsets taken relative to each box's first voxel so that float32
-keeps its precision far from the origin.
+The package:
+
+- this module: the public API (:func:`voxelize`, :func:`filter_gaussians`, the box and grid
+  helpers, :func:`release_scratch`) and the per-Gaussian set-up (boxes; Cholesky factors of
+  ``Sigma`` in float64);
+- ``_blocks``: the block plan, its batches, the forward and backward kernels and the autograd
+  function;
+- ``_cpu``: the scratch workspace, the worker threads and the numpy / BLAS shims of the CPU
+  path;
+- ``reference``: the plain per-Gaussian loop that the tests and ``gausstr bench voxelize``
+  compare against.
+
+Implementation (details in ``_blocks``). Forward: the grid is cut into blocks of 8 y-rows x
+all Z of one (b, x); each Gaussian meets ``nx * ntiles`` blocks ("pieces"); pieces are listed
+in block order by one sort (~P = 1/80 of the pairs for Occ3D-sized Gaussians), each piece's 8
+row terms come from float64 per-Gaussian coefficients through one small matmul, blocks are
+batched by piece count, and each batch evaluates the exact exponent densely over its blocks'
+voxels, ``[n, TY * Z]``; the densities are ``[1, n]`` opacities times those weights, and the
+features one batched matmul of the weights, divided by the densities, with the pieces'
+``[n, C]`` of opacity * feature; each block is written once. Backward: the same blocks and
+batches, the weights recomputed, analytic gradients to means, covariances, opacities and
+features, so they cost no stored per-pair memory. Both keep each batch's working memory under
+``memory_cap_mb`` (a block with more pieces than fit is split over several batches; a huge
+Gaussian simply spans many blocks). Plain torch ops, the same code on CPU and CUDA (the CUDA
+path is covered by the ``cuda``-marked ``test_cuda_matches_cpu``); on CPU the exp, the small
+matmuls and the block writes go through numpy on the same memory, with the BLAS held to one
+thread and the batches spread over worker threads, and the scratch buffers (~40 MB for Occ3D,
+at most 256 MiB) are kept between calls instead of being page-faulted in again on every call
+(measurements behind these choices: :mod:`gausstr.bench.voxelize`). Per-Gaussian set-up (box,
+Cholesky factor of ``Sigma``) runs in float64; the per-pair work runs in the input's dtype,
+with offsets taken relative to each box's first voxel so that float32 keeps its precision far
+from the origin.
 """
 
 from __future__ import annotations

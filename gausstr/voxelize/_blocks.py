@@ -1,4 +1,40 @@
-"""The voxelizer's block plan, batches, forward / backward kernels and autograd function."""
+"""The voxelizer's kernels: the block plan, its batches, forward, backward, autograd function.
+
+The grid is worked on in *blocks*: ``TY`` consecutive y of one (b, x), all Z, i.e. the
+``TY * Z`` voxels ``[b, x, t*TY:(t+1)*TY, :]`` (contiguous in the output). A Gaussian's box
+meets ``nx * nt`` blocks (its "pieces"; nt tiles of y). With Sigma^-1 = W^T W (W lower
+triangular, the inverse Cholesky factor) and delta = x - mu, along a z-column (fixed x, y)
+only the last component of W delta changes, linearly in the voxel's z offset k in the box::
+
+    |W delta|^2 = u0^2 + u1^2 + (a + b k)^2,  u0 = w00 dx,  u1 = w10 dx + w11 dy,
+    a = w20 dx + w21 dy + w22 cz,  b = w22 s
+
+(dx, dy, cz: offsets of the column's first voxel centre from the mean), so per piece and row
+y the exponent is::
+
+    -0.5 |W delta|^2 = h(y) - (a'(y) + b' k)^2,   h = -0.5 (u0^2 + u1^2),
+    a' = a / sqrt(2), b' = b / sqrt(2),
+
+and the box is applied by h = -1e30 for y outside it and b' k = +inf for z outside it (exp
+gives exactly 0 there). A block's voxels get, for all its n pieces at once::
+
+    density [1, TY*Z] = [1, n] opacities @ [n, TY*Z] weights,
+    features [TY*Z, C] = ([n, TY*Z] weights / density)^T @ [n, C] of o * f
+
+(dense batched matmuls, blocks batched by piece count, padded to the largest in the batch;
+the division scales the weights, which is cheaper than scaling the [TY*Z, C] result). Each
+block is written once; nothing of size [pairs, C] is materialised.
+
+The set-up (:func:`_block_plan`) is small: the pieces are listed in block order by one sort of
+~P keys (P ~ pairs / 80 for Occ3D-sized Gaussians); each piece's rows (a', h over the tile's
+TY rows) come from per-Gaussian float64 coefficients written in absolute grid indices
+(dx = DX0 + s x etc.) through one [n, 5 + TY] @ [5 + TY, 2 TY] matmul per slice of pieces (a'
+and h are polynomials of degree 1 and 2 in the row, plus the y-range penalty), exact to float64
+before one rounding to the working dtype. :func:`_batches` groups the blocks under the memory
+cap, :func:`_forward_blocks` and :func:`_backward_blocks` evaluate them (the backward with the
+weights recomputed), :class:`_VoxelizeFn` ties them to autograd. Set-up slices and batches run
+on worker threads on CPU (:mod:`._cpu`).
+"""
 
 from __future__ import annotations
 
@@ -20,36 +56,6 @@ from ._cpu import (
     _workspace,
     _zeros,
 )
-
-# ------------------------------------------------------------------------------ forward: blocks
-#
-# The forward pass works on grid *blocks*: ``TY`` consecutive y of one (b, x), all Z, i.e. the
-# ``TY * Z`` voxels ``[b, x, t*TY:(t+1)*TY, :]`` (contiguous in the output). A Gaussian's box
-# meets ``nx * nt`` blocks (its "pieces"; nt tiles of y). With Sigma^-1 = W^T W (W lower
-# triangular, the inverse Cholesky factor) and delta = x - mu, along a z-column (fixed x, y)
-# only the last component of W delta changes, linearly in the voxel's z offset k in the box:
-#     |W delta|^2 = u0^2 + u1^2 + (a + b k)^2,  u0 = w00 dx,  u1 = w10 dx + w11 dy,
-#     a = w20 dx + w21 dy + w22 cz,  b = w22 s
-# (dx, dy, cz: offsets of the column's first voxel centre from the mean), so per piece and row
-# y the exponent is
-#     -0.5 |W delta|^2 = h(y) - (a'(y) + b' k)^2,   h = -0.5 (u0^2 + u1^2),
-#     a' = a / sqrt(2), b' = b / sqrt(2),
-# and the box is
-# applied by h = -1e30 for y outside it and b' k = +inf for z outside it (exp gives exactly 0
-# there). A block's voxels get, for all its n pieces at once,
-#     density [1, TY*Z] = [1, n] opacities @ [n, TY*Z] weights,
-#     features [TY*Z, C] = ([n, TY*Z] weights / density)^T @ [n, C] of o * f
-# (dense batched matmuls, blocks batched by piece count, padded to the largest in the batch;
-# the division scales the weights, which is cheaper than scaling the [TY*Z, C] result).
-# Each block is written once; nothing of size [pairs, C] is materialised.
-#
-# The set-up is small: the pieces are listed in block order by one sort of ~P keys (P ~
-# pairs / 80 for Occ3D-sized Gaussians); each piece's rows (a', h over the tile's TY rows)
-# come from per-Gaussian float64 coefficients written in absolute grid indices (dx = DX0 + s x
-# etc.) through one [n, 5 + TY] @ [5 + TY, 2 TY] matmul per slice of pieces (a' and h are
-# polynomials of degree 1 and 2 in the row, plus the y-range penalty), exact to float64
-# before one rounding to the working dtype. Set-up slices and batches run on worker threads
-# (CPU).
 
 _TY = 8  # y extent of a block
 _RSQRT2 = 0.5 ** 0.5
@@ -191,7 +197,7 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
         x = (xt % X).double()
         g = pg[sl]
         n = g.shape[0]
-        c = b_c[:11 * n].view(11, n)  # [11, n]: row by row (~3x one dim-1 gather)
+        c = b_c[:11 * n].view(11, n)  # [11, n]: row by row (faster than a dim-1 gather)
         for r in range(11):
             torch.index_select(coef_t[r], 0, g, out=c[r])
         w00, w10, w11, w20, w21, w22cz, dx0, dy0, sl1, y0_, y1_ = c

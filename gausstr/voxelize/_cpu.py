@@ -1,4 +1,15 @@
-"""CPU helpers of the voxelizer: scratch workspace, worker threads, numpy / BLAS shims."""
+"""The voxelizer's CPU helpers: scratch workspace, worker threads, numpy / BLAS shims.
+
+- :class:`_Workspace` / :func:`_workspace`: scratch buffers kept from one call to the next
+  (:func:`release_scratch` frees them);
+- :class:`_one_thread` and :func:`_parallel`: torch and the BLAS single-threaded inside a
+  call, the block batches spread over Python worker threads instead;
+- :func:`_exp_`, :func:`_bmm`, :func:`_scatter_rows`, :func:`_zeros`: the few ops that go
+  through numpy on the same memory on CPU (plain torch on other devices; :func:`_bmm` also
+  without threadpoolctl, which holds numpy's BLAS to one thread).
+
+Why each is there, with the measurements: :mod:`gausstr.bench.voxelize`.
+"""
 
 from __future__ import annotations
 
@@ -11,9 +22,9 @@ from torch import Tensor
 
 class _Workspace:
     """Scratch buffers kept from one call to the next (CPU): fresh multi-MB temporaries cost
-    a page fault per 4 KiB on every call (~10-20 ms of kernel time per Occ3D-sized call
-    here). :func:`_workspace` hands one out per call (a concurrent call gets its own); it
-    holds at most ``_WORKSPACE_BYTES``. Buffers are never returned to callers."""
+    a page fault per 4 KiB on every call. :func:`_workspace` hands one out per call (a
+    concurrent call gets its own); it holds at most ``_WORKSPACE_BYTES``. Buffers are never
+    returned to callers."""
 
     def __init__(self):
         self.bufs: dict = {}
@@ -66,8 +77,9 @@ class _workspace:
 def _parallel(n: int, fn, workers: int) -> None:
     """``fn(i, state)`` for ``i`` in ``range(n)``, on ``workers`` Python threads pulling ``i``
     from a shared counter (``workers <= 1``: in this thread); ``state`` is per thread, made by
-    ``fn(None, k)`` for worker ``k``. Used with torch single-threaded (see :class:`_one_thread`): torch ops
-    release the GIL, so the threads run in parallel without intra-op barriers."""
+    ``fn(None, k)`` for worker ``k``. Used with torch single-threaded (see
+    :class:`_one_thread`): torch ops release the GIL, so the threads run in parallel without
+    intra-op barriers."""
     if workers <= 1 or n < 2:
         state = fn(None, 0)
         for i in range(n):
@@ -103,10 +115,9 @@ def _parallel(n: int, fn, workers: int) -> None:
 
 
 def _zeros(shape: tuple, like: Tensor) -> Tensor:
-    """``torch.zeros(shape)`` like ``like``. A large CPU buffer is
-    allocated by numpy, which asks the kernel for transparent huge pages (madvise): on Linux
-    the first touch of the ~54 MB Occ3D feature grid then costs ~6 ms instead of ~25 ms of
-    4 KiB page faults."""
+    """``torch.zeros(shape)`` like ``like``. A large CPU buffer is allocated by numpy, which
+    asks the kernel for transparent huge pages (madvise): on Linux its first touch (the
+    ~54 MB Occ3D feature grid) then costs far fewer page faults than 4 KiB pages."""
     n = math.prod(shape) * like.element_size()
     if like.device.type == "cpu" and n >= 4 << 20 and like.dtype in (torch.float32,
                                                                      torch.float64):
@@ -117,13 +128,12 @@ def _zeros(shape: tuple, like: Tensor) -> Tensor:
 
 class _one_thread:
     """On CPU, torch (and numpy's BLAS) single-threaded inside the block (restored on exit);
-    ``.workers`` is the torch thread count there was. The forward's ops are small (~0.1-1
-    ms): intra-op parallelism barely pays on them, and each parallel op is a barrier that
-    stalls for a whole scheduler time slice (~5 ms) whenever another process holds one of
-    the cores (that made the forward ~10x slower with 2 threads on a shared 2-core machine);
-    BLAS threads of two workers' concurrent matmuls oversubscribe the cores (~1.6x slower).
-    The block batches are spread over ``workers`` Python threads instead
-    (:func:`_forward_blocks`), which need no barrier but the final join."""
+    ``.workers`` is the torch thread count there was. The voxelizer's ops are small:
+    intra-op parallelism barely pays on them, and each parallel op is a barrier that stalls
+    for a whole scheduler time slice whenever another process holds one of the cores; BLAS
+    threads of two workers' concurrent matmuls oversubscribe the cores. The block batches are
+    spread over ``workers`` Python threads instead (:func:`_parallel`), which need no barrier
+    but the final join."""
 
     def __init__(self, device: torch.device):
         self.cpu = device.type == "cpu"
@@ -164,8 +174,8 @@ def _blas_controller():
 
 
 def _exp_(x: Tensor) -> Tensor:
-    """In-place exp. On CPU through numpy (same memory): its vectorised exp is ~2x torch's
-    here, and unlike torch's it does not slow down ~5x on the -inf arguments that mark the
+    """In-place exp. On CPU through numpy (same memory): its vectorised exp is faster than
+    torch's, and unlike torch's it does not slow down on the -inf arguments that mark the
     voxels outside the boxes (exp(-inf) = 0 exactly in both)."""
     if x.device.type == "cpu":
         a = x.numpy()
@@ -176,8 +186,8 @@ def _exp_(x: Tensor) -> Tensor:
 
 def _bmm(a: Tensor, b: Tensor, out: Tensor) -> Tensor:
     """``out [..., n, k] = a [..., n, m] @ b [..., m, k]`` (batched or 2-D). On CPU through
-    numpy's BLAS: ~1.6x torch's batched matmul for these many small float32 products, ~2x
-    for the set-up's skinny float64 one (measured here)."""
+    numpy's BLAS (faster than torch's batched matmul for these many small products) when
+    threadpoolctl holds it to one thread; else torch."""
     if a.device.type == "cpu" and _blas_controller() is not None:
         np.matmul(a.numpy(), b.numpy(), out=out.numpy())
         return out
@@ -185,7 +195,8 @@ def _bmm(a: Tensor, b: Tensor, out: Tensor) -> Tensor:
 
 
 def _scatter_rows(dst: Tensor, ids: Tensor, src: Tensor) -> None:
-    """``dst[ids] = src`` along dim 0 (CPU: numpy's row copies, ~1.5x ``index_copy_``)."""
+    """``dst[ids] = src`` along dim 0 (CPU: numpy's row copies, faster than
+    ``index_copy_``)."""
     if dst.device.type == "cpu":
         dst.numpy()[ids.numpy()] = src.numpy()
     else:

@@ -95,9 +95,10 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
                 ws: _Workspace | None = None, terms: bool = False) -> _Blocks:
     """Build :class:`_Blocks` from params ``[M, 12]`` (w00, w10, w11, w20, w21, w22, the
     offsets cx, cy, cz of the box's first voxel centre from the mean, opacity, z0, nz; built
-    in :func:`_voxelize`), feats ``[M, C]``,
-    boxes ``i_lo, dims [M, 3]`` (voxel indices) and frame index ``bidx [M]``; the pieces' row
-    terms are computed in slices on ``workers`` threads (:func:`_parallel`). ``terms``: also
+    by ``gausstr.voxelize._voxelize``), feats ``[M, C]``, boxes ``i_lo, dims [M, 3]`` (voxel
+    indices) and frame index ``bidx [M]``, for a grid of ``B x X x Y x Z`` voxels of
+    ``voxel_size`` metres; the pieces' row terms are computed in slices on ``workers``
+    threads (:func:`_parallel`), which also run the batches. ``terms``: also
     keep each piece's float64 (u0, u1, dx, dy) of its tile's first row (for the backward)."""
     dev, dt = params.device, params.dtype
     TY, s = _TY, float(voxel_size)

@@ -9,8 +9,9 @@ cases: "large", per-axis standard deviations uniform in [0.1, 2] m, and "small",
 Reported per case: wall and process CPU time of ours and of the loop reference (one Python
 iteration per Gaussian over its 3-sigma box, with all of that Gaussian's work inside its
 iteration, the way the reference implementation's ``splat_into_3d`` does it:
-:func:`gausstr.voxelize.reference.loop_voxelize`, float32), their ratios, and the same for a lighter loop whose boxes
-are computed before it (``loop_batched_boxes``); each the best over 3 interleaved rounds
+:func:`gausstr.voxelize.reference.loop_voxelize`, float32), their ratios, and the same for
+a lighter loop whose boxes are computed before it (``loop_batched_boxes``); each the best
+over 3 interleaved rounds
 (ours: best of 3 runs per round; the loops: 1 run per round); the output
 check "same output within 1e-5": ours (float32) against the loop reference run again in float64
 (untimed), density error relative to the max density and the features' max abs error (the

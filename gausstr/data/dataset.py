@@ -28,7 +28,10 @@ centres at +0.5).
   When the cell centres land exactly on stored cell centres (the synthetic data's default:
   resize 1, bottom-aligned crop of a whole number of patches) the values are copied exactly;
   otherwise they are interpolated bilinearly (border values outside);
-* ``cam2img`` is padded to 4x4; it stays the intrinsics of the *original* image.
+* ``cam2img`` is padded to 4x4; it stays the intrinsics of the *original* image;
+* non-finite values (NaN, +-inf) are masked on load: such a depth pixel becomes 0 (no depth,
+  like pixels outside the image), such a feature cell 0 in every channel; a map without any
+  finite value is reported with a warning naming the file and camera.
 
 Item dict keys: ``images [V, 3, H, W]`` float32 in [0, 1], ``depth [V, H, W]`` float32 (m),
 ``features [V, C, h, w]`` float32 or None, ``seg [V, H, W]`` int64 or None, ``cam2img``,
@@ -90,6 +93,27 @@ def _nearest(arr: np.ndarray, A: np.ndarray, out_size: tuple[int, int]) -> np.nd
     out = np.zeros(H * W, dtype=arr.dtype)
     out[ok] = arr[vi[ok], ui[ok]]
     return out.reshape(H, W)
+
+
+def _mask_non_finite(arr: np.ndarray, what: str, path: Path, cam, cells: bool = False
+                     ) -> np.ndarray:
+    """``arr`` (depth ``[H0, W0]`` or, ``cells``, features ``[C, h0, w0]``) with its non-finite
+    pixels (cells: cells with any non-finite channel) set to 0, i.e. masked: no depth there,
+    and a zero feature whose cosine loss has no gradient. Warns when nothing is finite.
+    Masked here, where the maps enter, because the depth also places the Gaussians (a NaN
+    depth gives NaN Gaussians and NaN gradients, whatever the loss masks)."""
+    ok = np.isfinite(arr)
+    if cells:
+        ok = ok.all(0)
+    if ok.all():
+        return arr
+    if not ok.any():
+        import warnings
+
+        warnings.warn(f"{what} map {path} (camera {cam.get('name', '?')}) has no finite value "
+                      f"(NaN/inf everywhere); the view gets no {what} supervision: recompute it",
+                      stacklevel=3)
+    return np.where(ok, arr, np.zeros((), arr.dtype))
 
 
 def _resample_features(feat: np.ndarray, A: np.ndarray, out_grid: tuple[int, int], patch: int,
@@ -279,6 +303,7 @@ class OccDataset(torch.utils.data.Dataset):
         depth = np.load(dpath).astype(np.float32)
         if depth.ndim == 3:
             depth = depth[0]
+        depth = _mask_non_finite(depth, "depth", dpath, cam)
         out["depth"] = _nearest(depth, A @ _map_scale(depth.shape, (H0, W0), dpath, "depth"),
                                 (H, W))
         if self.load_features:
@@ -302,7 +327,8 @@ class OccDataset(torch.utils.data.Dataset):
             stride = tuple(cam.get("feature_stride") or g.get("feature_stride")
                            or (W0 / w0, H0 / h0))
             origin = tuple(cam.get("feature_origin") or g.get("feature_origin") or (0.0, 0.0))
-            out["features"] = _resample_features(feat.astype(np.float32), A,
+            feat = _mask_non_finite(feat.astype(np.float32), "feature", fpath, cam, cells=True)
+            out["features"] = _resample_features(feat, A,
                                                  (H // self.patch, W // self.patch), self.patch,
                                                  stride, origin)
         if d.seg_dir:

@@ -25,7 +25,7 @@ from ..errors import GausstrError
 
 __all__ = [
     "FORMAT", "save_train_state", "checkpoint_path", "list_checkpoints", "load_train_state",
-    "newest_valid_checkpoint", "prune_checkpoints",
+    "newest_valid_checkpoint", "prune_checkpoints", "set_aside",
 ]
 
 FORMAT = "gausstr-train-state-v1"
@@ -79,15 +79,33 @@ def load_train_state(path: str | os.PathLike) -> dict:
     return state
 
 
-def newest_valid_checkpoint(run_dir: str | os.PathLike) -> tuple[Path, dict] | None:
+def newest_valid_checkpoint(run_dir: str | os.PathLike,
+                            unreadable: list[tuple[Path, str]] | None = None,
+                            warn: bool = True) -> tuple[Path, dict] | None:
     """The newest training checkpoint of ``run_dir`` that loads, and its state; corrupt ones
-    are skipped with a warning. ``None`` when there is none."""
+    are skipped, with a warning if ``warn``, and appended to ``unreadable`` as ``(path, why)``
+    when it is given. ``None`` when there is none."""
     for _, path in list_checkpoints(run_dir):
         try:
             return path, load_train_state(path)
         except GausstrError as e:
-            warnings.warn(f"skipping {e}", stacklevel=2)
+            if warn:
+                warnings.warn(f"skipping {e}", stacklevel=2)
+            if unreadable is not None:
+                unreadable.append((path, str(e)))
     return None
+
+
+UNREADABLE_SUFFIX = ".unreadable"
+
+
+def set_aside(path: str | os.PathLike) -> Path:
+    """Rename an unreadable checkpoint to ``<name>.unreadable`` (kept for inspection, no longer
+    a checkpoint of the run: :func:`list_checkpoints` does not list it). Returns the new path."""
+    path = Path(path)
+    new = path.with_name(path.name + UNREADABLE_SUFFIX)
+    os.replace(path, new)
+    return new
 
 
 def prune_checkpoints(run_dir: str | os.PathLike, keep: int) -> None:

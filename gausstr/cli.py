@@ -64,6 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(p, required=True)
     p.add_argument("--out", default=None, help="run directory (default: runs/<config name>)")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
+    p.add_argument("--restart", action="store_true",
+                   help="with --resume: when no checkpoint of the run can be read, start it again "
+                        "from step 0 instead of stopping (unreadable ones are kept as "
+                        "*.unreadable)")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:N (default: config.device)")
 
     p = subs["eval"]

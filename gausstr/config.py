@@ -8,12 +8,16 @@ parsed as YAML (``model.num_queries=200``, ``train.lr_steps=[16]``, ``data.root=
 architecture keys in which two configs differ (is a checkpoint the network a config describes?).
 
 Every key is checked: an unknown key, a value of the wrong type or a missing file raises
-:class:`gausstr.errors.ConfigError` naming the key or the path.
+:class:`gausstr.errors.ConfigError` naming the key or the path; then :func:`validate_config`
+checks every value against its allowed range (``train.lr > 0``, ``data.image_size`` two positive
+integers, a ``vocab.voxel_size`` that divides ``vocab.vol_range``, ...), so a config that loads
+is one the rest of the package can run.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -28,7 +32,7 @@ from .errors import ConfigError
 __all__ = [
     "Config", "ModelConfig", "RenderConfig", "VocabConfig", "DataConfig", "TrainConfig",
     "EvalConfig", "load_config", "with_overrides", "model_config_diff", "config_from_dict",
-    "config_to_dict", "save_config", "preset_names", "PRESET_DIR",
+    "config_to_dict", "save_config", "preset_names", "validate_config", "PRESET_DIR",
 ]
 
 PRESET_DIR = Path(__file__).resolve().parent / "configs"
@@ -302,8 +306,166 @@ def _build(cls: type, data: dict, prefix: str) -> Any:
 
 
 def config_from_dict(data: dict) -> Config:
-    """Build a :class:`Config` from a nested dict, checking every key and type."""
-    return _build(Config, data, "")
+    """Build a :class:`Config` from a nested dict, checking every key, type and value
+    (:func:`validate_config`)."""
+    return validate_config(_build(Config, data, ""))
+
+
+# ---------------------------------------------------------------------------------------------
+# value ranges
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _int(lo: int):
+    """An integer >= ``lo``."""
+    desc = {1: "positive (an integer >= 1)", 0: "0 or more (an integer)"}.get(lo,
+                                                                            f"an integer >= {lo}")
+    return (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= lo), desc
+
+
+def _num(lo: float | None = None, hi: float | None = None, lo_open: bool = False,
+         hi_open: bool = False):
+    """A finite number in the interval ``lo .. hi`` (open ends where asked)."""
+    def ok(v):
+        if not _is_num(v) or not math.isfinite(v):
+            return False
+        if lo is not None and (v <= lo if lo_open else v < lo):
+            return False
+        return not (hi is not None and (v >= hi if hi_open else v > hi))
+    if lo is not None and hi is not None:
+        desc = (f"a number in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}")
+    elif lo is not None:
+        desc = f"a finite number {'>' if lo_open else '>='} {lo:g}"
+    else:
+        desc = "a finite number"
+    return ok, desc
+
+
+def _choice(*options: str):
+    return (lambda v: v in options), "one of " + ", ".join(options)
+
+
+def _int_list(n: int | None, lo: int, what: str):
+    def ok(v):
+        return (isinstance(v, list) and (n is None or len(v) == n)
+                and all(isinstance(x, int) and not isinstance(x, bool) and x >= lo for x in v))
+    return ok, what
+
+
+# key -> (check, description of the allowed values); every key whose value has a range
+_RULES: dict[str, tuple] = {
+    "model.feature_source": _choice("precomputed", "dinov2"),
+    "model.feature_dim": _int(1),
+    "model.patch_size": _int(1),
+    "model.vit.embed_dim": _int(1),
+    "model.vit.depth": _int(1),
+    "model.vit.num_heads": _int(1),
+    "model.vit.mlp_ratio": _num(0, lo_open=True),
+    "model.vit.patch_size": _int(1),
+    "model.vit.num_registers": _int(0),
+    "model.vit.pretrained_size": _int(1),
+    "model.vit.interpolate_offset": _num(),
+    "model.embed_dim": _int(1),
+    "model.neck_channels": _int(1),
+    "model.num_layers": _int(1),
+    "model.num_queries": _int(1),
+    "model.num_heads": _int(1),
+    "model.self_attn_heads": _int(0),
+    "model.num_levels": _int(1),
+    "model.num_points": _int(1),
+    "model.ffn_dim": _int(1),
+    "model.dropout": _num(0, 1, hi_open=True),
+    "model.depth_max": _num(0, lo_open=True),
+    "model.scale_range": _num(0),
+    "model.scale_factor": _num(0, lo_open=True),
+    "model.scale_focal": _choice("original", "augmented"),
+    "model.pca_dim": _int(0),
+    "model.feat_loss_weight": _num(0),
+    "model.depth_loss_weight": _num(0),
+    "model.l1_loss_weight": _num(0),
+    "model.seg_classes": _int(0),
+    "model.seg_loss_weight": _num(0),
+    "model.render.backend": _choice("auto", "torch", "gsplat"),
+    "model.render.near": _num(0, lo_open=True),
+    "model.render.far": _num(0, lo_open=True),
+    "model.render.tile_size": _int(1),
+    "model.render.chunk_tiles": _int(0),
+    "model.render.chunk_channels": _int(0),
+    "vocab.voxel_size": _num(0, lo_open=True),
+    "vocab.density_threshold": _num(0),
+    "vocab.denoise_threshold": _num(0),
+    "vocab.denoise_temperature": _num(0, lo_open=True),
+    "vocab.filter_opacity": _num(0, 1),
+    "vocab.filter_scale": _num(0),
+    "vocab.memory_cap_mb": _int(1),
+    "data.image_size": _int_list(2, 1, "two positive integers [H, W] (pixels)"),
+    "data.resize": _num(0, lo_open=True),
+    "data.adjacent": _int_list(None, -(2**31), "a list of integer frame offsets, e.g. [-1, 1]"),
+    "data.batch_size": _int(1),
+    "data.num_workers": _int(0),
+    "train.epochs": _int(1),
+    "train.max_iters": _int(0),
+    "train.lr": _num(0, lo_open=True),
+    "train.weight_decay": _num(0),
+    "train.warmup_iters": _int(0),
+    "train.warmup_ratio": _num(0, 1),
+    "train.lr_steps": _int_list(None, 0, "a list of epochs (integers >= 0), e.g. [16]"),
+    "train.grad_clip": _num(),
+    "train.accumulate": _int(1),
+    "train.forward_batch": _int(0),
+    "train.log_interval": _int(0),
+    "train.checkpoint_interval": _int(0),
+    "train.keep_checkpoints": _int(0),
+    "eval.mask": _choice("camera", "lidar", "both", "none"),
+    "eval.batch_size": _int(1),
+}
+
+
+def _get(cfg: Config, key: str) -> Any:
+    node: Any = cfg
+    for part in key.split("."):
+        node = getattr(node, part)
+    return node
+
+
+def _bad(key: str, value: Any, allowed: str) -> ConfigError:
+    return ConfigError(f"config key {key}={value!r}: must be {allowed}; fix it in the config "
+                       f"file or with --set {key}=...")
+
+
+def validate_config(cfg: Config) -> Config:
+    """Check every value of ``cfg`` against its allowed range; returns ``cfg``.
+
+    Raises:
+        ConfigError: naming the first key out of range and the values it allows.
+    """
+    for key, (ok, allowed) in _RULES.items():
+        value = _get(cfg, key)
+        if not ok(value):
+            raise _bad(key, value, allowed)
+    r = cfg.model.render
+    if not r.far > r.near:
+        raise _bad("model.render.far", r.far, f"> model.render.near ({r.near:g} m)")
+    v = cfg.vocab
+    vr = v.vol_range
+    if (not isinstance(vr, list) or len(vr) != 6
+            or not all(_is_num(x) and math.isfinite(x) for x in vr)):
+        raise _bad("vocab.vol_range", vr, "6 finite numbers [x_min, y_min, z_min, x_max, "
+                                          "y_max, z_max] (metres)")
+    for a in range(3):
+        lo, hi = vr[a], vr[a + 3]
+        if not hi > lo:
+            raise _bad("vocab.vol_range", vr, f"a range with {'xyz'[a]}_min < {'xyz'[a]}_max")
+        n = (hi - lo) / v.voxel_size
+        if abs(n - round(n)) > 1e-6 * max(1.0, n):
+            raise ConfigError(f"config key vocab.voxel_size={v.voxel_size!r}: must divide the "
+                              f"extent of vocab.vol_range on {'xyz'[a]} ({hi - lo:g} m gives "
+                              f"{n:.3f} voxels); choose a voxel size that gives a whole number "
+                              "of voxels")
+    return cfg
 
 
 def config_to_dict(cfg: Config) -> dict:
@@ -368,15 +530,16 @@ def with_overrides(cfg: Config, *overrides: str | tuple[str, Any]) -> Config:
 
     Each override is a ``"section.key=value"`` string as for :func:`load_config` (the value
     parsed as YAML), or a ``("section.key", value)`` pair whose value is used as given (a path,
-    say, that YAML would read otherwise). Values are checked like a config file's: an unknown key
-    or a wrong type raises :class:`ConfigError` naming the key.
+    say, that YAML would read otherwise). Values are checked like a config file's: an unknown key,
+    a wrong type or a value out of range (:func:`validate_config`) raises :class:`ConfigError`
+    naming the key.
     ``with_overrides(cfg, ("data.index", "data/other"))`` is ``cfg`` on another dataset."""
     for item in overrides:
         key, value = item if isinstance(item, tuple) else _parse_override(item)
         fields = _key_fields(key, f"{key}={value}")
         value = _check_type(value, fields[-1][1], key)
         cfg = _replace(cfg, [name for name, _ in fields], value)
-    return cfg
+    return validate_config(cfg) if overrides else cfg
 
 
 # model keys that may differ between a checkpoint and the config used to run it
@@ -410,7 +573,8 @@ def model_config_diff(a: Config, b: Config) -> list[str]:
 
 def load_config(name_or_path: str | Path = "demo", overrides: typing.Iterable[str] = ()) -> Config:
     """Load a preset (``"demo"``, ``"gausstr_talk2dino"``, ``"gausstr_featup"``) or a YAML file,
-    then apply ``"a.b=value"`` overrides. Raises :class:`ConfigError` naming any bad key."""
+    then apply ``"a.b=value"`` overrides. Raises :class:`ConfigError` naming any bad key, type
+    or value (:func:`validate_config`)."""
     data = _read_yaml(_resolve(name_or_path))
     for item in overrides:
         _apply_override(data, item)

@@ -14,11 +14,13 @@ A sample::
      "frame": int (index of the frame in its scene), "occ_path": str,
      "ego2global": 4x4, "lidar2ego": 4x4, "lidar_ego2global": 4x4,
      "cams": [{"name", "image_path", "depth_path", "feature_path", "cam2img": 3x3 (pixels of
-               the image as written), "cam2ego": 4x4, "ego2global": 4x4, optional:
+               the image as written; or 4x4 [[K, 0], [0, 1]]), "cam2ego": 4x4,
+               "ego2global": 4x4, optional:
                "image_size": [H, W], "feature_stride": [sx, sy], "feature_origin": [u0, v0],
                "depth_gt_path", "semantic_path", "timestamp"}, ... 6 cameras]}
 
-Matrices are nested lists (metres, pixels). Paths are absolute or relative to the index's
+Matrices are nested lists (metres, pixels). :func:`load_index` checks every sample as it reads
+it (see its Raises) and names the sample and camera of anything malformed. Paths are absolute or relative to the index's
 *dataroot*: the top-level ``"dataroot"`` of ``index.json`` when present (absolute, or relative to
 ``DIR``; ``gausstr prepare nuscenes`` records the nuScenes root there, so ``image_path`` is e.g.
 ``samples/CAM_FRONT/<name>.jpg`` and ``occ_path`` ``gts/<scene>/<token>/labels.npz``), else ``DIR``
@@ -42,7 +44,6 @@ __all__ = ["load_index", "read_index_meta", "resolve", "INDEX_FORMAT"]
 
 INDEX_FORMAT = "gausstr-index"
 _MATS = ("ego2global", "lidar2ego", "lidar_ego2global")
-_CAM_MATS = ("cam2img", "cam2ego", "ego2global")
 
 
 def _hint(index_dir: Path) -> str:
@@ -79,20 +80,171 @@ def resolve(index_dir, path: str) -> Path:
     return p if p.is_absolute() else Path(index_dir) / p
 
 
-def _convert(sample: dict, index_dir: Path, split: str, where: Path, root: Path) -> dict:
+class _Checker:
+    """Validates the samples of one split as they are converted (cheap per-entry checks in
+    :func:`_convert`, the matrix values all at once in :meth:`matrices`). Every message names
+    the index file, the sample token and the camera."""
+
+    def __init__(self, where: Path, split: str, camera_names):
+        self.where, self.split = where, split
+        self.camera_names = (list(camera_names) if isinstance(camera_names, list)
+                             and all(isinstance(n, str) for n in camera_names) else None)
+        self.n_cams: int | None = len(self.camera_names) if self.camera_names else None
+        self.first: str | None = None  # token of the sample that fixed n_cams
+        self.tokens: dict[str, int] = {}
+        # key kind -> ([arrays], [(token, camera name or None, key)])
+        self.mats: dict[str, tuple[list, list]] = {"intrinsic": ([], []), "rigid": ([], [])}
+
+    def fail(self, what: str, token=None, cam=None,
+             fix: str = "fix or re-create the index") -> GausstrError:
+        at = "" if token is None else f" sample '{token}'"
+        at += "" if cam is None else f" camera '{cam}'"
+        return GausstrError(f"sample index {self.where} (split '{self.split}'){at}: {what}; "
+                            f"{fix}")
+
+    def matrix(self, value, token, cam, key: str, kind: str) -> np.ndarray:
+        """``value`` (nested list) -> float64 array, shape checked; values checked later."""
+        try:
+            m = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise self.fail(f"'{key}' is not a matrix of numbers", token, cam) from None
+        if kind == "intrinsic":
+            if m.shape == (4, 4):  # [[K, 0], [0, 1]] (mmdet3d's padded form) -> K
+                if not (np.all(np.isfinite(m)) and np.allclose(m[3], [0, 0, 0, 1], atol=1e-6)
+                        and np.allclose(m[:3, 3], 0, atol=1e-6)):
+                    raise self.fail(f"'{key}' is 4x4 but not [[K, 0], [0, 1]] (a 3x3 pinhole "
+                                    f"matrix K padded with the identity): {m.tolist()}",
+                                    token, cam)
+                m = m[:3, :3]
+            elif m.shape != (3, 3):
+                raise self.fail(f"'{key}' must be the 3x3 (or 4x4 padded) pinhole intrinsic "
+                                f"matrix in pixels, got shape {list(m.shape)}", token, cam)
+        elif m.shape != (4, 4):
+            raise self.fail(f"'{key}' must be a 4x4 rigid transform (metres), got shape "
+                            f"{list(m.shape)}", token, cam)
+        arrays, names = self.mats[kind]
+        arrays.append(m)
+        names.append((token, cam, key))
+        return m
+
+    def sample(self, s, i: int) -> str:
+        if not isinstance(s, dict):
+            raise self.fail(f"entry {i} is {str(s)[:40]!r}, not a sample mapping")
+        for key in ("token", "occ_path", "cams"):
+            if key not in s:
+                raise self.fail(f"entry {i} has no '{key}'", s.get("token"))
+        tok = s["token"]
+        if not isinstance(tok, str) or not tok:
+            raise self.fail(f"entry {i} has the token {tok!r}; a token must be a non-empty "
+                            "string")
+        if tok in self.tokens:
+            raise self.fail(f"the sample appears twice (entries {self.tokens[tok]} and {i})",
+                            tok, fix="remove the duplicate")
+        self.tokens[tok] = i
+        if not isinstance(s["occ_path"], str):
+            raise self.fail(f"'occ_path' must be a path string, got {s['occ_path']!r}", tok)
+        cams = s["cams"]
+        if not isinstance(cams, list) or not cams:
+            raise self.fail("'cams' must be a non-empty list of cameras", tok)
+        names = [c.get("name") if isinstance(c, dict) else None for c in cams]
+        if self.n_cams is None:
+            self.n_cams, self.first = len(cams), tok
+        if len(cams) != self.n_cams:
+            have = ", ".join(str(n) for n in names)
+            if self.camera_names:
+                missing = [n for n in self.camera_names if n not in names]
+                ref = (f"the index's camera_names lists {self.n_cams}"
+                       + (f" (missing: {', '.join(missing)})" if missing else ""))
+            else:
+                ref = f"sample '{self.first}' has {self.n_cams}"
+            raise self.fail(f"{len(cams)} cameras ({have}) but {ref}", tok,
+                            fix="every sample needs the same cameras")
+        dup = sorted({n for n in names if n is not None and names.count(n) > 1})
+        if dup:
+            raise self.fail(f"camera {dup[0]} appears twice", tok)
+        return tok
+
+    def camera(self, c, tok: str, v: int) -> str:
+        if not isinstance(c, dict):
+            raise self.fail(f"camera {v} is {str(c)[:40]!r}, not a mapping", tok)
+        name = str(c.get("name", v))
+        for key in ("image_path", "cam2img", "cam2ego"):
+            if c.get(key) is None:
+                raise self.fail(f"no '{key}' (every camera needs image_path, cam2img and "
+                                "cam2ego)", tok, name)
+        if not isinstance(c["image_path"], str):
+            raise self.fail(f"'image_path' must be a path string, got {c['image_path']!r}",
+                            tok, name)
+        for key in ("depth_path", "feature_path"):
+            if c.get(key) is not None and not isinstance(c[key], str):
+                raise self.fail(f"'{key}' must be a path string or null, got {c[key]!r}",
+                                tok, name)
+        if "image_size" in c and not (
+                isinstance(c["image_size"], list) and len(c["image_size"]) == 2
+                and all(isinstance(x, int) and not isinstance(x, bool) and x > 0
+                        for x in c["image_size"])):
+            raise self.fail(f"'image_size' must be two positive integers [H, W], got "
+                            f"{c['image_size']!r}", tok, name)
+        for key, positive in (("feature_stride", True), ("feature_origin", False)):
+            val = c.get(key)
+            if val is None:
+                continue
+            if not (isinstance(val, list) and len(val) == 2
+                    and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                            and np.isfinite(x) and (x > 0 or not positive) for x in val)):
+                raise self.fail(f"'{key}' must be two {'positive ' if positive else ''}finite "
+                                f"numbers [x, y] (pixels), got {val!r}", tok, name)
+        return name
+
+    def values(self) -> None:
+        """The values of every matrix seen: pinhole intrinsics (finite, f_x, f_y > 0, last row
+        ``[0, 0, 1]``, invertible) and rigid transforms (finite, orthonormal rotation with
+        determinant +1, last row ``[0, 0, 0, 1]``)."""
+        arrays, names = self.mats["intrinsic"]
+        if arrays:
+            K = np.stack(arrays)
+            with np.errstate(all="ignore"):
+                bad = (~np.isfinite(K).all((1, 2)) | (K[:, 0, 0] <= 0) | (K[:, 1, 1] <= 0)
+                       | (np.abs(K[:, 2] - [0, 0, 1]).max(1) > 1e-6)
+                       | ~(np.linalg.det(np.nan_to_num(K)) > 0))
+            if bad.any():
+                i = int(np.argmax(bad))
+                tok, cam, key = names[i]
+                raise self.fail(f"'{key}' {K[i].tolist()} is not a valid pinhole intrinsic "
+                                "matrix (finite, f_x > 0, f_y > 0, last row [0, 0, 1], "
+                                "invertible)", tok, cam)
+        arrays, names = self.mats["rigid"]
+        if arrays:
+            T = np.stack(arrays)
+            R = np.nan_to_num(T[:, :3, :3])
+            with np.errstate(all="ignore"):
+                orth = np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max((1, 2))
+                bad = (~np.isfinite(T).all((1, 2)) | (orth > 1e-3)
+                       | ~(np.linalg.det(R) > 0)
+                       | (np.abs(T[:, 3] - [0, 0, 0, 1]).max(1) > 1e-6))
+            if bad.any():
+                i = int(np.argmax(bad))
+                tok, cam, key = names[i]
+                raise self.fail(f"'{key}' {T[i].tolist()} is not a rigid transform (finite, "
+                                "rotation block orthonormal with determinant +1, last row "
+                                "[0, 0, 0, 1])", tok, cam)
+
+
+def _convert(sample: dict, i: int, index_dir: Path, split: str, root: Path,
+             check: _Checker) -> dict:
+    tok = check.sample(sample, i)
     s = dict(sample)
-    for key in ("token", "occ_path", "cams"):
-        if key not in s:
-            raise GausstrError(f"sample index {where}: a sample has no '{key}'")
     for k in _MATS:
-        if k in s and s[k] is not None:
-            s[k] = np.asarray(s[k], dtype=np.float64)
+        if s.get(k) is not None:
+            s[k] = check.matrix(s[k], tok, None, k, "rigid")
     cams = []
-    for c in s["cams"]:
+    for v, c in enumerate(s["cams"]):
+        name = check.camera(c, tok, v)
         c = dict(c)
-        for k in _CAM_MATS:
-            if k in c and c[k] is not None:
-                c[k] = np.asarray(c[k], dtype=np.float64)
+        c["cam2img"] = check.matrix(c["cam2img"], tok, name, "cam2img", "intrinsic")
+        c["cam2ego"] = check.matrix(c["cam2ego"], tok, name, "cam2ego", "rigid")
+        if c.get("ego2global") is not None:
+            c["ego2global"] = check.matrix(c["ego2global"], tok, name, "ego2global", "rigid")
         cams.append(c)
     s["cams"] = cams
     s.setdefault("scene_name", "")
@@ -115,11 +267,18 @@ def load_index(index_dir, split: str) -> list[dict]:
     Returns:
         list of sample dicts (see the module docstring) with matrices as float64 numpy arrays
         (``ego2global``, ``lidar2ego``, ``lidar_ego2global`` ``[4, 4]``; per camera ``cam2img``
-        ``[3, 3]``, ``cam2ego`` ``[4, 4]``, ``ego2global`` ``[4, 4]``), paths as written
+        ``[3, 3]`` (a 4x4 ``[[K, 0], [0, 1]]`` in the file gives its ``K``), ``cam2ego``
+        ``[4, 4]``, ``ego2global`` ``[4, 4]``), paths as written
         (relative to the index's dataroot: ``resolve(sample["root"], path)``), plus ``"split"``,
         ``"index_dir"`` and ``"root"`` (the dataroot the relative paths start from; absolute).
     Raises:
-        GausstrError: the directory, the index or the split is missing or malformed.
+        GausstrError: the directory, the index or the split is missing or malformed, naming the
+            file, sample token and camera: a sample that is no mapping or lacks ``token`` /
+            ``occ_path`` / ``cams``, a token twice in the split, a sample whose cameras differ
+            in number from the index's ``camera_names`` (or the split's first sample), a camera
+            without ``image_path`` / ``cam2img`` / ``cam2ego``, an intrinsic matrix that is not
+            a pinhole one (finite, positive focal lengths, last row ``[0, 0, 1]``), a pose that
+            is not rigid (finite, orthonormal rotation, last row ``[0, 0, 0, 1]``).
     """
     index_dir = Path(index_dir)
     if not index_dir.is_dir():
@@ -138,12 +297,16 @@ def load_index(index_dir, split: str) -> list[dict]:
                                f"{', '.join(sorted(splits)) or 'none'}); choose one with "
                                f"data.train_split / data.val_split or --split")
         samples, where = splits[split], main
+        camera_names = data.get("camera_names")
+        if not isinstance(samples, list):
+            raise GausstrError(f"sample index {main}: split '{split}' holds no list of samples")
         if data.get("dataroot"):
             root = resolve(index_dir, data["dataroot"]).resolve()
     elif per_split.is_file():
         data = _read_json(per_split)
         samples = data.get("samples") if isinstance(data, dict) else data
         where = per_split
+        camera_names = data.get("camera_names") if isinstance(data, dict) else None
         if not isinstance(samples, list):
             raise GausstrError(f"{per_split} holds no list of samples")
     else:
@@ -152,4 +315,7 @@ def load_index(index_dir, split: str) -> list[dict]:
                            f"index.json nor {split}.json; found: {', '.join(have) or 'nothing'})"
                            f"; {_hint(index_dir)}")
     absdir = index_dir.resolve()
-    return [_convert(s, absdir, split, where, root) for s in samples]
+    check = _Checker(where, split, camera_names)
+    out = [_convert(s, i, absdir, split, root, check) for i, s in enumerate(samples)]
+    check.values()
+    return out

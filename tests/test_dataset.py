@@ -147,10 +147,10 @@ def test_augmentation_matrix_function():
 
 
 def test_missing_files_name_the_file(tiny, tmp_path):
-    cfg = _cfg(tiny, f"data.feature_dir={tmp_path}")
+    cfg = _cfg(tiny, f"data.feature_dir={tmp_path}", "data.image_size=[40, 80]")
     with pytest.raises(GausstrError, match=r"feature file .*\.npy"):
         OccDataset(cfg, "train")[0]
-    cfg = _cfg(tiny, f"data.depth_dir={tmp_path}")
+    cfg = _cfg(tiny, f"data.depth_dir={tmp_path}", "data.image_size=[40, 80]")
     with pytest.raises(GausstrError, match=r"depth file .*\.npy"):
         OccDataset(cfg, "train")[0]
     with pytest.raises(GausstrError, match="gausstr synth --out"):

@@ -398,24 +398,25 @@ def test_dataset_batch_feeds_the_featup_model(nus):
 
 def test_dataset_errors(nus, tmp_path):
     root, out, truth = nus
+    small_input = "data.image_size=[96, 192]"  # the preset's 432 x 768 exceeds 225 x 400 * 0.48
     stem = Path(truth["samples"]["scene-0061_s0"]["cams"]["CAM_FRONT"][2]).stem
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(GausstrError, match=rf"depth file .*{stem}\.npy is missing"):
-        OccDataset(_cfg(nus, "gausstr_featup", f"data.depth_dir={empty}"), "train")[0]
+        OccDataset(_cfg(nus, "gausstr_featup", small_input, f"data.depth_dir={empty}"), "train")[0]
     with pytest.raises(GausstrError, match=rf"feature file .*{stem}\.npy is missing"):
-        OccDataset(_cfg(nus, "gausstr_featup", f"data.feature_dir={empty}"), "train")[0]
+        OccDataset(_cfg(nus, "gausstr_featup", small_input, f"data.feature_dir={empty}"), "train")[0]
     narrow = tmp_path / "narrow"
     shutil.copytree(truth["feature_dir"], narrow)
     np.save(narrow / f"{stem}.npy", np.zeros((64, 7, 12), np.float32))
     with pytest.raises(GausstrError, match=r"width \(channels\) 64 .*feature_dim is 512"):
-        OccDataset(_cfg(nus, "gausstr_featup", f"data.feature_dir={narrow}"), "train")[0]
+        OccDataset(_cfg(nus, "gausstr_featup", small_input, f"data.feature_dir={narrow}"), "train")[0]
     gts = tmp_path / "gts"
     p = gts / "scene-0061" / "scene-0061_s0" / "labels.npz"
     p.parent.mkdir(parents=True)
     np.savez(p, semantics=np.zeros((200, 200, 8), np.uint8))
     with pytest.raises(GausstrError, match=r"shape \(200, 200, 8\), expected \(200, 200, 16\)"):
-        OccDataset(_cfg(nus, "gausstr_featup", f"data.occ_root={gts}"), "train")[0]
+        OccDataset(_cfg(nus, "gausstr_featup", small_input, f"data.occ_root={gts}"), "train")[0]
 
 
 def test_presets_point_at_the_conventional_folders():

@@ -30,6 +30,13 @@ centres at +0.5).
   otherwise they are interpolated bilinearly (border values outside);
 * ``cam2img`` is padded to 4x4; it stays the intrinsics of the *original* image.
 
+Every file is checked as it is read, and a :class:`GausstrError` names it: ``.npy`` / ``.npz``
+files are loaded with ``allow_pickle=False`` (a corrupt, truncated or pickled file is refused),
+depth maps must be ``[H, W]`` (or ``[1, H, W]``) z-depth >= 0 (NaN and negative values are
+refused; +inf is sky), feature maps finite ``[C, h, w]`` with a grid that covers the network
+input, labels ``[200, 200, 16]`` integers in ``0..17``, and ``data.image_size`` must fit inside
+the resized image (the crop never leaves it).
+
 Item dict keys: ``images [V, 3, H, W]`` float32 in [0, 1], ``depth [V, H, W]`` float32 (m),
 ``features [V, C, h, w]`` float32 or None, ``seg [V, H, W]`` int64 or None, ``cam2img``,
 ``cam2ego``, ``img_aug_mat`` ``[V, 4, 4]`` float32, ``occ [200, 200, 16]`` uint8,
@@ -38,12 +45,14 @@ Item dict keys: ``images [V, 3, H, W]`` float32 in [0, 1], ``depth [V, H, W]`` f
 
 from __future__ import annotations
 
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..classes import OCC3D_SHAPE
+from ..classes import NUM_CLASSES, OCC3D_SHAPE
 from ..errors import GausstrError
 from .batch import Batch
 from .index import load_index, read_index_meta, resolve
@@ -93,14 +102,26 @@ def _nearest(arr: np.ndarray, A: np.ndarray, out_size: tuple[int, int]) -> np.nd
 
 
 def _resample_features(feat: np.ndarray, A: np.ndarray, out_grid: tuple[int, int], patch: int,
-                       stride: tuple[float, float], origin: tuple[float, float]) -> np.ndarray:
-    """Stored features ``[C, h0, w0]`` -> ``[C, h, w]`` of the augmented image's patch grid."""
+                       stride: tuple[float, float], origin: tuple[float, float],
+                       path=None) -> np.ndarray:
+    """Stored features ``[C, h0, w0]`` -> ``[C, h, w]`` of the augmented image's patch grid.
+
+    Raises GausstrError (naming ``path``) when an output cell's centre falls more than half a
+    stored cell outside the stored grid: the grid does not cover what the network sees."""
     h, w = out_grid
     C, h0, w0 = feat.shape
     v, u = np.meshgrid((np.arange(h) + 0.5) * patch, (np.arange(w) + 0.5) * patch, indexing="ij")
     src = np.linalg.solve(A[:2, :2], np.stack([u.ravel() - A[0, 3], v.ravel() - A[1, 3]]))
     gx = (src[0] - origin[0]) / stride[0] - 0.5
     gy = (src[1] - origin[1]) / stride[1] - 0.5
+    if gx.size and (gx.min() < -1 - 1e-6 or gy.min() < -1 - 1e-6 or gx.max() > w0 + 1e-6
+                    or gy.max() > h0 + 1e-6):
+        raise GausstrError(
+            f"feature map {path} is a {h0}x{w0} grid (cells of {stride[0]:g}x{stride[1]:g} px "
+            f"from ({origin[0]:g}, {origin[1]:g}) in the original image) that does not cover "
+            f"the network input (data.image_size, data.resize), which needs its cells up to "
+            f"column {gx.max() + 0.5:.1f}, row {gy.max() + 0.5:.1f}; is it this image's feature "
+            "map, and are the camera's feature_stride / feature_origin right?")
     rx, ry = np.round(gx), np.round(gy)
     exact = (np.abs(gx - rx).max() < 1e-6 and np.abs(gy - ry).max() < 1e-6 and rx.min() >= 0
              and ry.min() >= 0 and rx.max() < w0 and ry.max() < h0)
@@ -148,6 +169,85 @@ def _map_scale(shape, orig_size: tuple[int, int], path, kind: str) -> np.ndarray
                            f"scaled with the same aspect ratio)")
     S[0, 0], S[1, 1] = W0 / w, H0 / h
     return S
+
+
+_READ_ERRORS = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error)
+
+
+def _why(e: Exception) -> str:
+    """A short reason for a failed ``np.load``."""
+    text = str(e)
+    if "Object arrays" in text:
+        return ("it holds Python objects (a pickled object array), not plain numbers; refused: "
+                "unpickling can run code")
+    if "pickle" in text:
+        return "it is no .npy / .npz file (no numpy header)"
+    first = text.splitlines()[0][:120] if text else "unreadable"
+    return f"corrupt or truncated ({type(e).__name__}: {first})"
+
+
+def _load_array(path: Path, kind: str, fix: str) -> np.ndarray:
+    """A numeric ``.npy`` array (``allow_pickle=False``); GausstrError naming ``path`` (and
+    the ``fix``) when the file is corrupt, truncated, pickled or holds no numbers."""
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except _READ_ERRORS as e:
+        raise GausstrError(f"{kind} file {path} cannot be read: {_why(e)}; {fix}") from None
+    if not isinstance(arr, np.ndarray):  # an .npz archive
+        arr.close()
+        raise GausstrError(f"{kind} file {path} is an .npz archive, expected one .npy array; "
+                           f"{fix}")
+    if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
+        raise GausstrError(f"{kind} file {path} holds {arr.dtype} values, expected numbers; "
+                           f"{fix}")
+    return arr
+
+
+def _plane(arr: np.ndarray, path: Path, kind: str, unit: str) -> np.ndarray:
+    """A per-pixel map ``[H, W]`` (``[1, H, W]`` squeezed); GausstrError otherwise."""
+    if arr.ndim == 3 and arr.shape[0] == 1:
+        arr = arr[0]
+    if arr.ndim != 2 or arr.size == 0:
+        raise GausstrError(f"{kind} map {path} has shape {list(arr.shape)}, expected [H, W] "
+                           f"({unit} per pixel of the image; [1, H, W] is accepted too)")
+    return arr
+
+
+def _load_labels(path: Path) -> dict:
+    """Occ3D ``labels.npz`` -> ``{"semantics" uint8, "mask_camera" bool, "mask_lidar" bool}``
+    (masks only when present), every array checked: the file readable (no pickles), each
+    array of shape ``OCC3D_SHAPE``, the semantics integers in ``0..NUM_CLASSES - 1``."""
+    fix = "write it again (or fix data.occ_root / the index's occ_path)"
+    try:
+        z = np.load(path, allow_pickle=False)
+        if isinstance(z, np.ndarray):
+            raise GausstrError(f"Occ3D labels {path} is one .npy array, expected an .npz archive "
+                               f"with 'semantics' (and 'mask_camera', 'mask_lidar'); {fix}")
+        with z:
+            if "semantics" not in z.files:
+                raise GausstrError(f"Occ3D labels {path} have no 'semantics' array (it has: "
+                                   f"{', '.join(z.files) or 'nothing'}); {fix}")
+            arrays = {k: z[k] for k in ("semantics", "mask_camera", "mask_lidar") if k in z.files}
+    except _READ_ERRORS as e:
+        raise GausstrError(f"Occ3D labels {path} cannot be read: {_why(e)}; {fix}") from None
+    for key, a in arrays.items():
+        if a.shape != OCC3D_SHAPE:
+            raise GausstrError(f"Occ3D labels {path}: '{key}' has shape {tuple(a.shape)}, "
+                               f"expected {OCC3D_SHAPE} (x, y, z); is data.occ_root the "
+                               "Occ3D-nuScenes gts/?")
+        if not (np.issubdtype(a.dtype, np.integer) or a.dtype == np.bool_):
+            raise GausstrError(f"Occ3D labels {path}: '{key}' holds {a.dtype} values, expected "
+                               "integers; " + fix)
+    sem = arrays["semantics"]
+    lo, hi = int(sem.min()), int(sem.max())
+    if lo < 0 or hi >= NUM_CLASSES:
+        raise GausstrError(f"Occ3D labels {path}: 'semantics' holds values {lo}..{hi}, "
+                           f"expected Occ3D classes 0..{NUM_CLASSES - 1}; {fix}")
+    out = {"semantics": sem.astype(np.uint8)}
+    for key in ("mask_camera", "mask_lidar"):
+        if key in arrays:
+            out[key] = arrays[key].astype(bool)
+    return out
 
 
 def _missing(kind: str, path: Path, hint: str) -> GausstrError:
@@ -246,12 +346,26 @@ class OccDataset(torch.utils.data.Dataset):
                          else f"the index's dataroot {root}")
                 raise _missing("image", ipath, f"image paths are relative to {where}; "
                                                f"{self._hint}")
-            img = Image.open(ipath)
+            try:
+                img = Image.open(ipath)
+            except OSError as e:
+                raise GausstrError(f"image file {ipath} is not a readable image ({e}); "
+                                   f"{self._hint}") from None
             W0, H0 = img.size
+            if "image_size" in cam and list(cam["image_size"]) != [H0, W0]:
+                raise GausstrError(f"image file {ipath} is {H0}x{W0} but the index gives camera "
+                                   f"{cam.get('name')} the image_size {cam['image_size']} (its "
+                                   "cam2img is for that size); fix the index or the image")
         else:
             H0, W0 = cam["image_size"]
         H, W = self.out_size
         newW = max(1, int(round(W0 * d.resize)))
+        newH = max(1, int(round(H0 * d.resize)))
+        if H > newH or W > newW:
+            raise GausstrError(f"data.image_size {[H, W]} is larger than image {ipath.name} of "
+                               f"camera {cam.get('name')} ({H0}x{W0}) resized by data.resize="
+                               f"{d.resize:g} ({newH}x{newW}); the crop must lie inside the "
+                               "resized image: lower data.image_size or raise data.resize")
         if aug is not None:
             crop_x, flip = aug
         else:
@@ -263,7 +377,11 @@ class OccDataset(torch.utils.data.Dataset):
         A, (newW, newH), (x0, y0) = augmentation_matrix((H0, W0), d.resize, (H, W), crop_x, flip)
         out = {"img_aug_mat": A, "aug": (crop_x, flip)}
         if self.load_images:
-            im = img.convert("RGB")
+            try:
+                im = img.convert("RGB")
+            except OSError as e:
+                raise GausstrError(f"image file {ipath} is corrupt or truncated ({e}); "
+                                   f"{self._hint}") from None
             if (newW, newH) != (W0, H0):
                 im = im.resize((newW, newH), Image.BILINEAR)
             im = im.crop((x0, y0, x0 + W, y0 + H))
@@ -276,9 +394,16 @@ class OccDataset(torch.utils.data.Dataset):
         if not dpath.is_file():
             raise _missing("depth", dpath,
                            f"(the depth map of image {ipath.name}); {self._hint}")
-        depth = np.load(dpath).astype(np.float32)
-        if depth.ndim == 3:
-            depth = depth[0]
+        hint = f"it is the depth map of image {ipath.name}: write it again or {self._hint}"
+        depth = _plane(_load_array(dpath, "depth", hint), dpath, "depth", "z-depth in metres")
+        depth = depth.astype(np.float32)
+        low = depth.min()
+        if not low >= 0:  # NaN or negative (+inf is allowed: sky, clamped to model.depth_max)
+            nan = int(np.isnan(depth).sum())
+            what = (f"{nan} NaN values" if nan else
+                    f"negative values (min {float(low):g}, {int((depth < 0).sum())} pixels)")
+            raise GausstrError(f"depth map {dpath} has {what}; depth must be z-depth in metres "
+                               f">= 0 (0 = no value); {hint}")
         out["depth"] = _nearest(depth, A @ _map_scale(depth.shape, (H0, W0), dpath, "depth"),
                                 (H, W))
         if self.load_features:
@@ -286,33 +411,60 @@ class OccDataset(torch.utils.data.Dataset):
             if not fpath.is_file():
                 raise _missing("feature", fpath,
                                f"(the feature map of image {ipath.name}); {self._hint}")
-            feat = np.load(fpath)
-            if feat.ndim != 3:
-                raise GausstrError(f"feature map {fpath} must be [C, h, w], got {feat.shape}")
+            hint = (f"it is the feature map of image {ipath.name}: write it again or "
+                    f"{self._hint}")
+            feat = _load_array(fpath, "feature", hint)
+            if feat.ndim != 3 or feat.size == 0:
+                raise GausstrError(f"feature map {fpath} must be [C, h, w], got "
+                                   f"{list(feat.shape)}")
             want = int(self.cfg.model.feature_dim)
             if feat.shape[0] != want:
                 raise GausstrError(f"feature map {fpath} has width (channels) {feat.shape[0]} but "
                                    f"the config's model.feature_dim is {want}; point "
                                    f"data.feature_dir at features of the preset's VFM or set "
                                    f"model.feature_dim={feat.shape[0]}")
+            feat = feat.astype(np.float32)
+            finite = np.isfinite(feat)
+            if not finite.all():
+                raise GausstrError(f"feature map {fpath} has {int((~finite).sum())} non-finite "
+                                   f"values (NaN / inf); {hint}")
             _, h0, w0 = feat.shape
             g = self._feature_grids.get(f"{H0}x{W0}") or {}
             if list(g.get("grid", ())) != [h0, w0]:
                 g = {}
-            stride = tuple(cam.get("feature_stride") or g.get("feature_stride")
-                           or (W0 / w0, H0 / h0))
+            stride = cam.get("feature_stride") or g.get("feature_stride")
+            if stride is None:  # the grid spans the image: its cells must be (nearly) square
+                stride = (W0 / w0, H0 / h0)
+                if abs(stride[0] / stride[1] - 1) > 0.01 + 1 / h0 + 1 / w0:
+                    raise GausstrError(
+                        f"feature map {fpath} is a {h0}x{w0} grid, which does not fit its image "
+                        f"{H0}x{W0} (cells of {stride[0]:.3g}x{stride[1]:.3g} px); write the "
+                        "features of this image, or give the camera feature_stride / "
+                        "feature_origin in the index")
             origin = tuple(cam.get("feature_origin") or g.get("feature_origin") or (0.0, 0.0))
-            out["features"] = _resample_features(feat.astype(np.float32), A,
-                                                 (H // self.patch, W // self.patch), self.patch,
-                                                 stride, origin)
+            out["features"] = _resample_features(feat, A, (H // self.patch, W // self.patch),
+                                                 self.patch, tuple(stride), origin, fpath)
         if d.seg_dir:
             stem = self._stem(cam)
             cands = [Path(d.seg_dir) / f"{stem}.png", Path(d.seg_dir) / f"{stem}.npy"]
             spath = next((p for p in cands if p.is_file()), None)
             if spath is None:
                 raise _missing("segmentation", cands[0], "fix data.seg_dir or set it to ''")
-            seg = (np.load(spath) if spath.suffix == ".npy"
-                   else np.asarray(Image.open(spath))).astype(np.int64)
+            hint = "write it again or fix data.seg_dir"
+            if spath.suffix == ".npy":
+                seg = _load_array(spath, "segmentation", hint)
+            else:
+                try:
+                    seg = np.asarray(Image.open(spath))
+                except OSError as e:
+                    raise GausstrError(f"segmentation file {spath} is not a readable image "
+                                       f"({e}); {hint}") from None
+            seg = _plane(seg, spath, "segmentation", "one integer label")
+            if not (np.issubdtype(seg.dtype, np.integer) or seg.dtype == np.bool_):
+                if not (np.isfinite(seg).all() and np.array_equal(seg, np.round(seg))):
+                    raise GausstrError(f"segmentation map {spath} holds non-integer labels; "
+                                       f"{hint}")
+            seg = seg.astype(np.int64)
             out["seg"] = _nearest(seg, A @ _map_scale(seg.shape, (H0, W0), spath, "segmentation"),
                                   (H, W))
         return out
@@ -323,8 +475,15 @@ class OccDataset(torch.utils.data.Dataset):
         ego (``cam2key [T, V, 4, 4]`` = inv(key ego2global) @ ego2global(cam) @ cam2ego). At a
         scene end (or when the neighbour is not in this split) the key frame stands in
         (``valid`` False)."""
-        key_e2g = np.asarray(s.get("ego2global", s.get("lidar_ego2global")), dtype=np.float64)
-        g2key = np.linalg.inv(key_e2g)
+        def ego2global(sample, cam=None):
+            m = (cam or {}).get("ego2global")
+            m = m if m is not None else sample.get("ego2global", sample.get("lidar_ego2global"))
+            if m is None:
+                raise GausstrError(f"data.adjacent needs ego poses: sample '{sample['token']}' of "
+                                   f"the index {self.index_dir} has no 'ego2global'")
+            return np.asarray(m, dtype=np.float64)
+
+        g2key = np.linalg.inv(ego2global(s))
         toks, valid, imgs, c2k = [], [], [], []
         for off in self.adjacent:
             cur, ok = s, True
@@ -341,7 +500,7 @@ class OccDataset(torch.utils.data.Dataset):
             vv = [self._view(c, root, aug=v["aug"], maps=False) for c, v in zip(cur["cams"], views)]
             if self.load_images:
                 imgs.append(np.stack([v["image"] for v in vv]))
-            c2k.append(np.stack([g2key @ np.asarray(c["ego2global"]) @ np.asarray(c["cam2ego"])
+            c2k.append(np.stack([g2key @ ego2global(cur, c) @ np.asarray(c["cam2ego"])
                                  for c in cur["cams"]]))
         return {"offsets": list(self.adjacent), "tokens": toks,
                 "valid": torch.tensor(valid),
@@ -383,20 +542,11 @@ class OccDataset(torch.utils.data.Dataset):
             item["meta"]["adjacent"] = self._adjacent(s, views)
         opath = self._occ_path(s)
         if opath.is_file():
-            with np.load(opath) as z:
-                if "semantics" not in z.files:
-                    raise GausstrError(f"Occ3D labels {opath} have no 'semantics' array (it has: "
-                                       f"{', '.join(z.files)})")
-                for key in ("semantics", "mask_camera", "mask_lidar"):
-                    if key in z.files and z[key].shape != OCC3D_SHAPE:
-                        raise GausstrError(f"Occ3D labels {opath}: '{key}' has shape "
-                                           f"{tuple(z[key].shape)}, expected {OCC3D_SHAPE} "
-                                           f"(x, y, z); is data.occ_root the Occ3D-nuScenes gts/?")
-                item["occ"] = torch.as_tensor(z["semantics"].astype(np.uint8))
-                if "mask_camera" in z.files:
-                    item["mask_camera"] = torch.as_tensor(z["mask_camera"].astype(bool))
-                if "mask_lidar" in z.files:
-                    item["mask_lidar"] = torch.as_tensor(z["mask_lidar"].astype(bool))
+            labels = _load_labels(opath)
+            item["occ"] = torch.as_tensor(labels["semantics"])
+            for key in ("mask_camera", "mask_lidar"):
+                if key in labels:
+                    item[key] = torch.as_tensor(labels[key])
         elif self.require_occ:
             raise _missing("Occ3D labels", opath, "fix data.occ_root or the index's occ_path")
         return item

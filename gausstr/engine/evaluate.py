@@ -276,6 +276,9 @@ def predict(checkpoint: str | os.PathLike, index: str | os.PathLike, split: str 
     """Write ``<out>/<token>.npz`` (``semantics`` uint8 ``[200, 200, 16]``) for every frame of
     ``split`` in the sample index ``index`` (ground truth not needed), then
     ``<out>/predictions.json`` listing them. Returns ``out``."""
+    if Path(out).exists() and not Path(out).is_dir():
+        raise GausstrError(f"--out {out} is an existing file; predictions go into a directory "
+                           "(<token>.npz each): choose another --out")
     dev = D.resolve_device(device, cfg)
     with D.session(dev):
         cfg, method = _checkpoint_method(checkpoint, cfg, index, dev)

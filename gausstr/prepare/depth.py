@@ -162,7 +162,13 @@ def main(argv: list[str]) -> int:
         wp = Path(args.weights)
         if not wp.is_file():
             raise GausstrError(f"--weights {wp} not found; {HOW_TO_GET}")
-        sd = torch.load(wp, map_location="cpu", weights_only=True)
+        try:
+            sd = torch.load(wp, map_location="cpu", weights_only=True)
+        except Exception as e:  # unpickling / zip / permission errors: all mean "unreadable"
+            reason = str(e).strip().splitlines()[0][:160] if str(e).strip() else ""
+            raise GausstrError(f"--weights {wp} cannot be read as a PyTorch state dict "
+                               f"({type(e).__name__}{': ' + reason if reason else ''}); give the "
+                               f"checkpoint file itself; {HOW_TO_GET}") from None
         sd = sd.get("model_state_dict", sd.get("state_dict", sd)) if isinstance(sd, dict) else sd
         try:
             model.load_state_dict(sd, strict=True)

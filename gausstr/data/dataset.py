@@ -250,6 +250,23 @@ def _load_labels(path: Path) -> dict:
     return out
 
 
+def _pair(cam: dict, key: str, where: str, positive: bool = False, integer: bool = False):
+    """The camera's optional ``[a, b]`` entry ``key`` as a tuple (None when absent), checked:
+    two finite numbers (``positive``: > 0; ``integer``: whole)."""
+    val = cam.get(key)
+    if val is None:
+        return None
+    ok = (isinstance(val, (list, tuple)) and len(val) == 2
+          and all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x)
+                  and (x > 0 or not positive) and (not integer or x == int(x)) for x in val))
+    if not ok:
+        what = ("two positive integers [H, W]" if integer else
+                f"two {'positive ' if positive else ''}finite numbers [x, y]")
+        raise GausstrError(f"sample index {where}: camera {cam.get('name')} has {key} "
+                           f"{val!r}; it must be {what} (pixels); fix the index")
+    return tuple(int(x) for x in val) if integer else tuple(float(x) for x in val)
+
+
 def _missing(kind: str, path: Path, hint: str) -> GausstrError:
     return GausstrError(f"{kind} file {path} is missing; {hint}")
 
@@ -339,8 +356,9 @@ class OccDataset(torch.utils.data.Dataset):
 
         d = self.cfg.data
         ipath = self._image_path(cam, root)
+        size = _pair(cam, "image_size", self.index_dir, positive=True, integer=True)
         img = None
-        if self.load_images or "image_size" not in cam:
+        if self.load_images or size is None:
             if not ipath.is_file():
                 where = (f"data.dataroot={self.dataroot}" if self.dataroot
                          else f"the index's dataroot {root}")
@@ -352,12 +370,12 @@ class OccDataset(torch.utils.data.Dataset):
                 raise GausstrError(f"image file {ipath} is not a readable image ({e}); "
                                    f"{self._hint}") from None
             W0, H0 = img.size
-            if "image_size" in cam and list(cam["image_size"]) != [H0, W0]:
+            if size is not None and size != (H0, W0):
                 raise GausstrError(f"image file {ipath} is {H0}x{W0} but the index gives camera "
-                                   f"{cam.get('name')} the image_size {cam['image_size']} (its "
+                                   f"{cam.get('name')} the image_size {list(size)} (its "
                                    "cam2img is for that size); fix the index or the image")
         else:
-            H0, W0 = cam["image_size"]
+            H0, W0 = size
         H, W = self.out_size
         newW = max(1, int(round(W0 * d.resize)))
         newH = max(1, int(round(H0 * d.resize)))
@@ -432,7 +450,8 @@ class OccDataset(torch.utils.data.Dataset):
             g = self._feature_grids.get(f"{H0}x{W0}") or {}
             if list(g.get("grid", ())) != [h0, w0]:
                 g = {}
-            stride = cam.get("feature_stride") or g.get("feature_stride")
+            stride = (_pair(cam, "feature_stride", self.index_dir, positive=True)
+                      or g.get("feature_stride"))
             if stride is None:  # the grid spans the image: its cells must be (nearly) square
                 stride = (W0 / w0, H0 / h0)
                 if abs(stride[0] / stride[1] - 1) > 0.01 + 1 / h0 + 1 / w0:
@@ -441,7 +460,8 @@ class OccDataset(torch.utils.data.Dataset):
                         f"{H0}x{W0} (cells of {stride[0]:.3g}x{stride[1]:.3g} px); write the "
                         "features of this image, or give the camera feature_stride / "
                         "feature_origin in the index")
-            origin = tuple(cam.get("feature_origin") or g.get("feature_origin") or (0.0, 0.0))
+            origin = tuple(_pair(cam, "feature_origin", self.index_dir)
+                           or g.get("feature_origin") or (0.0, 0.0))
             out["features"] = _resample_features(feat, A, (H // self.patch, W // self.patch),
                                                  self.patch, tuple(stride), origin, fpath)
         if d.seg_dir:

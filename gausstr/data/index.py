@@ -81,9 +81,11 @@ def resolve(index_dir, path: str) -> Path:
 
 
 class _Checker:
-    """Validates the samples of one split as they are converted (cheap per-entry checks in
-    :func:`_convert`, the matrix values all at once in :meth:`matrices`). Every message names
-    the index file, the sample token and the camera."""
+    """Validates the samples of one split: the structure of each sample and camera as it is
+    converted (:meth:`sample`, :meth:`camera`), then every matrix of the split at once
+    (:meth:`finish`, which also puts them in place as float64 arrays; the cameras' optional
+    ``image_size`` / ``feature_stride`` / ``feature_origin`` are checked by the dataset item
+    that uses them). Every message names the index file, the split, the sample token and the camera."""
 
     def __init__(self, where: Path, split: str, camera_names):
         self.where, self.split = where, split
@@ -92,8 +94,9 @@ class _Checker:
         self.n_cams: int | None = len(self.camera_names) if self.camera_names else None
         self.first: str | None = None  # token of the sample that fixed n_cams
         self.tokens: dict[str, int] = {}
-        # key kind -> ([arrays], [(token, camera name or None, key)])
-        self.mats: dict[str, tuple[list, list]] = {"intrinsic": ([], []), "rigid": ([], [])}
+        self.samples: list[dict] = []  # the converted samples
+        self.cams: list[dict] = []  # their cameras, in order
+        self.owners: list[str] = []  # the token of each camera's sample
 
     def fail(self, what: str, token=None, cam=None,
              fix: str = "fix or re-create the index") -> GausstrError:
@@ -101,31 +104,6 @@ class _Checker:
         at += "" if cam is None else f" camera '{cam}'"
         return GausstrError(f"sample index {self.where} (split '{self.split}'){at}: {what}; "
                             f"{fix}")
-
-    def matrix(self, value, token, cam, key: str, kind: str) -> np.ndarray:
-        """``value`` (nested list) -> float64 array, shape checked; values checked later."""
-        try:
-            m = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise self.fail(f"'{key}' is not a matrix of numbers", token, cam) from None
-        if kind == "intrinsic":
-            if m.shape == (4, 4):  # [[K, 0], [0, 1]] (mmdet3d's padded form) -> K
-                if not (np.all(np.isfinite(m)) and np.allclose(m[3], [0, 0, 0, 1], atol=1e-6)
-                        and np.allclose(m[:3, 3], 0, atol=1e-6)):
-                    raise self.fail(f"'{key}' is 4x4 but not [[K, 0], [0, 1]] (a 3x3 pinhole "
-                                    f"matrix K padded with the identity): {m.tolist()}",
-                                    token, cam)
-                m = m[:3, :3]
-            elif m.shape != (3, 3):
-                raise self.fail(f"'{key}' must be the 3x3 (or 4x4 padded) pinhole intrinsic "
-                                f"matrix in pixels, got shape {list(m.shape)}", token, cam)
-        elif m.shape != (4, 4):
-            raise self.fail(f"'{key}' must be a 4x4 rigid transform (metres), got shape "
-                            f"{list(m.shape)}", token, cam)
-        arrays, names = self.mats[kind]
-        arrays.append(m)
-        names.append((token, cam, key))
-        return m
 
     def sample(self, s, i: int) -> str:
         if not isinstance(s, dict):
@@ -146,9 +124,9 @@ class _Checker:
         cams = s["cams"]
         if not isinstance(cams, list) or not cams:
             raise self.fail("'cams' must be a non-empty list of cameras", tok)
-        names = [c.get("name") if isinstance(c, dict) else None for c in cams]
         if self.n_cams is None:
             self.n_cams, self.first = len(cams), tok
+        names = [c.get("name") if isinstance(c, dict) else None for c in cams]
         if len(cams) != self.n_cams:
             have = ", ".join(str(n) for n in names)
             if self.camera_names:
@@ -159,105 +137,134 @@ class _Checker:
                 ref = f"sample '{self.first}' has {self.n_cams}"
             raise self.fail(f"{len(cams)} cameras ({have}) but {ref}", tok,
                             fix="every sample needs the same cameras")
-        dup = sorted({n for n in names if n is not None and names.count(n) > 1})
-        if dup:
-            raise self.fail(f"camera {dup[0]} appears twice", tok)
+        if len(set(names)) < len(names):
+            dup = sorted({str(n) for n in names if n is not None and names.count(n) > 1})
+            if dup:
+                raise self.fail(f"camera {dup[0]} appears twice", tok)
         return tok
 
-    def camera(self, c, tok: str, v: int) -> str:
+    def camera(self, c, tok: str, v: int) -> None:
         if not isinstance(c, dict):
             raise self.fail(f"camera {v} is {str(c)[:40]!r}, not a mapping", tok)
-        name = str(c.get("name", v))
-        for key in ("image_path", "cam2img", "cam2ego"):
-            if c.get(key) is None:
-                raise self.fail(f"no '{key}' (every camera needs image_path, cam2img and "
-                                "cam2ego)", tok, name)
-        if not isinstance(c["image_path"], str):
-            raise self.fail(f"'image_path' must be a path string, got {c['image_path']!r}",
-                            tok, name)
-        for key in ("depth_path", "feature_path"):
-            if c.get(key) is not None and not isinstance(c[key], str):
-                raise self.fail(f"'{key}' must be a path string or null, got {c[key]!r}",
-                                tok, name)
-        if "image_size" in c and not (
-                isinstance(c["image_size"], list) and len(c["image_size"]) == 2
-                and all(isinstance(x, int) and not isinstance(x, bool) and x > 0
-                        for x in c["image_size"])):
-            raise self.fail(f"'image_size' must be two positive integers [H, W], got "
-                            f"{c['image_size']!r}", tok, name)
-        for key, positive in (("feature_stride", True), ("feature_origin", False)):
-            val = c.get(key)
-            if val is None:
-                continue
-            if not (isinstance(val, list) and len(val) == 2
-                    and all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                            and np.isfinite(x) and (x > 0 or not positive) for x in val)):
-                raise self.fail(f"'{key}' must be two {'positive ' if positive else ''}finite "
-                                f"numbers [x, y] (pixels), got {val!r}", tok, name)
-        return name
+        image = c.get("image_path")
+        if image is None or c.get("cam2img") is None or c.get("cam2ego") is None:
+            missing = next(k for k in ("image_path", "cam2img", "cam2ego") if c.get(k) is None)
+            raise self.fail(f"no '{missing}' (every camera needs image_path, cam2img and "
+                            "cam2ego)", tok, c.get("name", v))
+        depth, feature = c.get("depth_path"), c.get("feature_path")
+        if (type(image) is not str or (depth is not None and type(depth) is not str)
+                or (feature is not None and type(feature) is not str)):
+            key = next(k for k in ("image_path", "depth_path", "feature_path")
+                       if c.get(k) is not None and type(c[k]) is not str)
+            raise self.fail(f"'{key}' must be a path string"
+                            f"{'' if key == 'image_path' else ' or null'}, got {c[key]!r}",
+                            tok, c.get("name", v))
 
-    def values(self) -> None:
-        """The values of every matrix seen: pinhole intrinsics (finite, f_x, f_y > 0, last row
-        ``[0, 0, 1]``, invertible) and rigid transforms (finite, orthonormal rotation with
-        determinant +1, last row ``[0, 0, 0, 1]``)."""
-        arrays, names = self.mats["intrinsic"]
-        if arrays:
-            K = np.stack(arrays)
-            with np.errstate(all="ignore"):
-                bad = (~np.isfinite(K).all((1, 2)) | (K[:, 0, 0] <= 0) | (K[:, 1, 1] <= 0)
-                       | (np.abs(K[:, 2] - [0, 0, 1]).max(1) > 1e-6)
-                       | ~(np.linalg.det(np.nan_to_num(K)) > 0))
-            if bad.any():
-                i = int(np.argmax(bad))
-                tok, cam, key = names[i]
-                raise self.fail(f"'{key}' {K[i].tolist()} is not a valid pinhole intrinsic "
-                                "matrix (finite, f_x > 0, f_y > 0, last row [0, 0, 1], "
-                                "invertible)", tok, cam)
-        arrays, names = self.mats["rigid"]
-        if arrays:
-            T = np.stack(arrays)
-            R = np.nan_to_num(T[:, :3, :3])
-            with np.errstate(all="ignore"):
+    def add(self, s: dict) -> None:
+        """Queue the converted sample ``s`` (its matrices still nested lists) for
+        :meth:`finish`."""
+        self.samples.append(s)
+        self.cams.extend(s["cams"])
+        self.owners.extend([s["token"]] * len(s["cams"]))
+
+    def _where(self, holders: list[dict], i: int) -> tuple:
+        """``(token, camera name)`` of ``holders[i]`` (a sample or one of the cameras)."""
+        h = holders[i]
+        if "cams" in h:
+            return h["token"], None
+        j = next(k for k, c in enumerate(self.cams) if c is h)
+        return self.owners[j], h.get("name", j)
+
+    def _one(self, value, kind: str, key: str, where: tuple) -> np.ndarray:
+        """One matrix, its shape checked (the slow path of :meth:`_matrices`)."""
+        try:
+            m = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise self.fail(f"'{key}' is not a matrix of numbers", *where) from None
+        if kind == "intrinsic":
+            if m.shape == (4, 4):  # [[K, 0], [0, 1]] (mmdet3d's padded form) -> K
+                if not (np.all(np.isfinite(m)) and np.allclose(m[3], [0, 0, 0, 1], atol=1e-6)
+                        and np.allclose(m[:3, 3], 0, atol=1e-6)):
+                    raise self.fail(f"'{key}' is 4x4 but not [[K, 0], [0, 1]] (a 3x3 pinhole "
+                                    f"matrix K padded with the identity): {m.tolist()}", *where)
+                m = m[:3, :3]
+            elif m.shape != (3, 3):
+                raise self.fail(f"'{key}' must be the 3x3 (or 4x4 padded) pinhole intrinsic "
+                                f"matrix in pixels, got shape {list(m.shape)}", *where)
+        elif m.shape != (4, 4):
+            raise self.fail(f"'{key}' must be a 4x4 rigid transform (metres), got shape "
+                            f"{list(m.shape)}", *where)
+        return m
+
+    def _matrices(self, holders: list[dict], key: str, kind: str) -> None:
+        """Convert ``h[key]`` of every holder to float64 (``"intrinsic"``: 3x3, ``"rigid"``:
+        4x4; one conversion when all have the plain shape), check the values, put them back."""
+        if not holders:
+            return
+        raw = [h[key] for h in holders]
+        shape = (3, 3) if kind == "intrinsic" else (4, 4)
+        arr = None
+        try:
+            arr = np.asarray(raw, dtype=np.float64)
+        except (TypeError, ValueError):  # ragged or not numbers: found one by one below
+            pass
+        if arr is None or arr.shape != (len(raw),) + shape:
+            arr = np.stack([self._one(v, kind, key, self._where(holders, i))
+                            for i, v in enumerate(raw)])
+        with np.errstate(all="ignore"):
+            if kind == "intrinsic":
+                bad = (~np.isfinite(arr).all((1, 2)) | (arr[:, 0, 0] <= 0) | (arr[:, 1, 1] <= 0)
+                       | (np.abs(arr[:, 2] - [0, 0, 1]).max(1) > 1e-6)
+                       | ~(np.linalg.det(np.nan_to_num(arr)) > 0))
+                what = ("is not a valid pinhole intrinsic matrix (finite, f_x > 0, f_y > 0, "
+                        "last row [0, 0, 1], invertible)")
+            else:
+                R = np.nan_to_num(arr[:, :3, :3])
                 orth = np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max((1, 2))
-                bad = (~np.isfinite(T).all((1, 2)) | (orth > 1e-3)
-                       | ~(np.linalg.det(R) > 0)
-                       | (np.abs(T[:, 3] - [0, 0, 0, 1]).max(1) > 1e-6))
-            if bad.any():
-                i = int(np.argmax(bad))
-                tok, cam, key = names[i]
-                raise self.fail(f"'{key}' {T[i].tolist()} is not a rigid transform (finite, "
-                                "rotation block orthonormal with determinant +1, last row "
-                                "[0, 0, 0, 1])", tok, cam)
+                bad = (~np.isfinite(arr).all((1, 2)) | (orth > 1e-3) | ~(np.linalg.det(R) > 0)
+                       | (np.abs(arr[:, 3] - [0, 0, 0, 1]).max(1) > 1e-6))
+                what = ("is not a rigid transform (finite, rotation block orthonormal with "
+                        "determinant +1, last row [0, 0, 0, 1])")
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise self.fail(f"'{key}' {arr[i].tolist()} {what}", *self._where(holders, i))
+        for h, m in zip(holders, arr):
+            h[key] = m
+
+    def finish(self) -> None:
+        """Check the split's matrices -- pinhole intrinsics (finite, f_x, f_y > 0, last row
+        ``[0, 0, 1]``, invertible), rigid transforms (finite, orthonormal rotation with
+        determinant +1, last row ``[0, 0, 0, 1]``) -- and put them in place as float64
+        arrays."""
+        self._matrices(self.cams, "cam2img", "intrinsic")
+        self._matrices(self.cams, "cam2ego", "rigid")
+        self._matrices([c for c in self.cams if c.get("ego2global") is not None], "ego2global",
+                       "rigid")
+        for key in _MATS:
+            self._matrices([s for s in self.samples if s.get(key) is not None], key, "rigid")
 
 
 def _convert(sample: dict, i: int, index_dir: Path, split: str, root: Path,
              check: _Checker) -> dict:
+    """A copy of ``sample`` with the loader's fields, its structure checked by ``check`` (and
+    queued there for the matrix checks)."""
     tok = check.sample(sample, i)
     s = dict(sample)
-    for k in _MATS:
-        if s.get(k) is not None:
-            s[k] = check.matrix(s[k], tok, None, k, "rigid")
     cams = []
     for v, c in enumerate(s["cams"]):
-        name = check.camera(c, tok, v)
-        c = dict(c)
-        c["cam2img"] = check.matrix(c["cam2img"], tok, name, "cam2img", "intrinsic")
-        c["cam2ego"] = check.matrix(c["cam2ego"], tok, name, "cam2ego", "rigid")
-        if c.get("ego2global") is not None:
-            c["ego2global"] = check.matrix(c["ego2global"], tok, name, "ego2global", "rigid")
-        cams.append(c)
+        check.camera(c, tok, v)
+        cams.append(dict(c))
     s["cams"] = cams
     s.setdefault("scene_name", "")
     s.setdefault("scene_token", "")
     s.setdefault("frame", 0)
     s.setdefault("timestamp", 0)
-    if "lidar_ego2global" not in s and "ego2global" in s:
-        s["lidar_ego2global"] = s["ego2global"]
     s["split"] = split
     s["index_dir"] = str(index_dir)
     s["root"] = str(root)
     s.setdefault("prev", "")
     s.setdefault("next", "")
+    check.add(s)
     return s
 
 
@@ -317,5 +324,8 @@ def load_index(index_dir, split: str) -> list[dict]:
     absdir = index_dir.resolve()
     check = _Checker(where, split, camera_names)
     out = [_convert(s, i, absdir, split, root, check) for i, s in enumerate(samples)]
-    check.values()
+    check.finish()
+    for s in out:
+        if "lidar_ego2global" not in s and "ego2global" in s:
+            s["lidar_ego2global"] = s["ego2global"]
     return out

@@ -351,15 +351,11 @@ def test_non_finite_map_pixels_are_masked_and_an_all_invalid_map_reported(plane_
     token = "scene-a-0"
     rng = np.random.default_rng(0)
     cams = sorted((root / "depth").glob(f"{token}__*.npy"))
-    for i, f in enumerate(cams):  # depth: NaN, +inf and -inf pixels; one map all NaN
+    for i, f in enumerate(cams):  # depth: NaN and -inf pixels (holes); one map all NaN
         d = np.load(f).astype(np.float32)
-        d[rng.random(d.shape) < 0.2] = [np.nan, np.inf, -np.inf][i % 3]
+        d[rng.random(d.shape) < 0.2] = [np.nan, -np.inf][i % 2]
         np.save(f, np.full_like(d, np.nan) if i == 0 else d)
-    feats = sorted((root / "features").glob(f"{token}__*.npy"))
-    for i, f in enumerate(feats):  # features: a few bad cells; one map all inf
-        x = np.load(f).astype(np.float32)
-        x[rng.integers(0, x.shape[0]), 1, 2] = np.nan
-        np.save(f, np.full_like(x, np.inf) if i == 1 else x)
+    # (a NaN / inf *feature* is refused by name instead: tests/test_bad_inputs.py)
     cfg = load_config("demo", E.tiny_overrides(root))
     ds = open_dataset(cfg, "train", train=True)
     i = [s["token"] for s in ds.samples].index(token)
@@ -367,10 +363,9 @@ def test_non_finite_map_pixels_are_masked_and_an_all_invalid_map_reported(plane_
         warnings.simplefilter("always")
         b = collate([ds[i]])
     msgs = [str(x.message) for x in w]
-    assert len(msgs) == 2, msgs
+    assert len(msgs) == 1, msgs
     assert any(cams[0].name in m and "depth map" in m and "no finite value" in m
                and cams[0].stem.split("__")[1] in m for m in msgs)
-    assert any(feats[1].name in m and "feature map" in m for m in msgs)
     assert torch.isfinite(b.depth).all() and torch.isfinite(b.features).all()
     v = [c["name"] for c in ds.samples[i]["cams"]].index(cams[0].stem.split("__")[1])
     assert (b.depth[0, v] == 0).all()  # the all-NaN map: no depth anywhere

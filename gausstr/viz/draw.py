@@ -401,11 +401,18 @@ def bev_image(sem, mask=None) -> np.ndarray:
     return np.ascontiguousarray(rgb[::-1, ::-1])
 
 
-def _legend(fig, classes, loc="center right", bbox=None, ncol=1, fontsize=7, colors=_COLORS):
+def _legend(fig, classes, loc="center right", bbox=None, ncol=1, fontsize=7, colors=_COLORS,
+            extra=()):
+    """A legend of the Occ3D ``classes`` (``"<label> <name>"``), then the ``extra``
+    ``(rgb 0..255, text)`` entries (what non-class colours mean)."""
     from matplotlib.patches import Patch
 
     handles = [Patch(facecolor=colors[c] / 255.0, edgecolor="0.3",
                      linewidth=0.4, label=f"{c} {OCC3D_CLASSES[c]}") for c in classes]
+    if handles and extra:
+        handles.append(Patch(facecolor="none", edgecolor="none", label=""))
+    handles += [Patch(facecolor=np.asarray(rgb) / 255.0, edgecolor="0.3", linewidth=0.4,
+                      label=text) for rgb, text in extra]
     if handles:
         fig.legend(handles=handles, loc=loc, bbox_to_anchor=bbox, ncol=ncol, fontsize=fontsize,
                    frameon=False, handlelength=1.2, handleheight=1.0, borderaxespad=0.2)
@@ -417,13 +424,28 @@ def _ego_marker(ax, color="black"):
             markeredgewidth=0.8, linestyle="none")
 
 
+def _bev_key(grids, mask) -> list[tuple]:
+    """The BEV legend's entries for the colours that are not classes (see :func:`bev_image`);
+    the faded sample is the commonest class of the columns."""
+    key = [((255, 255, 255), "white: free column")]
+    if mask is not None:
+        counts = np.bincount(np.concatenate([bev_labels(g).ravel() for g in grids]),
+                             minlength=FREE + 1)[:FREE]
+        c = _COLORS[int(counts.argmax()) if counts.any() else 11].astype(np.float64)
+        faded = tuple(np.round(255 - UNOBSERVED_FADE * (255.0 - c)).astype(int))
+        key += [(faded, "faded: occupied, not\nvisible (not scored)"),
+                (UNOBSERVED_COLOR, "grey: nothing visible\n(not scored)")]
+    return key
+
+
 def plot_bev(pred, gt, path, mask=None, vol_range=OCC3D_RANGE, titles=("prediction",
              "ground truth"), figsize=None, dpi: int = 100) -> Path:
     """Bird's-eye class maps of prediction and ground truth side by side (Occ3D colours).
 
     Every column shows the class of its topmost non-free voxel (:func:`bev_labels`); x forward
     is up, y left is left, the ego car (a black triangle) is at the origin, axes in metres; a
-    legend lists the classes present.
+    legend lists the classes present and what white (free), faded and grey (with ``mask``:
+    not visible, not scored) cells mean.
 
     Args:
         pred: ``[X, Y, Z]`` predicted Occ3D labels.
@@ -438,7 +460,8 @@ def plot_bev(pred, gt, path, mask=None, vol_range=OCC3D_RANGE, titles=("predicti
     """
     grids = _pred_gt(pred, gt)
     imgs = [bev_image(g, mask) for g in grids]
-    present = sorted({int(c) for g in grids for c in np.unique(bev_labels(g, mask)) if c != FREE})
+    # every class a column shows, in full colour or faded
+    present = sorted({int(c) for g in grids for c in np.unique(bev_labels(g)) if c != FREE})
     n = len(grids)
     if figsize is None:
         figsize = (4.6 * n + 1.9, 4.9)
@@ -458,7 +481,8 @@ def plot_bev(pred, gt, path, mask=None, vol_range=OCC3D_RANGE, titles=("predicti
         if i == 0:
             ax.set_ylabel("x (m, forward +)", fontsize=8)
         ax.tick_params(labelsize=7)
-    _legend(fig, present, loc="center left", bbox=(1.0 - legend_w + 0.01, 0.5))
+    _legend(fig, present, loc="center left", bbox=(1.0 - legend_w + 0.01, 0.5),
+            extra=_bev_key(grids, mask))
     return _save(fig, path)
 
 
@@ -512,9 +536,12 @@ def plot_voxels_3d(pred, gt, path, mask=None, vol_range=OCC3D_RANGE, max_points:
     size = (1.1 * panel_w_pt / max(X, Y)) ** 2  # marker area (points^2) ~ one voxel
     present = set()
     rng = np.random.default_rng(0)
+    panel = (1.0 - legend_w) / n
     for i, g in enumerate(grids):
         ax = fig.add_subplot(1, n, i + 1, projection="3d", computed_zorder=False)
-        ax.set_position((i * (1.0 - legend_w) / n, 0.0, (1.0 - legend_w) / n, 0.93))
+        # a margin around each panel: the box's corners and tick labels stay inside the figure
+        # and clear of the neighbouring panel's
+        ax.set_position((i * panel + 0.1 * panel, 0.02, 0.86 * panel, 0.9))
         idx, lab = _surface(g, mask)
         if len(idx) > max_points:
             keep = np.sort(rng.choice(len(idx), max_points, replace=False))
@@ -530,13 +557,18 @@ def plot_voxels_3d(pred, gt, path, mask=None, vol_range=OCC3D_RANGE, max_points:
         ax.set_xlim(x0, x1)
         ax.set_ylim(y0, y1)
         ax.set_zlim(z0, z1)
-        ax.set_box_aspect((x1 - x0, y1 - y0, 2.0 * (z1 - z0)), zoom=1.15)
+        ax.set_box_aspect((x1 - x0, y1 - y0, 2.0 * (z1 - z0)), zoom=1.0)
         ax.view_init(elev=elev, azim=azim)
         ax.set_title(titles[i], fontsize=10, pad=0)
         ax.tick_params(labelsize=6, pad=0)
-        ax.set_xlabel("x (m)", fontsize=7, labelpad=-4)
-        ax.set_ylabel("y (m)", fontsize=7, labelpad=-4)
+        ax.set_xlabel("x (m, forward)", fontsize=7, labelpad=-4)
+        ax.set_ylabel("y (m, left)", fontsize=7, labelpad=-4)
+        # the z extent is a few voxels: its two end ticks, away from the axis, and a label
         ax.set_zticks([z0, z1])
+        ax.set_zticklabels([f"{z0:g}", f"{z1:g}"])
+        ax.tick_params(axis="z", pad=2)
+        ax.zaxis.set_rotate_label(False)
+        ax.set_zlabel("z (m)", fontsize=7, labelpad=-2, rotation=90)
     _legend(fig, sorted(present), loc="center left", bbox=(1.0 - legend_w + 0.01, 0.5))
     return _save(fig, path)
 

@@ -157,10 +157,18 @@ def test_table_and_json(tmp_path):
     t = format_table([("ours", r), ("free", r)])
     lines = t.splitlines()
     head = lines[0]
-    # paper order: barrier first, vegetation last; both protocols labelled
-    assert head.index("barrier") < head.index("bicycle") < head.index("vegetat")
+    # a summary line per method, then one line per class (all 17, full names, Occ3D order: the
+    # paper's columns with others / other_flat, which mIoU17 counts, marked); 100 columns wide
     assert "mIoU17" in head and "mIoU15" in head and "GaussTR" in t and "SelfOcc" in t
-    assert len(PAPER_COLUMNS) == 15 and "ours" in lines[2] and "free" in lines[3]
+    assert "ours" in lines[1] and "free" in lines[2]
+    names = [x.split()[0] for x in lines if x.split() and x.split()[0] in OCC3D_CLASSES]
+    assert names == OCC3D_CLASSES[:17]
+    assert [OCC3D_CLASSES.index(n) for n in names if n not in ("others", "other_flat")] == \
+        PAPER_COLUMNS
+    assert "others *" in t and "other_flat *" in t and "construction_vehicle" in t
+    assert max(len(x) for x in lines) <= 100
+    many = format_table([(f"a long method name number {i}", r) for i in range(5)])
+    assert max(len(x) for x in many.splitlines()) <= 100 and "[5]" in many
     r["per_class"]["bus"] = float("nan")
     p = write_json(tmp_path / "m.json", r)
     d = json.loads(p.read_text())

@@ -25,14 +25,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..classes import FREE, NUM_CLASSES, OCC3D_CLASSES, OTHER_FLAT, OTHERS, PAPER_COLUMNS
+from ..classes import FREE, NUM_CLASSES, OCC3D_CLASSES, OTHER_FLAT, OTHERS
 from ..distributed import all_reduce_sum
 from ..errors import GausstrError
 from .labels import check_label_range, label_pair, to_tensor
 
 __all__ = [
     "OccupancyMetric", "MASK_MODES", "SEMANTIC_CLASSES", "PEER_CLASSES", "metrics_from_confusion",
-    "format_table", "write_json",
+    "format_table", "write_json", "TABLE_WIDTH",
 ]
 
 MASK_MODES = ("camera", "lidar", "both", "none")
@@ -40,7 +40,8 @@ SEMANTIC_CLASSES = list(range(FREE))  # 0..16
 PEER_CLASSES = [c for c in SEMANTIC_CLASSES if c not in (OTHERS, OTHER_FLAT)]  # 15 classes
 
 PROTOCOL_17 = "mIoU over 17 classes 0..16 (GaussTR protocol)"
-PROTOCOL_15 = "mIoU over 15 classes, without others/other_flat (SelfOcc/OccNeRF/GaussianOcc protocol)"
+PROTOCOL_15 = ("mIoU over 15 classes, without others/other_flat (SelfOcc/OccNeRF/GaussianOcc "
+               "protocol)")
 
 
 def metrics_from_confusion(conf: np.ndarray | torch.Tensor) -> dict:
@@ -180,37 +181,53 @@ class OccupancyMetric:
 
 
 def _fmt(v: float) -> str:
-    return "   nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:6.2f}"
+    return "nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f}"
+
+
+TABLE_WIDTH = 100  # the tables fit a terminal of this many columns
 
 
 def format_table(results: dict | list[tuple[str, dict]], title: str | None = None) -> str:
-    """A text table in the paper's column order: method, IoU, mIoU (17 classes, GaussTR's
-    protocol), mIoU (15 classes, peers' protocol), then per-class IoU of
-    ``gausstr.classes.PAPER_COLUMNS``. ``results`` is one ``compute()`` dict or a list of
-    ``(method name, dict)`` rows."""
+    """A text table of one or more ``compute()`` dicts that fits :data:`TABLE_WIDTH` columns.
+
+    First the summary, one line per method: IoU, mIoU over 17 classes (GaussTR's protocol) and
+    over 15 classes (the peers' protocol); then the per-class IoU block, one line per class
+    (all 17 semantic classes, in Occ3D order; the two only mIoU17 counts are marked ``*``), one
+    column per method (numbered ``[1]``, ``[2]``, ... when the names do not fit); then what the
+    columns mean. ``results`` is one ``compute()`` dict or a list of ``(method name, dict)``."""
     rows = [("", results)] if isinstance(results, dict) else list(results)
-    short = {"construction_vehicle": "const_veh", "driveable_surface": "drv_surf",
-             "traffic_cone": "tr_cone", "motorcycle": "motorcyc", "pedestrian": "pedestr",
-             "vegetation": "vegetat"}
-    names = [short.get(OCC3D_CLASSES[c], OCC3D_CLASSES[c]) for c in PAPER_COLUMNS]
-    head = ["method", "IoU", "mIoU17", "mIoU15"] + names
-    mw = max([6] + [len(n) for n, _ in rows])
-    widths = [mw] + [max(6, len(h)) for h in head[1:]]
-    lines = []
-    if title:
-        lines.append(title)
-    lines.append(" | ".join(h.ljust(w) if i == 0 else h.rjust(w)
-                            for i, (h, w) in enumerate(zip(head, widths))))
-    lines.append("-+-".join("-" * w for w in widths))
-    for name, r in rows:
-        vals = [r["iou"], r["miou"], r["miou_15"]] + [r["per_class"][OCC3D_CLASSES[c]]
-                                                      for c in PAPER_COLUMNS]
-        lines.append(" | ".join([name.ljust(widths[0])] + [_fmt(v).rjust(w) for v, w in
-                                                           zip(vals, widths[1:])]))
+    rows = [(name or "result", r) for name, r in rows]
+    lines = [title] if title else []
+    mw = min(max([6] + [len(n) for n, _ in rows]), TABLE_WIDTH - 30)
+    many = len(rows) > 1
+    tag = [f"[{i + 1}] " if many else "" for i in range(len(rows))]
+    tw = max(len(t) for t in tag)
+    lines.append(f"{'':<{tw}}{'method':<{mw}}  {'IoU':>7}  {'mIoU17':>7}  {'mIoU15':>7}")
+    for t, (name, r) in zip(tag, rows):
+        short = name if len(name) <= mw else name[:mw - 3] + "..."
+        lines.append(f"{t:<{tw}}{short:<{mw}}  {_fmt(r['iou']):>7}  {_fmt(r['miou']):>7}  "
+                     f"{_fmt(r['miou_15']):>7}")
+    # per-class block: classes down, methods across
+    cw = 22
+    heads = [n for n, _ in rows]
+    colw = max(7, max(len(h) for h in heads))
+    if cw + len(rows) * (colw + 2) > TABLE_WIDTH:
+        heads = [f"[{i + 1}]" for i in range(len(rows))]
+        colw = 7
+    lines.append("")
+    lines.append(f"{'IoU per class':<{cw}}" + "".join(f"  {h:>{colw}}" for h in heads))
+    for c in SEMANTIC_CLASSES:
+        name = OCC3D_CLASSES[c] + (" *" if c in (OTHERS, OTHER_FLAT) else "")
+        lines.append(f"{name:<{cw}}" + "".join(f"  {_fmt(r['per_class'][OCC3D_CLASSES[c]]):>{colw}}"
+                                              for _, r in rows))
+    lines.append("")
     mask = rows[0][1].get("mask") if rows else None
-    lines.append(f"mIoU17: {PROTOCOL_17}; mIoU15: {PROTOCOL_15}; IoU: occupied vs free"
-                 + (f"; voxels: mask_{mask}" if mask and mask != "none" else "; all voxels")
-                 + "; values in %")
+    voxels = f"voxels under mask_{mask}" if mask and mask != "none" else "all voxels"
+    lines += ["mIoU17: mean IoU over the 17 classes 0..16 (GaussTR's protocol).",
+              "mIoU15: mean IoU over 15 classes, without the two marked * (SelfOcc, OccNeRF, "
+              "GaussianOcc).",
+              f"IoU: geometric, occupied vs free. Values in %, {voxels}; nan: a class neither",
+              "in the ground truth nor predicted."]
     return "\n".join(lines)
 
 

@@ -8,10 +8,11 @@
 from __future__ import annotations
 
 import importlib
+import re
 
 from ..errors import GausstrError
 
-__all__ = ["cli_prepare", "STEPS"]
+__all__ = ["cli_prepare", "STEPS", "plain_help"]
 
 # step -> (module, one-line help)
 STEPS = {
@@ -21,6 +22,15 @@ STEPS = {
     "text": ("text", "text prototypes for a prompt vocabulary (CLIP / Talk2DINO)"),
     "masks": ("masks", "Grounded-SAM 2 auxiliary segmentation masks"),
 }
+
+
+def plain_help(doc: str) -> str:
+    """The first paragraph of a module docstring as ``--help`` text: reST markup
+    (````code````, ``:func:`x```) removed and a leading ```gausstr prepare X``: `` dropped."""
+    first = " ".join((doc or "").strip().split("\n\n")[0].split())
+    first = re.sub(r":\w+:`([^`]*)`", r"\1", first).replace("``", "")
+    first = re.sub(r"^gausstr prepare \w+:\s*", "", first)
+    return first[:1].upper() + first[1:]
 
 
 def cli_prepare(args) -> int:

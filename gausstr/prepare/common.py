@@ -464,7 +464,8 @@ def add_common_args(p: argparse.ArgumentParser, batch_size: int = 4) -> None:
                         "dataroot)")
     p.add_argument("--out", required=True, help="output directory (one file per image stem)")
     p.add_argument("--shard", default=None, help="i/n: process every n-th image from the i-th")
-    p.add_argument("--batch-size", type=int, default=batch_size)
+    p.add_argument("--batch-size", type=int, default=batch_size,
+                   help=f"images per forward pass (default {batch_size})")
     p.add_argument("--device", default=None, help="cuda | cpu (default: cuda when available)")
     p.add_argument("--fp32", action="store_true", help="no fp16 autocast on CUDA")
     p.add_argument("--workers", type=int, default=2, help="decode / write threads")

@@ -30,6 +30,7 @@ import argparse
 import numpy as np
 
 from ..errors import GausstrError
+from . import plain_help
 from .common import (
     add_common_args,
     autocast,
@@ -128,7 +129,7 @@ def _predict(model, x):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="gausstr prepare depth", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="gausstr prepare depth", description=plain_help(__doc__))
     add_common_args(p, batch_size=4)
     p.add_argument("--model", default="metric3d_vit_large",
                    help="torch.hub entry of --hub, or module:function (default: "

@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import GausstrError
+from . import plain_help
 from .common import (
     add_common_args,
     autocast,
@@ -114,7 +115,7 @@ def _parse_kv(items) -> dict:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gausstr prepare features",
-                                description=__doc__.split("\n")[0])
+                                description=plain_help(__doc__))
     add_common_args(p, batch_size=4)
     p.add_argument("--model", required=True,
                    help="dinov2_vitb14_reg (the project's ViT), or a torch.hub entry of --hub, "

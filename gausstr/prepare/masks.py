@@ -24,6 +24,7 @@ import argparse
 import numpy as np
 
 from ..errors import GausstrError
+from . import plain_help
 from .common import (
     add_common_args,
     autocast,
@@ -59,7 +60,7 @@ def to_uint8_labels(labels, shape, source: str = "mask model") -> np.ndarray:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="gausstr prepare masks", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="gausstr prepare masks", description=plain_help(__doc__))
     add_common_args(p, batch_size=1)
     p.add_argument("--model", default=None,
                    help="module:function factory, or the torch.hub entry of --hub")
@@ -70,7 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="YAML of prompts passed to the factory as prompts=[...]")
     p.add_argument("--model-arg", action="append", default=[],
                    help="key=value keyword for the factory (repeatable)")
-    p.add_argument("--format", default="png", choices=["png", "npy"])
+    p.add_argument("--format", default="png", choices=["png", "npy"],
+                   help="mask file format: png (uint8 label image) or npy (default png)")
     return p
 
 

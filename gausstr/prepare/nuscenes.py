@@ -300,7 +300,8 @@ def _parser() -> argparse.ArgumentParser:
                     "the nuScenes JSON tables and the Occ3D-nuScenes gts/.")
     p.add_argument("--dataroot", required=True,
                    help="nuScenes root (holds VERSION/*.json, samples/, sweeps/)")
-    p.add_argument("--version", default="v1.0-trainval", choices=sorted(VERSION_SPLITS))
+    p.add_argument("--version", default="v1.0-trainval", choices=sorted(VERSION_SPLITS),
+                   help="nuScenes release: the folder of JSON tables (default v1.0-trainval)")
     p.add_argument("--occ-root", default=None,
                    help="Occ3D-nuScenes gts/ folder (default: DATAROOT/gts)")
     p.add_argument("--out", required=True, help="index directory to write (OUT/index.json)")

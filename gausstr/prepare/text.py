@@ -34,6 +34,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import GausstrError
+from . import plain_help
 
 __all__ = ["main", "read_prompts", "encode_clip", "Talk2DINOProjection", "load_projection"]
 
@@ -172,17 +173,19 @@ def load_projection(path: str | None, act: str = "tanh") -> Talk2DINOProjection:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="gausstr prepare text", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="gausstr prepare text", description=plain_help(__doc__))
     p.add_argument("--prompts", default=None, help="YAML of prompts (default: the 21 of "
                                                    "the reference)")
-    p.add_argument("--model", required=True, choices=["clip", "talk2dino"])
+    p.add_argument("--model", required=True, choices=["clip", "talk2dino"],
+                   help="text encoder: clip (FeatUp preset) or talk2dino (CLIP + the Talk2DINO "
+                        "projection, Talk2DINO preset)")
     p.add_argument("--model-dir", default=None, help="local transformers CLIP directory")
     p.add_argument("--proj-weights", default=None, help="Talk2DINO projection state dict")
     p.add_argument("--proj-act", default="tanh", help="Talk2DINO activation (default tanh)")
     p.add_argument("--template", action="append", default=None,
                    help="prompt template with {} (repeatable; averaged; default '{}')")
     p.add_argument("--out", required=True, help="output .pt file")
-    p.add_argument("--device", default=None)
+    p.add_argument("--device", default=None, help="cuda | cpu (default: cuda when available)")
     return p
 
 

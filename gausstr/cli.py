@@ -2,7 +2,9 @@
 
 Each subcommand is an ``argparse`` parser here and a handler ``fn(args) -> int`` in the module
 that does the work, imported only when the subcommand runs. ``--config`` (with ``--set``) is
-loaded and validated before anything else and handed to the handler as ``args.cfg``. A
+loaded and validated before anything else and handed to the handler as ``args.cfg``; without
+``--config`` the ``--set`` overrides apply to the checkpoint's config (``--checkpoint``) or to
+the ``demo`` preset, so they are checked and used the same way with or without ``--config``. A
 :class:`gausstr.errors.GausstrError` ends the program with its one-line message and status 2.
 """
 
@@ -10,7 +12,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
+from pathlib import Path
 
 from .errors import GausstrError
 
@@ -23,23 +27,66 @@ COMMANDS = {
     "predict": ("gausstr.engine:cli_predict", "write occupancy predictions (<token>.npz) for a split"),
     "query": ("gausstr.viz:cli_query", "open-vocabulary query: where in the scene is 'traffic light'?"),
     "viz": ("gausstr.viz:cli_viz", "PNG pictures of inputs, renders, predictions and ground truth"),
-    "prepare": ("gausstr.prepare:cli_prepare", "prepare real data: nuScenes index, depth, VFM features, text prototypes"),
-    "bench": ("gausstr.bench:cli_bench", "benchmarks (JSON on stdout): render, voxelize, model, synth, ..."),
+    "prepare": ("gausstr.prepare:cli_prepare", "prepare real data: nuScenes index, depth maps, VFM features, text prototypes, segmentation masks"),
+    "bench": ("gausstr.bench:cli_bench", "benchmarks of the pipeline's parts, JSON on stdout: "
+              + ", ".join(sorted(p.stem for p in (Path(__file__).resolve().parent / "bench").glob("*.py")
+                                 if not p.name.startswith("_")))),
     "convert": ("gausstr.convert:cli_convert", "convert the authors' released checkpoints to gausstr (and back)"),
 }
 
+DEFAULT_PRESET = "demo"  # the config of verbs run without --config and without a checkpoint
+_DEVICE_HELP = "cpu, cuda, cuda:N or auto (default: the config's device, auto: cuda when available)"
+_SPLIT_HELP = "split of the sample index (default: the config's data.val_split, 'val')"
+_INDEX_HELP = "sample index directory (default: the config's data.index)"
+_SAMPLE_HELP = "sample token, or its position in the split (0: the first)"
 
-def _add_config(p: argparse.ArgumentParser, required: bool = False, default: str | None = None) -> None:
+
+def _add_config(p: argparse.ArgumentParser, required: bool = False, default: str | None = None,
+                checkpoint: bool = False) -> None:
+    own = " (default: the checkpoint's own config)" if checkpoint else ""
     p.add_argument("--config", "-c", required=required, default=default,
-                   help="preset name (demo, gausstr_talk2dino, gausstr_featup) or YAML path")
+                   help="preset name (demo, gausstr_talk2dino, gausstr_featup) or YAML path"
+                        + (f" (default: {default})" if default else own))
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config key, e.g. --set model.num_queries=200 (repeatable)")
+                   help="override a config key, e.g. --set vocab.density_threshold=0.1 "
+                        "(repeatable; applied to --config, else "
+                        + ("the checkpoint's config)" if checkpoint else
+                           f"the '{DEFAULT_PRESET}' preset)"))
+
+
+def _plain(doc: str) -> str:
+    """The first paragraph of a docstring as plain text (reST ``literals`` unquoted, a leading
+    ``gausstr bench X:`` dropped)."""
+    first = " ".join(doc.strip().split("\n\n")[0].split())
+    first = re.sub(r":\w+:`([^`]*)`", r"\1", first).replace("``", "")
+    return re.sub(r"^gausstr \w+ \w+:\s*", "", first)
+
+
+def _bench_listing() -> str:
+    """``name: first sentence of its docstring`` for every module of ``gausstr.bench`` (read
+    from the files, not imported: building the parser stays cheap)."""
+    lines = []
+    for f in sorted((Path(__file__).resolve().parent / "bench").glob("*.py")):
+        if f.name.startswith("_"):
+            continue
+        m = re.match(r'\s*[rRuU]?"""(.*?)"""', f.read_text(errors="replace"), re.S)
+        text = _plain(m.group(1)) if m else ""
+        text = re.split(r"\.\s|, i\.e\.", text)[0].rstrip(".")
+        lines.append(f"  {f.stem:<10} {text[:85]}")
+    return "\n".join(lines)
+
+
+def _prepare_listing() -> str:
+    from .prepare import STEPS
+
+    return "\n".join(f"  {k:<10} {v[1]}" for k, v in STEPS.items())
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gausstr",
-        description="GaussTR: self-supervised, open-vocabulary 3D semantic occupancy.")
+        description="GaussTR: self-supervised, open-vocabulary 3D semantic occupancy.",
+        epilog="Run 'gausstr COMMAND --help' for a command's options.")
     parser.add_argument("--version", action="store_true", help="print the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     subs = {name: sub.add_parser(name, help=help_, description=help_)
@@ -52,10 +99,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = subs["synth"]
     p.add_argument("--out", required=True, help="dataset directory to write")
-    p.add_argument("--scenes", type=int, default=8)
-    p.add_argument("--frames", type=int, default=5, help="frames per scene")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--image-size", type=int, nargs=2, default=[99, 176], metavar=("H", "W"))
+    p.add_argument("--scenes", type=int, default=8, help="number of scenes (default 8)")
+    p.add_argument("--frames", type=int, default=5, help="frames per scene (default 5)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the worlds (default 0)")
+    p.add_argument("--image-size", type=int, nargs=2, default=[99, 176], metavar=("H", "W"),
+                   help="camera image size in pixels (default 99 176)")
     p.add_argument("--patch", type=int, default=8, help="feature-map patch size (pixels)")
     p.add_argument("--val-scenes", type=int, default=None,
                    help="scenes held out as 'val' (default: a quarter of them, at least 1)")
@@ -64,60 +112,75 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(p, required=True)
     p.add_argument("--out", default=None, help="run directory (default: runs/<config name>)")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
-    p.add_argument("--device", default=None, help="cpu, cuda, cuda:N (default: config.device)")
+    p.add_argument("--device", default=None, help=_DEVICE_HELP)
 
     p = subs["eval"]
-    _add_config(p)
+    _add_config(p, checkpoint=True)
     p.add_argument("--checkpoint", "-k", default=None, help="gausstr checkpoint to evaluate")
     p.add_argument("--baseline", choices=["free", "unproject"], default=None,
                    help="evaluate an input-only baseline instead of a checkpoint")
     p.add_argument("--pred-dir", default=None, help="score saved predictions (<token>.npz)")
     p.add_argument("--gt-root", default=None, help="Occ3D gts/ for --pred-dir")
-    p.add_argument("--index", default=None, help="sample index directory (default: data.index)")
-    p.add_argument("--split", default=None, help="split to evaluate (default: data.val_split)")
+    p.add_argument("--index", default=None, help=_INDEX_HELP)
+    p.add_argument("--split", default=None, help=_SPLIT_HELP)
     p.add_argument("--save-pred", default=None, help="also write predictions to this directory")
-    p.add_argument("--mask", choices=["camera", "lidar", "both", "none"], default=None)
-    p.add_argument("--out", default=None, help="write the metric JSON here")
-    p.add_argument("--ray-iou", action="store_true", help="also report RayIoU")
-    p.add_argument("--device", default=None)
+    p.add_argument("--mask", choices=["camera", "lidar", "both", "none"], default=None,
+                   help="voxels scored: camera-visible (the Occ3D standard), lidar-visible, "
+                        "both, or none (every voxel); default: the config's eval.mask")
+    p.add_argument("--out", default=None,
+                   help="write the metric JSON here (default with --checkpoint: "
+                        "eval_<split>.json next to it)")
+    p.add_argument("--ray-iou", action="store_true",
+                   help="also report RayIoU (SparseOcc's ray metric; origins from the index's "
+                        "lidar poses)")
+    p.add_argument("--device", default=None, help=_DEVICE_HELP)
 
     p = subs["predict"]
-    p.add_argument("--checkpoint", "-k", required=True)
-    p.add_argument("--index", required=True)
-    p.add_argument("--split", default="val")
-    p.add_argument("--out", required=True)
-    p.add_argument("--device", default=None)
+    p.add_argument("--checkpoint", "-k", required=True, help="gausstr checkpoint to run")
+    p.add_argument("--index", required=True, help="sample index directory")
+    p.add_argument("--split", default="val", help="split of the index (default val)")
+    p.add_argument("--out", required=True, help="directory for <token>.npz and predictions.json")
+    p.add_argument("--device", default=None, help=_DEVICE_HELP)
+    _add_config(p, checkpoint=True)
 
     p = subs["query"]
-    p.add_argument("--checkpoint", "-k", required=True)
-    p.add_argument("--sample", required=True, help="sample token (or its position in the split)")
+    p.add_argument("--checkpoint", "-k", required=True, help="gausstr checkpoint to run")
+    p.add_argument("--sample", required=True, help=_SAMPLE_HELP)
     p.add_argument("--prompt", action="append", required=True, help="a text prompt (repeatable)")
-    p.add_argument("--index", default=None)
-    p.add_argument("--split", default=None)
-    p.add_argument("--out", default="query_out")
-    p.add_argument("--device", default=None)
+    p.add_argument("--index", default=None, help=_INDEX_HELP)
+    p.add_argument("--split", default=None, help=_SPLIT_HELP)
+    p.add_argument("--out", default="query_out", help="output directory (default query_out)")
+    p.add_argument("--device", default=None, help=_DEVICE_HELP)
     p.add_argument("--prototypes", default=None,
                    help="text prototypes file (.pt with 'prompts') holding the queried prompts")
     p.add_argument("--temperature", type=float, default=None,
                    help="softmax temperature on cosine similarities (default 50)")
+    _add_config(p, checkpoint=True)
 
     p = subs["viz"]
-    p.add_argument("--checkpoint", "-k", default=None)
-    p.add_argument("--sample", default="0", help="sample token (or its position in the split)")
-    p.add_argument("--index", default=None)
-    p.add_argument("--split", default=None)
-    p.add_argument("--out", default="viz_out")
-    p.add_argument("--device", default=None)
-    _add_config(p)
+    p.add_argument("--checkpoint", "-k", default=None,
+                   help="gausstr checkpoint (without: only the inputs and the ground truth)")
+    p.add_argument("--sample", default="0", help=_SAMPLE_HELP + "; default 0")
+    p.add_argument("--index", default=None, help=_INDEX_HELP)
+    p.add_argument("--split", default=None, help=_SPLIT_HELP)
+    p.add_argument("--out", default="viz_out", help="output directory (default viz_out)")
+    p.add_argument("--device", default=None, help=_DEVICE_HELP)
+    _add_config(p, checkpoint=True)
 
     p = subs["prepare"]
-    p.add_argument("what", nargs="?", default=None,
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = ("steps:\n" + _prepare_listing()
+                + "\n\nRun 'gausstr prepare STEP --help' for a step's options.")
+    p.add_argument("what", nargs="?", default=None, metavar="STEP",
                    help="nuscenes | depth | features | text | masks")
-    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.add_argument("rest", nargs=argparse.REMAINDER, metavar="...",
+                   help="the step's own options")
 
     p = subs["bench"]
-    p.add_argument("what", help="render | voxelize | model | synth | ...")
-    p.add_argument("--device", default=None)
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = "benchmarks:\n" + _bench_listing()
+    p.add_argument("what", metavar="BENCH", help="which benchmark (listed below)")
+    p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
     p.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke test")
     p.add_argument("--out", default=None, help="also write the JSON here")
 
@@ -143,6 +206,57 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _normalise_overrides(items: list[str]) -> list[str]:
+    """``vocab.groups=FILE.yaml`` (a bare path) as the one-element list the key holds."""
+    import json
+
+    import yaml
+
+    out = []
+    for item in items:
+        key, _, raw = item.partition("=")
+        if key.strip() == "vocab.groups":
+            try:
+                value = yaml.safe_load(raw)
+            except yaml.YAMLError:
+                value = raw
+            if isinstance(value, str) and value.strip():
+                item = f"vocab.groups={json.dumps([value.strip()])}"
+        out.append(item)
+    return out
+
+
+def _run_config(args):
+    """The config a command runs with (``args.cfg``), None to let the handler choose its own.
+
+    ``--set`` overrides apply to ``--config`` when given; else to the checkpoint's stored
+    config (``--checkpoint``); else to the ``demo`` preset. So every ``--set`` is checked (an
+    unknown key or a bad value is an error) and applied, with or without ``--config``.
+    ``train`` stores absolute paths (a checkpoint then evaluates from any directory)."""
+    if not hasattr(args, "config") or not hasattr(args, "overrides"):
+        return None  # a command without --config / --set (convert's --set is its own)
+    from .config import config_from_dict, config_to_dict, load_config, with_overrides
+
+    args.overrides = _normalise_overrides(list(args.overrides or []))
+    if args.config is not None:
+        cfg = load_config(args.config, args.overrides)
+    elif getattr(args, "checkpoint", None) and args.overrides:
+        from .engine.evaluate import checkpoint_config
+
+        keys = tuple(item.partition("=")[0].strip() for item in args.overrides)
+        cfg = with_overrides(checkpoint_config(args.checkpoint, skip=keys), *args.overrides)
+        cfg = config_from_dict(config_to_dict(cfg))  # every check a loaded config gets
+    elif args.overrides:
+        cfg = load_config(DEFAULT_PRESET, args.overrides)
+    else:
+        return None
+    if args.command == "train":
+        from .engine.evaluate import absolute_paths
+
+        cfg = absolute_paths(cfg)
+    return cfg
+
+
 def _handler(command: str):
     """The handler ``fn(args) -> int`` of ``command``, its module imported now."""
     mod_name, fn_name = COMMANDS[command][0].split(":")
@@ -161,12 +275,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        if getattr(args, "config", None) is not None:
-            from .config import load_config
-
-            args.cfg = load_config(args.config, args.overrides)
-        else:
-            args.cfg = None
+        args.cfg = _run_config(args)
         fn = _handler(args.command)
         rc = fn(args)
         return int(rc or 0)

@@ -27,6 +27,7 @@ int or name>, prompts: [...]}`` (optionally under a top-level ``groups:`` key) -
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -40,7 +41,7 @@ from .errors import GausstrError
 __all__ = [
     "Vocabulary", "load_prototypes", "save_prototypes", "resolve_prototypes",
     "prompt_probabilities", "denoise_prompts", "merge_groups", "labels_from_probabilities",
-    "predict_occupancy", "prompt_activations", "parse_label",
+    "predict_occupancy", "prompt_activations", "parse_label", "check_vocab_config",
 ]
 
 _LABEL_ALIASES = {"sky": FREE, "empty": FREE, "person": 7, "road": 11, "cone": 8}
@@ -164,8 +165,10 @@ class Vocabulary:
     @classmethod
     def from_config(cls, vocab_cfg) -> Vocabulary:
         """From ``cfg.vocab.groups``: ``[]`` -> :meth:`default`; a list of ``{label, prompts}``
-        mappings or ``"a|b=label"`` strings; or one YAML path (``["groups.yaml"]``)."""
-        items = list(getattr(vocab_cfg, "groups", None) or [])
+        mappings or ``"a|b=label"`` strings; or one YAML path (``["groups.yaml"]``, or the bare
+        string ``"groups.yaml"``)."""
+        items = getattr(vocab_cfg, "groups", None) or []
+        items = [items] if isinstance(items, str) else list(items)
         if not items:
             return cls.default()
         if len(items) == 1 and isinstance(items[0], str) and \
@@ -392,11 +395,64 @@ def labels_from_probabilities(probs: Tensor, density: Tensor, vocab: Vocabulary,
     return torch.where(density <= density_threshold, torch.full_like(labels, FREE), labels)
 
 
+def _finite(v) -> bool:
+    try:
+        return math.isfinite(float(v))
+    except (TypeError, ValueError):
+        return False
+
+
+def check_vocab_config(cfg, where: str = "vocab") -> None:
+    """Check the numbers of a :class:`gausstr.config.VocabConfig` the occupancy decision uses.
+
+    ``vol_range`` must be 6 finite numbers ``(x0, y0, z0, x1, y1, z1)`` metres with
+    ``x0 < x1`` etc.; ``voxel_size`` a finite number > 0 (metres) that divides every extent of
+    the volume into a whole number of voxels; the thresholds, the temperature and the filter
+    values finite (``denoise_temperature`` and ``memory_cap_mb`` > 0). Raises
+    :class:`GausstrError` naming the key (``<where>.<key>``) and the fix. Cheap (a few float
+    operations)."""
+    from .classes import OCC3D_RANGE, VOXEL_SIZE
+
+    vr = list(getattr(cfg, "vol_range", ()) or ())
+    if len(vr) != 6 or not all(_finite(v) for v in vr):
+        raise GausstrError(f"{where}.vol_range must be 6 finite numbers [x_min, y_min, z_min, "
+                           f"x_max, y_max, z_max] in metres, got {vr} (Occ3D: "
+                           f"{list(OCC3D_RANGE)})")
+    vr = [float(v) for v in vr]
+    for a in range(3):
+        if not vr[a] < vr[a + 3]:
+            raise GausstrError(f"{where}.vol_range {vr}: {'xyz'[a]}_min {vr[a]:g} must be below "
+                               f"{'xyz'[a]}_max {vr[a + 3]:g}")
+    vs = getattr(cfg, "voxel_size", None)
+    if not _finite(vs) or not float(vs) > 0:
+        raise GausstrError(f"{where}.voxel_size must be a finite number of metres > 0, got "
+                           f"{vs!r} (Occ3D: {VOXEL_SIZE})")
+    vs = float(vs)
+    for a in range(3):
+        n = (vr[a + 3] - vr[a]) / vs
+        if abs(n - round(n)) > 1e-4 * max(1.0, n):
+            raise GausstrError(f"{where}.voxel_size={vs:g} m does not divide the volume "
+                               f"{where}.vol_range: its {'xyz'[a]} extent "
+                               f"{vr[a + 3] - vr[a]:g} m is {n:.2f} voxels; choose a voxel size "
+                               "that divides every extent (Occ3D: 0.4 m over "
+                               f"{list(OCC3D_RANGE)})")
+    for key, positive in (("density_threshold", False), ("denoise_threshold", False),
+                          ("denoise_temperature", True), ("filter_opacity", False),
+                          ("filter_scale", False), ("memory_cap_mb", True)):
+        if not hasattr(cfg, key):
+            continue
+        v = getattr(cfg, key)
+        if not _finite(v) or (positive and not float(v) > 0):
+            need = "a finite number > 0" if positive else "a finite number"
+            raise GausstrError(f"{where}.{key} must be {need}, got {v!r}")
+
+
 def _cfg(cfg):
     if cfg is None:
         from .config import VocabConfig
 
         return VocabConfig()
+    check_vocab_config(cfg)
     return cfg
 
 

@@ -16,6 +16,7 @@ prediction files and no metric file.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -26,22 +27,103 @@ import numpy as np
 import torch
 
 from .. import distributed as D
-from ..classes import OCC3D_SHAPE
+from ..classes import OCC3D_RANGE, OCC3D_SHAPE, VOXEL_SIZE
 from ..config import Config, load_config, model_config_diff, with_overrides
 from ..data import build_dataloader, open_dataset
 from ..errors import GausstrError
 from ..metrics import OccupancyMetric, format_table, write_json
 from ..seeding import derive_seed, seed_everything
-from ..vocab import Vocabulary, resolve_prototypes
+from ..vocab import Vocabulary, check_vocab_config, resolve_prototypes
 
 __all__ = [
     "evaluate", "predict", "score_predictions", "load_model", "save_prediction", "cli_eval",
-    "cli_predict",
+    "cli_predict", "checkpoint_config", "absolute_paths", "PATH_KEYS",
 ]
 
 
 # ---------------------------------------------------------------------------------------------
 # loading
+
+
+# config keys holding file paths: a checkpoint stores them as its training run gave them
+PATH_KEYS = ("data.index", "data.dataroot", "data.occ_root", "data.depth_dir",
+             "data.feature_dir", "data.seg_dir", "vocab.prototypes", "model.vit.checkpoint")
+
+
+def _get(cfg: Config, key: str):
+    node = cfg
+    for part in key.split("."):
+        node = getattr(node, part)
+    return node
+
+
+def absolute_paths(cfg: Config, base: str | os.PathLike | None = None) -> Config:
+    """``cfg`` with every relative path of :data:`PATH_KEYS` made absolute against ``base``
+    (default: the working directory): what a checkpoint should store, so that it evaluates from
+    any directory."""
+    base = Path(base) if base is not None else Path.cwd()
+    sets = [(k, str((base / v).resolve())) for k in PATH_KEYS
+            if (v := _get(cfg, k)) and not Path(v).is_absolute()]
+    return with_overrides(cfg, *sets) if sets else cfg
+
+
+def _resolve_stored_paths(cfg: Config, path: Path, quiet: bool = False,
+                          skip: tuple[str, ...] = ()) -> Config:
+    """A checkpoint's config with each relative path of :data:`PATH_KEYS` that does not exist
+    from the working directory looked up relative to the checkpoint's folder and its parents
+    (the training run's working directory is usually one of them); a note on stderr says which
+    was used (unless ``quiet``). Paths found nowhere stay as stored (the error that names them
+    comes later); the keys in ``skip`` (overridden by the run) are left alone."""
+    sets = []
+    for key in PATH_KEYS:
+        if key in skip:
+            continue
+        v = _get(cfg, key)
+        if not v or Path(v).is_absolute() or Path(v).exists():
+            continue
+        for anc in path.resolve().parents:
+            if (anc / v).exists():
+                sets.append((key, str(anc / v)))
+                if not quiet and D.info().is_main:
+                    print(f"note: checkpoint {path} stores the relative {key} '{v}', which is not "
+                          f"in {Path.cwd()}; using {anc / v}", file=sys.stderr)
+                break
+    return with_overrides(cfg, *sets) if sets else cfg
+
+
+def checkpoint_config(path: str | os.PathLike, quiet: bool = False,
+                      skip: tuple[str, ...] = ()) -> Config:
+    """The config stored in the checkpoint ``path`` (model or training-state format), its
+    relative paths resolved as :func:`load_model` does. Reads the config only (the weights are
+    memory-mapped, not loaded) when the file allows; a missing, corrupt or foreign file raises
+    :class:`GausstrError` naming it. ``quiet``: no note on stderr; ``skip``: path keys to leave
+    as stored (the run overrides them)."""
+    from ..config import config_from_dict
+    from ..model.checkpoint import read_checkpoint
+
+    path = Path(path)
+    raw = None
+    if path.is_file():
+        try:
+            obj = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+            raw = obj.get("config") if isinstance(obj, dict) and obj.get("format") in (
+                "gausstr-model-v1", "gausstr-train-state-v1") else None
+        except Exception:  # noqa: BLE001 - legacy / corrupt file: read_checkpoint names it
+            raw = None
+    if not isinstance(raw, dict):
+        raw = read_checkpoint(path)["config"]
+    try:
+        stored = config_from_dict(raw)
+    except GausstrError as e:
+        raise GausstrError(f"checkpoint {path}: its config does not load: {e}") from None
+    return _resolve_stored_paths(stored, path, quiet, skip)
+
+
+def _check_weights(model, path: Path) -> None:
+    for k, v in model.state_dict().items():
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            raise GausstrError(f"checkpoint {path}: weight '{k}' holds NaN or infinite values "
+                               "(the training run diverged?); evaluate an earlier checkpoint")
 
 
 def load_model(path: str | os.PathLike, cfg: Config | None = None,
@@ -50,21 +132,16 @@ def load_model(path: str | os.PathLike, cfg: Config | None = None,
     prompts | None)``. Accepts the model-only format of ``gausstr.model.checkpoint`` (``train``'s
     ``model.pt``) and ``train``'s full states (``checkpoints/step_N.pt``).
 
-    When ``cfg`` is given, its model section must describe the same network as the
-    checkpoint's; otherwise a :class:`GausstrError` names the differing keys."""
+    The returned config is the checkpoint's own (relative paths that do not exist from the
+    working directory looked up next to the checkpoint, see :func:`checkpoint_config`). The
+    model runs with ``cfg`` when given (its ``vocab``, render and data settings apply to
+    ``model.predict``), else with that config. ``cfg``'s model section must describe the same
+    network as the checkpoint's; otherwise a :class:`GausstrError` names the differing keys.
+    Weights holding NaN / inf are refused."""
     from ..model.checkpoint import checkpoint_file, load_checkpoint
 
-    path = checkpoint_file(path)  # missing, or a directory: says so
-    try:
-        model, ckpt_cfg, protos, prompts = load_checkpoint(path, map_location=map_location)
-    except GausstrError:
-        raise
-    except Exception as e:  # anything the loader did not anticipate: still one clear line
-        raise GausstrError(f"checkpoint '{path}' cannot be loaded as a gausstr model "
-                           f"({type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''})"
-                           ) from None
-    # a model checkpoint's own prototypes; a training state's: those of its config / dataset
-    protos, prompts, _ = resolve_prototypes(checkpoint=(protos, prompts), checkpoint_cfg=ckpt_cfg)
+    path = checkpoint_file(path)
+    ckpt_cfg = checkpoint_config(path, quiet=cfg is not None)  # with cfg: its paths are used
     if cfg is not None:
         diff = model_config_diff(ckpt_cfg, cfg)
         if diff:
@@ -73,9 +150,21 @@ def load_model(path: str | os.PathLike, cfg: Config | None = None,
             more = f"; {len(diff) - 3} more" if len(diff) > 3 else ""
             raise GausstrError(f"checkpoint '{path}' is a different network than config "
                                f"'{cfg.name}' (it was trained with {other}: checkpoint vs "
-                               f"config {'; '.join(diff[:3])}{more}); leave --config out to "
-                               "use the checkpoint's own, or pass the config it was trained "
-                               "with")
+                               f"config {'; '.join(diff[:3])}{more}); model.* keys describe the "
+                               "trained network: leave --config and --set model.* out to use "
+                               "the checkpoint's own, or pass the config it was trained with")
+    try:
+        model, _, protos, prompts = load_checkpoint(path, map_location=map_location,
+                                                    cfg=cfg if cfg is not None else ckpt_cfg)
+    except GausstrError:
+        raise
+    except Exception as e:  # anything the loader did not anticipate: still one clear line
+        raise GausstrError(f"checkpoint '{path}' cannot be loaded as a gausstr model "
+                           f"({type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''})"
+                           ) from None
+    _check_weights(model, path)
+    # a model checkpoint's own prototypes; a training state's: those of its config / dataset
+    protos, prompts, _ = resolve_prototypes(checkpoint=(protos, prompts), checkpoint_cfg=ckpt_cfg)
     model.eval()
     return model, ckpt_cfg, protos, prompts
 
@@ -128,12 +217,55 @@ def _checkpoint_method(checkpoint, cfg: Config | None, index, dev: torch.device)
     return cfg, _model_method(model, protos, prompts, cfg, dev)
 
 
+# batch inputs checked for NaN / inf before the method runs: (attribute, what, which file)
+_INPUTS = (("features", "feature map", "_feature_path"), ("depth", "depth map", "_depth_path"),
+           ("images", "image", "_image_path"), ("cam2img", "intrinsics cam2img", None),
+           ("cam2ego", "extrinsics cam2ego", None), ("img_aug_mat", "image size", None))
+
+
+def _input_file(ds, i: int, v: int, finder: str | None) -> str:
+    """The file the view ``v`` of sample ``i`` of ``ds`` read its input from (for messages)."""
+    try:
+        s = ds.samples[i]
+        if finder is None:
+            return f"the sample index {Path(ds.index_dir) / 'index.json'}"
+        return str(getattr(ds, finder)(s["cams"][v], ds._root(s)))
+    except Exception:  # noqa: BLE001 - a message helper: never the cause of another error
+        return f"the sample index {getattr(ds, 'index_dir', '?')}"
+
+
+def _check_inputs(batch, ds, keys, split: str) -> None:
+    """A :class:`GausstrError` naming the sample, the camera and the file when an input of
+    ``batch`` holds NaN or infinite values (depth: NaN; an infinite depth is clamped to
+    ``model.depth_max``)."""
+    for name, what, finder in _INPUTS:
+        t = getattr(batch, name, None)
+        if not isinstance(t, torch.Tensor) or not t.is_floating_point() or t.dim() < 2:
+            continue
+        ok = ~torch.isnan(t) if name == "depth" else torch.isfinite(t)
+        if bool(ok.all()):
+            continue
+        bad = (~ok).reshape(t.shape[0], t.shape[1], -1).any(-1).nonzero()[0].tolist()
+        b, v = bad
+        token = batch.tokens[b] if b < len(batch.tokens) else "?"
+        cams = (batch.meta[b].get("cam_names") if b < len(batch.meta) else None) or []
+        cam = cams[v] if v < len(cams) and cams[v] else f"view {v}"
+        bad_vals = "NaN" if name == "depth" else "NaN or infinite"
+        fix = ("regenerate that file (or leave the sample out of the index)" if finder else
+               "fix the sample's entry (or re-create the index)")
+        raise GausstrError(f"sample '{token}' (split '{split}'), camera {cam}: the {what} "
+                           f"{'in' if finder is None else 'read from'} "
+                           f"{_input_file(ds, keys[b][0], v, finder)} holds {bad_vals} values; "
+                           f"{fix}; nothing was scored")
+
+
 def _run_split(cfg: Config, split: str, method, dev: torch.device, metric: OccupancyMetric | None,
                save_pred: str | None, progress: bool, desc: str, need_gt: bool,
-               ray_metric=None, ray_origins: dict | None = None) -> int:
-    """Run ``method(batch) -> [B, X, Y, Z]`` over this rank's share of ``split``; returns the
-    number of frames done by this rank. ``ray_metric`` (a ``RayIoU``) is updated too, with the
-    origins ``ray_origins[token]``."""
+               ray_metric=None, ray_origins: dict | None = None) -> dict:
+    """Run ``method(batch) -> [B, X, Y, Z]`` over this rank's share of ``split``; returns
+    ``{"frames": frames done by this rank, "empty": tokens whose visibility mask selected no
+    voxel}``. ``ray_metric`` (a ``RayIoU``) is updated too, with the origins
+    ``ray_origins[token]``. Every batch's inputs are checked for NaN / inf first."""
     ds = open_dataset(cfg, split, train=False, require_occ=need_gt)
     di = D.info()
     mine = list(range(di.rank, len(ds), di.world_size))
@@ -144,6 +276,7 @@ def _run_split(cfg: Config, split: str, method, dev: torch.device, metric: Occup
     from tqdm import tqdm
 
     done = 0
+    empty: list[str] = []
     bar = tqdm(total=len(ds), desc=desc, unit="frame", file=sys.stderr, dynamic_ncols=True,
                disable=not (progress and di.is_main))
     try:
@@ -152,12 +285,24 @@ def _run_split(cfg: Config, split: str, method, dev: torch.device, metric: Occup
                 if need_gt and batch.occ is None:
                     raise GausstrError(f"split '{split}' of {cfg.data.index} has no Occ3D ground "
                                        "truth; use `gausstr predict` to only write predictions")
+                _check_inputs(batch, ds, keys, split)
                 seed_everything(derive_seed(cfg.seed, 5, keys[0][0]))
                 sem = method(batch.to(dev))
                 sem = torch.as_tensor(sem).cpu()
+                if batch.occ is not None and need_gt and sem.shape != batch.occ.shape:
+                    vc = cfg.vocab
+                    raise GausstrError(
+                        f"the predicted grid is {'x'.join(map(str, sem.shape[1:]))} voxels "
+                        f"(vocab.vol_range {list(vc.vol_range)}, vocab.voxel_size {vc.voxel_size:g}"
+                        f") but the ground truth of sample '{batch.tokens[0]}' is "
+                        f"{'x'.join(map(str, batch.occ.shape[1:]))}; the metric compares voxel "
+                        "by voxel: keep vocab.vol_range / vocab.voxel_size at the labels' grid "
+                        f"(Occ3D: {list(OCC3D_RANGE)} at {VOXEL_SIZE} m), or use `gausstr "
+                        "predict` to only write predictions")
                 if metric is not None:
-                    metric.update(sem, batch.occ, mask_camera=batch.mask_camera,
-                                  mask_lidar=batch.mask_lidar)
+                    counted = metric.update(sem, batch.occ, mask_camera=batch.mask_camera,
+                                            mask_lidar=batch.mask_lidar)
+                    empty += [t for t, n in zip(batch.tokens, counted.tolist()) if n == 0]
                 if ray_metric is not None:
                     ray_metric.update(sem, batch.occ, [ray_origins[t] for t in batch.tokens])
                 if save_pred is not None:
@@ -172,10 +317,46 @@ def _run_split(cfg: Config, split: str, method, dev: torch.device, metric: Occup
                            f"metric was written{kept}; run the command again") from None
     finally:
         bar.close()
-    return done
+    return {"frames": done, "empty": empty}
+
+
+def _check_counted(res: dict, mask: str, empty: list[str], where: str) -> None:
+    """A :class:`GausstrError` when the metric scored no voxel at all; a warning on stderr
+    naming the frames whose visibility mask selected none (they add nothing to the metric)."""
+    n = res.get("num_samples", 0)
+    if n == 0:
+        raise GausstrError(f"{where}: no frame was evaluated (the split is empty)")
+    if res.get("num_voxels", 0) == 0:
+        sel = "every voxel" if mask == "none" else f"mask_{mask}"
+        raise GausstrError(f"{where}: no voxel was scored: {sel} selects no voxel in "
+                           f"{'any of the ' if n > 1 else ''}{n} frame{'s' if n > 1 else ''}, "
+                           "so every IoU would be undefined; the ground truth's "
+                           "visibility masks are empty or broken -- check the labels.npz files"
+                           + (", or score every voxel with --mask none" if mask != "none"
+                              else ""))
+    if empty and D.info().is_main:
+        more = f" (and {len(empty) - 3} more)" if len(empty) > 3 else ""
+        print(f"warning: {len(empty)} of {n} frames had no voxel under mask_{mask}: "
+              f"{', '.join(empty[:3])}{more}; they add nothing to the metric -- check their "
+              "ground truth", file=sys.stderr)
+
+
+def _check_rays(r, where: str) -> None:
+    """A :class:`GausstrError` when RayIoU counted no ray (no origin, or no ray hit anything
+    in the ground truth): every RayIoU would be undefined."""
+    if r.num_rays == 0:
+        n = r.num_samples
+        raise GausstrError(f"{where}: RayIoU counted no ray in {n} frame{'s' if n != 1 else ''}: no ray "
+                           "origin lay inside the grid (|x|, |y| < 39 m of the lidar poses in the "
+                           "sample index) or no ray hit an occupied ground-truth voxel; check the "
+                           "index's lidar2ego / lidar_ego2global poses and the labels")
 
 
 def _model_method(model, protos, prompts, cfg, dev):
+    """The model on ``dev`` predicting Occ3D labels with ``cfg.vocab`` (the run's vocabulary,
+    grid and thresholds, not necessarily the checkpoint's)."""
+    check_vocab_config(cfg.vocab)
+    model.cfg = dataclasses.replace(model.cfg, vocab=cfg.vocab)
     if protos is None:
         raise GausstrError("no text prototypes: the checkpoint has none, vocab.prototypes is "
                            f"empty and {cfg.data.index}/prototypes.pt does not exist; give "
@@ -196,6 +377,7 @@ def _baseline_method(name, cfg, dev):
     if name == "free":
         return lambda batch: free_baseline(batch)
     if name == "unproject":
+        check_vocab_config(cfg.vocab)
         protos, prompts, _ = resolve_prototypes(cfg)
         if protos is None:
             raise GausstrError("the 'unproject' baseline needs text prototypes: set "
@@ -256,12 +438,15 @@ def evaluate(cfg: Config | None = None, checkpoint: str | os.PathLike | None = N
         split = split or cfg.data.val_split
         metric = OccupancyMetric(mask or cfg.eval.mask)
         ray, origins = _ray_setup(cfg.data.index, split, dev) if ray_iou else (None, None)
-        _run_split(cfg, split, method, dev, metric,
-                   str(save_pred) if save_pred is not None else None, progress,
-                   f"eval {name}", need_gt=True, ray_metric=ray, ray_origins=origins)
+        run = _run_split(cfg, split, method, dev, metric,
+                         str(save_pred) if save_pred is not None else None, progress,
+                         f"eval {name}", need_gt=True, ray_metric=ray, ray_origins=origins)
         res = metric.all_reduce().compute()
+        where = f"split '{split}' of {cfg.data.index}"
+        _check_counted(res, metric.mask, run["empty"], where)
         if ray is not None:
-            _add_ray(res, ray.all_reduce())
+            _check_rays(ray.all_reduce(), where)
+            _add_ray(res, ray)
         res.update(method=name, split=split, index=str(cfg.data.index),
                    checkpoint=str(checkpoint) if checkpoint is not None else None)
         if out is not None and D.info().is_main:
@@ -365,6 +550,7 @@ def score_predictions(pred_dir: str | os.PathLike, gt_root: str | os.PathLike | 
         raise GausstrError("scoring saved predictions needs --gt-root (Occ3D gts/) or "
                            "--index (a sample index with occ paths)")
     metric = OccupancyMetric(mask)
+    empty: list[str] = []
     ray = origins = None
     if ray_iou:
         if index is None:
@@ -387,14 +573,18 @@ def score_predictions(pred_dir: str | os.PathLike, gt_root: str | os.PathLike | 
                 raise GausstrError(f"prediction {pp} is {list(p.shape)}, its ground truth is "
                                    f"{list(g['semantics'].shape)} (expected "
                                    f"{list(OCC3D_SHAPE)})")
-            metric.update(p, g["semantics"], mask_camera=g.get("mask_camera"),
-                          mask_lidar=g.get("mask_lidar"))
+            if int(metric.update(p, g["semantics"], mask_camera=g.get("mask_camera"),
+                                 mask_lidar=g.get("mask_lidar"))[0]) == 0:
+                empty.append(t)
             if ray is not None:
                 ray.update(p, g["semantics"], origins[t])
     except KeyboardInterrupt:
         raise GausstrError("scoring interrupted: no metric was written; run it again") from None
     res = metric.compute()
+    where = f"the predictions in {pred_dir}"
+    _check_counted(res, mask, empty, where)
     if ray is not None:
+        _check_rays(ray, where)
         _add_ray(res, ray)
     res.update(method=f"predictions: {pred_dir}", split=split, index=str(index) if index else None,
                gt_root=str(gt_root) if gt_root else None)
@@ -416,8 +606,11 @@ def cli_eval(args) -> int:
                    save_pred=args.save_pred, mask=args.mask, out=out, device=args.device,
                    ray_iou=getattr(args, "ray_iou", False))
     if D.info().is_main:
+        where = res.get("index") or res.get("gt_root")
         print(format_table([(res["method"], res)],
-                           title=f"Occ3D, split '{res.get('split')}', {res['num_samples']} frames"))
+                           title=f"Occ3D, split '{res.get('split')}'"
+                                 + (f" of {where}" if where else "")
+                                 + f", {res['num_samples']} frames"))
         if "ray" in res:
             from ..metrics.ray_iou import format_ray_table
 
@@ -430,8 +623,7 @@ def cli_eval(args) -> int:
 def cli_predict(args) -> int:
     """``gausstr predict --checkpoint K --index I --split S --out DIR``."""
     out = predict(args.checkpoint, args.index, split=args.split, out=args.out,
-                  device=args.device)
+                  device=args.device, cfg=getattr(args, "cfg", None))
     if D.info().is_main:
         print(f"predictions written to {out}/<token>.npz")
     return 0
-

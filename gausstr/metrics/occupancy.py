@@ -123,22 +123,28 @@ class OccupancyMetric:
             return get(mask_lidar, "mask_lidar")
         return get(mask_camera, "mask_camera") & get(mask_lidar, "mask_lidar")
 
-    def update(self, pred, gt, mask_camera=None, mask_lidar=None) -> None:
-        """Add ``pred`` vs ``gt`` (integer labels ``[B, X, Y, Z]`` or ``[X, Y, Z]``, 0..17)."""
+    def update(self, pred, gt, mask_camera=None, mask_lidar=None) -> torch.Tensor:
+        """Add ``pred`` vs ``gt`` (integer labels ``[B, X, Y, Z]`` or ``[X, Y, Z]``, 0..17).
+        Returns the number of voxels counted per sample (``[B]`` int64; ``[1]`` unbatched):
+        0 where the visibility mask selects none."""
         p, g = label_pair(pred, gt)
         sel = self._select(p.shape, mask_camera, mask_lidar)
         n = 1 if p.dim() == 3 else int(p.shape[0])
         p = p.long()
         g = g.long()
         if sel is not None:
+            counted = sel.reshape(n, -1).sum(1)
             p, g = p[sel], g[sel]
         else:
+            counted = torch.full((n,), p[0].numel() if p.dim() == 4 else p.numel(),
+                                 dtype=torch.int64)
             p, g = p.reshape(-1), g.reshape(-1)
         if p.numel():
             check_label_range(p, g)
             self.confusion += torch.bincount(g * NUM_CLASSES + p, minlength=NUM_CLASSES ** 2
                                              ).view(NUM_CLASSES, NUM_CLASSES)
         self.num_samples += n
+        return counted
 
     def merge(self, other: OccupancyMetric) -> OccupancyMetric:
         """Add another metric's counts into this one (same mask mode); returns self."""

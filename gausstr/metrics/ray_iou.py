@@ -99,10 +99,17 @@ def _pose(sample: dict, key: str) -> np.ndarray:
                                "gausstr prepare) or pass the origins to RayIoU.update()")
         raise GausstrError(f"RayIoU: sample '{sample.get('token', '?')}' has no ego pose "
                            "('lidar_ego2global' / 'ego2global') in the sample index")
-    m = np.asarray(m, dtype=np.float64)
+    try:
+        m = np.asarray(m, dtype=np.float64)
+    except (TypeError, ValueError):
+        m = np.zeros(0)
     if m.shape != (4, 4):
         raise GausstrError(f"RayIoU: sample '{sample.get('token', '?')}': '{key}' must be 4x4, "
                            f"got {list(m.shape)}")
+    if not np.isfinite(m).all():
+        raise GausstrError(f"RayIoU: sample '{sample.get('token', '?')}': its '{key}' pose in the "
+                           "sample index holds NaN or infinite values; fix the index (re-create "
+                           "it with gausstr synth / gausstr prepare)")
     return m
 
 

@@ -42,16 +42,22 @@ _SAMPLE_HELP = "sample token, or its position in the split (0: the first)"
 
 
 def _add_config(p: argparse.ArgumentParser, required: bool = False, default: str | None = None,
-                checkpoint: bool = False) -> None:
-    own = " (default: the checkpoint's own config)" if checkpoint else ""
+                checkpoint: str = "") -> None:
+    """``--config`` and ``--set``; ``checkpoint``: "required" / "optional" when the command
+    takes a ``--checkpoint`` (whose config is then the default), "" when not."""
+    own = {"required": " (default: the checkpoint's own config)",
+           "optional": f" (default: the checkpoint's own config, else the '{DEFAULT_PRESET}' "
+                       "preset)"}.get(checkpoint, "")
+    base = {"required": "the checkpoint's config",
+            "optional": f"the checkpoint's config, else the '{DEFAULT_PRESET}' preset"}.get(
+        checkpoint, f"the '{DEFAULT_PRESET}' preset")
     p.add_argument("--config", "-c", required=required, default=default,
                    help="preset name (demo, gausstr_talk2dino, gausstr_featup) or YAML path"
                         + (f" (default: {default})" if default else own))
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. --set vocab.density_threshold=0.1 "
-                        "(repeatable; applied to --config, else "
-                        + ("the checkpoint's config)" if checkpoint else
-                           f"the '{DEFAULT_PRESET}' preset)"))
+                        "(repeatable; applied to --config"
+                        + (")" if required else f", else {base})"))
 
 
 def _plain(doc: str) -> str:
@@ -115,7 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None, help=_DEVICE_HELP)
 
     p = subs["eval"]
-    _add_config(p, checkpoint=True)
+    _add_config(p, checkpoint="optional")
     p.add_argument("--checkpoint", "-k", default=None, help="gausstr checkpoint to evaluate")
     p.add_argument("--baseline", choices=["free", "unproject"], default=None,
                    help="evaluate an input-only baseline instead of a checkpoint")
@@ -141,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="val", help="split of the index (default val)")
     p.add_argument("--out", required=True, help="directory for <token>.npz and predictions.json")
     p.add_argument("--device", default=None, help=_DEVICE_HELP)
-    _add_config(p, checkpoint=True)
+    _add_config(p, checkpoint="required")
 
     p = subs["query"]
     p.add_argument("--checkpoint", "-k", required=True, help="gausstr checkpoint to run")
@@ -155,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="text prototypes file (.pt with 'prompts') holding the queried prompts")
     p.add_argument("--temperature", type=float, default=None,
                    help="softmax temperature on cosine similarities (default 50)")
-    _add_config(p, checkpoint=True)
+    _add_config(p, checkpoint="required")
 
     p = subs["viz"]
     p.add_argument("--checkpoint", "-k", default=None,
@@ -165,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default=None, help=_SPLIT_HELP)
     p.add_argument("--out", default="viz_out", help="output directory (default viz_out)")
     p.add_argument("--device", default=None, help=_DEVICE_HELP)
-    _add_config(p, checkpoint=True)
+    _add_config(p, checkpoint="optional")
 
     p = subs["prepare"]
     p.formatter_class = argparse.RawDescriptionHelpFormatter

@@ -12,6 +12,12 @@ With ``ray_iou=True`` (``gausstr eval --ray-iou``) each also reports SparseOcc's
 
 Every file is written atomically (temporary name + rename): an interrupted run leaves complete
 prediction files and no metric file.
+
+No plausible numbers from broken inputs: a checkpoint runs with the run's config (its ``vocab``
+grid and thresholds checked by :func:`gausstr.vocab.check_vocab_config`), weights holding NaN
+are refused, every batch's inputs are checked for NaN / inf (the error names sample, camera and
+file), a prediction grid unlike the labels' is an error, and so is a metric over no voxel (or,
+with RayIoU, no ray); frames whose visibility mask selects nothing are named in a warning.
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import torch
 from torch import Tensor
 
 from ..errors import GausstrError
@@ -52,6 +53,21 @@ def _check(name: str, t: Tensor | None, shape: tuple, hint: str = ""):
     if not ok:
         want = "[" + ", ".join("*" if s is None else str(s) for s in shape) + "]"
         raise GausstrError(f"rasterize: {name} must have shape {want}, got {list(t.shape)}{hint}")
+
+
+# the largest standard deviation rendered (metres): larger Gaussians are clamped to it, so the
+# 2D covariances, their determinants and gradients stay finite in float32 (1e3 m covers every
+# scene many times over; a 1e10 m scale would overflow det(Sigma2D))
+MAX_SCALE = 1e3
+
+
+def _check_finite(**tensors) -> None:
+    """One cheap entry check: a NaN / inf in any input is an error naming it (not dropped)."""
+    for name, t in tensors.items():
+        if t is not None and t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            n = int((~torch.isfinite(t)).sum())
+            raise GausstrError(f"rasterize: {name} has {n} non-finite values (NaN / inf); the "
+                               "Gaussians must be finite (a diverged model or NaN inputs?)")
 
 
 def rasterize(means: Tensor, quats: Tensor | None, scales: Tensor | None, opacities: Tensor,
@@ -127,7 +143,14 @@ def rasterize(means: Tensor, quats: Tensor | None, scales: Tensor | None, opacit
         raise GausstrError("rasterize: backend 'gsplat' needs CUDA tensors; use backend='torch' "
                            "(or 'auto') for CPU tensors")
 
+    _check_finite(means=means, quats=quats, scales=scales, covars=covars, opacities=opacities,
+                  features=features)
     dtype = means.dtype
+    if covars is None:  # a standard deviation above MAX_SCALE metres renders as MAX_SCALE
+        scales = scales.clamp(max=MAX_SCALE)
+    else:  # likewise, scaled down as a whole (the shape and positive definiteness stay)
+        big = covars.diagonal(dim1=-2, dim2=-1).amax(-1).clamp(min=MAX_SCALE ** 2)
+        covars = covars * (MAX_SCALE ** 2 / big)[..., None, None]
     cov3 = gaussian_covariances(quats, scales, covars).to(dtype)
     proj = project_gaussians(means, cov3, cam2img, cam2ego, (H, W), img_aug_mat, near, far,
                              eps2d)

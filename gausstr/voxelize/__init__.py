@@ -88,6 +88,7 @@ __all__ = [
 ]
 
 DENSITY_EPS = 1e-6  # voxels with a density below this get feature 0
+SINGULAR_FLOOR = 1e-8  # m^2: the variance floor of a singular (flat / zero) covariance
 _SIGMAS = 3.0  # half-width of the box in standard deviations
 
 
@@ -185,6 +186,11 @@ def _check_inputs(means, covariances, opacities, features):
                            f"{list(features.shape)}")
     if not means.is_floating_point():
         raise GausstrError(f"voxelize: means must be floating point, got {means.dtype}")
+    for name, t in (("means", means), ("covariances", covariances), ("opacities", opacities),
+                    ("features", features)):
+        if t is not None and t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise GausstrError(f"voxelize: {name} has {int((~torch.isfinite(t)).sum())} "
+                               "non-finite values (NaN / inf); the Gaussians must be finite")
 
 
 def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Tensor | None = None,
@@ -254,9 +260,20 @@ def _voxelize(means, covariances, opacities, features, vol_range, voxel_size, me
     bidx = idx // N
     chol, info = torch.linalg.cholesky_ex(cov)
     if M and bool((info != 0).any()):
-        bad = int(idx[(info != 0).nonzero()[0, 0]])
-        raise GausstrError(f"voxelize: covariance of Gaussian {bad % N} in frame {bad // N} is "
-                           f"not positive definite: {cov[(info != 0).nonzero()[0, 0]].tolist()}")
+        # singular but positive semi-definite (a flat or zero Gaussian): floored at a
+        # SINGULAR_FLOOR (m^2) variance so its density is defined; an indefinite one is an error
+        failed = info != 0
+        ev_min = torch.linalg.eigvalsh(cov[failed]).amin(-1)
+        scale = cov[failed].diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp(min=1.0)
+        if bool((ev_min < -1e-9 * scale).any()):
+            k = int(failed.nonzero()[(ev_min < -1e-9 * scale).nonzero()[0, 0], 0])
+            bad = int(idx[k])
+            raise GausstrError(f"voxelize: covariance of Gaussian {bad % N} in frame {bad // N} "
+                               f"is not positive definite (nor a singular semi-definite one, which would be "
+                               f"floored): {cov[k].tolist()}")
+        eye3 = torch.eye(3, dtype=cov.dtype, device=dev)
+        cov = torch.where(failed[:, None, None], cov + SINGULAR_FLOOR * eye3, cov)
+        chol, info = torch.linalg.cholesky_ex(cov)
     eye = torch.eye(3, dtype=torch.float64, device=dev).expand(M, 3, 3)
     W = torch.linalg.solve_triangular(chol, eye, upper=False)  # Sigma^-1 = W^T W
     lo = torch.tensor([float(v) for v in vol_range[:3]], dtype=torch.float64, device=dev)

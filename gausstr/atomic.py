@@ -34,7 +34,7 @@ def temp_path(path: str | os.PathLike, pid: int | None = None) -> Path:
 
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "wb", fsync: bool = False,
-                 encoding: str | None = None) -> Iterator[IO]:
+                 encoding: str | None = None, unique: bool = False) -> Iterator[IO]:
     """Open a temporary file beside ``path`` for writing; on a clean exit of the ``with``
     block it replaces ``path`` (the folder is made if needed), on an exception it is removed
     and ``path`` is left as it was.
@@ -43,6 +43,8 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb", fsync: bool = False,
         path: the final file.
         mode: ``"wb"`` (bytes) or ``"w"`` (text, ``encoding`` default UTF-8).
         fsync: flush the data to disk before the rename (checkpoints: survive a power cut).
+        unique: a random suffix on the temporary name, for several threads of one process
+            that may write the same file (pictures).
     Yields:
         the open file object (pass it to ``np.save``, ``torch.save``, ``fig.savefig(f,
         format="png")``, ...; writers given a file object do not add suffixes to the name).
@@ -52,6 +54,10 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb", fsync: bool = False,
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path(path)
+    if unique:
+        import uuid
+
+        tmp = tmp.with_name(f"{tmp.name}.{uuid.uuid4().hex[:8]}")
     try:
         kw = {"encoding": encoding or "utf-8"} if mode == "w" else {}
         with open(tmp, mode, **kw) as f:

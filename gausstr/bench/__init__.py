@@ -66,8 +66,7 @@ def cli_bench(args) -> int:
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:
-        out = Path(args.out)
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.write_text(text + "\n")
-        tmp.replace(out)
+        from ..atomic import atomic_write_text
+
+        atomic_write_text(Path(args.out), text + "\n")
     return 0

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from .. import distributed as D
+from ..atomic import atomic_write, atomic_write_text
 from ..classes import OCC3D_RANGE, OCC3D_SHAPE, VOXEL_SIZE
 from ..config import Config, load_config, model_config_diff, with_overrides
 from ..data import build_dataloader, open_dataset
@@ -177,14 +178,10 @@ def load_model(path: str | os.PathLike, cfg: Config | None = None,
 
 def save_prediction(out_dir: str | os.PathLike, token: str, semantics) -> Path:
     """Write ``<out_dir>/<token>.npz`` with ``semantics`` (uint8 ``[X, Y, Z]``) atomically."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     sem = semantics.cpu().numpy() if isinstance(semantics, torch.Tensor) else np.asarray(semantics)
-    path = out_dir / f"{token}.npz"
-    tmp = out_dir / f".{token}.npz.tmp{os.getpid()}"
-    with open(tmp, "wb") as f:
+    path = Path(out_dir) / f"{token}.npz"
+    with atomic_write(path) as f:
         np.savez_compressed(f, semantics=sem.astype(np.uint8))
-    os.replace(tmp, path)
     return path
 
 
@@ -479,10 +476,9 @@ def predict(checkpoint: str | os.PathLike, index: str | os.PathLike, split: str 
         D.barrier()
         if D.info().is_main:
             tokens = sorted(p.stem for p in out.glob("*.npz") if not p.name.startswith("."))
-            tmp = out / f".predictions.json.tmp{os.getpid()}"
-            tmp.write_text(json.dumps({"checkpoint": str(checkpoint), "index": str(index),
-                                       "split": split, "tokens": tokens}, indent=1))
-            os.replace(tmp, out / "predictions.json")
+            atomic_write_text(out / "predictions.json",
+                              json.dumps({"checkpoint": str(checkpoint), "index": str(index),
+                                          "split": split, "tokens": tokens}, indent=1))
         return out
 
 

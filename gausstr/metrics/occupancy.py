@@ -249,10 +249,8 @@ def _jsonable(v):
 
 def write_json(path: str | os.PathLike, results: dict) -> Path:
     """Write ``results`` as JSON atomically (NaN becomes null); returns the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(_jsonable(results), indent=2, allow_nan=False) + "\n")
-    os.replace(tmp, path)
-    return path
+    from ..atomic import atomic_write_text
+
+    return atomic_write_text(path, json.dumps(_jsonable(results), indent=2, allow_nan=False)
+                             + "\n")
 

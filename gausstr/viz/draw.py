@@ -17,8 +17,6 @@ row back-left, back, back-right.
 
 from __future__ import annotations
 
-import os
-import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -85,21 +83,11 @@ def _figure(figsize, dpi):
 
 def _save(fig, path) -> Path:
     """Write ``fig`` to ``path`` as PNG atomically (temporary file + rename); return the path."""
+    from ..atomic import atomic_write
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # a unique hidden name beside the target; open(..., "xb") keeps the umask's permissions
-    # (tempfile.mkstemp would make the picture private, 0600)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        with open(tmp, "xb") as f:
-            fig.savefig(f, format="png", dpi=fig.dpi)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_write(path, unique=True) as f:  # unique: threads may draw the same picture
+        fig.savefig(f, format="png", dpi=fig.dpi)
     return path
 
 

@@ -246,17 +246,20 @@ def _empty_masks(w: Path, key: str = "mask_camera") -> None:
         np.savez_compressed(f, **d)
 
 
+# NaN / inf in a depth or feature map: evaluate's check of every batch names sample, camera
+# and file; a dataset that checks the maps where they enter (and refuses them outside training)
+# names camera and file first -- either way nothing is scored
 BROKEN = [
     # (case, corrupt(world), extra args, words)
     ("NaN in a feature map",
      lambda w: _poison_npy(w / "features" / "scene-v-0__CAM_BACK.npy", np.nan), [],
-     ["scene-v-0", "CAM_BACK", "features/scene-v-0__CAM_BACK.npy", "NaN"]),
+     ["CAM_BACK", "features/scene-v-0__CAM_BACK.npy", "NaN"]),
     ("inf in a feature map",
      lambda w: _poison_npy(w / "features" / "scene-v-0__CAM_FRONT.npy", np.inf), [],
-     ["scene-v-0", "CAM_FRONT", "scene-v-0__CAM_FRONT.npy", "infinite"]),
+     ["CAM_FRONT", "features/scene-v-0__CAM_FRONT.npy", "inf"]),
     ("NaN in a depth map",
      lambda w: _poison_npy(w / "depth" / "scene-v-0__CAM_FRONT_LEFT.npy", np.nan), [],
-     ["scene-v-0", "CAM_FRONT_LEFT", "depth/scene-v-0__CAM_FRONT_LEFT.npy"]),
+     ["CAM_FRONT_LEFT", "depth/scene-v-0__CAM_FRONT_LEFT.npy", "NaN"]),
     ("NaN camera extrinsics", lambda w: _poison_index(w / "index.json", "cam2ego", cam=True), [],
      ["scene-v-0", "cam2ego", "index.json"]),
     ("all-False mask_camera", _empty_masks, [], ["no voxel was scored", "mask_camera",

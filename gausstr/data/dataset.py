@@ -104,14 +104,21 @@ def _nearest(arr: np.ndarray, A: np.ndarray, out_size: tuple[int, int]) -> np.nd
     return out.reshape(H, W)
 
 
-def _mask_non_finite(depth: np.ndarray, what: str, path: Path, cam) -> np.ndarray:
+def _mask_non_finite(depth: np.ndarray, what: str, path: Path, cam,
+                     strict: bool = False) -> np.ndarray:
     """``depth [H0, W0]`` (metres) with its NaN and -inf pixels set to 0, i.e. masked: no depth
     there (+inf stays: sky). Warns, naming the file and camera, when no pixel is valid.
     Masked here, where the maps enter, because the depth also places the Gaussians (a NaN
-    depth gives NaN Gaussians and NaN gradients, whatever the loss masks)."""
+    depth gives NaN Gaussians and NaN gradients, whatever the loss masks). ``strict``
+    (evaluation, which would score Gaussians placed at masked depths): such pixels are an
+    error naming the file instead."""
     ok = ~(np.isnan(depth) | np.isneginf(depth))
     if ok.all():
         return depth
+    if strict:
+        raise GausstrError(f"{what} map {path} (camera {cam.get('name', '?')}) holds "
+                           f"{int((~ok).sum())} NaN / -inf pixels; recompute it (evaluation "
+                           "does not mask them)")
     if not (ok & np.isfinite(depth)).any():
         import warnings
 
@@ -435,7 +442,8 @@ class OccDataset(torch.utils.data.Dataset):
         hint = f"it is the depth map of image {ipath.name}: write it again or {self._hint}"
         depth = _plane(_load_array(dpath, "depth", hint), dpath, "depth", "z-depth in metres")
         # NaN / -inf pixels are holes of the depth estimate: masked (0 = no depth); +inf is sky
-        depth = _mask_non_finite(depth.astype(np.float32), "depth", dpath, cam)
+        depth = _mask_non_finite(depth.astype(np.float32), "depth", dpath, cam,
+                                 strict=not self.train)
         low = depth.min()
         if low < 0:
             raise GausstrError(f"depth map {dpath} has negative values (min {float(low):g}, "

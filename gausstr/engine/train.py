@@ -82,6 +82,9 @@ def train(cfg: Config, out_dir: str | os.PathLike | None = None, resume: bool = 
     Returns the path of the final model checkpoint (``final_checkpoint=False``: no ``model.pt``
     is written and the last training checkpoint's path is returned).
     """
+    from .evaluate import absolute_paths
+
+    cfg = absolute_paths(cfg)  # the checkpoint then evaluates from any directory
     out = Path(out_dir) if out_dir is not None else Path("runs") / cfg.name
     tc = cfg.train
     dev = D.resolve_device(device, cfg)

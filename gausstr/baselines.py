@@ -6,7 +6,8 @@
   pixel's VFM feature, bilinearly upsampled by the patch size, with the text prototypes; the
   prompt's group gives the Occ3D label). Each voxel takes its majority label; voxels no pixel
   reaches, sky pixels and depths at or beyond ``depth_max`` stay free. Vectorised: one
-  ``torch.unique`` over (voxel, label) keys per frame.
+  ``torch.unique`` over (voxel, label) keys per frame. The lifting itself is
+  :func:`gausstr.lifting.lift_pixels`, shared with the model's 3D loss.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from torch import Tensor
 
 from .classes import FREE, NUM_CLASSES, OCC3D_RANGE
 from .errors import GausstrError
-from .geometry import unproject
+from .lifting import lift_pixels
 
 __all__ = ["free_baseline", "unproject_baseline", "vocab_prototypes", "BASELINES"]
 
@@ -77,31 +78,18 @@ def unproject_baseline(batch, prototypes: Tensor, labels: Tensor,
     labels = labels.to(feats.device)
     pn = F.normalize(protos, dim=-1)
     X, Y, Z = shape
-    lo = torch.tensor(vol_range[:3], dtype=torch.float64, device=feats.device)
-    dims = torch.tensor([X, Y, Z], device=feats.device)
-    vv, uu = torch.meshgrid(torch.arange(H, device=feats.device, dtype=torch.float32) + 0.5,
-                            torch.arange(W, device=feats.device, dtype=torch.float32) + 0.5,
-                            indexing="ij")
     out = torch.full((B, X * Y * Z), FREE, dtype=torch.uint8, device=feats.device)
     for b in range(B):
-        keys = []
+        lab = torch.empty(V, H, W, dtype=labels.dtype, device=feats.device)
         for v in range(V):
             logits = torch.einsum("chw,kc->khw", F.normalize(feats[b, v], dim=0), pn)
             logits = F.interpolate(logits[None], size=(H, W), mode="bilinear",
                                    align_corners=False)[0]
-            lab = labels[logits.argmax(0)]  # [H, W]
-            d = depth[b, v]
-            ok = (d > 0) & (d < depth_max) & (lab != FREE)
-            if not ok.any():
-                continue
-            uvd = torch.stack([uu[ok], vv[ok], d[ok]], -1)
-            pts = unproject(uvd.double(), batch.cam2img[b, v].double(),
-                            batch.cam2ego[b, v].double(), batch.img_aug_mat[b, v].double())
-            ijk = torch.floor((pts - lo) / voxel_size).long()
-            inside = ((ijk >= 0) & (ijk < dims)).all(-1)
-            ijk = ijk[inside]
-            flat = (ijk[:, 0] * Y + ijk[:, 1]) * Z + ijk[:, 2]
-            keys.append(flat * NUM_CLASSES + lab[ok][inside])
+            lab[v] = labels[logits.argmax(0)]  # [H, W]
+        lp = lift_pixels(depth[b], batch.cam2img[b], batch.cam2ego[b], batch.img_aug_mat[b],
+                         keep=lab != FREE, vol_range=vol_range, voxel_size=voxel_size,
+                         shape=shape, depth_max=depth_max)
+        keys = [lp.voxel * NUM_CLASSES + lab.reshape(-1)[lp.pixel]] if lp.voxel.numel() else []
         if not keys:
             continue
         uniq, counts = torch.unique(torch.cat(keys), return_counts=True)

@@ -136,6 +136,9 @@ class DataConfig:
     # neighbouring frames to load with each sample, as offsets in the scene (e.g. [-1, 1]);
     # images + poses relative to the key frame land in Batch.meta[i]["adjacent"]
     adjacent: list = field(default_factory=list)
+    # also load the adjacent frames' depth and feature maps (train.temporal_weight,
+    # train.lifted_adjacent need them)
+    adjacent_maps: bool = False
     batch_size: int = 1  # frames per process
     num_workers: int = 0
 
@@ -160,6 +163,17 @@ class TrainConfig:
     log_interval: int = 10
     checkpoint_interval: int = 500  # iterations
     keep_checkpoints: int = 2
+    # --- beyond the paper (all off in the paper presets; gausstr.model.lifted_loss / temporal)
+    # 3D loss through the voxelizer: the Gaussians' voxelised density / features against the
+    # lifted pseudo-occupancy of the frame's own depth + features (no ground truth); 0: off
+    lifted_loss_weight: float = 0.0
+    lifted_feat_weight: float = 1.0  # its feature (cosine) term, relative to its density term
+    lifted_adjacent: bool = False  # accumulate the pseudo-occupancy over data.adjacent frames
+    lifted_stride: int = 1  # pixel stride of the lifted occupied voxels (free space: 2x)
+    # temporal rendering: each frame's Gaussians rendered into the data.adjacent frames'
+    # cameras (static scene), the same feature / depth losses there, times this; 0: off
+    temporal_weight: float = 0.0
+    aux_layers: str = "all"  # decoder layers the two losses above apply to: all | last
 
 
 @dataclass

@@ -183,6 +183,8 @@ class OccDataset(torch.utils.data.Dataset):
         self.load_images = load_images
         self.dataroot = Path(d.dataroot) if d.dataroot else None  # overrides the index's root
         self._by_token = {s["token"]: i for i, s in enumerate(self.samples)}
+        if getattr(d, "adjacent", None):
+            _link_scenes(self.samples)
         self.adjacent = [int(o) for o in (getattr(d, "adjacent", None) or [])]
         self.out_size = (int(d.image_size[0]), int(d.image_size[1]))
         self.patch = int(cfg.model.patch_size)
@@ -320,12 +322,15 @@ class OccDataset(torch.utils.data.Dataset):
     def _adjacent(self, s, views) -> dict:
         """Neighbouring frames (``data.adjacent`` offsets, e.g. ``[-1, 1]``) of sample ``s``:
         images through the key views' augmentation and camera poses relative to the key frame's
-        ego (``cam2key [T, V, 4, 4]`` = inv(key ego2global) @ ego2global(cam) @ cam2ego). At a
-        scene end (or when the neighbour is not in this split) the key frame stands in
-        (``valid`` False)."""
+        ego (``cam2key [T, V, 4, 4]`` = inv(key ego2global) @ ego2global(cam) @ cam2ego), their
+        intrinsics ``cam2img [T, V, 4, 4]`` and ``img_aug_mat [T, V, 4, 4]``; with
+        ``data.adjacent_maps`` also ``depth [T, V, H, W]`` (metres) and, for precomputed
+        features, ``features [T, V, C, h, w]`` (else None). At a scene end (or when the
+        neighbour is not in this split) the key frame stands in (``valid`` False)."""
         key_e2g = np.asarray(s.get("ego2global", s.get("lidar_ego2global")), dtype=np.float64)
         g2key = np.linalg.inv(key_e2g)
-        toks, valid, imgs, c2k = [], [], [], []
+        maps = bool(getattr(self.cfg.data, "adjacent_maps", False))
+        toks, valid, imgs, c2k, Ks, augs, deps, fts = [], [], [], [], [], [], [], []
         for off in self.adjacent:
             cur, ok = s, True
             for _ in range(abs(off)):
@@ -338,15 +343,29 @@ class OccDataset(torch.utils.data.Dataset):
             toks.append(cur["token"])
             valid.append(ok)
             root = self._root(cur)
-            vv = [self._view(c, root, aug=v["aug"], maps=False) for c, v in zip(cur["cams"], views)]
+            vv = [self._view(c, root, aug=v["aug"], maps=maps) for c, v in zip(cur["cams"], views)]
             if self.load_images:
                 imgs.append(np.stack([v["image"] for v in vv]))
+            K = np.zeros((len(vv), 4, 4))
+            for vi, c in enumerate(cur["cams"]):
+                K[vi, :3, :3] = c["cam2img"]
+                K[vi, 3, 3] = 1.0
+            Ks.append(K)
+            augs.append(np.stack([v["img_aug_mat"] for v in vv]))
+            if maps:
+                deps.append(np.stack([v["depth"] for v in vv]))
+                if self.load_features:
+                    fts.append(np.stack([v["features"] for v in vv]))
             c2k.append(np.stack([g2key @ np.asarray(c["ego2global"]) @ np.asarray(c["cam2ego"])
                                  for c in cur["cams"]]))
         return {"offsets": list(self.adjacent), "tokens": toks,
                 "valid": torch.tensor(valid),
                 "images": torch.as_tensor(np.stack(imgs)) if imgs else None,
-                "cam2key": torch.as_tensor(np.stack(c2k), dtype=torch.float32)}
+                "cam2key": torch.as_tensor(np.stack(c2k), dtype=torch.float32),
+                "cam2img": torch.as_tensor(np.stack(Ks), dtype=torch.float32),
+                "img_aug_mat": torch.as_tensor(np.stack(augs), dtype=torch.float32),
+                "depth": torch.as_tensor(np.stack(deps)) if deps else None,
+                "features": torch.as_tensor(np.stack(fts)) if fts else None}
 
     def __getitem__(self, i: int) -> dict:
         s = self.samples[i]
@@ -400,6 +419,19 @@ class OccDataset(torch.utils.data.Dataset):
         elif self.require_occ:
             raise _missing("Occ3D labels", opath, "fix data.occ_root or the index's occ_path")
         return item
+
+
+def _link_scenes(samples: list[dict]) -> None:
+    """Fill missing ``prev`` / ``next`` tokens (indexes without them, e.g. ``gausstr synth``'s)
+    from the order of ``timestamp`` within each ``scene_token``; links already there stay."""
+    scenes: dict = {}
+    for s in samples:
+        scenes.setdefault(s.get("scene_token") or s.get("scene_name"), []).append(s)
+    for group in scenes.values():
+        group.sort(key=lambda s: s.get("timestamp", 0))
+        for a, b in zip(group[:-1], group[1:]):
+            if not a.get("next") and not b.get("prev"):
+                a["next"], b["prev"] = b["token"], a["token"]
 
 
 def collate(items: list[dict]) -> Batch:

@@ -21,12 +21,14 @@ from torch import Tensor, nn
 from ..config import Config
 from ..data.batch import Batch
 from ..errors import GausstrError
+from . import lifted_loss as LL
 from . import losses as L
 from .backbone import DINOv2Backbone, DinoVisionTransformer, load_dinov2_weights
 from .decoder import GaussTRDecoder
 from .gaussians import Gaussians
 from .head import GaussianHead
 from .neck import SimpleFPN
+from .temporal import temporal_losses
 
 __all__ = ["GaussTR", "Prediction", "build_model", "count_parameters"]
 
@@ -224,6 +226,8 @@ class GaussTR(nn.Module):
             raise GausstrError(f"model.seg_classes={m.seg_classes} needs auxiliary masks "
                                "(batch.seg; set data.seg_dir) or set model.seg_classes=0")
         losses = {}
+        tc = self.cfg.train  # beyond the paper: train.lifted_loss_weight / temporal_weight
+        lifted = LL.lifted_targets(self.cfg, batch) if tc.lifted_loss_weight > 0 else None
         with _no_autocast(feats.device):
             depth = batch.depth.flatten(0, 1).float()
             for i, (g, head) in enumerate(zip(gaussians, self.gauss_heads)):
@@ -240,6 +244,14 @@ class GaussTR(nn.Module):
                     logits = head.segment_head(rendered.movedim(1, -1)).movedim(-1, 1)
                     losses[f"seg_{i}"] = m.seg_loss_weight * L.seg_loss(
                         logits, batch.seg.flatten(0, 1))
+                # --- beyond the paper (off in the paper presets): 3D loss, temporal rendering
+                aux = LL.applies_to_layer(self.cfg, i)
+                if lifted is not None and aux:
+                    losses.update(LL.lifted_losses(self.cfg, g, lifted, L.project_features(
+                        g.features, basis), basis, i))
+                if tc.temporal_weight > 0 and aux:
+                    losses.update(temporal_losses(self, batch, g, L.project_features(
+                        g.features, basis), basis, i))
         return losses
 
     def train(self, mode: bool = True):

@@ -1,0 +1,199 @@
+"""Lifting of per-pixel depth (and per-pixel values) into the voxel grid.
+
+One geometry, two users:
+
+* the ``unproject`` baseline (:func:`gausstr.baselines.unproject_baseline`): every pixel's
+  nearest-prompt label votes in the voxel its depth lands in;
+* the model's 3D loss (:mod:`gausstr.model.lifted_loss`): the same lifted voxels, with the mean
+  VFM feature of their pixels, form a *pseudo-occupancy* of the frame's own inputs (no ground
+  truth), optionally accumulated over adjacent frames (poses relative to the key frame's ego).
+
+Pixel ``(i, j)`` is lifted at its centre ``(u, v) = (j + 0.5, i + 0.5)`` of the augmented image
+with its z-depth (:func:`gausstr.geometry.unproject`); a point falls into voxel
+``floor((p - lo) / voxel_size)``; flat voxel ids are ``(x * Y + y) * Z + z``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .classes import OCC3D_RANGE
+from .geometry import unproject
+
+__all__ = ["LiftedPixels", "lift_pixels", "PseudoOccupancy", "pseudo_occupancy",
+           "merge_pseudo_occupancy", "pixel_features"]
+
+
+@dataclass
+class LiftedPixels:
+    """The pixels of ``V`` views that land inside the grid.
+
+    Attributes:
+        pixel: ``[N]`` int64 flat pixel ids ``(v * H + i) * W + j`` into ``[V, H, W]`` maps.
+        voxel: ``[N]`` int64 flat voxel ids ``(x * Y + y) * Z + z``.
+        points: ``[N, 3]`` float64 lifted points (metres, the frame of ``cam2ego``).
+    """
+
+    pixel: Tensor
+    voxel: Tensor
+    points: Tensor
+
+
+def _voxel_ids(pts: Tensor, vol_range, voxel_size: float, shape) -> tuple[Tensor, Tensor]:
+    """``(flat ids [N] int64, inside [N] bool)`` of points ``[N, 3]`` (metres)."""
+    X, Y, Z = shape
+    lo = torch.tensor(vol_range[:3], dtype=torch.float64, device=pts.device)
+    dims = torch.tensor([X, Y, Z], device=pts.device)
+    ijk = torch.floor((pts.double() - lo) / voxel_size).long()
+    inside = ((ijk >= 0) & (ijk < dims)).all(-1)
+    flat = (ijk[:, 0] * Y + ijk[:, 1]) * Z + ijk[:, 2]
+    return flat, inside
+
+
+@torch.no_grad()
+def lift_pixels(depth: Tensor, cam2img: Tensor, cam2ego: Tensor, img_aug_mat: Tensor | None,
+                keep: Tensor | None = None, *, vol_range=OCC3D_RANGE, voxel_size: float = 0.4,
+                shape=(200, 200, 16), depth_max: float = 51.2, scale: float = 1.0,
+                stride: int = 1) -> LiftedPixels:
+    """Lift the pixels of ``V`` views with their depth.
+
+    Args:
+        depth: ``[V, H, W]`` z-depth (metres); pixels with ``depth <= 0`` or ``>= depth_max``
+            are skipped.
+        cam2img: ``[V, 4, 4]`` original intrinsics; cam2ego: ``[V, 4, 4]`` camera -> target
+            frame (metres); img_aug_mat: ``[V, 4, 4]`` original -> augmented pixels, or None.
+        keep: optional ``[V, H, W]`` bool; False pixels are skipped.
+        vol_range, voxel_size, shape: the grid (metres, metres, voxels).
+        scale: the lifted depth is ``scale * depth`` (``< 1``: points in front of the surface,
+            the free-space samples of :func:`pseudo_occupancy`).
+        stride: lift every ``stride``-th pixel row and column only (from ``stride // 2``).
+    Returns:
+        :class:`LiftedPixels` of the kept pixels that land inside the grid.
+    """
+    V, H, W = depth.shape
+    dev = depth.device
+    d = depth.float()
+    ok = (d > 0) & (d < depth_max)
+    if keep is not None:
+        ok = ok & keep.to(dev, torch.bool)
+    if stride > 1:
+        sub = torch.zeros(H, W, dtype=torch.bool, device=dev)
+        sub[stride // 2::stride, stride // 2::stride] = True
+        ok = ok & sub
+    pix = ok.reshape(-1).nonzero().squeeze(1)
+    if pix.numel() == 0:
+        e = torch.zeros(0, dtype=torch.int64, device=dev)
+        return LiftedPixels(e, e, torch.zeros(0, 3, dtype=torch.float64, device=dev))
+    v = pix // (H * W)
+    i = (pix // W) % H
+    j = pix % W
+    uvd = torch.stack([j.double() + 0.5, i.double() + 0.5, d.reshape(-1)[pix].double() * scale],
+                      -1)
+    pts = torch.empty(pix.numel(), 3, dtype=torch.float64, device=dev)
+    for view in range(V):  # per view: one 4x4 inverse each, no [N, 4, 4] broadcast
+        m = v == view
+        if m.any():
+            A = None if img_aug_mat is None else img_aug_mat[view].double()
+            pts[m] = unproject(uvd[m], cam2img[view].double(), cam2ego[view].double(), A)
+    flat, inside = _voxel_ids(pts, vol_range, voxel_size, shape)
+    return LiftedPixels(pix[inside], flat[inside], pts[inside])
+
+
+def pixel_features(features: Tensor, image_size) -> Tensor:
+    """Per-pixel features ``[V, H, W, C]`` of patch features ``[V, C, h, w]``: bilinear
+    upsampling to ``image_size = (H, W)`` (``align_corners=False``), as the feature loss's
+    targets."""
+    up = F.interpolate(features.float(), size=tuple(image_size), mode="bilinear",
+                       align_corners=False)
+    return up.permute(0, 2, 3, 1)
+
+
+@dataclass
+class PseudoOccupancy:
+    """What one frame's inputs say about the grid (no ground truth).
+
+    Attributes:
+        occupied: ``[K]`` int64 sorted flat ids of the voxels some pixel's depth lands in.
+        counts: ``[K]`` float32 number of pixels landing in each.
+        features: ``[K, C]`` float32 mean per-pixel feature of those pixels (None without
+            features).
+        free: ``[F]`` int64 sorted flat ids of voxels crossed by some pixel's ray in front of
+            its surface (and not occupied).
+        shape: ``(X, Y, Z)`` of the grid.
+    """
+
+    occupied: Tensor
+    counts: Tensor
+    features: Tensor | None
+    free: Tensor
+    shape: tuple
+
+
+FREE_FRACTIONS = (0.15, 0.3, 0.45, 0.6, 0.75, 0.9)
+
+
+@torch.no_grad()
+def pseudo_occupancy(depth: Tensor, cam2img: Tensor, cam2ego: Tensor, img_aug_mat: Tensor | None,
+                     features: Tensor | None = None, *, vol_range=OCC3D_RANGE,
+                     voxel_size: float = 0.4, shape=(200, 200, 16), depth_max: float = 51.2,
+                     stride: int = 1, free_stride: int = 2,
+                     free_fractions=FREE_FRACTIONS, free_margin: float = 0.8) -> PseudoOccupancy:
+    """Lifted pseudo-occupancy of ``V`` views: occupied voxels with mean features, free voxels.
+
+    Args:
+        depth, cam2img, cam2ego, img_aug_mat: as in :func:`lift_pixels` (``[V, ...]``).
+        features: ``[V, C, h, w]`` VFM patch features (upsampled per pixel as
+            :func:`pixel_features`), or None.
+        stride: pixel stride of the occupied lift; free_stride: that of the free-space samples.
+        free_fractions: each ray is sampled at these fractions of its depth (sky pixels,
+            depth ``>= depth_max``, at fractions of ``depth_max``); samples less than
+            ``free_margin`` metres in front of the surface are dropped.
+    Returns:
+        :class:`PseudoOccupancy`.
+    """
+    H, W = depth.shape[-2:]
+    kw = dict(vol_range=vol_range, voxel_size=voxel_size, shape=shape, depth_max=depth_max)
+    lp = lift_pixels(depth, cam2img, cam2ego, img_aug_mat, stride=stride, **kw)
+    occ, inv, counts = torch.unique(lp.voxel, return_inverse=True, return_counts=True)
+    feats = None
+    if features is not None:
+        pf = pixel_features(features, (H, W)).reshape(-1, features.shape[1])[lp.pixel]
+        feats = torch.zeros(occ.numel(), pf.shape[1], dtype=torch.float32, device=pf.device)
+        feats.index_add_(0, inv, pf)
+        feats = feats / counts[:, None].float()
+    # free space: samples along each ray in front of its surface; sky rays up to depth_max
+    d = depth.float()
+    sky = d >= depth_max
+    d_free = torch.where(sky, torch.full_like(d, depth_max * 0.999), d)
+    free = []
+    for f in free_fractions:
+        keep = (d_free * (1 - f) >= free_margin)
+        free.append(lift_pixels(d_free, cam2img, cam2ego, img_aug_mat, keep, scale=f,
+                                stride=free_stride, **kw).voxel)
+    free = torch.unique(torch.cat(free)) if free else occ.new_zeros(0)
+    free = free[~torch.isin(free, occ)]
+    return PseudoOccupancy(occ, counts.float(), feats, free, tuple(shape))
+
+
+def merge_pseudo_occupancy(parts: list[PseudoOccupancy]) -> PseudoOccupancy:
+    """Union of several frames' :class:`PseudoOccupancy` (same grid): counts add, features are
+    count-weighted means, a voxel occupied in any part is not free."""
+    if len(parts) == 1:
+        return parts[0]
+    occ_all = torch.cat([p.occupied for p in parts])
+    occ, inv = torch.unique(occ_all, return_inverse=True)
+    counts = torch.zeros(occ.numel(), device=occ.device)
+    counts.index_add_(0, inv, torch.cat([p.counts for p in parts]))
+    feats = None
+    if all(p.features is not None for p in parts):
+        fs = torch.cat([p.features * p.counts[:, None] for p in parts])
+        feats = torch.zeros(occ.numel(), fs.shape[1], device=fs.device)
+        feats.index_add_(0, inv, fs)
+        feats = feats / counts[:, None]
+    free = torch.unique(torch.cat([p.free for p in parts]))
+    free = free[~torch.isin(free, occ)]
+    return PseudoOccupancy(occ, counts, feats, free, parts[0].shape)

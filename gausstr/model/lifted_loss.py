@@ -1,0 +1,134 @@
+"""Beyond the paper: a 3D loss through the voxelizer (``train.lifted_loss_weight > 0``).
+
+During training each layer's Gaussians are voxelised (:func:`gausstr.voxelize.voxelize`, exact
+and differentiable) and aligned with the *lifted pseudo-occupancy* of the frame's own inputs
+(:func:`gausstr.lifting.pseudo_occupancy`: every pixel's depth estimate lifted into the grid,
+the same lifting as the ``unproject`` baseline; optionally accumulated over the
+``data.adjacent`` frames with their known poses). No ground truth is used.
+
+With ``p = 1 - exp(-density)`` the voxel's occupancy probability (density = sum of
+``o * exp(-0.5 * d^T Sigma^-1 d)`` over the Gaussians), per frame::
+
+    density term = mean over lifted voxels of (1 - p) + mean over free voxels of p
+    feature term = mean over lifted voxels with density > 1e-6 of 1 - cos(f_vox, f_lift)
+
+``f_vox``: the voxel's density-weighted mean Gaussian feature, ``f_lift``: the mean per-pixel
+VFM feature of the pixels landing in it, both projected on the layer's PCA basis (as the
+rendered feature loss). Free voxels are those crossed by a pixel's ray in front of its
+surface. The loss is ``lifted_loss_weight * (density + lifted_feat_weight * feature)``, the
+mean over the batch's frames; it is returned as ``lift_occ_i`` and ``lift_feat_i``.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..errors import GausstrError
+from ..lifting import PseudoOccupancy, merge_pseudo_occupancy, pseudo_occupancy
+from ..voxelize import grid_shape, voxelize
+from .gaussians import Gaussians
+
+__all__ = ["lifted_targets", "lifted_losses", "lifted_terms", "applies_to_layer"]
+
+
+def applies_to_layer(cfg, layer: int) -> bool:
+    """Whether the extensions' losses apply to decoder layer ``layer`` (``train.aux_layers``:
+    ``all`` or ``last``)."""
+    mode = cfg.train.aux_layers
+    if mode not in ("all", "last"):
+        raise GausstrError(f"train.aux_layers={mode!r}: use 'all' or 'last'")
+    return mode == "all" or layer == cfg.model.num_layers - 1
+
+
+@torch.no_grad()
+def lifted_targets(cfg, batch) -> list[PseudoOccupancy]:
+    """The pseudo-occupancy of every frame of ``batch`` (one per frame, on its device).
+
+    Uses ``batch.depth [B, V, H, W]`` (metres), ``batch.features [B, V, C, h, w]`` and the
+    cameras; with ``train.lifted_adjacent`` also ``meta[b]["adjacent"]`` (``depth``,
+    ``features``, ``cam2key``, ``cam2img``, ``img_aug_mat``; ``data.adjacent_maps: true``).
+    """
+    if batch.depth is None or batch.features is None:
+        raise GausstrError("train.lifted_loss_weight > 0 needs depth maps and precomputed "
+                           "features in the batch (model.feature_source: precomputed)")
+    vc, tc = cfg.vocab, cfg.train
+    kw = dict(vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
+              shape=grid_shape(vc.vol_range, vc.voxel_size), depth_max=cfg.model.depth_max,
+              stride=max(1, tc.lifted_stride), free_stride=2 * max(1, tc.lifted_stride))
+    out = []
+    for b in range(batch.batch_size):
+        parts = [pseudo_occupancy(batch.depth[b], batch.cam2img[b], batch.cam2ego[b],
+                                  batch.img_aug_mat[b], batch.features[b].float(), **kw)]
+        if tc.lifted_adjacent:
+            adj = (batch.meta[b] or {}).get("adjacent") if batch.meta else None
+            if adj is None or adj.get("depth") is None or adj.get("features") is None:
+                raise GausstrError("train.lifted_adjacent needs the adjacent frames' maps: set "
+                                   "data.adjacent (e.g. [-1, 1]) and data.adjacent_maps: true")
+            dev = batch.depth.device
+            for t in range(len(adj["valid"])):
+                if not bool(adj["valid"][t]):
+                    continue
+                parts.append(pseudo_occupancy(
+                    adj["depth"][t].to(dev), adj["cam2img"][t].to(dev), adj["cam2key"][t].to(dev),
+                    adj["img_aug_mat"][t].to(dev), adj["features"][t].to(dev).float(), **kw))
+        out.append(merge_pseudo_occupancy(parts))
+    return out
+
+
+def lifted_terms(density: Tensor, features: Tensor | None, target: PseudoOccupancy,
+                 basis: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """The density and feature terms of one frame (see the module docstring).
+
+    Args:
+        density: ``[X, Y, Z]`` voxelised density of the Gaussians.
+        features: ``[X, Y, Z, q]`` their voxelised features (projected), or None.
+        target: the frame's :class:`PseudoOccupancy` (features ``[K, C]``).
+        basis: ``[C, q]`` projection of the target features (None: used as they are).
+    Returns:
+        ``(density term, feature term)`` scalars (the feature term is 0 without features).
+    """
+    d = density.reshape(-1)
+    zero = d.sum() * 0
+    occ = torch.exp(-d[target.occupied]).mean() if target.occupied.numel() else zero  # 1 - p
+    free = (1 - torch.exp(-d[target.free])).mean() if target.free.numel() else zero
+    feat = zero
+    if features is not None and target.features is not None and target.occupied.numel():
+        fv = features.reshape(-1, features.shape[-1])[target.occupied]
+        ft = target.features.to(fv.dtype)
+        if basis is not None:
+            ft = ft @ basis.to(fv.dtype)
+        has = d[target.occupied].detach() > 1e-6
+        if has.any():
+            cos = F.cosine_similarity(fv[has], ft[has], dim=-1, eps=1e-8)
+            feat = (1 - cos).mean()
+    return occ + free, feat
+
+
+def lifted_losses(cfg, gaussians: Gaussians, targets: list[PseudoOccupancy],
+                  features: Tensor | None, basis: Tensor | None, layer: int) -> dict[str, Tensor]:
+    """``{"lift_occ_<layer>", "lift_feat_<layer>"}`` of one layer's Gaussians.
+
+    Args:
+        gaussians: ``[B, M, ...]`` (ego frame, metres).
+        targets: :func:`lifted_targets` of the batch (``B`` of them).
+        features: ``[B, M, q]`` the Gaussians' features as compared (e.g. PCA-projected), or
+            None for ``gaussians.features``.
+        basis: ``[C, q]`` the same projection for the targets' ``[K, C]`` features, or None.
+    """
+    tc, vc = cfg.train, cfg.vocab
+    feats = gaussians.features if features is None else features
+    w_feat = tc.lifted_feat_weight
+    density, vfeat = voxelize(gaussians.means, gaussians.covariances, gaussians.opacities,
+                              feats.float() if w_feat > 0 else None,
+                              vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
+                              memory_cap_mb=vc.memory_cap_mb)
+    occ, feat = [], []
+    for b, tgt in enumerate(targets):
+        o, f = lifted_terms(density[b], None if vfeat is None else vfeat[b], tgt, basis)
+        occ.append(o)
+        feat.append(f)
+    w = tc.lifted_loss_weight
+    return {f"lift_occ_{layer}": w * torch.stack(occ).mean(),
+            f"lift_feat_{layer}": w * w_feat * torch.stack(feat).mean()}

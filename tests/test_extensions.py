@@ -1,0 +1,274 @@
+"""Beyond-the-paper switches: the shared lifting, the 3D loss through the voxelizer
+(train.lifted_loss_weight) and temporal rendering (train.temporal_weight), on hand-made cases."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from gausstr.config import load_config
+from gausstr.lifting import lift_pixels, merge_pseudo_occupancy, pseudo_occupancy
+from gausstr.model.lifted_loss import lifted_terms
+from gausstr.voxelize import voxelize
+
+pytestmark = pytest.mark.usefixtures("single_thread")
+
+VOL = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)
+
+
+def forward_camera(f=50.0, W=32, H=16):
+    """One camera at the ego origin, 1.1 m up, looking along +x (z-depth = x)."""
+    K = torch.eye(4, dtype=torch.float64)
+    K[0, 0] = K[1, 1] = f
+    K[0, 2], K[1, 2] = W / 2, H / 2
+    c2e = torch.eye(4, dtype=torch.float64)
+    # camera axes (x right, y down, z forward) in the ego frame (x fwd, y left, z up)
+    c2e[:3, :3] = torch.tensor([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]], dtype=torch.float64)
+    c2e[2, 3] = 1.1
+    return K[None], c2e[None]
+
+
+def flat(ijk, shape=(200, 200, 16)):
+    X, Y, Z = shape
+    return (ijk[0] * Y + ijk[1]) * Z + ijk[2]
+
+
+def test_lift_pixels_and_pseudo_occupancy_of_one_pixel():
+    K, c2e = forward_camera()
+    H, W = 16, 32
+    depth = torch.zeros(1, H, W)
+    depth[0, 8, 16] = 10.0  # the principal point's pixel: straight ahead, 10 m
+    lp = lift_pixels(depth, K, c2e, None, vol_range=VOL)
+    assert lp.pixel.tolist() == [8 * W + 16]
+    pt = lp.points[0]
+    assert abs(pt[0] - 10.0) < 1e-9 and abs(pt[1] + 0.5 / 50 * 10) < 1e-9  # u = 16.5: right
+    expect = torch.floor((pt - torch.tensor(VOL[:3], dtype=torch.float64)) / 0.4).long()
+    assert lp.voxel.tolist() == [flat(expect.tolist())]
+    feats = torch.zeros(1, 4, 2, 4)
+    feats[0, 2] = 3.0  # a constant feature map: the pixel's feature is (0, 0, 3, 0)
+    po = pseudo_occupancy(depth, K, c2e, None, feats, vol_range=VOL, free_stride=1,
+                          free_fractions=(0.5,))
+    assert po.occupied.tolist() == lp.voxel.tolist() and po.counts.tolist() == [1.0]
+    assert torch.allclose(po.features, torch.tensor([[0.0, 0, 3, 0]]))
+    # the free sample: halfway along the ray (5 m ahead), not the occupied voxel
+    half = torch.floor((torch.tensor([5.0, -0.05, 1.1], dtype=torch.float64)
+                        - torch.tensor(VOL[:3], dtype=torch.float64)) / 0.4).long()
+    assert po.free.tolist() == [flat(half.tolist())]
+    # too close to the surface for a free sample: nothing is free
+    near = pseudo_occupancy(depth * 0.1, K, c2e, None, vol_range=VOL, free_stride=1,
+                            free_fractions=(0.9,))
+    assert near.free.numel() == 0 and near.features is None
+
+
+def test_merge_adds_counts_and_occupied_is_never_free():
+    K, c2e = forward_camera()
+    d1 = torch.zeros(1, 16, 32)
+    d1[0, 8, 16] = 10.0
+    d2 = torch.zeros(1, 16, 32)
+    d2[0, 8, 16] = 10.0
+    d2[0, 8, 17] = 20.0  # its ray passes in front of ... and its free samples
+    f = torch.ones(1, 3, 2, 4)
+    a = pseudo_occupancy(d1, K, c2e, None, f, vol_range=VOL, free_stride=1)
+    b = pseudo_occupancy(d2, K, c2e, None, 2 * f, vol_range=VOL, free_stride=1)
+    m = merge_pseudo_occupancy([a, b])
+    i = m.occupied.tolist().index(a.occupied[0].item())
+    assert m.counts[i] == 2 and torch.allclose(m.features[i], torch.full((3,), 1.5))
+    assert not torch.isin(m.free, m.occupied).any()
+
+
+def one_gaussian(mu, sigma=0.5, opacity=0.8, C=4):
+    means = torch.tensor([[mu]], dtype=torch.float64, requires_grad=True)
+    cov = (sigma ** 2 * torch.eye(3, dtype=torch.float64))[None, None].requires_grad_(True)
+    op = torch.tensor([[opacity]], dtype=torch.float64, requires_grad=True)
+    feats = torch.zeros(1, 1, C, dtype=torch.float64)
+    feats[0, 0, 0] = 1.0
+    return means, cov, op, feats.requires_grad_(True)
+
+
+def target_at(points, free_points=(), features=None, vol=VOL):
+    from gausstr.lifting import PseudoOccupancy
+
+    lo = torch.tensor(vol[:3], dtype=torch.float64)
+    ids = lambda pts: torch.unique(torch.tensor(  # noqa: E731
+        [flat(torch.floor((torch.tensor(p, dtype=torch.float64) - lo) / 0.4).long().tolist())
+         for p in pts], dtype=torch.int64))
+    occ = ids(points)
+    return PseudoOccupancy(occ, torch.ones(occ.numel()), features,
+                           ids(free_points) if free_points else occ.new_zeros(0), (200, 200, 16))
+
+
+def test_3d_loss_gradient_pulls_a_gaussian_towards_the_lifted_voxels():
+    mu = [10.0, 0.0, 1.1]
+    target = [10.8, 0.0, 1.1]  # 0.8 m ahead in x, inside the Gaussian's 3-sigma box
+    means, cov, op, feats = one_gaussian(mu)
+    density, _ = voxelize(means, cov, op, None, vol_range=VOL)
+    occ, _ = lifted_terms(density[0], None, target_at([target]))
+    occ.backward()
+    step = -means.grad[0, 0]  # the descent direction: straight at the lifted voxel's centre
+    lo = torch.tensor(VOL[:3], dtype=torch.float64)
+    centre = lo + (torch.floor((torch.tensor(target, dtype=torch.float64) - lo) / 0.4) + 0.5) * 0.4
+    towards = centre - torch.tensor(mu, dtype=torch.float64)
+    assert torch.nn.functional.cosine_similarity(step, towards, dim=0) > 1 - 1e-9
+    assert op.grad[0, 0] < 0  # more opacity: more occupied there
+    # free space where the Gaussian sits: the loss lowers its opacity and pushes it away
+    means, cov, op, feats = one_gaussian(mu)
+    density, _ = voxelize(means, cov, op, None, vol_range=VOL)
+    free_target = target_at([[30.0, 0.0, 1.1]], free_points=[mu])  # occupied far away
+    occ, _ = lifted_terms(density[0], None, free_target)
+    occ.backward()
+    assert op.grad[0, 0] > 0  # descent lowers its opacity
+
+
+def test_3d_feature_term_turns_the_gaussian_feature_towards_the_lifted_one():
+    means, cov, op, feats = one_gaussian([10.0, 0.0, 1.1])
+    density, vf = voxelize(means, cov, op, feats, vol_range=VOL)
+    tf = torch.tensor([[0.0, 1.0, 0.0, 0.0]])
+    _, feat = lifted_terms(density[0], vf[0], target_at([[10.0, 0.0, 1.1]], features=tf))
+    assert abs(feat.item() - 1.0) < 1e-6  # orthogonal features: 1 - cos = 1
+    feat.backward()
+    assert feats.grad[0, 0, 1] < 0  # descent increases the target's component
+    # a basis maps the target features first (here: swaps channels 0 and 1 -> aligned)
+    P = torch.eye(4)[[1, 0, 2, 3]]
+    _, feat2 = lifted_terms(density[0].detach(), vf[0].detach(),
+                            target_at([[10.0, 0.0, 1.1]], features=tf), basis=P)
+    assert feat2.item() < 1e-6
+
+
+def test_switches_are_off_in_the_paper_presets():
+    for name in ("gausstr_talk2dino", "gausstr_featup"):
+        t = load_config(name).train
+        assert t.lifted_loss_weight == 0 and t.temporal_weight == 0 and not t.lifted_adjacent
+
+
+# ------------------------------------------------------------------ temporal rendering
+
+
+def _pose(yaw, x, y):
+    T = torch.eye(4)
+    T[:2, :2] = torch.tensor([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+    T[0, 3], T[1, 3] = x, y
+    return T
+
+
+def _tiny_model(*extra):
+    from gausstr.model import build_model
+
+    cfg = load_config("demo", ["model.feature_dim=8", "model.patch_size=4", "model.pca_dim=0",
+                               "model.num_queries=4", "model.num_layers=1", "model.embed_dim=16",
+                               "model.neck_channels=16", "model.ffn_dim=32", *extra])
+    return build_model(cfg)
+
+
+def test_temporal_rendering_of_a_static_scene_equals_rendering_in_that_pose():
+    from gausstr.data.batch import Batch
+    from gausstr.geometry import transform_points
+    from gausstr.model.gaussians import Gaussians
+    from gausstr.model.temporal import adjacent_batch, repeat_gaussians
+
+    g = torch.Generator().manual_seed(0)
+    # a static world: Gaussians 5-15 m around, in global coordinates
+    N = 30
+    world = torch.randn(N, 3, generator=g) * 4 + torch.tensor([12.0, 0, 1])
+    quats = torch.nn.functional.normalize(torch.randn(N, 4, generator=g), dim=-1)
+    scales = 0.3 + 0.4 * torch.rand(N, 3, generator=g)
+    from gausstr.geometry import quat_to_rotmat
+
+    R = quat_to_rotmat(quats)
+    cov = R @ torch.diag_embed(scales ** 2) @ R.transpose(-1, -2)
+    ops = 0.5 + 0.4 * torch.rand(N, generator=g)
+    feats = torch.randn(N, 8, generator=g)
+    E_key, E_adj = _pose(0.1, 3.0, 1.0), _pose(0.25, 7.0, 2.0)  # ego -> global
+    K, c2e = forward_camera(f=20.0, W=24, H=16)
+    K, c2e = K.float()[None], c2e.float()[None]  # [1, V=1, 4, 4]
+
+    def gaussians_in(E):
+        Ei = torch.linalg.inv(E)
+        return Gaussians(means=transform_points(Ei, world)[None], quats=quats[None],
+                         scales=scales[None], covariances=(Ei[:3, :3] @ cov @ Ei[:3, :3].T)[None],
+                         opacities=ops[None], features=feats[None])
+
+    cam2key = torch.linalg.inv(E_key) @ E_adj @ c2e[0, 0]
+    depth = torch.ones(1, 1, 16, 24)
+    adj = {"valid": torch.tensor([False, True]), "cam2key": torch.stack([c2e[0], cam2key[None]]),
+           "cam2img": K.expand(2, 1, 4, 4), "img_aug_mat": torch.eye(4).expand(2, 1, 4, 4),
+           "depth": depth.expand(2, 1, 16, 24), "features": None}
+    batch = Batch(cam2img=K, cam2ego=c2e, img_aug_mat=torch.eye(4)[None, None], depth=depth,
+                  meta=[{"adjacent": adj}])
+    ab, slots = adjacent_batch(batch, 0)
+    assert slots.tolist() == [1] and ab.batch_size == 1
+    model = _tiny_model()
+    g_key = gaussians_in(E_key)
+    via_key = model.render(ab, repeat_gaussians(g_key, 0, 1))
+    direct_batch = Batch(cam2img=K, cam2ego=c2e, img_aug_mat=torch.eye(4)[None, None], depth=depth)
+    direct = model.render(direct_batch, gaussians_in(E_adj))
+    assert direct.alpha.max() > 0.1  # the camera sees the Gaussians
+    for a, b in ((via_key.alpha, direct.alpha), (via_key.depth, direct.depth),
+                 (via_key.features, direct.features)):
+        assert torch.allclose(a, b, atol=2e-4, rtol=1e-4)
+
+
+def test_temporal_loss_with_the_key_frame_as_neighbour_equals_the_key_frame_loss():
+    from gausstr.data.batch import Batch
+    from gausstr.model import losses as L
+    from gausstr.model.temporal import temporal_losses
+
+    model = _tiny_model("train.temporal_weight=0.5")
+    K, c2e = forward_camera(f=20.0, W=24, H=16)
+    K, c2e = K.float()[None], c2e.float()[None]
+    g = torch.Generator().manual_seed(1)
+    depth = 5 + 10 * torch.rand(1, 1, 16, 24, generator=g)
+    fmap = torch.randn(1, 1, 8, 4, 6, generator=g)
+    adj = {"valid": torch.tensor([True]), "cam2key": c2e, "cam2img": K,
+           "img_aug_mat": torch.eye(4)[None, None], "depth": depth, "features": fmap}
+    batch = Batch(cam2img=K, cam2ego=c2e, img_aug_mat=torch.eye(4)[None, None], depth=depth,
+                  features=fmap, meta=[{"adjacent": adj}])
+    torch.manual_seed(0)
+    gs = model.gaussians(batch)[0]
+    t = temporal_losses(model, batch, gs, gs.features, None, 0)
+    out = model.render(batch, gs)
+    m = model.cfg.model
+    feat = L.feature_loss(out.features.flatten(0, 1),
+                          L.upsample_features(fmap.flatten(0, 1), (16, 24)), m.feat_loss_weight)
+    dep = L.depth_loss(out.depth.flatten(0, 1), depth.flatten(0, 1), m.depth_max,
+                       m.depth_loss_weight, m.l1_loss_weight)
+    assert torch.allclose(t["tfeat_0"], 0.5 * feat, atol=1e-5)
+    assert torch.allclose(t["tdepth_0"], 0.5 * dep, atol=1e-5)
+
+
+# ------------------------------------------------------------------ through the dataset
+
+
+def test_dataset_links_scenes_and_the_model_trains_with_both_switches(tmp_path):
+    from gausstr.data.dataset import OccDataset, collate
+    from gausstr.model import build_model
+    from tests.test_engine import tiny_overrides, write_plane_world
+
+    root = write_plane_world(tmp_path)
+    cfg = load_config("demo", tiny_overrides(root) + [
+        "data.adjacent=[-1, 1]", "data.adjacent_maps=true", "train.lifted_loss_weight=1.0",
+        "train.lifted_adjacent=true", "train.temporal_weight=0.5"])
+    ds = OccDataset(cfg, "train", train=True)
+    item = ds[0]  # scene-a frame 0: no previous frame, the next one is scene-a-1
+    adj = item["meta"]["adjacent"]
+    assert adj["tokens"] == ["scene-a-0", "scene-a-1"] and adj["valid"].tolist() == [False, True]
+    assert adj["depth"].shape == (2, 6, *item["depth"].shape[-2:])
+    assert adj["features"].shape == (2, *item["features"].shape)
+    batch = collate([item])
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    losses = model(batch)
+    assert {"lift_occ_0", "lift_feat_0", "tfeat_0", "tdepth_0"} <= set(losses)
+    total = sum(losses.values())
+    total.backward()
+    assert torch.isfinite(total)
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(x).all() for x in grads)
+    # the paper's losses are unchanged by the switches
+    cfg0 = load_config("demo", tiny_overrides(root))
+    torch.manual_seed(0)
+    model0 = build_model(cfg0).train()
+    torch.manual_seed(0)
+    base = model0(collate([OccDataset(cfg0, "train", train=True)[0]]))
+    assert set(base) == {"feat_0", "depth_0"}

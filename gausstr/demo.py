@@ -32,7 +32,9 @@ QUICK_DATA = dict(scenes=2, frames=2, val_scenes=1)
 QUICK_OVERRIDES = ["train.epochs=1", "train.max_iters=4", "train.warmup_iters=2",
                    "train.checkpoint_interval=2", "train.log_interval=1",
                    "data.image_size=[48, 88]", "model.num_queries=16", "model.num_layers=1"]
-QUERY_PROMPTS = ["traffic light", "car"]
+# open-vocabulary queries: three categories Occ3D lacks (the synthetic world has them), and a car
+QUERY_PROMPTS = ["traffic light", "fire hydrant", "street sign", "car"]
+SMALL_CLASSES = ("car", "pedestrian", "barrier", "bicycle")
 
 
 def _log(msg: str) -> None:
@@ -91,6 +93,10 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
     # 2. train ----------------------------------------------------------------------------
     t0 = time.perf_counter()
     _log(f"2/4 training the '{cfg.name}' preset (self-supervised) -> {out / 'run'}")
+    if not (out / "run" / "model.pt").is_file():
+        est = estimate_training(cfg)
+        _log(f"    {est['steps']} steps; one step takes {est['step_s']:.2f} s on this machine "
+             f"now: training ~{est['train_s'] / 60:.1f} min (a busy machine is slower)")
     ckpt = train(cfg, out / "run", resume=True, device="cpu")
     timings["train_s"] = time.perf_counter() - t0
 
@@ -108,6 +114,19 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
     table = format_table(list(results.items()), title="Occ3D metric on the synthetic val scenes "
                          "(camera mask)")
     print(table)
+    t0 = time.perf_counter()
+    hits = {}
+    try:
+        from .query_hits import query_hit_rates
+
+        fps = spec["frames"]
+        hits["baseline: unproject"] = query_hit_rates(cfg, QUERY_PROMPTS, None,
+                                                      frames_per_scene=fps)
+        hits["GaussTR (demo)"] = query_hit_rates(cfg, QUERY_PROMPTS, ckpt, frames_per_scene=fps)
+        atomic_write_text(out / "metrics" / "query_hits.json", json.dumps(hits, indent=1))
+    except GausstrError as e:  # a bonus, like the pictures' query
+        _log(f"query hit rates skipped: {e}")
+    timings["query_hits_s"] = time.perf_counter() - t0
 
     # 4. pictures -------------------------------------------------------------------------
     t0 = time.perf_counter()
@@ -130,9 +149,7 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
 
     # report ------------------------------------------------------------------------------
     model_r = results["GaussTR (demo)"]
-    free_r = results["baseline: free"]
-    verdict = ("beats" if model_r["iou"] > free_r["iou"] and model_r["miou"] > free_r["miou"]
-               else "does NOT beat")
+    verdict = compare_sentence(model_r, results["baseline: unproject"], results["baseline: free"])
     pngs = sorted(str(p.relative_to(out)) for p in out.rglob("*.png") if "data" not in p.parts)
     lines = [
         "# gausstr demo report", "",
@@ -140,7 +157,8 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
         f"({spec['val_scenes']} held-out scenes), images {image_size[0]}x{image_size[1]}.",
         f"Model: preset '{cfg.name}', trained without 3D labels; checkpoint `{ckpt}`.", "",
         "```", table, "```", "",
-        f"The trained model {verdict} the `free` baseline in IoU and mIoU.", "",
+        verdict, "",
+        *hit_lines(hits),
         "## Files", "",
         f"- data: `{data_dir}` (index.json, images, depth, features, gts)",
         f"- training run: `{out / 'run'}` (log.jsonl, checkpoints)",
@@ -156,10 +174,80 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
         "gausstr_talk2dino` (see README)",
     ]
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
-    print(f"\nDemo finished in {timings['total_s']:.0f} s: the trained model {verdict} the "
-          f"free baseline. Report: {out / 'report.md'}; pictures: {pics}, {qdir}.")
+    print(f"\nDemo finished in {timings['total_s']:.0f} s. {verdict}\nReport: "
+          f"{out / 'report.md'}; pictures: {pics}, {qdir}.")
     print("Next: " + lines[-3][2:].strip("`"))
     return results
+
+
+def _points(a: float, b: float) -> str:
+    d = a - b
+    return (f"above by {d:.2f} points" if d > 0.005 else
+            f"below by {-d:.2f} points" if d < -0.005 else "level with")
+
+
+def compare_sentence(model_r: dict, unproject_r: dict, free_r: dict) -> str:
+    """The report's verdict in words: the model against both baselines, IoU, mIoU15 and the
+    small classes (metric dicts of :func:`gausstr.engine.evaluate`, values in %)."""
+    pc = model_r.get("per_class") or {}
+    upc = unproject_r.get("per_class") or {}
+    small = ", ".join(f"{c} {pc.get(c) or 0:.2f} (unproject {upc.get(c) or 0:.2f})"
+                      for c in SMALL_CLASSES)
+    above_free = model_r["iou"] > free_r["iou"] and model_r["miou_15"] > free_r["miou_15"]
+    return (f"GaussTR (demo) has IoU {model_r['iou']:.2f} and mIoU15 {model_r['miou_15']:.2f}: "
+            f"{_points(model_r['iou'], unproject_r['iou'])} (IoU) and "
+            f"{_points(model_r['miou_15'], unproject_r['miou_15'])} (mIoU15) the `unproject` "
+            f"baseline (depth + nearest prompt lifted, no learning: IoU {unproject_r['iou']:.2f}, "
+            f"mIoU15 {unproject_r['miou_15']:.2f}), and "
+            f"{'above' if above_free else 'NOT above'} the `free` baseline (0). "
+            f"Small classes (IoU %): {small}.")
+
+
+def hit_lines(hits: dict) -> list[str]:
+    """Markdown lines of the query hit rates (:func:`gausstr.query_hits.query_hit_rates`)."""
+    if not hits:
+        return []
+    prompts = list(next(iter(hits.values())))
+    lines = ["Open-vocabulary queries on the val frames: share of the 100 most activated voxels "
+             "within 1 m of an object of the prompt (chance: share of the occupied voxels "
+             "within 1 m).", "",
+             "| method | " + " | ".join(prompts) + " |",
+             "|---|" + "---|" * len(prompts)]
+    for name, h in hits.items():
+        lines.append(f"| {name} | " + " | ".join(f"{100 * h[p]['hit']:.1f} %" for p in prompts)
+                     + " |")
+    first = next(iter(hits.values()))
+    lines.append("| chance | " + " | ".join(f"{100 * first[p]['chance']:.2f} %" for p in prompts)
+                 + " |")
+    return lines + [""]
+
+
+def estimate_training(cfg: Config) -> dict:
+    """``{"steps", "step_s", "train_s"}``: the run's optimizer steps and one measured training
+    step (forward + backward of one training sample on the CPU, seconds) times them."""
+    import torch
+
+    from .data.dataset import collate
+    from .data.loader import open_dataset
+    from .model import build_model
+
+    ds = open_dataset(cfg, cfg.data.train_split, train=True)
+    tc = cfg.train
+    per_epoch = max(1, len(ds) // max(1, cfg.data.batch_size * tc.accumulate))
+    steps = per_epoch * tc.epochs
+    if tc.max_iters > 0:
+        steps = min(steps, tc.max_iters)
+    state = torch.random.get_rng_state()
+    try:
+        torch.manual_seed(cfg.seed)
+        model = build_model(cfg).train()
+        batch = collate([ds[0]])
+        t0 = time.perf_counter()
+        sum(model(batch).values()).backward()
+        step_s = (time.perf_counter() - t0) * cfg.data.batch_size * tc.accumulate
+    finally:
+        torch.random.set_rng_state(state)
+    return {"steps": steps, "step_s": step_s, "train_s": steps * step_s}
 
 
 def cli_demo(args) -> int:

@@ -324,9 +324,13 @@ class _RunLog:
                       file=sys.stderr)
         from tqdm import tqdm
 
+        # not a terminal (a log file, a pipe): plain lines at every logged step, no tqdm bar
+        self.plain = bool(progress and is_main and not sys.stderr.isatty())
         self.bar = tqdm(total=total, initial=start, desc=f"train {cfg.name}", unit="it",
-                        disable=not (progress and is_main), dynamic_ncols=True, file=sys.stderr)
+                        disable=not (progress and is_main) or self.plain, dynamic_ncols=True,
+                        file=sys.stderr)
         self.t_last, self.steps_since = time.perf_counter(), 0
+        self.name, self.total, self.start, self.t0 = cfg.name, total, start, self.t_last
 
     def step(self, step: int, epoch: int, losses: dict[str, float], grad_norm: float, lr: float,
              record: bool) -> None:
@@ -344,6 +348,11 @@ class _RunLog:
                **{x: float(v) for x, v in zip(names, mean)}, "grad_norm": grad_norm,
                "it_s": self.steps_since / max(now - self.t_last, 1e-9), "time": time.time()}
         self.t_last, self.steps_since = now, 0
+        if self.plain:
+            per = (now - self.t0) / max(step - self.start, 1)
+            print(f"train {self.name}: step {step}/{self.total}, loss {rec['loss']:.4f}, "
+                  f"lr {lr:.2e}, {per:.2f} s/step, ~{per * (self.total - step):.0f} s left",
+                  file=sys.stderr, flush=True)
         if self.jsonl is not None:
             self.jsonl.write(rec)
         if self.tb is not None:

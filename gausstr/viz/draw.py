@@ -643,7 +643,7 @@ def _rect(x, y, w, h):
 
 def plot_activation(images, act_maps, bev_act, prompt: str, path, names=None,
                     vol_range=OCC3D_RANGE, vmax: float | None = None, figsize=None,
-                    dpi: int = 100) -> Path:
+                    dpi: int = 100, note: str = "") -> Path:
     """Where in the scene is ``prompt``: per-view activation heat maps over the images (2 x 3
     nuScenes layout) and a bird's-eye activation map (x forward up, ego at the centre).
 
@@ -658,6 +658,7 @@ def plot_activation(images, act_maps, bev_act, prompt: str, path, names=None,
         names: camera names for placement / titles.
         vmax: top of the colour scale (default: the largest activation, at least 1e-6);
             the bottom is 0.
+        note: appended to the title (e.g. "not found (max p = 1e-06 < 0.5)").
     Returns:
         the written path.
     """
@@ -720,5 +721,5 @@ def plot_activation(images, act_maps, bev_act, prompt: str, path, names=None,
     cb = fig.colorbar(ScalarMappable(norm=Normalize(0, vmax), cmap=cmap), cax=cax)
     cb.ax.tick_params(labelsize=6)
     cb.set_label("activation", fontsize=7)
-    fig.suptitle(f"query: \u201c{prompt}\u201d", fontsize=10)
+    fig.suptitle(f"query: \u201c{prompt}\u201d" + (f" \u2014 {note}" if note else ""), fontsize=10)
     return _save(fig, path)

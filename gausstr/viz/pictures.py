@@ -54,6 +54,9 @@ __all__ = ["draw_sample", "draw_batch", "query", "query_batch", "load_sample", "
            "QUERY_TEMPERATURE"]
 
 QUERY_TEMPERATURE = 50.0  # softmax temperature on cosine similarities (CLIP uses 100)
+# a query whose largest probability (over the images and the bird's-eye grid) stays below this
+# is drawn as "not found" (every query picture uses the fixed 0-1 colour scale)
+QUERY_FOUND = 0.5
 
 
 # --------------------------------------------------------------------------------- loading
@@ -392,15 +395,36 @@ def query_maps(model, batch, gaussians, prototypes, query_idx: list[int], cfg,
     """
     import torch.nn.functional as F
 
-    from ..voxelize import voxelize
-
-    vc = cfg.vocab
     protos = prototypes.to(gaussians.features.device).float()
     cos = F.normalize(gaussians.features.float(), dim=-1) @ F.normalize(protos, dim=-1).T
     r = model.render(batch, gaussians, features=cos)  # [1, V, K, H, W]
     alpha = r.alpha[0].clamp(0, 1)  # [V, H, W]
     mean_cos = r.features[0] / alpha.clamp_min(1e-6)[:, None]
     img = torch.softmax(temperature * mean_cos, dim=1)[:, query_idx] * alpha[:, None]
+    p = voxel_query_activations(gaussians, prototypes, query_idx, cfg, temperature)
+    bev = p.amax(dim=2).permute(2, 0, 1)  # [Q, X, Y]
+    return img.permute(1, 0, 2, 3).clamp(0, 1).cpu(), bev.clamp(0, 1).cpu()
+
+
+def voxel_query_activations(gaussians, prototypes, query_idx: list[int], cfg,
+                            temperature: float = QUERY_TEMPERATURE):
+    """The voxel grid of :func:`query_maps`: per voxel, the softmax over the ``K`` prototypes
+    of ``temperature x`` the density-weighted mean cosine, for the ``Q`` queried rows, 0 in
+    free voxels (density ``<= cfg.vocab.density_threshold``).
+
+    Args:
+        gaussians: one frame's :class:`Gaussians` (``B = 1``, ego frame, metres).
+        prototypes: ``[K, C]``; query_idx: the ``Q`` queried rows; cfg: the run's config.
+    Returns:
+        ``[X, Y, Z, Q]`` probabilities in [0, 1] (``[200, 200, 16, Q]`` on the Occ3D grid).
+    """
+    import torch.nn.functional as F
+
+    from ..voxelize import voxelize
+
+    vc = cfg.vocab
+    protos = prototypes.to(gaussians.features.device).float()
+    cos = F.normalize(gaussians.features.float(), dim=-1) @ F.normalize(protos, dim=-1).T
     # one voxelisation gives both the density and the density-weighted mean cosines, i.e.
     # exactly gausstr.vocab.prompt_activations(gaussians, prototypes, vc, mode="cosine")
     density, act = voxelize(gaussians.means, gaussians.covariances, gaussians.opacities, cos,
@@ -409,9 +433,8 @@ def query_maps(model, batch, gaussians, prototypes, query_idx: list[int], cfg,
                             filter_opacity=vc.filter_opacity, filter_scale=vc.filter_scale)
     act = act[0]  # [X, Y, Z, K]
     occupied = (density[0] > vc.density_threshold).to(act.dtype)
-    p = torch.softmax(temperature * act, dim=-1)[..., query_idx] * occupied[..., None]
-    bev = p.amax(dim=2).permute(2, 0, 1)  # [Q, X, Y]
-    return img.permute(1, 0, 2, 3).clamp(0, 1).cpu(), bev.clamp(0, 1).cpu()
+    return (torch.softmax(temperature * act, dim=-1)[..., query_idx]
+            * occupied[..., None]).clamp(0, 1)
 
 
 def _index_extras(cfg, dim: int, prompts: list[str]):
@@ -461,8 +484,9 @@ def query_batch(model, batch, queries: Sequence[str], out_dir: str | Path, cfg, 
         names: the ``V`` camera names (placement and titles; None: the nuScenes order).
         temperature: softmax temperature on the cosine similarities.
     Returns:
-        the ``Q`` written PNG paths, in the order of ``queries``; each picture's colour scale
-        runs from 0 to its largest activation (the colour bar shows the values).
+        the ``Q`` written PNG paths, in the order of ``queries``; every picture's colour scale
+        is the fixed probability range 0-1, and a prompt whose largest activation (images and
+        bird's-eye) stays below :data:`QUERY_FOUND` is titled "not found".
     Raises:
         GausstrError: a query is not one of ``prompts``.
     """
@@ -487,8 +511,19 @@ def query_batch(model, batch, queries: Sequence[str], out_dir: str | Path, cfg, 
     out = Path(out_dir)
     vr = tuple(cfg.vocab.vol_range)
     return [draw.plot_activation(batch.images[0] if batch.images is not None else None, im, bev,
-                                 q, out / f"query_{_slug(q)}.png", names=names, vol_range=vr)
+                                 q, out / f"query_{_slug(q)}.png", names=names, vol_range=vr,
+                                 vmax=1.0, note=query_verdict(im, bev))
             for q, im, bev in zip(queries, img_maps, bev_maps)]
+
+
+def query_verdict(img_map, bev_map, threshold: float | None = None) -> str:
+    """``"found (max p = 0.93)"`` or ``"not found (max p = 2e-06 < 0.5)"`` of one prompt's
+    activation maps (``[V, H, W]`` and ``[X, Y]``, probabilities; threshold: default
+    :data:`QUERY_FOUND`)."""
+    th = QUERY_FOUND if threshold is None else threshold
+    top = max(float(torch.as_tensor(img_map).max()), float(torch.as_tensor(bev_map).max()))
+    return f"found (max p = {top:.2f})" if top >= th else \
+        f"not found (max p = {top:.2g} < {th:g})"
 
 
 def query(queries: Sequence[str] | str, out_dir: str | Path, *, checkpoint: str | Path,

@@ -1,0 +1,170 @@
+"""Does an open-vocabulary query land on the object? Hit rates on the synthetic world.
+
+For a prompt such as "traffic light", the *hit rate* of one frame is the share of its
+``top`` (100) most activated voxels whose centre lies within ``radius`` (1 m) of a box of the
+synthetic world carrying that prompt (the box list is regenerated from the dataset's seed, a
+deterministic function of ``(seed, scene index)``, :func:`gausstr.data.synth.world.generate_scene`).
+Voxels with activation ``<= 1e-6`` count as misses, so a model that never activates the prompt
+scores 0. *Chance* is the share of the ground-truth occupied voxels (camera mask) within the same
+radius: what picking occupied voxels at random would give.
+
+Methods compared: a GaussTR checkpoint (:func:`gausstr.viz.pictures.voxel_query_activations`)
+and the ``unproject`` lifting (each lifted voxel's mean per-pixel feature through the same
+temperature softmax over the prototypes, :func:`gausstr.lifting.pseudo_occupancy`).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .errors import GausstrError
+
+__all__ = ["prompt_boxes", "box_distance", "hit_rate", "query_hit_rates"]
+
+
+def box_distance(points: Tensor, centre: Tensor, half: Tensor, yaw: Tensor) -> Tensor:
+    """Euclidean distance (metres, 0 inside) from ``points [N, 3]`` to each of ``M`` yaw-oriented
+    boxes (``centre [M, 3]``, ``half [M, 3]`` half sizes, ``yaw [M]`` radians about z):
+    ``[N, M]``."""
+    d = points[:, None, :] - centre[None]
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    lx = c * d[..., 0] + s * d[..., 1]
+    ly = -s * d[..., 0] + c * d[..., 1]
+    q = torch.stack([lx, ly, d[..., 2]], -1).abs() - half[None]
+    return q.clamp(min=0).norm(dim=-1)
+
+
+def prompt_boxes(scene_name: str, ego2global, prompt: str, seed: int, frames: int):
+    """``(centre [M, 3], half [M, 3], yaw [M])`` float64 of the synthetic scene's boxes carrying
+    ``prompt``, in the frame's ego coordinates (``ego2global [4, 4]``). The scene index is read
+    from ``scene_name`` (``scene-<seed>-<index>``)."""
+    from .data.synth.world import PROMPT_INDEX, generate_scene
+
+    m = re.fullmatch(r"scene-(\d+)-(\d+)", scene_name)
+    if m is None:
+        raise GausstrError(f"'{scene_name}' is not a synthetic scene name (scene-<seed>-<index>)")
+    if prompt not in PROMPT_INDEX:
+        raise GausstrError(f"'{prompt}' is not a prompt of the synthetic world")
+    scene = generate_scene(seed, int(m.group(2)), frames)
+    sel = scene.prompt == PROMPT_INDEX[prompt]
+    E = np.asarray(ego2global, dtype=np.float64)
+    Ei = np.linalg.inv(E)
+    c = scene.centre[sel] @ Ei[:3, :3].T + Ei[:3, 3]
+    yaw = scene.yaw[sel] - math.atan2(E[1, 0], E[0, 0])
+    t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float64)  # noqa: E731
+    return t(c), t(scene.half[sel]), t(yaw)
+
+
+def _centres(flat: Tensor, vol_range, voxel_size: float, shape) -> Tensor:
+    X, Y, Z = shape
+    ijk = torch.stack([flat // (Y * Z), (flat // Z) % Y, flat % Z], -1).double()
+    return torch.tensor(vol_range[:3], dtype=torch.float64) + (ijk + 0.5) * voxel_size
+
+
+def hit_rate(activation: Tensor, boxes, vol_range, voxel_size: float, top: int = 100,
+             radius: float = 1.0) -> float:
+    """Share of the ``top`` most activated voxels of ``activation [X, Y, Z]`` (ties: lower flat
+    id first) within ``radius`` metres of one of ``boxes`` (:func:`prompt_boxes`); voxels with
+    activation ``<= 1e-6`` are misses."""
+    shape = tuple(activation.shape)
+    a = activation.reshape(-1).double().cpu()
+    # stable top-k: sort by (-activation, id)
+    order = torch.argsort(-a, stable=True)[:top]
+    ok = a[order] > 1e-6
+    if not ok.any() or boxes[0].numel() == 0:
+        return 0.0
+    d = box_distance(_centres(order[ok], vol_range, voxel_size, shape), *boxes)
+    return float((d.min(1).values <= radius).sum()) / top
+
+
+def _chance(occ: Tensor, mask: Tensor | None, boxes, vol_range, voxel_size, radius) -> float:
+    keep = occ != 17
+    if mask is not None:
+        keep &= mask
+    flat = keep.reshape(-1).nonzero().squeeze(1)
+    if flat.numel() == 0 or boxes[0].numel() == 0:
+        return 0.0
+    d = box_distance(_centres(flat, vol_range, voxel_size, tuple(occ.shape)), *boxes)
+    return float((d.min(1).values <= radius).float().mean())
+
+
+@torch.no_grad()
+def query_hit_rates(cfg, prompts: list[str], checkpoint=None, *, split: str | None = None,
+                    top: int = 100, radius: float = 1.0, frames_per_scene: int = 5,
+                    device: str = "cpu", temperature: float | None = None) -> dict:
+    """Mean hit rate per prompt over the frames of ``split`` (default ``cfg.data.val_split``).
+
+    Args:
+        cfg: the demo's config (``data.index``: a ``gausstr synth`` dataset with
+            ``prototypes_all.pt``; ``seed``: the dataset's seed).
+        prompts: the queried prompts (each among the dataset's prompts).
+        checkpoint: a GaussTR checkpoint, or None for the ``unproject`` lifting.
+        frames_per_scene: the dataset's frames per scene (the scene is regenerated with it).
+    Returns:
+        ``{prompt: {"hit": mean hit rate, "chance": mean chance, "frames": n}}`` (frames
+        without such an object in the grid are skipped).
+    """
+    from pathlib import Path
+
+    from .data.dataset import collate
+    from .data.loader import open_dataset
+    from .lifting import pseudo_occupancy
+    from .seeding import seed_everything
+    from .viz.pictures import QUERY_TEMPERATURE, _load_model, voxel_query_activations
+    from .vocab import load_prototypes
+    from .voxelize import grid_shape
+
+    T = QUERY_TEMPERATURE if temperature is None else temperature
+    split = split or cfg.data.val_split
+    protos, names = load_prototypes(Path(cfg.data.index) / "prototypes_all.pt")
+    names = [n.lower().strip() for n in names or []]
+    q_idx = [names.index(p.lower().strip()) for p in prompts]
+    vc = cfg.vocab
+    vr, vs = tuple(vc.vol_range), vc.voxel_size
+    shape = grid_shape(vr, vs)
+    model = None
+    if checkpoint is not None:
+        model, _, _, _ = _load_model(checkpoint, device, cfg)
+    ds = open_dataset(cfg, split, train=False)
+    acc = {p: {"hit": 0.0, "chance": 0.0, "frames": 0} for p in prompts}
+    for i in range(len(ds)):
+        item = ds[i]
+        batch = collate([item]).to(device)
+        if model is not None:
+            seed_everything(cfg.seed)
+            g = model.gaussians(batch)[-1]
+            act = voxel_query_activations(g, protos, q_idx, cfg, T).cpu()  # [X, Y, Z, Q]
+        else:
+            po = pseudo_occupancy(batch.depth[0], batch.cam2img[0], batch.cam2ego[0],
+                                  batch.img_aug_mat[0], batch.features[0].float(),
+                                  vol_range=vr, voxel_size=vs, shape=shape,
+                                  depth_max=cfg.model.depth_max, free_fractions=())
+            cos = F.normalize(po.features, dim=-1) @ F.normalize(protos.float(), dim=-1).T
+            p = torch.softmax(T * cos, dim=-1)[:, q_idx]
+            act = torch.zeros(math.prod(shape), len(q_idx))
+            act[po.occupied.cpu()] = p.cpu()
+            act = act.view(*shape, len(q_idx))
+        meta = item["meta"]
+        for k, prompt in enumerate(prompts):
+            boxes = prompt_boxes(meta["scene_name"], meta["ego2global"], prompt, cfg.seed,
+                                 frames_per_scene)
+            occ = item.get("occ")
+            if occ is None:
+                raise GausstrError("query hit rates need the ground truth (occ) of the split")
+            chance = _chance(occ, item.get("mask_camera"), boxes, vr, vs, radius)
+            if chance == 0.0:
+                continue  # no such object in this frame's grid
+            acc[prompt]["hit"] += hit_rate(act[..., k], boxes, vr, vs, top, radius)
+            acc[prompt]["chance"] += chance
+            acc[prompt]["frames"] += 1
+    for v in acc.values():
+        n = max(v["frames"], 1)
+        v["hit"] /= n
+        v["chance"] /= n
+    return acc

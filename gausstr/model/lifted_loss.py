@@ -106,6 +106,39 @@ def lifted_terms(density: Tensor, features: Tensor | None, target: PseudoOccupan
     return occ + free, feat
 
 
+class _OneThreadBack(torch.autograd.Function):
+    """Identity on the voxelizer's outputs; its backward (just before the voxelizer's) sets
+    torch to one thread, remembering the count for :class:`_ThreadsBack`."""
+
+    @staticmethod
+    def forward(ctx, *xs):
+        return tuple(x.view_as(x) if x is not None else None for x in xs)
+
+    @staticmethod
+    def backward(ctx, *grads):
+        _SAVED.append(torch.get_num_threads())
+        torch.set_num_threads(1)
+        return grads
+
+
+class _ThreadsBack(torch.autograd.Function):
+    """Identity on the voxelizer's inputs; its backward (just after the voxelizer's) restores
+    the thread count :class:`_OneThreadBack` saved."""
+
+    @staticmethod
+    def forward(ctx, *xs):
+        return tuple(x.view_as(x) if x is not None else None for x in xs)
+
+    @staticmethod
+    def backward(ctx, *grads):
+        if _SAVED:
+            torch.set_num_threads(_SAVED.pop())
+        return grads
+
+
+_SAVED: list[int] = []
+
+
 def lifted_losses(cfg, gaussians: Gaussians, targets: list[PseudoOccupancy],
                   features: Tensor | None, basis: Tensor | None, layer: int) -> dict[str, Tensor]:
     """``{"lift_occ_<layer>", "lift_feat_<layer>"}`` of one layer's Gaussians.
@@ -120,10 +153,18 @@ def lifted_losses(cfg, gaussians: Gaussians, targets: list[PseudoOccupancy],
     tc, vc = cfg.train, cfg.vocab
     feats = gaussians.features if features is None else features
     w_feat = tc.lifted_feat_weight
-    density, vfeat = voxelize(gaussians.means, gaussians.covariances, gaussians.opacities,
-                              feats.float() if w_feat > 0 else None,
-                              vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
-                              memory_cap_mb=vc.memory_cap_mb)
+    # one voxelizer worker in forward and backward: with several, its backward adds per-worker
+    # partial gradients split by thread scheduling (machine load): runs would not repeat exactly
+    ins = _ThreadsBack.apply(gaussians.means, gaussians.covariances, gaussians.opacities,
+                             feats.float() if w_feat > 0 else None)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        density, vfeat = voxelize(*ins, vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
+                                  memory_cap_mb=vc.memory_cap_mb)
+    finally:
+        torch.set_num_threads(threads)
+    density, vfeat = _OneThreadBack.apply(density, vfeat)
     occ, feat = [], []
     for b, tgt in enumerate(targets):
         o, f = lifted_terms(density[b], None if vfeat is None else vfeat[b], tgt, basis)

@@ -272,3 +272,30 @@ def test_dataset_links_scenes_and_the_model_trains_with_both_switches(tmp_path):
     torch.manual_seed(0)
     base = model0(collate([OccDataset(cfg0, "train", train=True)[0]]))
     assert set(base) == {"feat_0", "depth_0"}
+
+
+# ------------------------------------------------------------------ query hit rates
+
+
+def test_box_distance_and_hit_rate():
+    from gausstr.query_hits import box_distance, hit_rate
+
+    boxes = (torch.tensor([[10.0, 0.0, 1.0]], dtype=torch.float64),
+             torch.tensor([[1.0, 0.5, 0.5]], dtype=torch.float64),
+             torch.tensor([math.pi / 2], dtype=torch.float64))  # turned: 0.5 m along x, 1 m along y
+    pts = torch.tensor([[10.0, 0.0, 1.0], [10.0, 1.9, 1.0], [11.5, 0.0, 1.0]], dtype=torch.float64)
+    d = box_distance(pts, *boxes)[:, 0]
+    assert torch.allclose(d, torch.tensor([0.0, 0.9, 1.0], dtype=torch.float64))
+    act = torch.zeros(200, 200, 16)
+    act[125, 100, 5] = 0.9  # voxel centre (10.2, 0.2, 1.2): inside the box
+    act[150, 150, 5] = 0.8  # 20 m away
+    rate = hit_rate(act, boxes, (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), 0.4, top=4)
+    assert rate == 0.25  # 1 hit of the top 4; the 2 voxels at activation 0 are misses
+
+
+def test_query_verdict_reads_the_fixed_threshold():
+    from gausstr.viz.pictures import QUERY_FOUND, query_verdict
+
+    assert QUERY_FOUND == 0.5
+    assert query_verdict(torch.full((6, 4, 4), 1e-6), torch.zeros(5, 5)).startswith("not found")
+    assert query_verdict(torch.zeros(6, 4, 4), torch.full((5, 5), 0.7)) == "found (max p = 0.70)"

@@ -168,6 +168,7 @@ class TrainConfig:
     # lifted pseudo-occupancy of the frame's own depth + features (no ground truth); 0: off
     lifted_loss_weight: float = 0.0
     lifted_feat_weight: float = 1.0  # its feature (cosine) term, relative to its density term
+    lifted_free_weight: float = 1.0  # its free-space part, relative to its occupied part
     lifted_adjacent: bool = False  # accumulate the pseudo-occupancy over data.adjacent frames
     lifted_stride: int = 1  # pixel stride of the lifted occupied voxels (free space: 2x)
     # temporal rendering: each frame's Gaussians rendered into the data.adjacent frames'

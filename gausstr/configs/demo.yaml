@@ -40,5 +40,10 @@ train:
   amp: false
   log_interval: 5
   checkpoint_interval: 100
+  # beyond the paper (README "Beyond the paper"): off here too. In a 40-step fine-tune of this
+  # preset (train split) neither the 3D loss (lifted_loss_weight 2.0) nor temporal rendering
+  # (temporal_weight 0.5, data.adjacent [-1, 1] + data.adjacent_maps) improved IoU / mIoU15.
+  lifted_loss_weight: 0.0
+  temporal_weight: 0.0
 eval:
   mask: camera

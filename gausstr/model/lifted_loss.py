@@ -9,14 +9,15 @@ the same lifting as the ``unproject`` baseline; optionally accumulated over the
 With ``p = 1 - exp(-density)`` the voxel's occupancy probability (density = sum of
 ``o * exp(-0.5 * d^T Sigma^-1 d)`` over the Gaussians), per frame::
 
-    density term = mean over lifted voxels of (1 - p) + mean over free voxels of p
+    density term = mean over lifted voxels of (1 - p) + w_free * mean over free voxels of p
     feature term = mean over lifted voxels with density > 1e-6 of 1 - cos(f_vox, f_lift)
 
 ``f_vox``: the voxel's density-weighted mean Gaussian feature, ``f_lift``: the mean per-pixel
 VFM feature of the pixels landing in it, both projected on the layer's PCA basis (as the
 rendered feature loss). Free voxels are those crossed by a pixel's ray in front of its
-surface. The loss is ``lifted_loss_weight * (density + lifted_feat_weight * feature)``, the
-mean over the batch's frames; it is returned as ``lift_occ_i`` and ``lift_feat_i``.
+surface; ``w_free = train.lifted_free_weight``. The loss is
+``lifted_loss_weight * (density + lifted_feat_weight * feature)``, the mean over the batch's
+frames; it is returned as ``lift_occ_i`` and ``lift_feat_i``.
 """
 
 from __future__ import annotations
@@ -78,7 +79,7 @@ def lifted_targets(cfg, batch) -> list[PseudoOccupancy]:
 
 
 def lifted_terms(density: Tensor, features: Tensor | None, target: PseudoOccupancy,
-                 basis: Tensor | None = None) -> tuple[Tensor, Tensor]:
+                 basis: Tensor | None = None, free_weight: float = 1.0) -> tuple[Tensor, Tensor]:
     """The density and feature terms of one frame (see the module docstring).
 
     Args:
@@ -86,6 +87,7 @@ def lifted_terms(density: Tensor, features: Tensor | None, target: PseudoOccupan
         features: ``[X, Y, Z, q]`` their voxelised features (projected), or None.
         target: the frame's :class:`PseudoOccupancy` (features ``[K, C]``).
         basis: ``[C, q]`` projection of the target features (None: used as they are).
+        free_weight: weight of the free-voxel part of the density term.
     Returns:
         ``(density term, feature term)`` scalars (the feature term is 0 without features).
     """
@@ -103,7 +105,7 @@ def lifted_terms(density: Tensor, features: Tensor | None, target: PseudoOccupan
         if has.any():
             cos = F.cosine_similarity(fv[has], ft[has], dim=-1, eps=1e-8)
             feat = (1 - cos).mean()
-    return occ + free, feat
+    return occ + free_weight * free, feat
 
 
 class _OneThreadBack(torch.autograd.Function):
@@ -167,7 +169,8 @@ def lifted_losses(cfg, gaussians: Gaussians, targets: list[PseudoOccupancy],
     density, vfeat = _OneThreadBack.apply(density, vfeat)
     occ, feat = [], []
     for b, tgt in enumerate(targets):
-        o, f = lifted_terms(density[b], None if vfeat is None else vfeat[b], tgt, basis)
+        o, f = lifted_terms(density[b], None if vfeat is None else vfeat[b], tgt, basis,
+                            tc.lifted_free_weight)
         occ.append(o)
         feat.append(f)
     w = tc.lifted_loss_weight

@@ -525,9 +525,13 @@ class _RunLog:
                       file=sys.stderr)
         from tqdm import tqdm
 
+        # not a terminal (a log file, a pipe): plain lines at every logged step, no tqdm bar
+        self.plain = bool(progress and is_main and not sys.stderr.isatty())
         self.bar = tqdm(total=total, initial=start, desc=f"train {cfg.name}", unit="it",
-                        disable=not (progress and is_main), dynamic_ncols=True, file=sys.stderr)
+                        disable=not (progress and is_main) or self.plain, dynamic_ncols=True,
+                        file=sys.stderr)
         self.t_last, self.steps_since = time.perf_counter(), 0
+        self.name, self.total, self.start, self.t0 = cfg.name, total, start, self.t_last
 
     def warn(self, message: str) -> None:
         """A warning of the run on the console (rank 0's stderr, above the progress bar)."""
@@ -555,6 +559,11 @@ class _RunLog:
                "it_s": self.steps_since / max(now - self.t_last, 1e-9), "time": time.time(),
                **(extra or {})}
         self.t_last, self.steps_since = now, 0
+        if self.plain:
+            per = (now - self.t0) / max(step - self.start, 1)
+            print(f"train {self.name}: step {step}/{self.total}, loss {rec['loss']:.4f}, "
+                  f"lr {lr:.2e}, {per:.2f} s/step, ~{per * (self.total - step):.0f} s left",
+                  file=sys.stderr, flush=True)
         if self.jsonl is not None:
             self.jsonl.write(rec)
         if self.tb is not None:

@@ -96,8 +96,13 @@ def synthetic_batch(cfg: Config, batch_size: int = 1, num_views: int = 6, image_
     code = torch.where(ground[..., None], code, torch.zeros_like(code))
     code = torch.cat([code, (~ground).double()[..., None] * 2.0], -1)  # [B, V, HW, 9]
     mix = torch.randn(9, C, generator=g, dtype=torch.float64)
-    full = (code @ mix).float().reshape(batch_size * num_views, H, W, C).permute(0, 3, 1, 2)
-    feats = torch.nn.functional.avg_pool2d(full, p).reshape(batch_size, num_views, C, H // p, W // p)
+    # the patch average of a linear map of the code is the linear map of the code's patch
+    # average: pool the 9 code channels, then mix them up to C at the feature map's size (the
+    # full-resolution C-wide map would be 12.5 GB for FeatUp's 6 x 432 x 768 x 512 in float64)
+    code_px = code.reshape(batch_size * num_views, H, W, 9).permute(0, 3, 1, 2)
+    pooled = torch.nn.functional.avg_pool2d(code_px, p).permute(0, 2, 3, 1)  # [BV, h, w, 9]
+    feats = (pooled @ mix).float().permute(0, 3, 1, 2).reshape(batch_size, num_views, C,
+                                                                H // p, W // p)
     want_images = images if images is not None else m.feature_source == "dinov2"
     want_seg = seg if seg is not None else m.seg_classes > 0
     imgs = torch.rand(batch_size, num_views, 3, H, W, generator=g) if want_images else None

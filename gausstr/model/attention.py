@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["multi_scale_deformable_attention", "MSDeformAttn"]
+__all__ = ["multi_scale_deformable_attention", "msda_channel_first", "MSDeformAttn"]
 
 
 def multi_scale_deformable_attention(value: Tensor, spatial_shapes: Sequence[tuple[int, int]],
@@ -38,23 +38,40 @@ def multi_scale_deformable_attention(value: Tensor, spatial_shapes: Sequence[tup
         ``[B, Q, heads * D]``: per head, the weighted sum of the sampled values (heads major).
     """
     B, S, H, D = value.shape
-    _, Q, _, L, P, _ = sampling_locations.shape
+    return msda_channel_first(value.permute(0, 2, 3, 1).reshape(B * H, D, S), spatial_shapes,
+                              sampling_locations, attention_weights)
+
+
+def msda_channel_first(value: Tensor, spatial_shapes: Sequence[tuple[int, int]],
+                       sampling_locations: Tensor, attention_weights: Tensor) -> Tensor:
+    """:func:`multi_scale_deformable_attention` on a channel-first value ``[B * heads, D, S]``
+    (batch major, heads minor; any strides with a unit step along ``S`` rows are fine): each
+    level is then a view ``[B * heads, D, h, w]`` that ``grid_sample`` reads in place, where
+    the ``[B, S, heads, D]`` layout needs a transposed copy of the whole value per call.
+    Same arguments otherwise; returns ``[B, Q, heads * D]``."""
+    BH, D, S = value.shape
+    B, Q, H, L, P, _ = sampling_locations.shape
+    if BH != B * H:
+        raise ValueError(f"value has {BH} (batch x head) rows, the sampling locations "
+                         f"{B} x {H}")
     shapes = [(int(h), int(w)) for h, w in spatial_shapes]
     if len(shapes) != L:
         raise ValueError(f"{len(shapes)} spatial shapes for {L} levels of sampling locations")
     if sum(h * w for h, w in shapes) != S:
         raise ValueError(f"value has {S} cells but the spatial shapes {shapes} make "
                          f"{sum(h * w for h, w in shapes)}")
-    values = value.split([h * w for h, w in shapes], dim=1)
-    grids = 2 * sampling_locations - 1
-    sampled = []
+    # [B, Q, H, L, P, *] -> [L, B * H, Q, P, *]: one small copy, then a plain view per level
+    grids = (2 * sampling_locations - 1).permute(3, 0, 2, 1, 4, 5).reshape(L, BH, Q, P, 2)
+    weights = attention_weights.permute(3, 0, 2, 1, 4).reshape(L, BH, 1, Q, P)
+    out = None
+    start = 0
     for lvl, (h, w) in enumerate(shapes):
-        v = values[lvl].flatten(2).transpose(1, 2).reshape(B * H, D, h, w)
-        g = grids[:, :, :, lvl].transpose(1, 2).flatten(0, 1)  # [B*H, Q, P, 2]
-        sampled.append(F.grid_sample(v, g, mode="bilinear", padding_mode="zeros",
-                                     align_corners=False))  # [B*H, D, Q, P]
-    weights = attention_weights.transpose(1, 2).reshape(B * H, 1, Q, L * P)
-    out = (torch.stack(sampled, dim=-2).flatten(-2) * weights).sum(-1)  # [B*H, D, Q]
+        v = value[:, :, start:start + h * w].unflatten(2, (h, w))
+        start += h * w
+        sampled = F.grid_sample(v, grids[lvl], mode="bilinear", padding_mode="zeros",
+                                align_corners=False)  # [B*H, D, Q, P]
+        term = (sampled * weights[lvl]).sum(-1)  # [B*H, D, Q]
+        out = term if out is None else out + term
     return out.view(B, H * D, Q).transpose(1, 2).contiguous()
 
 
@@ -126,7 +143,7 @@ class MSDeformAttn(nn.Module):
             query = query + query_pos
         B, Q, _ = query.shape
         H, L, P = self.num_heads, self.num_levels, self.num_points
-        v = self.value_proj(value).view(B, value.shape[1], H, -1)
+        v = self.project_value(value)  # [B, E, S]
         offsets = self.sampling_offsets(query).view(B, Q, H, L, P, 2)
         weights = self.attention_weights(query).view(B, Q, H, L * P).softmax(-1)
         weights = weights.view(B, Q, H, L, P)
@@ -135,5 +152,13 @@ class MSDeformAttn(nn.Module):
         normalizer = shapes.flip(-1)  # (w, h) per level
         loc = reference_points[:, :, None, None, None, :] + \
             offsets / normalizer[None, None, None, :, None, :]
-        out = multi_scale_deformable_attention(v, spatial_shapes, loc.to(v.dtype), weights.to(v.dtype))
+        out = msda_channel_first(v.view(B * H, -1, v.shape[-1]), spatial_shapes, loc.to(v.dtype),
+                                 weights.to(v.dtype))
         return identity + self.dropout(self.output_proj(out))
+
+    def project_value(self, value: Tensor) -> Tensor:
+        """``value_proj`` of ``value [B, S, value_dim]`` written channel-first ``[B, E, S]``:
+        one batched matmul ``W @ value^T`` (the transposed operand costs no copy) with the bias
+        added in the same call."""
+        w, b = self.value_proj.weight, self.value_proj.bias
+        return torch.baddbmm(b[None, :, None], w.expand(value.shape[0], -1, -1), value.mT)

@@ -155,21 +155,24 @@ class GaussTR(nn.Module):
 
     # ------------------------------------------------------------------ network
 
-    def _decode(self, batch: Batch, feats: Tensor, ref_points: Tensor | None) -> list[Gaussians]:
+    def _decode(self, batch: Batch, feats: Tensor, ref_points: Tensor | None,
+                last_only: bool = False) -> list[Gaussians]:
         B, V = batch.batch_size, batch.num_views
         if batch.depth is None:
             raise GausstrError("GaussTR needs depth maps in the batch (batch.depth is None)")
         levels = self.neck(feats)
         shapes = [tuple(x.shape[-2:]) for x in levels]
-        value = torch.cat([x.flatten(2) for x in levels], dim=2).transpose(1, 2)
+        # [B*V, S, C]: the levels are channels-last, so each NHWC view flattens in place
+        value = torch.cat([x.permute(0, 2, 3, 1).flatten(1, 2) for x in levels], dim=1)
         query = self.query_embeds.weight[None].expand(B * V, -1, -1)
         ref = self._ref_points(batch, ref_points, feats.device)
         hidden, refined, deltas = self.decoder(query, value, ref, shapes,
                                                [h.regress_head for h in self.gauss_heads], V)
         out = []
         image_size = batch.image_size
+        layers = list(zip(self.gauss_heads, hidden, refined, deltas))
         with _no_autocast(feats.device):
-            for head, hd, rf, dl in zip(self.gauss_heads, hidden, refined, deltas):
+            for head, hd, rf, dl in layers[-1:] if last_only else layers:
                 Q = hd.shape[1]
                 g, _ = head(hd.float().view(B, V, Q, -1), rf.float().view(B, V, Q, 2),
                             dl.float().view(B, V, Q, 3), batch.depth, batch.cam2img,
@@ -177,9 +180,11 @@ class GaussTR(nn.Module):
                 out.append(g)
         return out
 
-    def gaussians(self, batch: Batch, ref_points: Tensor | None = None) -> list[Gaussians]:
-        """One :class:`Gaussians` per decoder layer (``[B, V*Q, ...]``, float32, ego frame)."""
-        return self._decode(batch, self.extract_features(batch), ref_points)
+    def gaussians(self, batch: Batch, ref_points: Tensor | None = None,
+                  last_only: bool = False) -> list[Gaussians]:
+        """One :class:`Gaussians` per decoder layer (``[B, V*Q, ...]``, float32, ego frame);
+        ``last_only``: only the last layer's (a one-element list; inference uses no other)."""
+        return self._decode(batch, self.extract_features(batch), ref_points, last_only)
 
     def render(self, batch: Batch, gaussians: Gaussians, features: Tensor | None = None):
         """Splat ``gaussians`` into the batch's views at the input size.
@@ -259,7 +264,7 @@ class GaussTR(nn.Module):
         """
         from .. import vocab as vocab_mod
 
-        g = self.gaussians(batch, ref_points)[-1]
+        g = self.gaussians(batch, ref_points, last_only=True)[-1]
         self._check_prototypes(prototypes)
         labels, density = vocab_mod.predict_occupancy(g, prototypes.to(g.features), vocab,
                                                       self.cfg.vocab, prompts=prompts)
@@ -272,7 +277,7 @@ class GaussTR(nn.Module):
         (:func:`gausstr.vocab.prompt_activations`; ``kwargs`` e.g. ``prompts``, ``mode``)."""
         from .. import vocab as vocab_mod
 
-        g = self.gaussians(batch, ref_points)[-1]
+        g = self.gaussians(batch, ref_points, last_only=True)[-1]
         self._check_prototypes(prototypes)
         return vocab_mod.prompt_activations(g, prototypes.to(g.features), self.cfg.vocab,
                                             **kwargs)

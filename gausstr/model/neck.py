@@ -7,9 +7,44 @@ Parameter names and shapes follow the authors' model (``scale_convs``, ``lateral
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["LayerNorm2d", "ConvNorm", "SimpleFPN"]
+__all__ = ["LayerNorm2d", "ConvNorm", "SimpleFPN", "channel_norm", "pointwise", "deconv2x2"]
+
+
+# The neck runs channels-last: every map is an NCHW tensor with NHWC memory, so the channel
+# LayerNorm is ``F.layer_norm`` on the (contiguous) NHWC view, a 1 x 1 convolution is one matmul
+# over the pixels and a 2 x 2 / stride-2 transposed convolution is one matmul followed by the
+# pixel shuffle; the 3 x 3 convolutions go to oneDNN / cuDNN in channels-last. Measured on a
+# 2-core CPU (FeatUp, 6 views): the hand-written channel-first LayerNorm2d took 1.25 s on the
+# largest map, F.layer_norm 0.23 s; the 1 x 1 convolutions and the transposed ones ran at ~40 %
+# of the matmul rate through the convolution routines.
+
+
+def channel_norm(x: Tensor, weight: Tensor | None, bias: Tensor | None, eps: float) -> Tensor:
+    """LayerNorm over dim 1 of ``x [N, C, H, W]`` (biased variance): ``F.layer_norm`` on the
+    NHWC view; the result is channels-last (copied to it when ``x`` is not)."""
+    y = F.layer_norm(x.permute(0, 2, 3, 1), (x.shape[1],), weight, bias, eps)
+    return y.permute(0, 3, 1, 2)
+
+
+def pointwise(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+    """1 x 1 convolution of ``x [N, C, H, W]`` with ``weight [C', C, 1, 1]`` as one matmul on
+    the NHWC view; channels-last result."""
+    return F.linear(x.permute(0, 2, 3, 1), weight.flatten(1), bias).permute(0, 3, 1, 2)
+
+
+def deconv2x2(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+    """``ConvTranspose2d(C, C', 2, stride=2)`` of ``x [N, C, h, w]`` (``weight [C, C', 2, 2]``):
+    ``out[:, :, 2i + a, 2j + b] = bias + W[:, :, a, b]^T x[:, :, i, j]``, the four taps as one
+    matmul on the NHWC view, then the pixel shuffle; channels-last ``[N, C', 2h, 2w]``."""
+    N, _, h, w = x.shape
+    cout = weight.shape[1]
+    wt = weight.permute(2, 3, 1, 0).reshape(4 * cout, -1)  # rows (a, b, c')
+    y = F.linear(x.permute(0, 2, 3, 1), wt, None if bias is None else bias.repeat(4))
+    y = y.view(N, h, w, 2, 2, cout).transpose(2, 3).reshape(N, 2 * h, 2 * w, cout)
+    return y.permute(0, 3, 1, 2)
 
 
 class LayerNorm2d(nn.Module):
@@ -28,10 +63,8 @@ class LayerNorm2d(nn.Module):
         self.eps = eps
 
     def forward(self, x: Tensor) -> Tensor:
-        u = x.mean(1, keepdim=True)
-        s = (x - u).pow(2).mean(1, keepdim=True)
-        x = (x - u) / (s + self.eps).sqrt()
-        return self.weight[:, None, None] * x + self.bias[:, None, None]
+        """``[N, C, H, W]`` -> the same shape, channels-last memory (:func:`channel_norm`)."""
+        return channel_norm(x, self.weight, self.bias, self.eps)
 
 
 class ConvNorm(nn.Module):
@@ -43,7 +76,11 @@ class ConvNorm(nn.Module):
         self.norm_layer = LayerNorm2d(cout, eps)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.norm_layer(self.conv(x))
+        n = self.norm_layer
+        if self.conv.kernel_size == (1, 1):  # matmul + norm on the NHWC view
+            y = F.linear(x.permute(0, 2, 3, 1), self.conv.weight.flatten(1))
+            return F.layer_norm(y, (y.shape[-1],), n.weight, n.bias, n.eps).permute(0, 3, 1, 2)
+        return n(self.conv(x.contiguous(memory_format=torch.channels_last)))
 
 
 class SimpleFPN(nn.Module):
@@ -79,6 +116,11 @@ class SimpleFPN(nn.Module):
 
     def forward(self, x: Tensor) -> list[Tensor]:
         """``x [N, C, h, w]`` -> 4 maps ``[N, out, 4h, 4w]``, ``[N, out, 2h, 2w]``,
-        ``[N, out, h, w]``, ``[N, out, h // 2, w // 2]``."""
-        return [fpn(lat(scale(x))) for scale, lat, fpn in
-                zip(self.scale_convs, self.lateral_convs, self.fpn_convs)]
+        ``[N, out, h, w]``, ``[N, out, h // 2, w // 2]``, each channels-last in memory (NHWC:
+        ``level.permute(0, 2, 3, 1)`` is contiguous)."""
+        x = x.contiguous(memory_format=torch.channels_last)
+        up4, up2 = self.scale_convs[0], self.scale_convs[1]
+        y = deconv2x2(x, up4[0].weight, up4[0].bias)
+        y = deconv2x2(up4[2](up4[1](y)), up4[3].weight, up4[3].bias)
+        scaled = [y, deconv2x2(x, up2.weight, up2.bias), x, self.scale_convs[3](x)]
+        return [fpn(lat(s)) for s, lat, fpn in zip(scaled, self.lateral_convs, self.fpn_convs)]

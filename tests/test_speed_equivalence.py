@@ -1,0 +1,310 @@
+"""The fast forward is the model it replaced: each rewritten stage against the straightforward
+formulation it stands for (the code before the speed work, kept here as the reference).
+
+Float64 pins the arithmetic (the same function up to rounding, ~1e-12); float32 pins what the
+user sees (every float stage within 1e-5 relative of the float64 reference, the occupancy labels
+equal on >= 99.99 % of the voxels). No timing here: speed is `gausstr bench model`'s job.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+import gausstr
+from gausstr.bench.model import synthetic_batch
+from gausstr.model import build_model
+from gausstr.model.attention import MSDeformAttn, msda_channel_first
+from gausstr.model.neck import LayerNorm2d, SimpleFPN, channel_norm, deconv2x2, pointwise
+
+TINY = ["model.feature_dim=32", "model.neck_channels=16", "model.embed_dim=16",
+        "model.num_heads=4", "model.ffn_dim=32", "model.pca_dim=8", "model.num_queries=24",
+        "data.image_size=[32,64]", "model.patch_size=8"]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+# ----------------------------------------------------------------- the reference formulation
+
+
+def ref_layernorm2d(x, norm: LayerNorm2d):
+    u = x.mean(1, keepdim=True)
+    s = (x - u).pow(2).mean(1, keepdim=True)
+    x = (x - u) / (s + norm.eps).sqrt()
+    return norm.weight[:, None, None] * x + norm.bias[:, None, None]
+
+
+def ref_neck(fpn: SimpleFPN, x):
+    """The neck as convolutions on channel-first maps with the hand-written LayerNorm2d."""
+    up4, up2 = fpn.scale_convs[0], fpn.scale_convs[1]
+    y = F.conv_transpose2d(x, up4[0].weight, up4[0].bias, stride=2)
+    y = F.gelu(ref_layernorm2d(y, up4[1]))
+    y = F.conv_transpose2d(y, up4[3].weight, up4[3].bias, stride=2)
+    scaled = [y, F.conv_transpose2d(x, up2.weight, up2.bias, stride=2), x, F.max_pool2d(x, 2, 2)]
+    out = []
+    for s, lat, fp in zip(scaled, fpn.lateral_convs, fpn.fpn_convs):
+        s = ref_layernorm2d(F.conv2d(s, lat.conv.weight), lat.norm_layer)
+        out.append(ref_layernorm2d(F.conv2d(s, fp.conv.weight, padding=1), fp.norm_layer))
+    return out
+
+
+def ref_msda(value, shapes, loc, weights):
+    """Value ``[B, S, H, D]`` split per level and transposed to ``[B*H, D, h, w]``."""
+    B, S, H, D = value.shape
+    _, Q, _, L, P, _ = loc.shape
+    values = value.split([h * w for h, w in shapes], dim=1)
+    grids = 2 * loc - 1
+    sampled = []
+    for lvl, (h, w) in enumerate(shapes):
+        v = values[lvl].flatten(2).transpose(1, 2).reshape(B * H, D, h, w)
+        g = grids[:, :, :, lvl].transpose(1, 2).flatten(0, 1)
+        sampled.append(F.grid_sample(v, g, mode="bilinear", padding_mode="zeros",
+                                     align_corners=False))
+    wts = weights.transpose(1, 2).reshape(B * H, 1, Q, L * P)
+    out = (torch.stack(sampled, dim=-2).flatten(-2) * wts).sum(-1)
+    return out.view(B, H * D, Q).transpose(1, 2)
+
+
+def ref_msdeformattn(attn: MSDeformAttn, query, value, reference_points, shapes, query_pos=None):
+    identity = query
+    if query_pos is not None:
+        query = query + query_pos
+    B, Q, _ = query.shape
+    H, L, P = attn.num_heads, attn.num_levels, attn.num_points
+    v = attn.value_proj(value).view(B, value.shape[1], H, -1)
+    offsets = attn.sampling_offsets(query).view(B, Q, H, L, P, 2)
+    weights = attn.attention_weights(query).view(B, Q, H, L * P).softmax(-1).view(B, Q, H, L, P)
+    norm = torch.tensor([[w, h] for h, w in shapes], dtype=offsets.dtype)
+    loc = reference_points[:, :, None, None, None, :] + offsets / norm[None, None, None, :, None]
+    return identity + attn.dropout(attn.output_proj(ref_msda(v, shapes, loc, weights)))
+
+
+class _Reference:
+    """Swap the neck's and the deformable attention's forward for the reference ones."""
+
+    def __init__(self, monkeypatch):
+        self.mp = monkeypatch
+
+    def __enter__(self):
+        self.mp.setattr(SimpleFPN, "forward", ref_neck)
+        self.mp.setattr(MSDeformAttn, "forward", ref_msdeformattn)
+        return self
+
+    def __exit__(self, *exc):
+        self.mp.undo()
+
+
+def _rel(a, b):
+    a, b = a.detach().double(), b.detach().double()
+    return float((a - b).abs().max() / b.abs().max().clamp_min(1e-30))
+
+
+def _randomise_norms(module, seed=0):
+    """Non-trivial norm affines (the init's ones / zeros would hide a transposed weight)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in module.modules():
+            if isinstance(m, (LayerNorm2d, torch.nn.LayerNorm)):
+                m.weight.copy_(0.5 + torch.rand(m.weight.shape, generator=g))
+                m.bias.copy_(torch.randn(m.bias.shape, generator=g) * 0.1)
+
+
+# ----------------------------------------------------------------- the pieces
+
+
+def test_channels_last_pieces_are_the_convolutions_they_replace():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 12, 5, 7, generator=g, dtype=torch.float64)
+    w1 = torch.randn(8, 12, 1, 1, generator=g, dtype=torch.float64)
+    wt = torch.randn(12, 6, 2, 2, generator=g, dtype=torch.float64)
+    bt = torch.randn(6, generator=g, dtype=torch.float64)
+    nw, nb = torch.rand(12, generator=g, dtype=torch.float64), torch.randn(12, generator=g,
+                                                                           dtype=torch.float64)
+    assert torch.allclose(pointwise(x, w1), F.conv2d(x, w1), rtol=0, atol=1e-12)
+    up = deconv2x2(x, wt, bt)
+    assert up.shape == (2, 6, 10, 14)
+    assert torch.allclose(up, F.conv_transpose2d(x, wt, bt, stride=2), rtol=0, atol=1e-12)
+    norm = LayerNorm2d(12, 1e-5).double()
+    with torch.no_grad():
+        norm.weight.copy_(nw)
+        norm.bias.copy_(nb)
+    ref = ref_layernorm2d(x, norm)
+    for inp in (x, x.contiguous(memory_format=torch.channels_last)):
+        out = channel_norm(inp, nw, nb, 1e-5)
+        assert torch.allclose(out, ref, rtol=0, atol=1e-12)
+        assert out.is_contiguous(memory_format=torch.channels_last)
+        assert torch.allclose(norm(inp), ref, rtol=0, atol=1e-12)
+
+
+def test_neck_matches_the_convolution_reference_and_its_gradients():
+    torch.manual_seed(0)
+    fpn = SimpleFPN(32, 16).double()
+    _randomise_norms(fpn)
+    x = torch.randn(2, 32, 6, 10, dtype=torch.float64, requires_grad=True)
+    out = fpn(x)
+    ref = ref_neck(fpn, x)
+    for o, r in zip(out, ref):
+        assert o.shape == r.shape
+        assert o.is_contiguous(memory_format=torch.channels_last)
+        assert _rel(o, r) < 1e-12
+    # gradients to the input and every parameter
+    cot = [torch.randn_like(r) for r in ref]
+    params = [x] + list(fpn.parameters())
+    g_new = torch.autograd.grad(sum((o * c).sum() for o, c in zip(out, cot)), params)
+    g_ref = torch.autograd.grad(sum((r * c).sum() for r, c in zip(ref, cot)), params)
+    for a, b in zip(g_new, g_ref):
+        assert _rel(a, b) < 1e-10
+    # float32 stays within 1e-5 of the float64 reference
+    fpn32 = SimpleFPN(32, 16)
+    fpn32.load_state_dict({k: v.float() for k, v in fpn.state_dict().items()})
+    with torch.no_grad():
+        for o, r in zip(fpn32(x.detach().float()), ref):
+            assert _rel(o, r) < 1e-5
+
+
+def test_channel_first_deformable_attention_matches_the_reference():
+    torch.manual_seed(0)
+    shapes = [(6, 9), (3, 5), (2, 2), (1, 3)]
+    attn = MSDeformAttn(embed_dim=16, num_heads=4, num_levels=4, num_points=3,
+                        value_dim=12, dropout=0.0).double()
+    with torch.no_grad():  # non-trivial offsets / weights (the init zeroes their weights)
+        attn.sampling_offsets.weight.normal_(0, 0.3)
+        attn.attention_weights.weight.normal_(0, 0.3)
+        attn.value_proj.bias.normal_(0, 0.3)
+    S = sum(h * w for h, w in shapes)
+    q = torch.randn(2, 7, 16, dtype=torch.float64, requires_grad=True)
+    pos = torch.randn(2, 7, 16, dtype=torch.float64)
+    v = torch.randn(2, S, 12, dtype=torch.float64, requires_grad=True)
+    ref_pts = torch.rand(2, 7, 2, dtype=torch.float64) * 1.2 - 0.1  # some samples off the map
+    out = attn(q, v, ref_pts, shapes, query_pos=pos)
+    ref = ref_msdeformattn(attn, q, v, ref_pts, shapes, query_pos=pos)
+    assert _rel(out, ref) < 1e-12
+    params = [q, v] + list(attn.parameters())
+    cot = torch.randn_like(ref)
+    for a, b in zip(torch.autograd.grad((out * cot).sum(), params),
+                    torch.autograd.grad((ref * cot).sum(), params)):
+        assert _rel(a, b) < 1e-10
+    # the core on a strided channel-first view (a column slice of a wider projection)
+    vv = torch.randn(2, 4 * 5, S + 3, dtype=torch.float64)[:, :, 2:S + 2]
+    loc = torch.rand(2, 7, 4, 4, 3, 2, dtype=torch.float64)
+    w = torch.rand(2, 7, 4, 4, 3, dtype=torch.float64)
+    core = msda_channel_first(vv.view(2, 4, 5, S).flatten(0, 1), shapes, loc, w)
+    assert not vv.is_contiguous()
+    expect = ref_msda(vv.view(2, 4, 5, S).permute(0, 3, 1, 2), shapes, loc, w)
+    assert _rel(core, expect) < 1e-12
+
+
+def test_decoder_matches_the_reference_and_its_gradients(monkeypatch):
+    from gausstr.model.decoder import GaussTRDecoder
+
+    torch.manual_seed(0)
+    shapes = [(8, 12), (4, 6), (2, 3), (1, 1)]
+    S = sum(h * w for h, w in shapes)
+    dec = GaussTRDecoder(num_layers=2, embed_dim=16, num_heads=4, num_points=3, ffn_dim=32,
+                         dropout=0.0, value_dim=12).double()
+    _randomise_norms(dec)
+    with torch.no_grad():
+        for m in dec.modules():
+            if isinstance(m, MSDeformAttn):
+                m.sampling_offsets.weight.normal_(0, 0.3)
+                m.attention_weights.weight.normal_(0, 0.3)
+    regs = torch.nn.ModuleList(torch.nn.Linear(16, 3) for _ in range(2)).double()
+    q = torch.randn(3, 10, 16, dtype=torch.float64, requires_grad=True)
+    v = torch.randn(3, S, 12, dtype=torch.float64, requires_grad=True)
+    pts = torch.rand(3, 10, 2, dtype=torch.float64)
+
+    def run():
+        hidden, refined, deltas = dec(q, v, pts, shapes, regs, num_views=3)
+        loss = sum((h * (i + 1)).sum() for i, h in enumerate(hidden)) + \
+            sum(d.pow(2).sum() for d in deltas)
+        params = [q, v] + list(dec.parameters()) + list(regs.parameters())
+        return hidden + refined, torch.autograd.grad(loss, params)
+
+    out, grads = run()
+    with _Reference(monkeypatch):
+        out_ref, grads_ref = run()
+    for a, b in zip(out, out_ref):
+        assert _rel(a, b) < 1e-12
+    for a, b in zip(grads, grads_ref):
+        assert _rel(a, b) < 1e-10
+
+
+# ----------------------------------------------------------------- the whole model
+
+
+def _model_and_batch(extra=()):
+    cfg = gausstr.load_config("demo", TINY + list(extra))
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    _randomise_norms(model)
+    batch = synthetic_batch(cfg, batch_size=1, num_views=3, seed=3)
+    g = torch.Generator().manual_seed(5)
+    ref = torch.rand(1, 3, cfg.model.num_queries, 2, generator=g)
+    return cfg, model, batch, ref
+
+
+def _gaussian_fields(g):
+    return {k: getattr(g, k) for k in ("means", "scales", "covariances", "opacities",
+                                       "features")}
+
+
+def test_predict_equals_the_reference_forward(monkeypatch):
+    """float32, as the model runs: the Gaussians within 1e-5 (relative to each field's
+    largest value), the labels on >= 99.99 % of the voxels."""
+    from gausstr.vocab import Vocabulary
+
+    cfg, model, batch, ref = _model_and_batch()
+    protos = torch.randn(len(Vocabulary.default().prompts), cfg.model.feature_dim,
+                         generator=torch.Generator().manual_seed(7))
+    with torch.no_grad():
+        fast = model.predict(batch, protos, ref_points=ref)
+        with _Reference(monkeypatch):
+            slow = model.predict(batch, protos, ref_points=ref)
+    for name, t in _gaussian_fields(fast.gaussians).items():
+        assert _rel(t, _gaussian_fields(slow.gaussians)[name]) < 1e-5, name
+    assert (fast.semantics == slow.semantics).double().mean() >= 0.9999
+    assert _rel(fast.density, slow.density) < 1e-4
+
+
+def test_inference_computes_only_the_last_layers_heads():
+    cfg, model, batch, ref = _model_and_batch()
+    calls = []
+    for i, h in enumerate(model.gauss_heads):
+        h.register_forward_hook(lambda m, a, o, i=i: calls.append(i))
+    with torch.no_grad():
+        every = model.gaussians(batch, ref)
+        calls.clear()
+        last = model.gaussians(batch, ref, last_only=True)
+    assert calls == [cfg.model.num_layers - 1] and len(last) == 1
+    for name, t in _gaussian_fields(last[0]).items():
+        assert torch.equal(t, _gaussian_fields(every[-1])[name]), name
+
+
+def test_training_losses_and_gradients_equal_the_reference_forward(monkeypatch):
+    cfg, model, batch, ref = _model_and_batch(["model.seg_classes=0"])
+    model.train()
+
+    def grads():
+        torch.manual_seed(11)  # the same PCA bases in both runs
+        model.zero_grad(set_to_none=True)
+        losses = model(batch, ref_points=ref)
+        sum(losses.values()).backward()
+        return {k: float(v) for k, v in losses.items()}, \
+            {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+    loss_fast, g_fast = grads()
+    with _Reference(monkeypatch):
+        loss_ref, g_ref = grads()
+    assert loss_fast.keys() == loss_ref.keys()
+    for k in loss_ref:
+        assert abs(loss_fast[k] - loss_ref[k]) <= 1e-5 * max(1.0, abs(loss_ref[k])), k
+    assert g_fast.keys() == g_ref.keys()
+    for n in g_ref:
+        assert _rel(g_fast[n], g_ref[n]) < 1e-4, n

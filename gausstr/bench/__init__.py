@@ -1,11 +1,17 @@
 """Benchmarks: ``gausstr bench WHAT`` runs ``gausstr.bench.WHAT.run(args) -> dict`` and prints
 the dict as JSON on stdout (and writes it to ``--out`` when given). Each module measures wall
-time and peak memory of one part of the pipeline; see its docstring for what it sets up."""
+time and peak memory of one part of the pipeline; see its docstring for what it sets up.
+
+:func:`add_arguments` adds the options of ``gausstr bench`` to a parser (the CLI's, or the one
+of ``python -m gausstr.bench``). This module imports torch only when a benchmark runs, so
+``python -m gausstr.bench`` can put the thread defaults of :mod:`gausstr.threads` into the
+environment first."""
 
 from __future__ import annotations
 
 import importlib
 import json
+import os
 import pkgutil
 import platform
 import resource
@@ -14,11 +20,32 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-import torch
-
 from ..errors import GausstrError
 
-__all__ = ["cli_bench", "available", "machine_info", "timed", "peak_rss_mb"]
+__all__ = ["cli_bench", "available", "machine_info", "timed", "peak_rss_mb", "add_arguments"]
+
+
+def add_arguments(p) -> None:
+    """The options of ``gausstr bench`` (``what`` and everything after it)."""
+    p.add_argument("what", help="render | voxelize | model | synth | ...")
+    p.add_argument("--device", default=None)
+    p.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke test")
+    p.add_argument("--out", default=None, help="also write the JSON here")
+    p.add_argument("--preset", action="append", default=[], metavar="NAME",
+                   help="model: time predict per stage, its FLOPs and the floor FLOPs / matmul "
+                        "rate for a paper preset (gausstr_featup, gausstr_talk2dino: with "
+                        "and without the ViT; repeatable)")
+    p.add_argument("--train", action="store_true",
+                   help="model --preset: also the training step, time and peak memory per stage")
+    p.add_argument("--no-vit", action="store_true",
+                   help="model --preset gausstr_talk2dino: only the variant without the ViT")
+    p.add_argument("--threads", type=int, default=None,
+                   help="model: torch threads of the measured processes (default: torch's)")
+    p.add_argument("--reps", type=int, default=None,
+                   help="model: timed repetitions (default 3, --quick 1)")
+    p.add_argument("--compete", type=int, default=0, metavar="N",
+                   help="model: the demo training step idle and beside N busy processes "
+                        "(started and stopped here), and the ratio")
 
 
 def available() -> list[str]:
@@ -26,9 +53,13 @@ def available() -> list[str]:
 
 
 def machine_info(device: str = "cpu") -> dict:
+    import torch
+
     info = {"python": platform.python_version(), "torch": torch.__version__,
             "cpu": platform.processor() or platform.machine(),
-            "threads": torch.get_num_threads(), "device": device}
+            "threads": torch.get_num_threads(), "device": device,
+            "cpus": os.cpu_count(), "load_average": [round(x, 2) for x in os.getloadavg()],
+            "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "(unset)")}
     if device.startswith("cuda") and torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(torch.device(device))
     return info
@@ -43,6 +74,8 @@ def peak_rss_mb() -> float:
 @contextmanager
 def timed(result: dict, key: str, device: str = "cpu"):
     """Store the wall time of the block (seconds) in ``result[key]``; syncs CUDA."""
+    import torch
+
     if device.startswith("cuda"):
         torch.cuda.synchronize()
     t0 = time.perf_counter()
@@ -53,6 +86,8 @@ def timed(result: dict, key: str, device: str = "cpu"):
 
 
 def cli_bench(args) -> int:
+    import torch
+
     names = available()
     if args.what not in names:
         raise GausstrError(f"unknown benchmark '{args.what}' (available: {', '.join(names)})")

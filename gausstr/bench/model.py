@@ -14,8 +14,15 @@ runs one timed repetition instead of three (after one warm-up step each).
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import statistics
+import subprocess
+import sys
+import threading
 import time
+from contextlib import contextmanager
 
 import torch
 
@@ -218,17 +225,455 @@ def _case(name: str, device: str, reps: int, overrides=()) -> dict:
     return res
 
 
+# ---------------------------------------------------------------------------- measurement
+
+
+def matmul_rate(device: str = "cpu", n: int = 2048, reps: int = 5) -> float:
+    """The machine's fp32 matmul rate now (GFLOP/s): best of ``reps`` ``n x n`` products at the
+    current thread count (the yardstick of :func:`predict_case`'s floor)."""
+    a = torch.randn(n, n, device=device)
+    b = torch.randn(n, n, device=device)
+    c = torch.empty(n, n, device=device)
+    torch.mm(a, b, out=c)
+    best = math.inf
+    for _ in range(reps):
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        torch.mm(a, b, out=c)
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n ** 3 / best / 1e9
+
+
+def _rss_mb() -> float | None:
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+STAGES = ("backbone", "neck", "decoder", "heads", "render", "voxelize_vocab", "losses",
+          "backward", "other")
+
+
+class StageClock:
+    """Exclusive wall time (and, with ``rss``, the peak resident memory) per stage of the model
+    calls inside the block.
+
+    Stages: ``backbone``, ``neck``, ``decoder``, ``heads`` (forward hooks on ``model.backbone``,
+    ``model.neck``, ``model.decoder``, each ``model.gauss_heads[i]``), ``render``
+    (``model.render``), ``voxelize_vocab`` (``gausstr.vocab.predict_occupancy``: voxelizer and
+    vocabulary) and whatever :meth:`stage` marks (``losses``, ``backward``); the rest of the
+    block is ``other``. A stage entered inside another is charged to itself only. ``rss``
+    starts a thread that reads this process's resident set every 5 ms and keeps each stage's
+    peak (MiB, absolute; glibc returns blocks over 32 MiB to the system on free, so the
+    resident set follows the tensors closely)."""
+
+    def __init__(self, model, device: str = "cpu", rss: bool = False):
+        self.model, self.sync = model, device.startswith("cuda")
+        self.rss = rss and _rss_mb() is not None
+        self.seconds = dict.fromkeys(STAGES, 0.0)
+        self.peak_mb: dict[str, float] = {}
+        self._stack = ["other"]
+        self._handles = []
+        self._restore = []
+
+    @property
+    def current(self) -> str:
+        return self._stack[-1]
+
+    def _switch(self, push: str | None):
+        if self.sync:
+            torch.cuda.synchronize()
+        now = time.perf_counter()
+        self.seconds[self._stack[-1]] += now - self._t
+        self._t = now
+        if push is None:
+            if len(self._stack) > 1:
+                self._stack.pop()
+        else:
+            self._stack.append(push)
+        if self.rss:
+            self._sample()
+
+    def _sample(self):
+        r = _rss_mb()
+        if r is not None:
+            k = self._stack[-1]
+            if r > self.peak_mb.get(k, 0.0):
+                self.peak_mb[k] = r
+
+    def _sampler(self):
+        while not self._stop.wait(0.005):
+            self._sample()
+
+    @contextmanager
+    def stage(self, name: str):
+        self._switch(name)
+        try:
+            yield
+        finally:
+            self._switch(None)
+
+    def _hook(self, module, name: str):
+        self._handles.append(module.register_forward_pre_hook(
+            lambda m, a: self._switch(name)))
+        self._handles.append(module.register_forward_hook(lambda m, a, o: self._switch(None)))
+
+    def _wrap(self, owner, attr: str, name: str, instance: bool):
+        inner = getattr(owner, attr)
+
+        def timed(*args, **kwargs):
+            with self.stage(name):
+                return inner(*args, **kwargs)
+
+        setattr(owner, attr, timed)
+        self._restore.append((owner, attr, inner, instance))
+
+    def __enter__(self):
+        from .. import vocab as vocab_mod
+
+        m = self.model
+        if getattr(m, "backbone", None) is not None:
+            self._hook(m.backbone, "backbone")
+        self._hook(m.neck, "neck")
+        self._hook(m.decoder, "decoder")
+        for h in m.gauss_heads:
+            self._hook(h, "heads")
+        self._wrap(m, "render", "render", instance=True)
+        self._wrap(vocab_mod, "predict_occupancy", "voxelize_vocab", instance=False)
+        self._stop = threading.Event()
+        self._thread = None
+        if self.rss:
+            self.base_mb = _rss_mb()
+            self._thread = threading.Thread(target=self._sampler, daemon=True)
+            self._thread.start()
+        if self.sync:
+            torch.cuda.synchronize()
+        self._t0 = self._t = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        self._switch(None)
+        self.total = time.perf_counter() - self._t0
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        for h in self._handles:
+            h.remove()
+        for owner, attr, inner, instance in reversed(self._restore):
+            if instance:
+                delattr(owner, attr)  # the instance attribute shadowed the method
+            else:
+                setattr(owner, attr, inner)
+        return False
+
+    def summary(self) -> dict:
+        out = {k: round(v, 4) for k, v in self.seconds.items() if v > 0}
+        return out
+
+
+@contextmanager
+def _frozen(model):
+    """Parameters temporarily without ``requires_grad`` (FlopCounterMode's module tracker
+    cannot hook the grad-requiring views that ``no_grad`` code still makes of them)."""
+    flags = [(p, p.requires_grad) for p in model.parameters()]
+    for p, _ in flags:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, f in flags:
+            p.requires_grad_(f)
+
+
+def count_flops(model, fn) -> tuple[int, dict[str, int]]:
+    """FLOPs of ``fn()`` by ``torch.utils.flop_counter.FlopCounterMode`` (matmuls and
+    convolutions; element-wise work counts 0): the total and the share of each stage
+    (``backbone``, ``neck``, ``decoder`` (with the regression branches it calls), ``heads``,
+    ``other``: everything outside those modules)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with _frozen(model), FlopCounterMode(display=False) as fc:
+        fn()
+    total = int(fc.get_total_flops())
+    counts = {k: int(sum(v.values())) for k, v in fc.get_flop_counts().items() if "." not in k}
+    names = {"neck": [type(model.neck).__name__],
+             "decoder": [type(model.decoder).__name__, "MLP"],
+             "heads": [type(model.gauss_heads[0]).__name__]}
+    if getattr(model, "backbone", None) is not None:
+        names["backbone"] = [type(model.backbone).__name__]
+    stages = {k: sum(counts.get(n, 0) for n in v) for k, v in names.items()}
+    stages["other"] = max(0, total - sum(stages.values()))
+    return total, stages
+
+
+# ---------------------------------------------------------------------------- preset cases
+
+# variant -> (preset, overrides): the paper's presets; Talk2DINO also on precomputed features
+# (its neck / decoder / heads without the ViT)
+VARIANTS = {
+    "gausstr_featup": ("gausstr_featup", []),
+    "gausstr_talk2dino": ("gausstr_talk2dino", []),
+    "gausstr_talk2dino_no_vit": ("gausstr_talk2dino", ["model.feature_source=precomputed"]),
+}
+
+
+def _preset_model(variant: str, device: str, train: bool):
+    from ..model import build_model
+    from ..vocab import Vocabulary
+
+    name, overrides = VARIANTS[variant]
+    cfg = load_config(name, overrides + ["model.vit.checkpoint="])
+    torch.manual_seed(0)
+    model = build_model(cfg).to(device).train(train)
+    batch = synthetic_batch(cfg, device=device)
+    g = torch.Generator().manual_seed(1)
+    ref = torch.rand(batch.batch_size, batch.num_views, cfg.model.num_queries, 2, generator=g)
+    protos = torch.randn(len(Vocabulary.from_config(cfg.vocab).prompts), cfg.model.feature_dim,
+                         generator=g)
+    return cfg, model, batch, ref.to(device), protos.to(device)
+
+
+def _describe(cfg, batch) -> dict:
+    m = cfg.model
+    H, W = batch.image_size
+    return {"config": cfg.name, "feature_source": m.feature_source,
+            "image_size": [H, W], "views": batch.num_views,
+            "feature_map": [m.feature_dim, H // m.patch_size, W // m.patch_size],
+            "gaussians_per_frame": batch.num_views * m.num_queries}
+
+
+def predict_case(variant: str, device: str = "cpu", reps: int = 3) -> dict:
+    """``model.predict`` of one synthetic frame: time per stage (min over ``reps``), the FLOPs
+    of one predict, the fp32 matmul rate measured before each repetition, the floor
+    ``FLOPs / rate`` and the ratio of the time to it, the peak resident memory."""
+    cfg, model, batch, ref, protos = _preset_model(variant, device, train=False)
+
+    def predict():
+        return model.predict(batch, protos, ref_points=ref)
+
+    predict()  # warm-up (oneDNN primitives, allocator)
+    flops, stage_flops = count_flops(model, predict)
+    times, rates, stages = [], [], []
+    for _ in range(reps):
+        rates.append(matmul_rate(device))
+        with StageClock(model, device) as clock:
+            predict()
+        times.append(clock.total)
+        stages.append(clock.summary())
+    with StageClock(model, device, rss=True) as mem:  # memory apart: the sampler costs time
+        predict()
+    rate = max(rates)
+    best = min(range(reps), key=lambda i: times[i])
+    res = _describe(cfg, batch)
+    res.update({"threads": torch.get_num_threads(), "predict_s": round(times[best], 4),
+                "predict_s_all": [round(t, 3) for t in times],
+                "gflop": round(flops / 1e9, 2), "matmul_gflops": round(rate, 1),
+                "matmul_gflops_all": [round(r, 1) for r in rates],
+                "floor_s": round(flops / 1e9 / rate, 4),
+                "ratio_to_floor": round(times[best] / (flops / 1e9 / rate), 3)})
+    table = {}
+    for k in ("backbone", "neck", "decoder", "heads", "voxelize_vocab", "other"):
+        t = min(s.get(k, 0.0) for s in stages)
+        f = stage_flops.get(k, 0) if k != "voxelize_vocab" else 0
+        if k == "other":
+            f = stage_flops.get("other", 0)
+        if t == 0 and f == 0:
+            continue
+        row = {"s": round(t, 4), "gflop": round(f / 1e9, 2)}
+        if f:
+            row["floor_s"] = round(f / 1e9 / rate, 4)
+            row["ratio_to_floor"] = round(t / (f / 1e9 / rate), 3)
+        table[k] = row
+    res["stages"] = table
+    res["peak_rss_mb"] = round(max(mem.peak_mb.values(), default=0.0), 1)
+    res["rss_before_mb"] = round(mem.base_mb, 1) if mem.rss else None
+    return res
+
+
+def train_case(variant: str, device: str = "cpu", reps: int = 1) -> dict:
+    """One training step (forward + backward of the summed losses) of the preset at its own
+    resolution: time and peak resident memory per stage (``losses``: the losses after the
+    renders; ``backward``: the whole backward pass). ``reps`` steps; the fastest is reported,
+    the peaks are the maxima over all steps."""
+    cfg, model, batch, ref, _ = _preset_model(variant, device, train=True)
+    steps = []
+    peaks: dict[str, float] = {}
+    base = _rss_mb()
+    for _ in range(reps):
+        with StageClock(model, device, rss=True) as clock:
+            losses = model(batch, ref_points=ref)
+            with clock.stage("backward"):
+                sum(losses.values()).backward()
+        model.zero_grad(set_to_none=True)
+        del losses
+        s = clock.summary()
+        s["losses"] = s.pop("other", 0.0)  # the forward outside the modules: the losses
+        steps.append((clock.total, s))
+        for k, v in clock.peak_mb.items():
+            k = "losses" if k == "other" else k
+            peaks[k] = max(peaks.get(k, 0.0), v)
+    total, stages = min(steps, key=lambda x: x[0])
+    res = _describe(cfg, batch)
+    res.update({"threads": torch.get_num_threads(), "seg_classes": cfg.model.seg_classes,
+                "step_s": round(total, 3), "step_s_all": [round(t, 3) for t, _ in steps],
+                "stages": {k: {"s": v, "peak_rss_mb": round(peaks.get(k, 0.0), 1)}
+                           for k, v in stages.items()},
+                "peak_rss_mb": round(max(peaks.values(), default=0.0), 1),
+                "rss_before_mb": round(base, 1) if base is not None else None})
+    return res
+
+
+def startup_case(variant: str) -> dict:
+    """Seconds to ``import gausstr`` (no torch), then to import the model code (torch with it),
+    then to build the preset's model, in a fresh interpreter."""
+    name, overrides = VARIANTS[variant]
+    code = ("import time, json; t0 = time.perf_counter(); import gausstr; "
+            "t1 = time.perf_counter(); "
+            "import gausstr.model; t2 = time.perf_counter(); "
+            f"cfg = gausstr.load_config({name!r}, {overrides + ['model.vit.checkpoint=']!r}); "
+            "gausstr.build_model(cfg); t3 = time.perf_counter(); "
+            "print(json.dumps({'import_gausstr_s': round(t1 - t0, 3), "
+            "'import_torch_and_model_s': round(t2 - t1, 3), 'build_s': round(t3 - t2, 3), "
+            "'import_and_build_s': round(t3 - t0, 3)}))")
+    return _python(code, timeout=300, threads=torch.get_num_threads())
+
+
+# ---------------------------------------------------------------------------- child processes
+
+
+def _python(code: str, timeout: float = 3600, threads: int | None = None,
+            spin: bool = False) -> dict:
+    """Run ``code`` in a fresh interpreter and return the JSON of its last output line. Its
+    environment has the thread defaults of :mod:`gausstr.threads` (``spin``: without them, the
+    OpenMP runtime's own spinning wait policy, for comparison) and ``OMP_NUM_THREADS=threads``;
+    this checkout comes first on its path."""
+    from ..threads import ENV_DEFAULTS, apply_env_defaults
+
+    env = dict(os.environ)
+    if spin:
+        for k in ENV_DEFAULTS:
+            env.pop(k, None)
+    else:
+        apply_env_defaults(env)
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in [env.get("PYTHONPATH")] if p])
+    out = subprocess.run([sys.executable, "-W", "ignore", "-c", code], capture_output=True,
+                         text=True, timeout=timeout, env=env)
+    if out.returncode != 0:
+        tail = (out.stderr or out.stdout).strip().splitlines()[-3:]
+        return {"error": f"exit {out.returncode}: " + " | ".join(tail)}
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _child(fn: str, variant: str, device: str, reps: int, threads: int) -> dict:
+    code = ("import json, torch; from gausstr.bench import model as m; "
+            f"torch.set_num_threads({threads}); "
+            f"print(json.dumps(m.{fn}({variant!r}, {device!r}, {reps})))")
+    return _python(code, timeout=3600, threads=threads)
+
+
+# ---------------------------------------------------------------------------- contention
+
+
+def _busy_processes(n: int) -> list:
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            for _ in range(n)]
+
+
+def _stop(procs) -> None:
+    for p in procs:
+        p.kill()
+    for p in procs:
+        p.wait()
+
+
+def compete_case(n: int, rounds: int = 3, steps: int = 3, threads: int | None = None) -> dict:
+    """The demo preset's training step idle and beside ``n`` busy processes (``while True:
+    pass``, started and killed here), alternating ``rounds`` times, ``steps`` steps each:
+    medians and their ratio."""
+    from ..model import build_model
+
+    cfg = load_config("demo")
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    batch = synthetic_batch(cfg)
+    _step(model, batch, "cpu", True)  # warm-up
+    idle, busy = [], []
+    for _ in range(rounds):
+        idle += [_step(model, batch, "cpu", True)[0] for _ in range(steps)]
+        procs = _busy_processes(n)
+        try:
+            time.sleep(0.3)
+            busy += [_step(model, batch, "cpu", True)[0] for _ in range(steps)]
+        finally:
+            _stop(procs)
+    med = statistics.median
+    return {"competitors": n, "threads": torch.get_num_threads(),
+            "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "(unset: spin)"),
+            "idle_s": round(med(idle), 3), "compete_s": round(med(busy), 3),
+            "ratio": round(med(busy) / med(idle), 2),
+            "idle_s_all": [round(t, 3) for t in idle], "compete_s_all": [round(t, 3) for t in busy]}
+
+
+# ---------------------------------------------------------------------------- entry point
+
+
 def run(args) -> dict:
     device = getattr(args, "device", None) or "cpu"
-    reps = 1 if getattr(args, "quick", False) else 3
-    cases = [_case("demo", "cpu", reps)]
-    if device.startswith("cuda"):
-        for name in ("gausstr_talk2dino", "gausstr_featup"):
-            cases.append(_case(name, device, reps))
-    return {"cases": cases,
-            "note": "seconds per training step (min over repetitions). forward_render_s / "
-                    "forward_backward_render_s: time inside gausstr.render.rasterize's forward "
-                    "calls during the step (one per decoder layer); render_forward_s / "
-                    "render_forward_backward_s: the renderer alone on the step's Gaussians "
-                    "(same number of calls, pca_dim channels, backward included). CPU threads: "
-                    "machine.threads (OMP_NUM_THREADS=1 is steadier on a loaded box)"}
+    quick = bool(getattr(args, "quick", False))
+    reps = getattr(args, "reps", None) or (1 if quick else 3)
+    threads = getattr(args, "threads", None) or torch.get_num_threads()
+    presets = list(getattr(args, "preset", None) or [])
+    compete = int(getattr(args, "compete", 0) or 0)
+    out: dict = {"load_average": [round(x, 2) for x in os.getloadavg()],
+                 "threads": threads}
+    if not presets and not compete:
+        cases = [_case("demo", "cpu", reps)]
+        if device.startswith("cuda"):
+            for name in ("gausstr_talk2dino", "gausstr_featup"):
+                cases.append(_case(name, device, reps))
+        out.update({"cases": cases, "note": _NOTE})
+    variants = []
+    for p in presets:
+        if p == "gausstr_talk2dino":
+            variants += ["gausstr_talk2dino_no_vit"] + ([] if getattr(args, "no_vit", False)
+                                                        else ["gausstr_talk2dino"])
+        elif p in VARIANTS:
+            variants.append(p)
+        else:
+            from ..errors import GausstrError
+
+            raise GausstrError(f"bench model --preset: unknown preset {p!r} (one of "
+                               f"{', '.join(VARIANTS)})")
+    if variants:
+        out["predict"] = [_child("predict_case", v, device, reps, threads) for v in variants]
+        if getattr(args, "train", False):
+            out["train"] = [_child("train_case", v, device, 1, threads) for v in variants]
+        out["startup"] = {v: startup_case(v) for v in dict.fromkeys(variants)}
+    if compete:
+        rounds = 1 if quick else 3
+        code = ("import json, torch; from gausstr.bench import model as m; "
+                f"torch.set_num_threads({threads}); "
+                "print(json.dumps(m.compete_case({n}, {r}, {k})))")
+        res = {"passive": _python(code.format(n=compete, r=rounds, k=3), threads=threads)}
+        if not quick:  # the runtime's default, for comparison (slow when contended)
+            res["spin"] = _python(code.format(n=compete, r=1, k=2), threads=threads, spin=True)
+        out["compete"] = res
+    out["load_average_after"] = [round(x, 2) for x in os.getloadavg()]
+    return out
+
+
+_NOTE = ("seconds per training step (min over repetitions). forward_render_s / "
+         "forward_backward_render_s: time inside gausstr.render.rasterize's forward "
+         "calls during the step (one per decoder layer); render_forward_s / "
+         "render_forward_backward_s: the renderer alone on the step's Gaussians "
+         "(same number of calls, pca_dim channels, backward included). CPU threads: "
+         "machine.threads (OMP_NUM_THREADS=1 is steadier on a loaded box)")

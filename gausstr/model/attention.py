@@ -17,7 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["multi_scale_deformable_attention", "msda_channel_first", "MSDeformAttn"]
+__all__ = ["multi_scale_deformable_attention", "msda_channel_first", "inside_weight",
+           "MSDeformAttn"]
 
 
 def multi_scale_deformable_attention(value: Tensor, spatial_shapes: Sequence[tuple[int, int]],
@@ -42,37 +43,68 @@ def multi_scale_deformable_attention(value: Tensor, spatial_shapes: Sequence[tup
                               sampling_locations, attention_weights)
 
 
-def msda_channel_first(value: Tensor, spatial_shapes: Sequence[tuple[int, int]],
-                       sampling_locations: Tensor, attention_weights: Tensor) -> Tensor:
-    """:func:`multi_scale_deformable_attention` on a channel-first value ``[B * heads, D, S]``
-    (batch major, heads minor; any strides with a unit step along ``S`` rows are fine): each
-    level is then a view ``[B * heads, D, h, w]`` that ``grid_sample`` reads in place, where
-    the ``[B, S, heads, D]`` layout needs a transposed copy of the whole value per call.
-    Same arguments otherwise; returns ``[B, Q, heads * D]``."""
-    BH, D, S = value.shape
+def msda_channel_first(value: Tensor | Sequence[Tensor],
+                       spatial_shapes: Sequence[tuple[int, int]], sampling_locations: Tensor,
+                       attention_weights: Tensor, bias: Tensor | None = None) -> Tensor:
+    """:func:`multi_scale_deformable_attention` on channel-first values: ``value [B * heads, D,
+    S]`` (batch major, heads minor) or one ``[B * heads, D, h_l * w_l]`` per level; any
+    strides with a unit step along the cells. Each level is a view ``[B * heads, D, h, w]``
+    that ``grid_sample`` reads in place (the ``[B, S, heads, D]`` layout needs a transposed
+    copy of the whole value per call).
+
+    ``bias [heads * D]``: the result for ``value + bias`` (a value projection's bias) without
+    adding it to every cell: sampling is linear, so the bias enters once per query and head,
+    times the attention-weighted share of the bilinear corners that fall inside the maps
+    (:func:`inside_weight`; outside cells are zero padding, the bias does not reach them).
+    Returns ``[B, Q, heads * D]``."""
     B, Q, H, L, P, _ = sampling_locations.shape
-    if BH != B * H:
-        raise ValueError(f"value has {BH} (batch x head) rows, the sampling locations "
-                         f"{B} x {H}")
     shapes = [(int(h), int(w)) for h, w in spatial_shapes]
     if len(shapes) != L:
         raise ValueError(f"{len(shapes)} spatial shapes for {L} levels of sampling locations")
-    if sum(h * w for h, w in shapes) != S:
-        raise ValueError(f"value has {S} cells but the spatial shapes {shapes} make "
-                         f"{sum(h * w for h, w in shapes)}")
+    if isinstance(value, Tensor):
+        BH, D, S = value.shape
+        if sum(h * w for h, w in shapes) != S:
+            raise ValueError(f"value has {S} cells but the spatial shapes {shapes} make "
+                             f"{sum(h * w for h, w in shapes)}")
+        value = value.split([h * w for h, w in shapes], dim=2)
+    else:
+        if len(value) != L:
+            raise ValueError(f"{len(value)} value levels for {L} levels of sampling locations")
+        BH, D, _ = value[0].shape
+        for v, (h, w) in zip(value, shapes):
+            if v.shape != (BH, D, h * w):
+                raise ValueError(f"value level {tuple(v.shape)} is not [{BH}, {D}, {h * w}]")
+    if BH != B * H:
+        raise ValueError(f"value has {BH} (batch x head) rows, the sampling locations "
+                         f"{B} x {H}")
     # [B, Q, H, L, P, *] -> [L, B * H, Q, P, *]: one small copy, then a plain view per level
     grids = (2 * sampling_locations - 1).permute(3, 0, 2, 1, 4, 5).reshape(L, BH, Q, P, 2)
     weights = attention_weights.permute(3, 0, 2, 1, 4).reshape(L, BH, 1, Q, P)
     out = None
-    start = 0
     for lvl, (h, w) in enumerate(shapes):
-        v = value[:, :, start:start + h * w].unflatten(2, (h, w))
-        start += h * w
-        sampled = F.grid_sample(v, grids[lvl], mode="bilinear", padding_mode="zeros",
-                                align_corners=False)  # [B*H, D, Q, P]
+        sampled = F.grid_sample(value[lvl].unflatten(2, (h, w)), grids[lvl], mode="bilinear",
+                                padding_mode="zeros", align_corners=False)  # [B*H, D, Q, P]
         term = (sampled * weights[lvl]).sum(-1)  # [B*H, D, Q]
         out = term if out is None else out + term
-    return out.view(B, H * D, Q).transpose(1, 2).contiguous()
+    out = out.view(B, H * D, Q).transpose(1, 2)
+    if bias is not None:
+        share = (inside_weight(sampling_locations, shapes) * attention_weights).sum((-2, -1))
+        out = (out.view(B, Q, H, D) + share[..., None] * bias.view(H, D)).view(B, Q, H * D)
+    return out.contiguous()
+
+
+def inside_weight(sampling_locations: Tensor, spatial_shapes: Sequence[tuple[int, int]]) -> Tensor:
+    """Bilinear weight of the corners inside the map of each sample, ``[..., L, P]`` from
+    locations ``[..., L, P, 2]`` (normalised, ``align_corners=False``): 1 inside, falling to 0
+    across the outer half cell; what ``grid_sample`` of a map of ones returns."""
+    size = torch.tensor([[w, h] for h, w in spatial_shapes], dtype=sampling_locations.dtype,
+                        device=sampling_locations.device)[:, None]  # [L, 1, 2]
+    pix = sampling_locations * size - 0.5
+    lo = torch.floor(pix)
+    frac = pix - lo
+    inside = lambda i: ((i >= 0) & (i <= size - 1)).to(pix.dtype)  # noqa: E731
+    per_axis = inside(lo) * (1 - frac) + inside(lo + 1) * frac
+    return per_axis[..., 0] * per_axis[..., 1]
 
 
 class MSDeformAttn(nn.Module):
@@ -129,7 +161,8 @@ class MSDeformAttn(nn.Module):
         Args:
             query: ``[B, Q, E]``.
             value: ``[B, S, value_dim]``, the flattened levels (see
-                :func:`multi_scale_deformable_attention`).
+                :func:`multi_scale_deformable_attention`), or one ``[B, h_l * w_l,
+                value_dim]`` per level (e.g. views of channels-last maps: no concatenation).
             reference_points: ``[B, Q, 2]`` normalised ``(x, y)`` in ``[0, 1]`` (same on every
                 level).
             spatial_shapes: ``[(h_l, w_l), ...]``.
@@ -143,7 +176,7 @@ class MSDeformAttn(nn.Module):
             query = query + query_pos
         B, Q, _ = query.shape
         H, L, P = self.num_heads, self.num_levels, self.num_points
-        v = self.project_value(value)  # [B, E, S]
+        v = self.project_value(value)  # per level [B, E, h*w], without the bias
         offsets = self.sampling_offsets(query).view(B, Q, H, L, P, 2)
         weights = self.attention_weights(query).view(B, Q, H, L * P).softmax(-1)
         weights = weights.view(B, Q, H, L, P)
@@ -152,13 +185,18 @@ class MSDeformAttn(nn.Module):
         normalizer = shapes.flip(-1)  # (w, h) per level
         loc = reference_points[:, :, None, None, None, :] + \
             offsets / normalizer[None, None, None, :, None, :]
-        out = msda_channel_first(v.view(B * H, -1, v.shape[-1]), spatial_shapes, loc.to(v.dtype),
-                                 weights.to(v.dtype))
+        v = [x.view(B * H, -1, x.shape[-1]) for x in v]
+        dt = v[0].dtype
+        out = msda_channel_first(v[0] if len(v) == 1 else v, spatial_shapes, loc.to(dt),
+                                 weights.to(dt), bias=self.value_proj.bias.to(dt))
         return identity + self.dropout(self.output_proj(out))
 
-    def project_value(self, value: Tensor) -> Tensor:
-        """``value_proj`` of ``value [B, S, value_dim]`` written channel-first ``[B, E, S]``:
-        one batched matmul ``W @ value^T`` (the transposed operand costs no copy) with the bias
-        added in the same call."""
-        w, b = self.value_proj.weight, self.value_proj.bias
-        return torch.baddbmm(b[None, :, None], w.expand(value.shape[0], -1, -1), value.mT)
+    def project_value(self, value: Tensor | Sequence[Tensor]) -> list[Tensor]:
+        """``value_proj``'s matrix applied to each level, written channel-first: one batched
+        matmul ``W @ level^T`` per level (the transposed operand costs no copy), ``[B, E,
+        h_l * w_l]`` (one ``[B, E, S]`` for a ``[B, S, value_dim]`` value). The bias is left
+        out; :func:`msda_channel_first` adds it per query."""
+        w = self.value_proj.weight
+        if isinstance(value, Tensor):
+            value = [value]
+        return [torch.bmm(w.expand(x.shape[0], -1, -1), x.mT) for x in value]

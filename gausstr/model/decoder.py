@@ -109,13 +109,13 @@ class DecoderLayer(nn.Module):
         self.ffn = FFN(embed_dim, ffn_dim)
         self.norms = nn.ModuleList(nn.LayerNorm(embed_dim) for _ in range(3))
 
-    def forward(self, query: Tensor, query_pos: Tensor, value: Tensor, reference_points: Tensor,
+    def forward(self, query: Tensor, query_pos: Tensor, value, reference_points: Tensor,
                 spatial_shapes: Sequence[tuple[int, int]], num_views: int,
                 global_self_attention: bool = False) -> Tensor:
         """
         Args:
             query, query_pos: ``[B*V, Q, E]``.
-            value: ``[B*V, S, value_dim]`` the view's flattened pyramid.
+            value: ``[B*V, S, value_dim]`` the view's flattened pyramid (or its levels).
             reference_points: ``[B*V, Q, 2]`` in [0, 1].
             num_views: ``V`` (for the frame-wide self-attention).
             global_self_attention: self-attention over all ``V*Q`` queries of a frame instead
@@ -171,13 +171,14 @@ class GaussTRDecoder(nn.Module):
             if isinstance(m, MSDeformAttn):
                 m.reset_parameters()
 
-    def forward(self, query: Tensor, value: Tensor, reference_points: Tensor,
+    def forward(self, query: Tensor, value, reference_points: Tensor,
                 spatial_shapes: Sequence[tuple[int, int]], reg_branches: Sequence[nn.Module],
                 num_views: int) -> tuple[list[Tensor], list[Tensor], list[Tensor]]:
         """
         Args:
             query: ``[B*V, Q, E]`` initial queries.
-            value: ``[B*V, S, value_dim]`` flattened pyramid of each view.
+            value: ``[B*V, S, value_dim]`` flattened pyramid of each view, or its levels
+                ``[B*V, h_l * w_l, value_dim]`` (see :class:`MSDeformAttn`).
             reference_points: ``[B*V, Q, 2]`` initial points in [0, 1].
             reg_branches: one regression MLP per layer (``E -> 3``: du, dv, dd).
         Returns:

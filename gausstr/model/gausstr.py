@@ -162,8 +162,9 @@ class GaussTR(nn.Module):
             raise GausstrError("GaussTR needs depth maps in the batch (batch.depth is None)")
         levels = self.neck(feats)
         shapes = [tuple(x.shape[-2:]) for x in levels]
-        # [B*V, S, C]: the levels are channels-last, so each NHWC view flattens in place
-        value = torch.cat([x.permute(0, 2, 3, 1).flatten(1, 2) for x in levels], dim=1)
+        # one [B*V, h*w, C] per level: the levels are channels-last, so each NHWC view
+        # flattens in place (no concatenated copy; the attention projects level by level)
+        value = [x.permute(0, 2, 3, 1).flatten(1, 2) for x in levels]
         query = self.query_embeds.weight[None].expand(B * V, -1, -1)
         ref = self._ref_points(batch, ref_points, feats.device)
         hidden, refined, deltas = self.decoder(query, value, ref, shapes,

@@ -35,10 +35,19 @@ def pointwise(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
     return F.linear(x.permute(0, 2, 3, 1), weight.flatten(1), bias).permute(0, 3, 1, 2)
 
 
-def deconv2x2(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+def deconv2x2(x: Tensor, weight: Tensor, bias: Tensor | None = None,
+              then: Tensor | None = None) -> Tensor:
     """``ConvTranspose2d(C, C', 2, stride=2)`` of ``x [N, C, h, w]`` (``weight [C, C', 2, 2]``):
     ``out[:, :, 2i + a, 2j + b] = bias + W[:, :, a, b]^T x[:, :, i, j]``, the four taps as one
-    matmul on the NHWC view, then the pixel shuffle; channels-last ``[N, C', 2h, 2w]``."""
+    matmul on the NHWC view, then the pixel shuffle; channels-last ``[N, C', 2h, 2w]``.
+
+    ``then [C'', C', 1, 1]``: a bias-free 1 x 1 convolution applied after it, merged into the
+    taps (``W_a,b -> then @ W_a,b^T``, ``bias -> then @ bias``; both linear with nothing in
+    between): one matmul and no ``C'``-wide intermediate map."""
+    if then is not None:
+        t = then.flatten(1)  # [C'', C']
+        weight = torch.einsum("icab,kc->ikab", weight, t)
+        bias = None if bias is None else t @ bias
     N, _, h, w = x.shape
     cout = weight.shape[1]
     wt = weight.permute(2, 3, 1, 0).reshape(4 * cout, -1)  # rows (a, b, c')
@@ -120,7 +129,12 @@ class SimpleFPN(nn.Module):
         ``level.permute(0, 2, 3, 1)`` is contiguous)."""
         x = x.contiguous(memory_format=torch.channels_last)
         up4, up2 = self.scale_convs[0], self.scale_convs[1]
-        y = deconv2x2(x, up4[0].weight, up4[0].bias)
-        y = deconv2x2(up4[2](up4[1](y)), up4[3].weight, up4[3].bias)
-        scaled = [y, deconv2x2(x, up2.weight, up2.bias), x, self.scale_convs[3](x)]
-        return [fpn(lat(s)) for s, lat, fpn in zip(scaled, self.lateral_convs, self.fpn_convs)]
+        lat = self.lateral_convs
+        # the 4x and 2x branches end in a transposed convolution and their lateral 1 x 1
+        # convolution follows it directly: one merged matmul each (deconv2x2's ``then``)
+        y = up4[2](up4[1](deconv2x2(x, up4[0].weight, up4[0].bias)))
+        lv = [deconv2x2(y, up4[3].weight, up4[3].bias, then=lat[0].conv.weight),
+              deconv2x2(x, up2.weight, up2.bias, then=lat[1].conv.weight)]
+        lv = [lat[i].norm_layer(t) for i, t in enumerate(lv)]
+        lv += [lat[2](x), lat[3](self.scale_convs[3](x))]
+        return [fpn(t) for t, fpn in zip(lv, self.fpn_convs)]

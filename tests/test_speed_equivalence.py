@@ -23,12 +23,7 @@ TINY = ["model.feature_dim=32", "model.neck_channels=16", "model.embed_dim=16",
         "data.image_size=[32,64]", "model.patch_size=8"]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 # ----------------------------------------------------------------- the reference formulation

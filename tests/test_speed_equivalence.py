@@ -326,3 +326,44 @@ def test_training_losses_and_gradients_equal_the_reference_forward(monkeypatch):
     assert g_fast.keys() == g_ref.keys()
     for n in g_ref:
         assert _rel(g_fast[n], g_ref[n]) < 1e-4, n
+
+
+# ----------------------------------------------------------------- chunked losses
+
+
+@pytest.mark.parametrize("chunk", [37, 1 << 16])
+def test_chunked_pixel_losses_equal_the_plain_ones(chunk):
+    from gausstr.model import losses as L
+    from gausstr.model.decoder import MLP
+
+    g = torch.Generator().manual_seed(0)
+    rendered = torch.randn(3, 6, 8, 12, generator=g, dtype=torch.float64)
+    rendered[0, :, :2] = 0  # pixels nothing renders to (the cosine's eps branch)
+    rendered = rendered.contiguous(memory_format=torch.channels_last).requires_grad_(True)
+    target = torch.randn(3, 6, 2, 3, generator=g, dtype=torch.float64)
+    labels = torch.randint(0, 5, (3, 8, 12), generator=g)
+    head = MLP(6, 24, 5).double()
+    params = [rendered] + list(head.parameters())
+
+    def run(feat_fn, seg_fn):
+        loss_f, loss_s = feat_fn(), seg_fn()
+        return (loss_f, loss_s), torch.autograd.grad(loss_f + 0.7 * loss_s, params)
+
+    fused = lambda: L.pixel_losses(rendered, target, 5.0, seg_head=head, labels=labels,  # noqa: E731
+                                   chunk_pixels=chunk)
+    new = run(lambda: fused()[0], lambda: fused()[1])
+    ref = run(lambda: L.feature_loss(rendered, L.upsample_features(target, (8, 12)), 5.0),
+              lambda: L.seg_loss(head(rendered.movedim(1, -1)).movedim(-1, 1), labels))
+    # both forms compute the cosine and the cross-entropy in float32 (the losses cast): the
+    # sums in another order move the values by an ulp; the per-pixel gradients are the same ops
+    for a, b in zip(new[0], ref[0]):
+        assert abs(float(a) - float(b)) < 1e-6 * float(b)
+    for a, b in zip(new[1], ref[1]):
+        assert _rel(a, b) < 1e-6
+    # without a segmentation head: the feature loss alone, its gradient only to the render
+    f, s = L.pixel_losses(rendered, target, 5.0, chunk_pixels=chunk)
+    assert s is None
+    (gr,) = torch.autograd.grad(f, [rendered])
+    (gref,) = torch.autograd.grad(L.feature_loss(rendered, L.upsample_features(target, (8, 12))),
+                                  [rendered])
+    assert _rel(gr, gref) < 1e-6

@@ -217,7 +217,6 @@ class GaussTR(nn.Module):
         m = self.cfg.model
         feats = self.extract_features(batch)
         gaussians = self._decode(batch, feats, ref_points)
-        H, W = batch.image_size
         if m.seg_classes and batch.seg is None:
             raise GausstrError(f"model.seg_classes={m.seg_classes} needs auxiliary masks "
                                "(batch.seg; set data.seg_dir) or set model.seg_classes=0")
@@ -228,16 +227,19 @@ class GaussTR(nn.Module):
                 # every layer draws its own (random) PCA basis of the same targets, as the
                 # authors' heads do; it feeds the layer's targets, renders and seg head
                 basis = L.pca_basis(feats, m.pca_dim) if m.pca_dim > 0 else None
-                target = L.upsample_features(L.project_features(feats, basis, dim=1), (H, W))
+                # the target at the feature map's size: pixel_losses upsamples it view by view
+                target = L.project_features(feats, basis, dim=1)
                 out = self.render(batch, g, L.project_features(g.features, basis))
                 rendered = out.features.flatten(0, 1)  # [B*V, q, H, W]
-                losses[f"feat_{i}"] = L.feature_loss(rendered, target, m.feat_loss_weight)
+                seg_head = head.segment_head
+                feat, seg = L.pixel_losses(
+                    rendered, target, m.feat_loss_weight, seg_head=seg_head,
+                    labels=None if seg_head is None else batch.seg.flatten(0, 1))
+                losses[f"feat_{i}"] = feat
                 losses[f"depth_{i}"] = L.depth_loss(out.depth.flatten(0, 1), depth, m.depth_max,
                                                     m.depth_loss_weight, m.l1_loss_weight)
-                if head.segment_head is not None:
-                    logits = head.segment_head(rendered.movedim(1, -1)).movedim(-1, 1)
-                    losses[f"seg_{i}"] = m.seg_loss_weight * L.seg_loss(
-                        logits, batch.seg.flatten(0, 1))
+                if seg is not None:
+                    losses[f"seg_{i}"] = m.seg_loss_weight * seg
         return losses
 
     def train(self, mode: bool = True):

@@ -1,6 +1,14 @@
 """Self-supervised losses of GaussTR (REFERENCE.md): PCA-reduced cosine feature loss, mmseg
 SILog + L1 depth loss, optional auxiliary segmentation cross-entropy. Every loss is NaN-safe:
-an empty valid mask contributes 0."""
+an empty valid mask contributes 0.
+
+:func:`pixel_losses` is the model's form of the feature and segmentation losses for
+full-resolution renders: the values and gradients of :func:`feature_loss` on the upsampled
+target and :func:`seg_loss` on the segmentation head's logits, computed view by view in chunks of
+pixels, the backward recomputing each chunk and writing its gradient into one buffer. Neither
+the full-resolution targets nor the head's 4x-wide hidden layer over every pixel of every view
+is ever held (FeatUp at 432 x 768: ~1 GB and ~4 GB per decoder layer), and no per-chunk slice
+of the render gets a full-size gradient of its own."""
 
 from __future__ import annotations
 
@@ -9,7 +17,11 @@ import torch.nn.functional as F
 from torch import Tensor
 
 __all__ = ["pca_basis", "project_features", "upsample_features", "feature_loss",
-           "depth_target", "silog_loss", "l1_loss", "depth_loss", "seg_loss"]
+           "pixel_losses", "depth_target", "silog_loss", "l1_loss", "depth_loss", "seg_loss"]
+
+# pixels per chunk of pixel_losses (the segmentation head's hidden layer of a chunk: 65536 x
+# 4 x 128 float32 = 128 MiB)
+CHUNK_PIXELS = 1 << 16
 
 
 def pca_basis(features: Tensor, q: int = 128, niter: int = 4) -> Tensor:
@@ -57,6 +69,116 @@ def feature_loss(rendered: Tensor, target: Tensor, weight: float = 5.0, eps: flo
     """
     cos = F.cosine_similarity(rendered.float(), target.float(), dim=1, eps=eps)
     return weight * (1 - cos).mean()
+
+
+def _cosine_terms(r: Tensor, t: Tensor, eps: float) -> Tensor:
+    """``1 - cos`` per row of ``r, t [P, C]`` (:func:`feature_loss`'s per-pixel term)."""
+    return 1 - F.cosine_similarity(r.float(), t.float(), dim=1, eps=eps)
+
+
+def _ce_terms(head, x: Tensor, labels: Tensor, ignore_index: int) -> Tensor:
+    """Masked cross-entropy per row of ``head(x)`` (:func:`seg_loss`'s per-pixel term)."""
+    valid = labels != ignore_index
+    ce = F.cross_entropy(head(x).float(), torch.where(valid, labels, 0), reduction="none")
+    return ce * valid
+
+
+class _PixelLosses(torch.autograd.Function):
+    """(feature loss, segmentation loss) of a render, chunk by chunk; see :func:`pixel_losses`."""
+
+    @staticmethod
+    def forward(ctx, rendered, target, labels, weight, eps, ignore_index, chunk, head, *params):
+        N, C, H, W = rendered.shape
+        ctx.args = (weight, eps, ignore_index, chunk, head)
+        ctx.save_for_backward(rendered, target, labels, *params)
+        feat = seg = 0.0
+        for xc, tc, lc, _ in _chunks(rendered, target, labels, chunk):
+            feat += float(_cosine_terms(xc, tc, eps).sum(dtype=torch.float64))
+            if head is not None:
+                seg += float(_ce_terms(head, xc, lc, ignore_index).sum(dtype=torch.float64))
+        count = 1 if labels is None else max(1, int((labels != ignore_index).sum()))
+        ctx.count = count
+        out = rendered.new_tensor(weight * feat / (N * H * W), dtype=torch.float32)
+        return out, rendered.new_tensor(seg / count, dtype=torch.float32)
+
+    @staticmethod
+    def backward(ctx, g_feat, g_seg):
+        rendered, target, labels, *params = ctx.saved_tensors
+        weight, eps, ignore_index, chunk, head = ctx.args
+        N, C, H, W = rendered.shape
+        want_x = ctx.needs_input_grad[0]
+        live = [p for p, need in zip(params, ctx.needs_input_grad[8:]) if need]
+        grad = torch.empty((N, H, W, C), dtype=rendered.dtype, device=rendered.device) \
+            if want_x else None
+        pgrads = [torch.zeros_like(p) for p in live]
+        cf = (weight * g_feat / (N * H * W)) if g_feat is not None else None
+        cs = (g_seg / ctx.count) if (g_seg is not None and head is not None) else None
+        for xc, tc, lc, (n, i) in _chunks(rendered, target, labels, chunk):
+            xc = xc.detach().requires_grad_(want_x)
+            with torch.enable_grad():
+                terms = []
+                if cf is not None:
+                    terms.append((cf * _cosine_terms(xc, tc, eps)).sum())
+                if cs is not None:
+                    terms.append((cs * _ce_terms(head, xc, lc, ignore_index)).sum())
+                if not terms:
+                    break
+                inputs = ([xc] if want_x else []) + live
+                gs = torch.autograd.grad(sum(terms), inputs, allow_unused=True)
+            if want_x:
+                grad[n].view(-1, C)[i:i + xc.shape[0]] = gs[0]
+                gs = gs[1:]
+            for acc, gp in zip(pgrads, gs):
+                if gp is not None:
+                    acc += gp
+        if want_x and cf is None and cs is None:
+            grad.zero_()
+        it = iter(pgrads)
+        pg = [next(it) if need else None for need in ctx.needs_input_grad[8:]]
+        gx = grad.permute(0, 3, 1, 2) if want_x else None
+        return (gx, None, None, None, None, None, None, None, *pg)
+
+
+def _chunks(rendered: Tensor, target: Tensor | None, labels: Tensor | None, chunk: int):
+    """``(render rows, target rows, label rows, (view, first pixel))`` of ``chunk`` pixels,
+    view by view; each view's target upsampled once, channels-last."""
+    N, C, H, W = rendered.shape
+    for n in range(N):
+        x = rendered[n].permute(1, 2, 0).reshape(H * W, C)  # a view of a channels-last render
+        t = None
+        if target is not None:
+            t = upsample_features(target[n:n + 1].contiguous(memory_format=torch.channels_last),
+                                  (H, W))[0].permute(1, 2, 0).reshape(H * W, -1)
+        lab = None if labels is None else labels[n].reshape(H * W).long()
+        for i in range(0, H * W, chunk):
+            yield (x[i:i + chunk], None if t is None else t[i:i + chunk],
+                   None if lab is None else lab[i:i + chunk], (n, i))
+
+
+def pixel_losses(rendered: Tensor, target: Tensor, weight: float = 5.0, eps: float = 1e-8,
+                 seg_head=None, labels: Tensor | None = None, ignore_index: int = 0,
+                 chunk_pixels: int | None = None) -> tuple[Tensor, Tensor | None]:
+    """``(feature_loss(rendered, upsample_features(target, (H, W)), weight, eps),
+    seg_loss(seg_head(rendered per pixel), labels, ignore_index))`` without the
+    full-resolution intermediates (module docstring).
+
+    Args:
+        rendered: ``[N, C, H, W]`` rendered features (channels-last memory is the fast case:
+            the renderer's output).
+        target: ``[N, C, h, w]`` target features at the feature map's size.
+        seg_head: per-pixel module ``[P, C] -> [P, K]`` (None: no segmentation loss).
+        labels: ``[N, H, W]`` int labels for ``seg_head``.
+        chunk_pixels: pixels per chunk (default :data:`CHUNK_PIXELS`).
+    Returns:
+        ``(feature loss, segmentation loss or None)``, scalars.
+    """
+    params = list(seg_head.parameters()) if seg_head is not None else []
+    if seg_head is not None and labels is None:
+        raise ValueError("pixel_losses: a segmentation head needs labels")
+    feat, seg = _PixelLosses.apply(rendered, target.detach(), labels, float(weight), float(eps),
+                                   int(ignore_index), int(chunk_pixels or CHUNK_PIXELS),
+                                   seg_head, *params)
+    return feat, (seg if seg_head is not None else None)
 
 
 def depth_target(depth: Tensor, depth_max: float = 51.2) -> Tensor:

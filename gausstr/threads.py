@@ -1,4 +1,5 @@
-"""CPU thread settings that degrade gracefully when the cores are shared.
+"""CPU runtime settings: threads that degrade gracefully when the cores are shared, and
+huge pages for large tensors.
 
 torch runs its intra-op parallel regions (and MKL its BLAS calls) on one OpenMP thread pool.
 With GNU OpenMP's default wait policy a thread that reaches the end of a region *spins* for a
@@ -26,6 +27,13 @@ first thing, and child processes inherit them):
   Fewer threads than cores leave room for other work; more than cores never helps.
 * ``MKL_NUM_THREADS`` / ``OPENBLAS_NUM_THREADS`` -- BLAS threads of numpy (and of torch when
   not linked to MKL's OpenMP layer); the voxelizer limits numpy's to one inside its workers.
+* ``THP_MEM_ALLOC_ENABLE=1`` (set here) -- torch asks for transparent huge pages for its CPU
+  allocations over 2 MiB (when the kernel's ``transparent_hugepage`` mode is ``madvise`` or
+  ``always``). Large tensors are fresh memory every time (glibc hands blocks over 32 MiB back to
+  the kernel on free), and touching fresh memory a 4 KiB page at a time is what made every
+  large element-wise op slow: a LayerNorm over a 127 MB map took 123 ms instead of 32 ms, a
+  copy 114 ms instead of 24 ms (1 thread), FeatUp's predict ~20 % longer. Read when torch
+  first allocates, so it too must be set before ``import torch``.
 
 This module does not import torch.
 """
@@ -37,7 +45,7 @@ import sys
 
 __all__ = ["ENV_DEFAULTS", "apply_env_defaults", "configure"]
 
-ENV_DEFAULTS = {"OMP_WAIT_POLICY": "PASSIVE", "KMP_BLOCKTIME": "0"}
+ENV_DEFAULTS = {"OMP_WAIT_POLICY": "PASSIVE", "KMP_BLOCKTIME": "0", "THP_MEM_ALLOC_ENABLE": "1"}
 
 
 def apply_env_defaults(environ=None) -> dict[str, str]:

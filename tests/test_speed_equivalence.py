@@ -133,6 +133,8 @@ def test_channels_last_pieces_are_the_convolutions_they_replace():
     up = deconv2x2(x, wt, bt)
     assert up.shape == (2, 6, 10, 14)
     assert torch.allclose(up, F.conv_transpose2d(x, wt, bt, stride=2), rtol=0, atol=1e-12)
+    with torch.no_grad():  # the bias added by the pixel shuffle's copy
+        assert torch.equal(deconv2x2(x, wt, bt), up)
     w2 = torch.randn(5, 6, 1, 1, generator=g, dtype=torch.float64)  # merged 1 x 1 after it
     assert torch.allclose(deconv2x2(x, wt, bt, then=w2),
                           F.conv2d(F.conv_transpose2d(x, wt, bt, stride=2), w2), rtol=0, atol=1e-12)

@@ -51,9 +51,16 @@ def deconv2x2(x: Tensor, weight: Tensor, bias: Tensor | None = None,
     N, _, h, w = x.shape
     cout = weight.shape[1]
     wt = weight.permute(2, 3, 1, 0).reshape(4 * cout, -1)  # rows (a, b, c')
-    y = F.linear(x.permute(0, 2, 3, 1), wt, None if bias is None else bias.repeat(4))
-    y = y.view(N, h, w, 2, 2, cout).transpose(2, 3).reshape(N, 2 * h, 2 * w, cout)
-    return y.permute(0, 3, 1, 2)
+    graph = torch.is_grad_enabled() and any(
+        t is not None and t.requires_grad for t in (x, weight, bias))
+    fuse = bias is not None and not graph  # (out= cannot record a graph)
+    y = F.linear(x.permute(0, 2, 3, 1), wt, None if bias is None or fuse else bias.repeat(4))
+    y = y.view(N, h, w, 2, 2, cout).transpose(2, 3)
+    if fuse:  # the pixel shuffle's copy adds the bias: one pass instead of a broadcast too
+        out = torch.add(y, bias, out=y.new_empty(N, h, 2, w, 2, cout))
+    else:
+        out = y
+    return out.reshape(N, 2 * h, 2 * w, cout).permute(0, 3, 1, 2)
 
 
 class LayerNorm2d(nn.Module):

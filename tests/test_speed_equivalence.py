@@ -369,3 +369,33 @@ def test_chunked_pixel_losses_equal_the_plain_ones(chunk):
     (gref,) = torch.autograd.grad(L.feature_loss(rendered, L.upsample_features(target, (8, 12))),
                                   [rendered])
     assert _rel(gr, gref) < 1e-6
+
+
+def test_recomputed_render_and_losses_give_the_same_gradients(monkeypatch):
+    """Each layer's render + losses recomputed in the backward (as for full-resolution
+    renders) against the plain graph, segmentation head included."""
+    from gausstr.model import losses as L
+
+    cfg, model, batch, ref = _model_and_batch(["model.seg_classes=3"])
+    model.train()
+    g = torch.Generator().manual_seed(2)
+    batch.seg = torch.randint(0, 3, (1, 3, *batch.image_size), generator=g)
+
+    def grads():
+        torch.manual_seed(11)
+        model.zero_grad(set_to_none=True)
+        losses = model(batch, ref_points=ref)
+        sum(losses.values()).backward()
+        return {k: float(v) for k, v in losses.items()}, \
+            {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+    loss_plain, g_plain = grads()
+    monkeypatch.setattr(L, "RECOMPUTE_RENDER_BYTES", 0)
+    loss_re, g_re = grads()
+    assert loss_re.keys() == loss_plain.keys() and "seg_0" in loss_re
+    for k in loss_plain:
+        assert abs(loss_re[k] - loss_plain[k]) <= 1e-6 * max(1.0, abs(loss_plain[k])), k
+    assert g_re.keys() == g_plain.keys()
+    assert any(n.startswith("gauss_heads.0.segment_head") for n in g_re)
+    for n in g_plain:
+        assert _rel(g_re[n], g_plain[n]) < 1e-6, n

@@ -221,6 +221,7 @@ class GaussTR(nn.Module):
             raise GausstrError(f"model.seg_classes={m.seg_classes} needs auxiliary masks "
                                "(batch.seg; set data.seg_dir) or set model.seg_classes=0")
         losses = {}
+        H, W = batch.image_size
         with _no_autocast(feats.device):
             depth = batch.depth.flatten(0, 1).float()
             for i, (g, head) in enumerate(zip(gaussians, self.gauss_heads)):
@@ -229,17 +230,22 @@ class GaussTR(nn.Module):
                 basis = L.pca_basis(feats, m.pca_dim) if m.pca_dim > 0 else None
                 # the target at the feature map's size: pixel_losses upsamples it view by view
                 target = L.project_features(feats, basis, dim=1)
-                out = self.render(batch, g, L.project_features(g.features, basis))
-                rendered = out.features.flatten(0, 1)  # [B*V, q, H, W]
+                proj = L.project_features(g.features, basis)
                 seg_head = head.segment_head
-                feat, seg = L.pixel_losses(
-                    rendered, target, m.feat_loss_weight, seg_head=seg_head,
-                    labels=None if seg_head is None else batch.seg.flatten(0, 1))
+                fn = _LayerLosses(self, batch, depth, target, seg_head)
+                inputs = (g.means, g.quats, g.scales, g.covariances, g.opacities, proj,
+                          *(seg_head.parameters() if seg_head is not None else ()))
+                big = 4 * g.means.shape[0] * batch.num_views * H * W * (proj.shape[-1] + 2)
+                if torch.is_grad_enabled() and big > L.RECOMPUTE_RENDER_BYTES:
+                    # one layer's full-resolution render alive at a time (the backward
+                    # renders it again, without recomputing the loss values)
+                    feat, dep, *seg = L.recompute_in_backward(fn, *inputs)
+                else:
+                    feat, dep, *seg = fn(True, *inputs)
                 losses[f"feat_{i}"] = feat
-                losses[f"depth_{i}"] = L.depth_loss(out.depth.flatten(0, 1), depth, m.depth_max,
-                                                    m.depth_loss_weight, m.l1_loss_weight)
-                if seg is not None:
-                    losses[f"seg_{i}"] = m.seg_loss_weight * seg
+                losses[f"depth_{i}"] = dep
+                if seg:
+                    losses[f"seg_{i}"] = m.seg_loss_weight * seg[0]
         return losses
 
     def train(self, mode: bool = True):
@@ -290,6 +296,33 @@ class GaussTR(nn.Module):
         if prototypes.ndim != 2 or prototypes.shape[1] != C:
             raise GausstrError(f"text prototypes must be [K, {C}] (model.feature_dim), got "
                                f"{tuple(prototypes.shape)}; use prototypes made for this VFM")
+
+
+class _LayerLosses:
+    """``fn(values, means, quats, scales, covariances, opacities, features, *seg_params)``:
+    render one decoder layer's Gaussians (``features``: PCA-projected) and return ``(feature
+    loss, depth loss[, segmentation loss])``; ``values=False`` lets :func:`losses.pixel_losses`
+    skip the values (a recomputation for the backward)."""
+
+    def __init__(self, model: GaussTR, batch: Batch, depth: Tensor, target: Tensor, seg_head):
+        self.model, self.batch, self.depth, self.target = model, batch, depth, target
+        self.seg_head = seg_head
+
+    def __call__(self, values: bool, means, quats, scales, covariances, opacities, features,
+                 *seg_params):
+        m = self.model.cfg.model
+        with _no_autocast(means.device):
+            g = Gaussians(means=means, quats=quats, scales=scales, covariances=covariances,
+                          opacities=opacities, features=features)
+            out = self.model.render(self.batch, g)
+            rendered = out.features.flatten(0, 1)  # [B*V, q, H, W]
+            feat, seg = L.pixel_losses(
+                rendered, self.target, m.feat_loss_weight, seg_head=self.seg_head,
+                labels=None if self.seg_head is None else self.batch.seg.flatten(0, 1),
+                values=values)
+            dep = L.depth_loss(out.depth.flatten(0, 1), self.depth, m.depth_max,
+                               m.depth_loss_weight, m.l1_loss_weight)
+        return (feat, dep) if seg is None else (feat, dep, seg)
 
 
 class _no_autocast:

@@ -17,11 +17,14 @@ import torch.nn.functional as F
 from torch import Tensor
 
 __all__ = ["pca_basis", "project_features", "upsample_features", "feature_loss",
-           "pixel_losses", "depth_target", "silog_loss", "l1_loss", "depth_loss", "seg_loss"]
+           "pixel_losses", "recompute_in_backward", "depth_target", "silog_loss", "l1_loss", "depth_loss", "seg_loss"]
 
 # pixels per chunk of pixel_losses (the segmentation head's hidden layer of a chunk: 65536 x
 # 4 x 128 float32 = 128 MiB)
 CHUNK_PIXELS = 1 << 16
+# a decoder layer's render + losses are recomputed in the backward (recompute_in_backward)
+# when the render's output is larger than this
+RECOMPUTE_RENDER_BYTES = 256 << 20
 
 
 def pca_basis(features: Tensor, q: int = 128, niter: int = 4) -> Tensor:
@@ -87,12 +90,13 @@ class _PixelLosses(torch.autograd.Function):
     """(feature loss, segmentation loss) of a render, chunk by chunk; see :func:`pixel_losses`."""
 
     @staticmethod
-    def forward(ctx, rendered, target, labels, weight, eps, ignore_index, chunk, head, *params):
+    def forward(ctx, rendered, target, labels, weight, eps, ignore_index, chunk, values, head,
+                *params):
         N, C, H, W = rendered.shape
         ctx.args = (weight, eps, ignore_index, chunk, head)
         ctx.save_for_backward(rendered, target, labels, *params)
         feat = seg = 0.0
-        for xc, tc, lc, _ in _chunks(rendered, target, labels, chunk):
+        for xc, tc, lc, _ in (_chunks(rendered, target, labels, chunk) if values else ()):
             feat += float(_cosine_terms(xc, tc, eps).sum(dtype=torch.float64))
             if head is not None:
                 seg += float(_ce_terms(head, xc, lc, ignore_index).sum(dtype=torch.float64))
@@ -107,7 +111,7 @@ class _PixelLosses(torch.autograd.Function):
         weight, eps, ignore_index, chunk, head = ctx.args
         N, C, H, W = rendered.shape
         want_x = ctx.needs_input_grad[0]
-        live = [p for p, need in zip(params, ctx.needs_input_grad[8:]) if need]
+        live = [p for p, need in zip(params, ctx.needs_input_grad[9:]) if need]
         grad = torch.empty((N, H, W, C), dtype=rendered.dtype, device=rendered.device) \
             if want_x else None
         pgrads = [torch.zeros_like(p) for p in live]
@@ -134,9 +138,9 @@ class _PixelLosses(torch.autograd.Function):
         if want_x and cf is None and cs is None:
             grad.zero_()
         it = iter(pgrads)
-        pg = [next(it) if need else None for need in ctx.needs_input_grad[8:]]
+        pg = [next(it) if need else None for need in ctx.needs_input_grad[9:]]
         gx = grad.permute(0, 3, 1, 2) if want_x else None
-        return (gx, None, None, None, None, None, None, None, *pg)
+        return (gx, None, None, None, None, None, None, None, None, *pg)
 
 
 def _chunks(rendered: Tensor, target: Tensor | None, labels: Tensor | None, chunk: int):
@@ -157,7 +161,8 @@ def _chunks(rendered: Tensor, target: Tensor | None, labels: Tensor | None, chun
 
 def pixel_losses(rendered: Tensor, target: Tensor, weight: float = 5.0, eps: float = 1e-8,
                  seg_head=None, labels: Tensor | None = None, ignore_index: int = 0,
-                 chunk_pixels: int | None = None) -> tuple[Tensor, Tensor | None]:
+                 chunk_pixels: int | None = None, values: bool = True
+                 ) -> tuple[Tensor, Tensor | None]:
     """``(feature_loss(rendered, upsample_features(target, (H, W)), weight, eps),
     seg_loss(seg_head(rendered per pixel), labels, ignore_index))`` without the
     full-resolution intermediates (module docstring).
@@ -169,6 +174,9 @@ def pixel_losses(rendered: Tensor, target: Tensor, weight: float = 5.0, eps: flo
         seg_head: per-pixel module ``[P, C] -> [P, K]`` (None: no segmentation loss).
         labels: ``[N, H, W]`` int labels for ``seg_head``.
         chunk_pixels: pixels per chunk (default :data:`CHUNK_PIXELS`).
+        values: False: skip computing the values (zeros are returned; the gradients are
+            those of the losses): for a recomputation that only needs the backward
+            (:func:`recompute_in_backward`).
     Returns:
         ``(feature loss, segmentation loss or None)``, scalars.
     """
@@ -177,8 +185,46 @@ def pixel_losses(rendered: Tensor, target: Tensor, weight: float = 5.0, eps: flo
         raise ValueError("pixel_losses: a segmentation head needs labels")
     feat, seg = _PixelLosses.apply(rendered, target.detach(), labels, float(weight), float(eps),
                                    int(ignore_index), int(chunk_pixels or CHUNK_PIXELS),
-                                   seg_head, *params)
+                                   bool(values), seg_head, *params)
     return feat, (seg if seg_head is not None else None)
+
+
+class _Recompute(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, fn, *inputs):
+        ctx.fn = fn
+        ctx.save_for_backward(*inputs)
+        with torch.no_grad():
+            return tuple(fn(True, *inputs))
+
+    @staticmethod
+    def backward(ctx, *grads):
+        needs = ctx.needs_input_grad[1:]
+        # intermediate tensors start a new graph here; leaves (parameters that fn also uses
+        # through its modules) stay themselves, so the gradient is taken where fn reads them
+        ins = [t.detach().requires_grad_(n) if n and not t.is_leaf else t
+               for t, n in zip(ctx.saved_tensors, needs)]
+        with torch.enable_grad():
+            outs = ctx.fn(False, *ins)
+        pairs = [(o, g) for o, g in zip(outs, grads) if o.requires_grad and g is not None]
+        wanted = [t for t, n in zip(ins, needs) if n]
+        got = iter(torch.autograd.grad([o for o, _ in pairs], wanted, [g for _, g in pairs],
+                                       allow_unused=True) if pairs and wanted else
+                   [None] * len(wanted))
+        return (None, *[next(got) if n else None for n in needs])
+
+
+def recompute_in_backward(fn, *inputs: Tensor) -> tuple[Tensor, ...]:
+    """``fn(True, *inputs)`` (a tuple of loss scalars) computed without keeping its graph; the
+    backward runs ``fn(False, *inputs)`` again with autograd on and backpropagates through it.
+
+    Gradient checkpointing that knows the recomputation only serves the backward: ``fn``
+    gets ``values=False`` then and may skip work that only produces the values
+    (:func:`pixel_losses`' ``values``). ``inputs`` must hold every tensor whose gradient is
+    wanted (parameters used inside ``fn`` too); ``fn`` must be deterministic. The model uses it
+    per decoder layer for "render + losses" of full-resolution renders, so one layer's render
+    (FeatUp: 1 GB, Talk2DINO: 1.4 GB) is alive at a time instead of three."""
+    return _Recompute.apply(fn, *inputs)
 
 
 def depth_target(depth: Tensor, depth_max: float = 51.2) -> Tensor:

@@ -399,3 +399,45 @@ def test_recomputed_render_and_losses_give_the_same_gradients(monkeypatch):
     assert any(n.startswith("gauss_heads.0.segment_head") for n in g_re)
     for n in g_plain:
         assert _rel(g_re[n], g_plain[n]) < 1e-6, n
+
+
+# ----------------------------------------------------------------- bench helpers (no timing)
+
+
+def test_bench_counts_flops_per_stage_and_clocks_stages():
+    from gausstr.bench.model import StageClock, count_flops
+    from gausstr.vocab import Vocabulary
+
+    cfg, model, batch, ref = _model_and_batch()
+    protos = torch.randn(len(Vocabulary.default().prompts), cfg.model.feature_dim)
+    total, stages = count_flops(model, lambda: model.predict(batch, protos, ref_points=ref))
+    assert total > 0 and sum(stages.values()) == total
+    # the neck's 3 x 3 convolutions alone: 2 * h * w * C * C * 9 per view and level
+    levels = model.neck(batch.features.flatten(0, 1))
+    c = cfg.model.neck_channels
+    conv3 = sum(2 * 3 * x.shape[-2] * x.shape[-1] * c * c * 9 for x in levels)
+    assert stages["neck"] > conv3 and stages["decoder"] > 0 and stages["heads"] > 0
+    assert all(p.requires_grad for p in model.parameters())  # restored after counting
+    with StageClock(model, rss=True) as clock:
+        model.predict(batch, protos, ref_points=ref)
+    s = clock.summary()
+    assert {"neck", "decoder", "heads", "voxelize_vocab"} <= set(s)
+    assert abs(sum(clock.seconds.values()) - clock.total) < 1e-3
+    assert "render" not in model.__dict__  # the instance wrapper is gone
+
+
+def test_thread_defaults_fill_only_what_is_unset():
+    import subprocess
+    import sys
+
+    from gausstr.threads import ENV_DEFAULTS, apply_env_defaults
+
+    env = {"OMP_WAIT_POLICY": "ACTIVE"}
+    applied = apply_env_defaults(env)
+    assert env["OMP_WAIT_POLICY"] == "ACTIVE" and "OMP_WAIT_POLICY" not in applied
+    assert all(env[k] == v for k, v in applied.items()) and set(applied) | {"OMP_WAIT_POLICY"} \
+        == set(ENV_DEFAULTS)
+    # importing the module (and the bench package) does not load torch
+    code = "import sys, gausstr.threads, gausstr.bench; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

@@ -401,8 +401,9 @@ def count_flops(model, fn) -> tuple[int, dict[str, int]]:
         fn()
     total = int(fc.get_total_flops())
     counts = {k: int(sum(v.values())) for k, v in fc.get_flop_counts().items() if "." not in k}
-    names = {"neck": [type(model.neck).__name__],
-             "decoder": [type(model.decoder).__name__, "MLP"],
+    # (a module's FLOPs count for every module active around it: the regression branches the
+    # decoder calls are inside its count already)
+    names = {"neck": [type(model.neck).__name__], "decoder": [type(model.decoder).__name__],
              "heads": [type(model.gauss_heads[0]).__name__]}
     if getattr(model, "backbone", None) is not None:
         names["backbone"] = [type(model.backbone).__name__]

@@ -57,7 +57,7 @@ def deconv2x2(x: Tensor, weight: Tensor, bias: Tensor | None = None,
     y = F.linear(x.permute(0, 2, 3, 1), wt, None if bias is None or fuse else bias.repeat(4))
     y = y.view(N, h, w, 2, 2, cout).transpose(2, 3)
     if fuse:  # the pixel shuffle's copy adds the bias: one pass instead of a broadcast too
-        out = torch.add(y, bias, out=y.new_empty(N, h, 2, w, 2, cout))
+        out = torch.add(y, bias.to(y.dtype), out=y.new_empty(N, h, 2, w, 2, cout))
     else:
         out = y
     return out.reshape(N, 2 * h, 2 * w, cout).permute(0, 3, 1, 2)
@@ -94,8 +94,7 @@ class ConvNorm(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         n = self.norm_layer
         if self.conv.kernel_size == (1, 1):  # matmul + norm on the NHWC view
-            y = F.linear(x.permute(0, 2, 3, 1), self.conv.weight.flatten(1))
-            return F.layer_norm(y, (y.shape[-1],), n.weight, n.bias, n.eps).permute(0, 3, 1, 2)
+            return n(pointwise(x, self.conv.weight))
         return n(self.conv(x.contiguous(memory_format=torch.channels_last)))
 
 

@@ -16,7 +16,7 @@ import gausstr
 from gausstr.bench.model import synthetic_batch
 from gausstr.model import build_model
 from gausstr.model.attention import MSDeformAttn, inside_weight, msda_channel_first
-from gausstr.model.neck import LayerNorm2d, SimpleFPN, channel_norm, deconv2x2, pointwise
+from gausstr.model.neck import LayerNorm2d, SimpleFPN, channel_norm, deconv2x2
 
 TINY = ["model.feature_dim=32", "model.neck_channels=16", "model.embed_dim=16",
         "model.num_heads=4", "model.ffn_dim=32", "model.pca_dim=8", "model.num_queries=24",
@@ -124,17 +124,13 @@ def _randomise_norms(module, seed=0):
 def test_channels_last_pieces_are_the_convolutions_they_replace():
     g = torch.Generator().manual_seed(0)
     x = torch.randn(2, 12, 5, 7, generator=g, dtype=torch.float64)
-    w1 = torch.randn(8, 12, 1, 1, generator=g, dtype=torch.float64)
     wt = torch.randn(12, 6, 2, 2, generator=g, dtype=torch.float64)
     bt = torch.randn(6, generator=g, dtype=torch.float64)
     nw, nb = torch.rand(12, generator=g, dtype=torch.float64), torch.randn(12, generator=g,
                                                                            dtype=torch.float64)
-    assert torch.allclose(pointwise(x, w1), F.conv2d(x, w1), rtol=0, atol=1e-12)
     up = deconv2x2(x, wt, bt)
     assert up.shape == (2, 6, 10, 14)
     assert torch.allclose(up, F.conv_transpose2d(x, wt, bt, stride=2), rtol=0, atol=1e-12)
-    with torch.no_grad():  # the bias added by the pixel shuffle's copy
-        assert torch.equal(deconv2x2(x, wt, bt), up)
     w2 = torch.randn(5, 6, 1, 1, generator=g, dtype=torch.float64)  # merged 1 x 1 after it
     assert torch.allclose(deconv2x2(x, wt, bt, then=w2),
                           F.conv2d(F.conv_transpose2d(x, wt, bt, stride=2), w2), rtol=0, atol=1e-12)

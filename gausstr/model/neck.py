@@ -10,16 +10,18 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["LayerNorm2d", "ConvNorm", "SimpleFPN", "channel_norm", "pointwise", "deconv2x2"]
+__all__ = ["LayerNorm2d", "ConvNorm", "SimpleFPN", "channel_norm", "deconv2x2"]
 
 
 # The neck runs channels-last: every map is an NCHW tensor with NHWC memory, so the channel
-# LayerNorm is ``F.layer_norm`` on the (contiguous) NHWC view, a 1 x 1 convolution is one matmul
-# over the pixels and a 2 x 2 / stride-2 transposed convolution is one matmul followed by the
-# pixel shuffle; the 3 x 3 convolutions go to oneDNN / cuDNN in channels-last. Measured on a
-# 2-core CPU (FeatUp, 6 views): the hand-written channel-first LayerNorm2d took 1.25 s on the
-# largest map, F.layer_norm 0.23 s; the 1 x 1 convolutions and the transposed ones ran at ~40 %
-# of the matmul rate through the convolution routines.
+# LayerNorm is ``F.layer_norm`` on the (contiguous) NHWC view, and every convolution, 1 x 1,
+# 3 x 3 and the 2 x 2 / stride-2 transposed ones, runs through oneDNN in channels-last (cuDNN on
+# a GPU). Measured on the 2-core CPU (FeatUp, 6 views, 2 threads): the hand-written
+# channel-first LayerNorm2d took 1.25 s on the largest map where F.layer_norm on the NHWC view
+# takes ~0.03-0.08 s; in channels-last oneDNN beats the same products as matmuls on the NHWC view
+# (1 x 1 at 108 x 192: 145 vs 178 ms; transposed 256 -> 256 at 54 x 96: 125-145 vs 190-210 ms
+# with the pixel shuffle), while on channel-first maps the 1 x 1 and transposed convolutions ran
+# at ~40 % of the matmul rate.
 
 
 def channel_norm(x: Tensor, weight: Tensor | None, bias: Tensor | None, eps: float) -> Tensor:
@@ -29,38 +31,24 @@ def channel_norm(x: Tensor, weight: Tensor | None, bias: Tensor | None, eps: flo
     return y.permute(0, 3, 1, 2)
 
 
-def pointwise(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
-    """1 x 1 convolution of ``x [N, C, H, W]`` with ``weight [C', C, 1, 1]`` as one matmul on
-    the NHWC view; channels-last result."""
-    return F.linear(x.permute(0, 2, 3, 1), weight.flatten(1), bias).permute(0, 3, 1, 2)
+def _channels_last(x: Tensor) -> Tensor:
+    return x.contiguous(memory_format=torch.channels_last)
 
 
 def deconv2x2(x: Tensor, weight: Tensor, bias: Tensor | None = None,
               then: Tensor | None = None) -> Tensor:
     """``ConvTranspose2d(C, C', 2, stride=2)`` of ``x [N, C, h, w]`` (``weight [C, C', 2, 2]``):
-    ``out[:, :, 2i + a, 2j + b] = bias + W[:, :, a, b]^T x[:, :, i, j]``, the four taps as one
-    matmul on the NHWC view, then the pixel shuffle; channels-last ``[N, C', 2h, 2w]``.
+    ``out[:, :, 2i + a, 2j + b] = bias + W[:, :, a, b]^T x[:, :, i, j]``; channels-last
+    ``[N, C', 2h, 2w]``.
 
     ``then [C'', C', 1, 1]``: a bias-free 1 x 1 convolution applied after it, merged into the
     taps (``W_a,b -> then @ W_a,b^T``, ``bias -> then @ bias``; both linear with nothing in
-    between): one matmul and no ``C'``-wide intermediate map."""
+    between): one convolution and no ``C'``-wide intermediate map."""
     if then is not None:
         t = then.flatten(1)  # [C'', C']
         weight = torch.einsum("icab,kc->ikab", weight, t)
         bias = None if bias is None else t @ bias
-    N, _, h, w = x.shape
-    cout = weight.shape[1]
-    wt = weight.permute(2, 3, 1, 0).reshape(4 * cout, -1)  # rows (a, b, c')
-    graph = torch.is_grad_enabled() and any(
-        t is not None and t.requires_grad for t in (x, weight, bias))
-    fuse = bias is not None and not graph  # (out= cannot record a graph)
-    y = F.linear(x.permute(0, 2, 3, 1), wt, None if bias is None or fuse else bias.repeat(4))
-    y = y.view(N, h, w, 2, 2, cout).transpose(2, 3)
-    if fuse:  # the pixel shuffle's copy adds the bias: one pass instead of a broadcast too
-        out = torch.add(y, bias.to(y.dtype), out=y.new_empty(N, h, 2, w, 2, cout))
-    else:
-        out = y
-    return out.reshape(N, 2 * h, 2 * w, cout).permute(0, 3, 1, 2)
+    return F.conv_transpose2d(_channels_last(x), weight, bias, stride=2)
 
 
 class LayerNorm2d(nn.Module):
@@ -92,10 +80,7 @@ class ConvNorm(nn.Module):
         self.norm_layer = LayerNorm2d(cout, eps)
 
     def forward(self, x: Tensor) -> Tensor:
-        n = self.norm_layer
-        if self.conv.kernel_size == (1, 1):  # matmul + norm on the NHWC view
-            return n(pointwise(x, self.conv.weight))
-        return n(self.conv(x.contiguous(memory_format=torch.channels_last)))
+        return self.norm_layer(self.conv(_channels_last(x)))
 
 
 class SimpleFPN(nn.Module):
@@ -133,11 +118,12 @@ class SimpleFPN(nn.Module):
         """``x [N, C, h, w]`` -> 4 maps ``[N, out, 4h, 4w]``, ``[N, out, 2h, 2w]``,
         ``[N, out, h, w]``, ``[N, out, h // 2, w // 2]``, each channels-last in memory (NHWC:
         ``level.permute(0, 2, 3, 1)`` is contiguous)."""
-        x = x.contiguous(memory_format=torch.channels_last)
+        x = _channels_last(x)
         up4, up2 = self.scale_convs[0], self.scale_convs[1]
         lat = self.lateral_convs
         # the 4x and 2x branches end in a transposed convolution and their lateral 1 x 1
-        # convolution follows it directly: one merged matmul each (deconv2x2's ``then``)
+        # convolution follows it directly: one merged transposed convolution each
+        # (deconv2x2's ``then``)
         y = up4[2](up4[1](deconv2x2(x, up4[0].weight, up4[0].bias)))
         lv = [deconv2x2(y, up4[3].weight, up4[3].bias, then=lat[0].conv.weight),
               deconv2x2(x, up2.weight, up2.bias, then=lat[1].conv.weight)]

@@ -84,8 +84,12 @@ def msda_channel_first(value: Tensor | Sequence[Tensor],
     for lvl, (h, w) in enumerate(shapes):
         sampled = F.grid_sample(value[lvl].unflatten(2, (h, w)), grids[lvl], mode="bilinear",
                                 padding_mode="zeros", align_corners=False)  # [B*H, D, Q, P]
-        term = (sampled * weights[lvl]).sum(-1)  # [B*H, D, Q]
-        out = term if out is None else out + term
+        # the weighted sum over the P points as P - 1 adds of [B*H, D, Q] slices: a reduction
+        # over a last dimension of 4 runs ~6x slower than the adds (34 vs 5.6 ms per layer)
+        weighted = sampled * weights[lvl]
+        for p in range(P):
+            term = weighted[..., p]
+            out = term if out is None else out + term
     out = out.view(B, H * D, Q).transpose(1, 2)
     if bias is not None:
         share = (inside_weight(sampling_locations, shapes) * attention_weights).sum((-2, -1))

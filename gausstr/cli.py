@@ -274,6 +274,12 @@ def _handler(command: str):
 
 
 def main(argv: list[str] | None = None) -> int:
+    # before anything imports torch: OpenMP threads that sleep instead of spinning when the
+    # cores are shared, huge pages for large tensors (gausstr.threads; the user's own settings
+    # of these variables win)
+    from .threads import apply_env_defaults
+
+    apply_env_defaults()
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.version:

@@ -16,7 +16,7 @@ import gausstr
 from gausstr.bench.model import synthetic_batch
 from gausstr.model import build_model
 from gausstr.model.attention import MSDeformAttn, inside_weight, msda_channel_first
-from gausstr.model.neck import LayerNorm2d, SimpleFPN, channel_norm, deconv2x2, pointwise
+from gausstr.model.neck import LayerNorm2d, SimpleFPN, channel_norm, deconv2x2
 
 TINY = ["model.feature_dim=32", "model.neck_channels=16", "model.embed_dim=16",
         "model.num_heads=4", "model.ffn_dim=32", "model.pca_dim=8", "model.num_queries=24",
@@ -119,12 +119,10 @@ def _randomise_norms(module, seed=0):
 def test_channels_last_pieces_are_the_convolutions_they_replace():
     g = torch.Generator().manual_seed(0)
     x = torch.randn(2, 12, 5, 7, generator=g, dtype=torch.float64)
-    w1 = torch.randn(8, 12, 1, 1, generator=g, dtype=torch.float64)
     wt = torch.randn(12, 6, 2, 2, generator=g, dtype=torch.float64)
     bt = torch.randn(6, generator=g, dtype=torch.float64)
     nw, nb = torch.rand(12, generator=g, dtype=torch.float64), torch.randn(12, generator=g,
                                                                            dtype=torch.float64)
-    assert torch.allclose(pointwise(x, w1), F.conv2d(x, w1), rtol=0, atol=1e-12)
     up = deconv2x2(x, wt, bt)
     assert up.shape == (2, 6, 10, 14)
     assert torch.allclose(up, F.conv_transpose2d(x, wt, bt, stride=2), rtol=0, atol=1e-12)
@@ -362,3 +360,75 @@ def test_chunked_pixel_losses_equal_the_plain_ones(chunk):
     (gref,) = torch.autograd.grad(L.feature_loss(rendered, L.upsample_features(target, (8, 12))),
                                   [rendered])
     assert _rel(gr, gref) < 1e-6
+
+
+def test_recomputed_render_and_losses_give_the_same_gradients(monkeypatch):
+    """Each layer's render + losses recomputed in the backward (as for full-resolution
+    renders) against the plain graph, segmentation head included."""
+    from gausstr.model import losses as L
+
+    cfg, model, batch, ref = _model_and_batch(["model.seg_classes=3"])
+    model.train()
+    g = torch.Generator().manual_seed(2)
+    batch.seg = torch.randint(0, 3, (1, 3, *batch.image_size), generator=g)
+
+    def grads():
+        torch.manual_seed(11)
+        model.zero_grad(set_to_none=True)
+        losses = model(batch, ref_points=ref)
+        sum(losses.values()).backward()
+        return {k: float(v) for k, v in losses.items()}, \
+            {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+    loss_plain, g_plain = grads()
+    monkeypatch.setattr(L, "RECOMPUTE_RENDER_BYTES", 0)
+    loss_re, g_re = grads()
+    assert loss_re.keys() == loss_plain.keys() and "seg_0" in loss_re
+    for k in loss_plain:
+        assert abs(loss_re[k] - loss_plain[k]) <= 1e-6 * max(1.0, abs(loss_plain[k])), k
+    assert g_re.keys() == g_plain.keys()
+    assert any(n.startswith("gauss_heads.0.segment_head") for n in g_re)
+    for n in g_plain:
+        assert _rel(g_re[n], g_plain[n]) < 1e-6, n
+
+
+# ----------------------------------------------------------------- bench helpers (no timing)
+
+
+def test_bench_counts_flops_per_stage_and_clocks_stages():
+    from gausstr.bench.model import StageClock, count_flops
+    from gausstr.vocab import Vocabulary
+
+    cfg, model, batch, ref = _model_and_batch()
+    protos = torch.randn(len(Vocabulary.default().prompts), cfg.model.feature_dim)
+    total, stages = count_flops(model, lambda: model.predict(batch, protos, ref_points=ref))
+    assert total > 0 and sum(stages.values()) == total
+    # the neck's 3 x 3 convolutions alone: 2 * h * w * C * C * 9 per view and level
+    levels = model.neck(batch.features.flatten(0, 1))
+    c = cfg.model.neck_channels
+    conv3 = sum(2 * 3 * x.shape[-2] * x.shape[-1] * c * c * 9 for x in levels)
+    assert stages["neck"] > conv3 and stages["decoder"] > 0 and stages["heads"] > 0
+    assert all(p.requires_grad for p in model.parameters())  # restored after counting
+    with StageClock(model, rss=True) as clock:
+        model.predict(batch, protos, ref_points=ref)
+    s = clock.summary()
+    assert {"neck", "decoder", "heads", "voxelize_vocab"} <= set(s)
+    assert abs(sum(clock.seconds.values()) - clock.total) < 1e-3
+    assert "render" not in model.__dict__  # the instance wrapper is gone
+
+
+def test_thread_defaults_fill_only_what_is_unset():
+    import subprocess
+    import sys
+
+    from gausstr.threads import ENV_DEFAULTS, apply_env_defaults
+
+    env = {"OMP_WAIT_POLICY": "ACTIVE"}
+    applied = apply_env_defaults(env)
+    assert env["OMP_WAIT_POLICY"] == "ACTIVE" and "OMP_WAIT_POLICY" not in applied
+    assert all(env[k] == v for k, v in applied.items()) and set(applied) | {"OMP_WAIT_POLICY"} \
+        == set(ENV_DEFAULTS)
+    # importing the module (and the bench package) does not load torch
+    code = "import sys, gausstr.threads, gausstr.bench; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

@@ -364,8 +364,21 @@ def denoise_prompts(probs: Tensor, threshold: float = 0.1, temperature: float = 
     """Prompt denoising per frame: ``probs [B, X, Y, Z, K]`` with prompt ``k`` set to 0 in frame
     ``b`` when ``max over voxels of softmax(temperature * probs[b])_k < threshold``."""
     B, K = probs.shape[0], probs.shape[-1]
-    sharp = torch.softmax(temperature * probs.reshape(B, -1, K), dim=-1)
-    keep = sharp.amax(1) >= threshold  # [B, K]
+    flat = probs.reshape(B, -1, K)
+    keep = torch.empty(B, K, dtype=torch.bool, device=probs.device)
+    # the softmax of an all-zero voxel (empty space, most of the grid) is exactly the uniform
+    # softmax(0): the max over voxels needs the others only (same values, ~20x less work)
+    uniform = torch.softmax(torch.zeros(K, dtype=probs.dtype, device=probs.device), -1)
+    for b in range(B):
+        nz = flat[b].ne(0).any(-1)  # [voxels]
+        sharp = torch.softmax(temperature * flat[b][nz], dim=-1)  # [n, K]
+        # (the max over the voxel dimension of a [n, K] map with a small K runs ~3x faster
+        # on its transposed copy)
+        best = sharp.T.contiguous().amax(1) if sharp.shape[0] else \
+            torch.full_like(uniform, -math.inf)
+        if bool((~nz).any()):
+            best = torch.maximum(best, uniform)
+        keep[b] = best >= threshold
     return probs * keep.to(probs.dtype).view(B, *([1] * (probs.dim() - 2)), K)
 
 
@@ -374,23 +387,35 @@ def merge_groups(probs: Tensor, vocab: Vocabulary) -> Tensor:
     K = probs.shape[-1]
     if K != len(vocab.prompts):
         raise GausstrError(f"{K} prompt channels for a vocabulary of {len(vocab.prompts)} prompts")
-    out = []
-    start = 0
-    for g in vocab.groups:
-        out.append(probs[..., start:start + len(g)].amax(-1))
-        start += len(g)
-    return torch.stack(out, -1)
+    # the groups are consecutive runs of prompts: start from each group's first prompt and
+    # take the maximum with its 2nd, 3rd, ... prompt, all groups that long at once (the same
+    # values as one max per group, without a reduction per group)
+    sizes = [len(g) for g in vocab.groups]
+    starts = [sum(sizes[:j]) for j in range(len(sizes))]
+    dev = probs.device
+    out = probs[..., torch.tensor(starts, device=dev)]
+    for i in range(1, max(sizes, default=1)):
+        js = [j for j, n in enumerate(sizes) if n > i]
+        cols = torch.tensor([starts[j] + i for j in js], device=dev)
+        jt = torch.tensor(js, device=dev)
+        out[..., jt] = torch.maximum(out[..., jt], probs[..., cols])
+    return out
 
 
 def labels_from_probabilities(probs: Tensor, density: Tensor, vocab: Vocabulary,
                               density_threshold: float = 0.04) -> Tensor:
     """Occ3D labels ``[...]`` uint8 from prompt probabilities ``[..., K]`` and density ``[...]``:
     group merge by max, argmax over groups, ``group_labels``, ``density <= threshold`` -> 17."""
-    groups = merge_groups(probs, vocab)
-    best = groups.argmax(-1)
     lut = torch.tensor(vocab.group_labels, dtype=torch.uint8, device=probs.device)
-    labels = lut[best]
-    return torch.where(density <= density_threshold, torch.full_like(labels, FREE), labels)
+    # only the voxels above the threshold get a class (the rest, most of the grid, are free):
+    # the group merge and argmax run on those alone
+    occupied = ~(density <= density_threshold)
+    labels = torch.full(density.shape, FREE, dtype=torch.uint8, device=probs.device)
+    if probs.shape[:-1] != density.shape:
+        raise GausstrError(f"prompt probabilities {tuple(probs.shape)} and density "
+                           f"{tuple(density.shape)} do not share the voxel grid")
+    labels[occupied] = lut[merge_groups(probs[occupied], vocab).argmax(-1)]
+    return labels
 
 
 def _finite(v) -> bool:

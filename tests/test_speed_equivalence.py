@@ -167,7 +167,11 @@ def test_neck_matches_the_convolution_reference_and_its_gradients():
             assert _rel(o, r) < 1e-5
 
 
-def test_channel_first_deformable_attention_matches_the_reference():
+@pytest.mark.parametrize("sampling", ["project", "gather"])
+def test_channel_first_deformable_attention_matches_the_reference(sampling, monkeypatch):
+    # both paths of MSDeformAttn: project the value then sample (msda_channel_first), or
+    # sample the raw value then project per head (msda_gather)
+    monkeypatch.setattr(MSDeformAttn, "sampling", sampling)
     torch.manual_seed(0)
     shapes = [(6, 9), (3, 5), (2, 2), (1, 3)]
     attn = MSDeformAttn(embed_dim=16, num_heads=4, num_levels=4, num_points=3,
@@ -199,9 +203,11 @@ def test_channel_first_deformable_attention_matches_the_reference():
     assert _rel(core, expect) < 1e-12
 
 
-def test_decoder_matches_the_reference_and_its_gradients(monkeypatch):
+@pytest.mark.parametrize("sampling", ["project", "gather"])
+def test_decoder_matches_the_reference_and_its_gradients(sampling, monkeypatch):
     from gausstr.model.decoder import GaussTRDecoder
 
+    monkeypatch.setattr(MSDeformAttn, "sampling", sampling)
     torch.manual_seed(0)
     shapes = [(8, 12), (4, 6), (2, 3), (1, 1)]
     S = sum(h * w for h, w in shapes)
@@ -264,11 +270,13 @@ def _gaussian_fields(g):
                                        "features")}
 
 
-def test_predict_equals_the_reference_forward(monkeypatch):
+@pytest.mark.parametrize("sampling", ["auto", "gather"])
+def test_predict_equals_the_reference_forward(sampling, monkeypatch):
     """float32, as the model runs: the Gaussians within 1e-5 (relative to each field's
     largest value; ~1e-6 measured), the labels on >= 99.99 % of the voxels."""
     from gausstr.vocab import Vocabulary
 
+    monkeypatch.setattr(MSDeformAttn, "sampling", sampling)
     cfg, model, batch, ref = _model_and_batch()
     protos = torch.randn(len(Vocabulary.default().prompts), cfg.model.feature_dim,
                          generator=torch.Generator().manual_seed(7))
@@ -298,7 +306,9 @@ def test_inference_computes_only_the_last_layers_heads():
         assert torch.equal(t, _gaussian_fields(every[-1])[name]), name
 
 
-def test_training_losses_and_gradients_equal_the_reference_forward(monkeypatch):
+@pytest.mark.parametrize("sampling", ["auto", "gather"])
+def test_training_losses_and_gradients_equal_the_reference_forward(sampling, monkeypatch):
+    monkeypatch.setattr(MSDeformAttn, "sampling", sampling)
     cfg, model, batch, ref = _model_and_batch(["model.seg_classes=0"])
     model.train()
 

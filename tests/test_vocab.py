@@ -127,6 +127,31 @@ def test_group_merge_by_max_and_label_mapping():
         merge_groups(probs[:, :3], v)
 
 
+@pytest.mark.parametrize("threshold", [0.1, 0.01])
+def test_denoise_and_labels_on_a_mostly_empty_grid_equal_the_dense_formulas(threshold):
+    # the decision skips empty voxels (all-zero probabilities, density at or below the
+    # threshold); written out densely here, every voxel included
+    g = torch.Generator().manual_seed(3)
+    B, K = 2, 5
+    probs = torch.rand(B, 6, 7, 4, K, generator=g)
+    empty = torch.rand(B, 6, 7, 4, generator=g) < 0.8
+    probs[empty] = 0
+    probs[1] = 0  # a frame with nothing in it
+    density = torch.rand(B, 6, 7, 4, generator=g) * (~empty)
+    density[0, 0, 0, 0] = float("nan")  # NaN is not <= the threshold: it gets a class
+    sharp = torch.softmax(100.0 * probs.reshape(B, -1, K), -1)
+    keep = sharp.amax(1) >= threshold
+    expect = probs * keep.float().view(B, 1, 1, 1, K)
+    assert torch.equal(denoise_prompts(probs, threshold, 100.0), expect)
+    assert bool(keep[1].all()) == (1 / K >= threshold)  # the empty frame: uniform softmax
+    v = Vocabulary([["a"], ["b", "c"], ["d", "e"]], [4, 16, 17])
+    merged = torch.stack([probs[..., 0], probs[..., 1:3].amax(-1), probs[..., 3:].amax(-1)], -1)
+    lut = torch.tensor([4, 16, 17], dtype=torch.uint8)
+    dense = torch.where(density <= 0.3, torch.full(density.shape, FREE, dtype=torch.uint8),
+                        lut[merged.argmax(-1)])
+    assert torch.equal(labels_from_probabilities(probs, density, v, 0.3), dense)
+
+
 # ----------------------------------------------------------------------------- end to end
 
 

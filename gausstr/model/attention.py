@@ -17,8 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["multi_scale_deformable_attention", "msda_channel_first", "inside_weight",
-           "MSDeformAttn"]
+__all__ = ["multi_scale_deformable_attention", "msda_channel_first", "msda_gather",
+           "inside_weight", "MSDeformAttn"]
 
 
 def multi_scale_deformable_attention(value: Tensor, spatial_shapes: Sequence[tuple[int, int]],
@@ -95,6 +95,61 @@ def msda_channel_first(value: Tensor | Sequence[Tensor],
         share = (inside_weight(sampling_locations, shapes) * attention_weights).sum((-2, -1))
         out = (out.view(B, Q, H, D) + share[..., None] * bias.view(H, D)).view(B, Q, H * D)
     return out.contiguous()
+
+
+def msda_gather(value: Sequence[Tensor], spatial_shapes: Sequence[tuple[int, int]],
+                sampling_locations: Tensor, attention_weights: Tensor) -> Tensor:
+    """The attention-weighted bilinear samples of the *unprojected* value, every head's points
+    read from all ``C`` channels: ``[B, Q, heads, C]``.
+
+    Sampling is linear, so ``MSDA(value @ W^T) = (per-head weighted samples of value) @ W_h^T``
+    (:meth:`MSDeformAttn.forward` applies each head's rows of ``value_proj`` afterwards). Each
+    level's four bilinear corners of every point become rows of a weighted gather-sum
+    (``F.embedding_bag`` with per-sample weights = bilinear weight x attention weight; corners
+    outside the map get weight 0, the zero padding): no projected copy of the whole value and
+    no per-channel gather. On a CPU that is ~4x faster than projecting first for GaussTR's
+    sizes (FeatUp: 27.6k cells per view against 300 queries x 8 heads x 16 points).
+
+    Args:
+        value: one ``[B, h_l * w_l, C]`` per level (row-major cells; e.g. the NHWC view of a
+            channels-last map).
+        spatial_shapes: ``[(h_l, w_l), ...]``.
+        sampling_locations: ``[B, Q, heads, L, P, 2]`` normalised ``(x, y)`` (as
+            :func:`multi_scale_deformable_attention`).
+        attention_weights: ``[B, Q, heads, L, P]``.
+    Returns:
+        ``[B, Q, heads, C]``.
+    """
+    B, Q, H, L, P, _ = sampling_locations.shape
+    shapes = [(int(h), int(w)) for h, w in spatial_shapes]
+    if len(shapes) != L or len(value) != L:
+        raise ValueError(f"{len(value)} value levels / {len(shapes)} shapes for {L} levels")
+    C = value[0].shape[-1]
+    boff = torch.arange(B, device=sampling_locations.device).view(B, 1, 1, 1)
+    out = None
+    for lvl, (h, w) in enumerate(shapes):
+        if value[lvl].shape != (B, h * w, C):
+            raise ValueError(f"value level {tuple(value[lvl].shape)} is not [{B}, {h * w}, {C}]")
+        # pixel coordinates of the points (align_corners=False: cell i's centre at i + 0.5)
+        px = sampling_locations[:, :, :, lvl, :, 0] * w - 0.5  # [B, Q, H, P]
+        py = sampling_locations[:, :, :, lvl, :, 1] * h - 0.5
+        x0, y0 = px.floor(), py.floor()
+        fx, fy = px - x0, py - y0
+        x0, y0 = x0.long(), y0.long()
+        a = attention_weights[:, :, :, lvl]
+        idx, wts = [], []
+        for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
+            xi, yi = x0 + dx, y0 + dy
+            ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+            idx.append(torch.where(ok, yi * w + xi, 0) + boff * (h * w))
+            wt = (fx if dx else 1 - fx) * (fy if dy else 1 - fy) * a
+            wts.append(torch.where(ok, wt, torch.zeros((), dtype=wt.dtype, device=wt.device)))
+        idx = torch.stack(idx, -1).view(B * Q * H, P * 4)
+        wts = torch.stack(wts, -1).view(B * Q * H, P * 4).to(value[lvl].dtype)
+        term = F.embedding_bag(idx, value[lvl].reshape(B * h * w, C), mode="sum",
+                               per_sample_weights=wts)  # [B*Q*H, C]
+        out = term if out is None else out + term
+    return out.view(B, Q, H, C)
 
 
 def inside_weight(sampling_locations: Tensor, spatial_shapes: Sequence[tuple[int, int]]) -> Tensor:
@@ -184,7 +239,6 @@ class MSDeformAttn(nn.Module):
             query = query + query_pos
         B, Q, _ = query.shape
         H, L, P = self.num_heads, self.num_levels, self.num_points
-        v = self.project_value(value)  # per level [B, E, h*w], without the bias
         offsets = self.sampling_offsets(query).view(B, Q, H, L, P, 2)
         weights = self.attention_weights(query).view(B, Q, H, L * P).softmax(-1)
         weights = weights.view(B, Q, H, L, P)
@@ -193,11 +247,38 @@ class MSDeformAttn(nn.Module):
         normalizer = shapes.flip(-1)  # (w, h) per level
         loc = reference_points[:, :, None, None, None, :] + \
             offsets / normalizer[None, None, None, :, None, :]
+        if self._sample_first(value, spatial_shapes, Q):
+            levels = value if not isinstance(value, Tensor) else \
+                value.split([int(h) * int(w) for h, w in spatial_shapes], dim=1)
+            dt = levels[0].dtype
+            acc = msda_gather(levels, spatial_shapes, loc.to(dt), weights.to(dt))  # [B,Q,H,C]
+            w = self.value_proj.weight.view(H, -1, acc.shape[-1])  # [H, D, C]: head h's rows
+            out = torch.bmm(acc.permute(2, 0, 1, 3).reshape(H, B * Q, -1), w.mT.to(dt))
+            out = out.view(H, B, Q, -1).permute(1, 2, 0, 3)  # [B, Q, H, D]
+            share = (inside_weight(loc, spatial_shapes) * weights).sum((-2, -1))
+            out = out + share[..., None].to(dt) * self.value_proj.bias.view(H, -1).to(dt)
+            return identity + self.dropout(self.output_proj(out.reshape(B, Q, -1)))
+        v = self.project_value(value)  # per level [B, E, h*w], without the bias
         v = [x.view(B * H, -1, x.shape[-1]) for x in v]
         dt = v[0].dtype
         out = msda_channel_first(v[0] if len(v) == 1 else v, spatial_shapes, loc.to(dt),
                                  weights.to(dt), bias=self.value_proj.bias.to(dt))
         return identity + self.dropout(self.output_proj(out))
+
+    # "auto": sample first (msda_gather) on a CPU when the gathered rows cost less than the
+    # projection of every cell (a gathered multiply-add counted as ~7 matmul multiply-adds,
+    # the ratio measured on the 2-core CPU); "gather" / "project": always that path
+    sampling = "auto"
+
+    def _sample_first(self, value, spatial_shapes, Q: int) -> bool:
+        if self.sampling != "auto":
+            return self.sampling == "gather"
+        v0 = value if isinstance(value, Tensor) else value[0]
+        if v0.device.type != "cpu":
+            return False
+        cells = sum(int(h) * int(w) for h, w in spatial_shapes)
+        gathered = Q * self.num_heads * self.num_levels * self.num_points * 4
+        return 7 * gathered < cells * self.embed_dim
 
     def project_value(self, value: Tensor | Sequence[Tensor]) -> list[Tensor]:
         """``value_proj``'s matrix applied to each level, written channel-first: one batched

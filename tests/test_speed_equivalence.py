@@ -427,6 +427,22 @@ def test_bench_counts_flops_per_stage_and_clocks_stages():
     assert "render" not in model.__dict__  # the instance wrapper is gone
 
 
+def test_bench_counts_the_cpu_attention_kernel():
+    # q k^T and the weighted sum of v, 2 flops per multiply-add: 2 * B * H * Nq * Nk * (D + Dv)
+    from gausstr.bench.model import count_flops
+
+    class Attn(torch.nn.Module):
+        neck = decoder = torch.nn.Identity()
+        gauss_heads = [torch.nn.Identity()]
+
+        def forward(self, q, k, v):
+            return F.scaled_dot_product_attention(q, k, v)
+
+    q, k, v = torch.randn(2, 3, 50, 8), torch.randn(2, 3, 40, 8), torch.randn(2, 3, 40, 8)
+    total, _ = count_flops(Attn(), lambda: Attn()(q, k, v))
+    assert total == 2 * 2 * 3 * 50 * 40 * (8 + 8)
+
+
 def test_thread_defaults_fill_only_what_is_unset():
     import subprocess
     import sys
@@ -442,3 +458,21 @@ def test_thread_defaults_fill_only_what_is_unset():
     code = "import sys, gausstr.threads, gausstr.bench; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_the_cli_sets_the_thread_defaults_before_torch_loads():
+    import os
+    import subprocess
+    import sys
+
+    # a fresh interpreter without the variables: the entry point fills them in before any
+    # subcommand imports torch; a user's own value stays
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "KMP_BLOCKTIME",
+                                                            "THP_MEM_ALLOC_ENABLE")}
+    env["KMP_BLOCKTIME"] = "7"
+    code = ("import os, sys; from gausstr.cli import main; main(['--version']); "
+            "print(os.environ.get('OMP_WAIT_POLICY'), os.environ.get('KMP_BLOCKTIME'), "
+            "os.environ.get('THP_MEM_ALLOC_ENABLE'), 'torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env=env)
+    assert out.stdout.split()[-4:] == ["PASSIVE", "7", "1", "False"]

@@ -390,6 +390,18 @@ def _frozen(model):
             p.requires_grad_(f)
 
 
+def _cpu_sdpa_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+    """``q @ k^T`` and ``softmax @ v`` of CPU flash attention (``[B, H, N, D]`` operands):
+    ``2 N_q N_k D + 2 N_q N_k D_v`` per batch and head (the counter has no formula for the CPU
+    kernel and would count the ViT's attention, ~1/3 of its arithmetic, as 0)."""
+    B, H, Nq, D = query_shape
+    Nk, Dv = key_shape[-2], value_shape[-1]
+    return 2 * B * H * Nq * Nk * (D + Dv)
+
+
+_EXTRA_FLOPS = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa_flops}
+
+
 def count_flops(model, fn) -> tuple[int, dict[str, int]]:
     """FLOPs of ``fn()`` by ``torch.utils.flop_counter.FlopCounterMode`` (matmuls and
     convolutions; element-wise work counts 0): the total and the share of each stage
@@ -397,7 +409,7 @@ def count_flops(model, fn) -> tuple[int, dict[str, int]]:
     ``other``: everything outside those modules)."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    with _frozen(model), FlopCounterMode(display=False) as fc:
+    with _frozen(model), FlopCounterMode(display=False, custom_mapping=_EXTRA_FLOPS) as fc:
         fn()
     total = int(fc.get_total_flops())
     counts = {k: int(sum(v.values())) for k, v in fc.get_flop_counts().items() if "." not in k}
@@ -459,6 +471,19 @@ def predict_case(variant: str, device: str = "cpu", reps: int = 3) -> dict:
 
     predict()  # warm-up (oneDNN primitives, allocator)
     flops, stage_flops = count_flops(model, predict)
+    # the arithmetic of the formulation that projects every value cell before sampling (the
+    # authors' and Deformable DETR's): the floor the target was set against
+    from ..model.attention import MSDeformAttn
+
+    saved = getattr(MSDeformAttn, "sampling", None)
+    MSDeformAttn.sampling = "project"
+    try:
+        ref_flops, ref_stage_flops = count_flops(model, predict)
+    finally:
+        if saved is None:
+            del MSDeformAttn.sampling
+        else:
+            MSDeformAttn.sampling = saved
     times, rates, stages = [], [], []
     for _ in range(reps):
         rates.append(matmul_rate(device))
@@ -476,7 +501,10 @@ def predict_case(variant: str, device: str = "cpu", reps: int = 3) -> dict:
                 "gflop": round(flops / 1e9, 2), "matmul_gflops": round(rate, 1),
                 "matmul_gflops_all": [round(r, 1) for r in rates],
                 "floor_s": round(flops / 1e9 / rate, 4),
-                "ratio_to_floor": round(times[best] / (flops / 1e9 / rate), 3)})
+                "ratio_to_floor": round(times[best] / (flops / 1e9 / rate), 3),
+                "gflop_project_first": round(ref_flops / 1e9, 2),
+                "floor_project_first_s": round(ref_flops / 1e9 / rate, 4),
+                "ratio_to_project_first_floor": round(times[best] / (ref_flops / 1e9 / rate), 3)})
     table = {}
     for k in ("backbone", "neck", "decoder", "heads", "voxelize_vocab", "other"):
         t = min(s.get(k, 0.0) for s in stages)
@@ -485,7 +513,8 @@ def predict_case(variant: str, device: str = "cpu", reps: int = 3) -> dict:
             f = stage_flops.get("other", 0)
         if t == 0 and f == 0:
             continue
-        row = {"s": round(t, 4), "gflop": round(f / 1e9, 2)}
+        row = {"s": round(t, 4), "gflop": round(f / 1e9, 2),
+               "gflop_project_first": round(ref_stage_flops.get(k, 0) / 1e9, 2)}
         if f:
             row["floor_s"] = round(f / 1e9 / rate, 4)
             row["ratio_to_floor"] = round(t / (f / 1e9 / rate), 3)

@@ -189,10 +189,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = subs["bench"]
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.epilog = "benchmarks:\n" + _bench_listing()
-    p.add_argument("what", metavar="BENCH", help="which benchmark (listed below)")
-    p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
-    p.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke test")
-    p.add_argument("--out", default=None, help="also write the JSON here")
+    from .bench import add_arguments as bench_arguments  # (no torch import)
+
+    bench_arguments(p)
 
     p = subs["convert"]
     g = p.add_mutually_exclusive_group(required=True)

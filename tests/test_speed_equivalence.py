@@ -476,3 +476,13 @@ def test_the_cli_sets_the_thread_defaults_before_torch_loads():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, env=env)
     assert out.stdout.split()[-4:] == ["PASSIVE", "7", "1", "False"]
+
+
+def test_the_cli_takes_every_bench_option():
+    from gausstr.cli import build_parser
+
+    a = build_parser().parse_args(["bench", "model", "--preset", "gausstr_featup", "--preset",
+                                   "gausstr_talk2dino", "--no-vit", "--train", "--threads", "2",
+                                   "--reps", "2", "--compete", "1", "--out", "x.json"])
+    assert (a.what, a.preset, a.no_vit, a.train, a.threads, a.reps, a.compete, a.out) == \
+        ("model", ["gausstr_featup", "gausstr_talk2dino"], True, True, 2, 2, 1, "x.json")

@@ -27,8 +27,9 @@ __all__ = ["cli_bench", "available", "machine_info", "timed", "peak_rss_mb", "ad
 
 def add_arguments(p) -> None:
     """The options of ``gausstr bench`` (``what`` and everything after it)."""
-    p.add_argument("what", help="render | voxelize | model | synth | ...")
-    p.add_argument("--device", default=None)
+    p.add_argument("what", metavar="BENCH", help="which benchmark: render | voxelize | model | "
+                   "synth | ray_iou | prepare")
+    p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
     p.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke test")
     p.add_argument("--out", default=None, help="also write the JSON here")
     p.add_argument("--preset", action="append", default=[], metavar="NAME",

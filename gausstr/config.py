@@ -98,6 +98,9 @@ class ModelConfig:
     l1_loss_weight: float = 0.2
     seg_classes: int = 0  # 0: no auxiliary segmentation head (FeatUp config: 26)
     seg_loss_weight: float = 1.0
+    # beyond the paper, inference only: the occupancy of N draws of random reference points
+    # averaged (their Gaussians together, opacities / N); 1 = the paper's single draw
+    test_draws: int = 1
     render: RenderConfig = field(default_factory=RenderConfig)
 
 
@@ -387,6 +390,7 @@ _RULES: dict[str, tuple] = {
     "model.neck_channels": _int(1),
     "model.num_layers": _int(1),
     "model.num_queries": _int(1),
+    "model.test_draws": _int(1),
     "model.num_heads": _int(1),
     "model.self_attn_heads": _int(0),
     "model.num_levels": _int(1),

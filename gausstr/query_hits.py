@@ -138,7 +138,7 @@ def query_hit_rates(cfg, prompts: list[str], checkpoint=None, *, split: str | No
         batch = collate([item]).to(device)
         if model is not None:
             seed_everything(cfg.seed)
-            g = model.gaussians(batch)[-1]
+            g = model.mean_gaussians(batch)
             act = voxel_query_activations(g, protos, q_idx, cfg, T).cpu()  # [X, Y, Z, Q]
         else:
             po = pseudo_occupancy(batch.depth[0], batch.cam2img[0], batch.cam2ego[0],

@@ -166,11 +166,11 @@ class GaussTR(nn.Module):
     # ------------------------------------------------------------------ network
 
     def _decode(self, batch: Batch, feats: Tensor, ref_points: Tensor | None,
-                last_only: bool = False) -> list[Gaussians]:
+                last_only: bool = False, levels: list[Tensor] | None = None) -> list[Gaussians]:
         B, V = batch.batch_size, batch.num_views
         if batch.depth is None:
             raise GausstrError("GaussTR needs depth maps in the batch (batch.depth is None)")
-        levels = self.neck(feats)
+        levels = self.neck(feats) if levels is None else levels
         shapes = [tuple(x.shape[-2:]) for x in levels]
         # one [B*V, h*w, C] per level: the levels are channels-last, so each NHWC view
         # flattens in place (no concatenated copy; the attention projects level by level)
@@ -190,6 +190,25 @@ class GaussTR(nn.Module):
                             batch.cam2ego, batch.img_aug_mat, image_size)
                 out.append(g)
         return out
+
+    def mean_gaussians(self, batch: Batch, ref_points: Tensor | None = None) -> Gaussians:
+        """The last layer's Gaussians that inference voxelises: with ``model.test_draws = N >
+        1`` (and no ``ref_points`` given) those of ``N`` draws of random reference points
+        together, ``[B, N*V*Q, ...]``, each opacity divided by ``N``: the voxelised density
+        (linear in the opacities) is then the mean of the ``N`` draws' densities, and each
+        voxel's prompt probabilities their density-weighted mean. ``N = 1``: the paper's
+        single draw."""
+        draws = max(1, int(self.cfg.model.test_draws)) if ref_points is None else 1
+        feats = self.extract_features(batch)
+        if draws == 1:
+            return self._decode(batch, feats, ref_points, last_only=True)[-1]
+        levels = self.neck(feats)  # shared by the draws
+        gs = [self._decode(batch, feats, None, last_only=True, levels=levels)[-1]
+              for _ in range(draws)]
+        cat = {k: torch.cat([getattr(g, k) for g in gs], 1)
+               for k in ("means", "quats", "scales", "covariances", "opacities", "features")}
+        cat["opacities"] = cat["opacities"] / draws
+        return Gaussians(**cat)
 
     def gaussians(self, batch: Batch, ref_points: Tensor | None = None,
                   last_only: bool = False) -> list[Gaussians]:
@@ -291,8 +310,8 @@ class GaussTR(nn.Module):
         """
         from .. import vocab as vocab_mod
 
-        g = self.gaussians(batch, ref_points, last_only=True)[-1]
         self._check_prototypes(prototypes)
+        g = self.mean_gaussians(batch, ref_points)
         labels, density = vocab_mod.predict_occupancy(g, prototypes.to(g.features), vocab,
                                                       self.cfg.vocab, prompts=prompts)
         return Prediction(semantics=labels, density=density, gaussians=g)
@@ -304,8 +323,8 @@ class GaussTR(nn.Module):
         (:func:`gausstr.vocab.prompt_activations`; ``kwargs`` e.g. ``prompts``, ``mode``)."""
         from .. import vocab as vocab_mod
 
-        g = self.gaussians(batch, ref_points, last_only=True)[-1]
         self._check_prototypes(prototypes)
+        g = self.mean_gaussians(batch, ref_points)
         return vocab_mod.prompt_activations(g, prototypes.to(g.features), self.cfg.vocab,
                                             **kwargs)
 

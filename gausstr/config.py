@@ -99,6 +99,9 @@ class ModelConfig:
     seg_classes: int = 0  # 0: no auxiliary segmentation head (FeatUp config: 26)
     seg_loss_weight: float = 1.0
     render: RenderConfig = field(default_factory=RenderConfig)
+    # beyond the paper (off in the paper presets): a Gaussian's feature = the VFM feature map
+    # sampled at its 2D point + a gated residual of feature_head (model/head.py)
+    feature_lift: bool = False
 
 
 @dataclass

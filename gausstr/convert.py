@@ -335,7 +335,8 @@ def from_official(path_or_state_dict, preset=None, input_size=None, patch_size=N
             :func:`to_official` in ``meta["gausstr_config"]`` (else an error).
         input_size: ``(H, W)`` network input, pixels (default: the preset's).
         patch_size: pixels per feature cell (default: the preset's / the backbone's).
-        overrides: ``KEY=VALUE`` config overrides applied to the preset.
+        overrides: ``KEY=VALUE`` config overrides applied to the preset (after
+            ``model.feature_lift=false``: the authors' layout has no feature lift).
         unknown: see :func:`read_official`.
         return_info: also return a dict of notes (changed sizes, dropped keys, placeholders).
         load_backbone: a DINOv2 checkpoint without ``backbone.*`` loads its ViT from
@@ -363,7 +364,8 @@ def from_official(path_or_state_dict, preset=None, input_size=None, patch_size=N
             _apply_override(data, item)
         cfg = config_from_dict(data)
     else:
-        cfg = _preset_config(preset, overrides)
+        # the authors' weights have no feature lift (beyond the paper; on in the demo preset)
+        cfg = _preset_config(preset, ["model.feature_lift=false", *overrides])
     has_bb = any(k.startswith("backbone.") for k in off)
     if has_bb and cfg.model.feature_source != "dinov2" and preset is not None:
         raise GausstrError(f"{info['where']} carries a DINOv2 backbone (backbone.*) but preset "
@@ -458,6 +460,10 @@ def to_official(source, out=None, prototypes: Tensor | None = None, prompts=None
         prompts = prm if prompts is None else prompts
     else:
         model, cfg, inc = source, source.cfg, True
+    if cfg.model.feature_lift:
+        raise GausstrError("model.feature_lift=true (beyond the paper): the authors' code has no "
+                           "feature lift (gauss_heads.N.lift_gate) and would compute other "
+                           "features with these weights; export a model trained without it")
     if prototypes is None:
         raise GausstrError("the official layout needs the text prototypes (text_proto_embeds): "
                            "the checkpoint has none (nor has vocab.prototypes / the index's "

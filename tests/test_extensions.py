@@ -1,5 +1,6 @@
 """Beyond-the-paper switches: the shared lifting, the 3D loss through the voxelizer
-(train.lifted_loss_weight) and temporal rendering (train.temporal_weight), on hand-made cases."""
+(train.lifted_loss_weight), temporal rendering (train.temporal_weight) and the per-pixel feature
+lift into the Gaussians (model.feature_lift), on hand-made cases."""
 
 from __future__ import annotations
 
@@ -140,6 +141,7 @@ def test_switches_are_off_in_the_paper_presets():
     for name in ("gausstr_talk2dino", "gausstr_featup"):
         t = load_config(name).train
         assert t.lifted_loss_weight == 0 and t.temporal_weight == 0 and not t.lifted_adjacent
+        assert load_config(name).model.feature_lift is False
 
 
 # ------------------------------------------------------------------ temporal rendering
@@ -299,3 +301,142 @@ def test_query_verdict_reads_the_fixed_threshold():
     assert QUERY_FOUND == 0.5
     assert query_verdict(torch.full((6, 4, 4), 1e-6), torch.zeros(5, 5)).startswith("not found")
     assert query_verdict(torch.zeros(6, 4, 4), torch.full((5, 5), 0.7)) == "found (max p = 0.70)"
+
+
+# ------------------------------------------------------------------ feature lift
+
+
+def _bilinear_by_hand(fmap, x, y):
+    """``align_corners=False`` bilinear sample of one ``[C, h, w]`` map (float64, zeros outside)
+    at normalised ``(x, y)``: pixel ``i``'s centre is at ``(i + 0.5) / w``."""
+    C, h, w = fmap.shape
+    u, v = x * w - 0.5, y * h - 0.5
+    i0, j0 = math.floor(u), math.floor(v)
+    out = torch.zeros(C, dtype=torch.float64)
+    for j, wy in ((j0, 1 - (v - j0)), (j0 + 1, v - j0)):
+        for i, wx in ((i0, 1 - (u - i0)), (i0 + 1, u - i0)):
+            if 0 <= i < w and 0 <= j < h:
+                out += wx * wy * fmap[:, j, i].double()
+    return out
+
+
+def _head_inputs(B=1, V=2, Q=5, E=8, H=16, W=24, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    hidden = torch.randn(B, V, Q, E, generator=g)
+    pts = torch.rand(B, V, Q, 2, generator=g) * 1.1 - 0.05  # a few just outside the image
+    depth = 5 + 10 * torch.rand(B, V, H, W, generator=g)
+    K = torch.eye(4).expand(B, V, 4, 4).clone()
+    K[..., 0, 0] = K[..., 1, 1] = 30.0
+    K[..., 0, 2], K[..., 1, 2] = W / 2, H / 2
+    T = torch.eye(4).expand(B, V, 4, 4).clone()
+    fmap = torch.randn(B * V, 3, 4, 6, generator=g)  # patch 4
+    return hidden, pts, depth, K, T, fmap, (H, W)
+
+
+def test_sample_features_is_the_hand_bilinear_sample():
+    from gausstr.model.head import sample_features
+
+    *_, fmap, _ = _head_inputs()
+    pts = torch.tensor([[[0.5, 0.5], [0.0, 0.0], [1 / 12, 1 / 8], [0.93, 0.31], [1.2, 0.5]],
+                        [[0.27, 0.81], [0.99, 0.99], [0.5, 0.125], [0.04, 0.6], [0.6, -0.1]]])
+    got = sample_features(fmap, pts)
+    assert got.shape == (2, 5, 3)
+    for n in range(2):
+        for q in range(5):
+            x, y = pts[n, q].double().tolist()
+            assert torch.allclose(got[n, q].double(), _bilinear_by_hand(fmap[n], x, y),
+                                  atol=1e-6), (n, q)
+    # (1/12, 1/8) is the centre of cell (0, 0): exactly that cell's feature
+    assert torch.allclose(got[0, 2], fmap[0, :, 0, 0], atol=1e-6)
+
+
+def test_feature_lift_gaussian_feature_is_the_sample_at_its_point_plus_the_gated_head():
+    from gausstr.model.head import GaussianHead
+
+    hidden, pts, depth, K, T, fmap, size = _head_inputs()
+    B, V, Q, E = hidden.shape
+    head = GaussianHead(embed_dim=E, feature_dim=3, scale_factor=1.0, feature_lift=True)
+    assert head.lift_gate.item() == 0.0  # the residual starts closed
+    g0, points = head(hidden, pts, torch.zeros(B, V, Q, 3), depth, K, T, None, size,
+                      feature_map=fmap)
+    feats = g0.features.view(B, V, Q, 3)
+    for v in range(V):
+        for q in range(Q):
+            x, y = points[0, v, q].double().tolist()
+            assert torch.allclose(feats[0, v, q].double(), _bilinear_by_hand(fmap[v], x, y),
+                                  atol=1e-6)
+    # an open gate adds gate * feature_head(hidden), the MLP by its weights in float64
+    with torch.no_grad():
+        head.lift_gate.fill_(0.5)
+    g1, _ = head(hidden, pts, torch.zeros(B, V, Q, 3), depth, K, T, None, size, feature_map=fmap)
+    l0, l1 = head.feature_head.layers
+    mlp = (torch.relu(hidden.double() @ l0.weight.double().T + l0.bias.double())
+           @ l1.weight.double().T + l1.bias.double())
+    assert torch.allclose(g1.features.view(B, V, Q, 3).double(), feats.double() + 0.5 * mlp,
+                          atol=1e-5)
+    # geometry is untouched by the switch
+    plain = GaussianHead(embed_dim=E, feature_dim=3, scale_factor=1.0)
+    plain.load_state_dict({k: v for k, v in head.state_dict().items() if k != "lift_gate"})
+    gp, _ = plain(hidden, pts, torch.zeros(B, V, Q, 3), depth, K, T, None, size)
+    for name in ("means", "scales", "opacities", "covariances"):
+        assert torch.equal(getattr(gp, name), getattr(g1, name))
+    with pytest.raises(ValueError, match="feature map"):
+        head(hidden, pts, torch.zeros(B, V, Q, 3), depth, K, T, None, size)
+
+
+def test_feature_lift_off_is_the_paper_head_and_layout():
+    from gausstr.model.head import GaussianHead
+
+    hidden, pts, depth, K, T, fmap, size = _head_inputs()
+    B, V, Q, E = hidden.shape
+    head = GaussianHead(embed_dim=E, feature_dim=3, scale_factor=1.0)
+    assert not hasattr(head, "lift_gate")
+    a, _ = head(hidden, pts, torch.zeros(B, V, Q, 3), depth, K, T, None, size)
+    b, _ = head(hidden, pts, torch.zeros(B, V, Q, 3), depth, K, T, None, size, feature_map=fmap)
+    assert torch.equal(a.features, b.features)
+    assert torch.equal(a.features, head.feature_head(hidden).float().reshape(B, V * Q, 3))
+    on, off = _tiny_model("model.feature_lift=true"), _tiny_model("model.feature_lift=false")
+    extra = set(on.state_dict()) - set(off.state_dict())
+    assert extra == {"gauss_heads.0.lift_gate"} and set(off.state_dict()) <= set(on.state_dict())
+    # the authors' layout has no lift: exporting a lifted model is refused, naming the switch
+    from gausstr.convert import to_official
+    from gausstr.errors import GausstrError
+
+    with pytest.raises(GausstrError, match="model.feature_lift"):
+        to_official(on, prototypes=torch.randn(3, 8))
+
+
+def test_feature_lift_trains_gate_then_head_and_travels_in_checkpoints(tmp_path):
+    from gausstr.data.dataset import OccDataset, collate
+    from gausstr.model import build_model
+    from gausstr.model.checkpoint import load_checkpoint, save_checkpoint
+    from tests.test_engine import tiny_overrides, write_plane_world
+
+    root = write_plane_world(tmp_path)
+    cfg = load_config("demo", tiny_overrides(root) + ["model.feature_lift=true"])
+    batch = collate([OccDataset(cfg, "train", train=True)[0]])
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    head = model.gauss_heads[-1]
+    sum(model(batch).values()).backward()
+    # a closed gate: the gate learns, the feature head waits for it
+    assert head.lift_gate.grad is not None and head.lift_gate.grad.abs() > 0
+    with torch.no_grad():
+        head.lift_gate.fill_(0.1)
+    model.zero_grad()
+    sum(model(batch).values()).backward()
+    fh = [p.grad for p in head.feature_head.parameters()]
+    assert all(x is not None and torch.isfinite(x).all() for x in fh)
+    assert any(x.abs().max() > 0 for x in fh)
+    save_checkpoint(tmp_path / "m.pt", model, cfg)
+    m2 = load_checkpoint(tmp_path / "m.pt")[0]
+    assert m2.cfg.model.feature_lift is True
+    assert m2.gauss_heads[-1].lift_gate.item() == pytest.approx(0.1)
+    # inference goes through the lift too: the same ref points give the same Gaussians
+    model.eval()
+    m2.eval()
+    B, V, Q = 1, batch.num_views, cfg.model.num_queries
+    ref = torch.rand(B, V, Q, 2, generator=torch.Generator().manual_seed(1))
+    ga = model.gaussians(batch, ref, last_only=True)[-1]
+    gb = m2.gaussians(batch, ref, last_only=True)[-1]
+    assert torch.equal(ga.features, gb.features)

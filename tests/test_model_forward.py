@@ -65,7 +65,11 @@ def _check_forward(model: GaussTR, batch, layers: int):
     for k, v in losses.items():
         assert v.ndim == 0 and v.dtype == torch.float32 and torch.isfinite(v), k
     sum(losses.values()).backward()
-    missing = [n for n, p in model.named_parameters() if p.requires_grad and
+    def waits(n):  # model.feature_lift: a closed (0) gate holds the feature head's gradient
+        return (model.cfg.model.feature_lift and ".feature_head." in n
+                and model.gauss_heads[int(n.split(".")[1])].lift_gate.item() == 0)
+
+    missing = [n for n, p in model.named_parameters() if p.requires_grad and not waits(n) and
                (p.grad is None or p.grad.abs().sum() == 0)]
     assert not missing, missing
     model.eval()

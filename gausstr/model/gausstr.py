@@ -122,7 +122,8 @@ class GaussTR(nn.Module):
             GaussianHead(embed_dim=m.embed_dim, feature_dim=m.feature_dim,
                          seg_classes=m.seg_classes, seg_in_dim=seg_in, depth_max=m.depth_max,
                          scale_range=m.scale_range, scale_factor=m.scale_factor,
-                         reapply_regression=m.reapply_regression, scale_focal=m.scale_focal)
+                         reapply_regression=m.reapply_regression, scale_focal=m.scale_focal,
+                         feature_lift=m.feature_lift)
             for _ in range(m.num_layers))
 
     # ------------------------------------------------------------------ inputs
@@ -187,7 +188,7 @@ class GaussTR(nn.Module):
                 Q = hd.shape[1]
                 g, _ = head(hd.float().view(B, V, Q, -1), rf.float().view(B, V, Q, 2),
                             dl.float().view(B, V, Q, 3), batch.depth, batch.cam2img,
-                            batch.cam2ego, batch.img_aug_mat, image_size)
+                            batch.cam2ego, batch.img_aug_mat, image_size, feature_map=feats)
                 out.append(g)
         return out
 

@@ -15,7 +15,7 @@ from ..geometry import augmented_intrinsics, covariance, rotmat_to_quat, unproje
 from .decoder import MLP, inverse_sigmoid
 from .gaussians import Gaussians
 
-__all__ = ["GaussianHead", "sample_depth"]
+__all__ = ["GaussianHead", "sample_depth", "sample_features"]
 
 
 def sample_depth(depth: Tensor, points: Tensor) -> Tensor:
@@ -32,6 +32,22 @@ def sample_depth(depth: Tensor, points: Tensor) -> Tensor:
     out = F.grid_sample(depth[:, None], grid, mode="bilinear", padding_mode="zeros",
                         align_corners=False)
     return out[:, 0, :, 0]
+
+
+def sample_features(feature_map: Tensor, points: Tensor) -> Tensor:
+    """Bilinear sample of feature maps at normalised points (the convention of
+    :func:`sample_depth`: ``align_corners=False``, zeros outside the map).
+
+    Args:
+        feature_map: ``[N, C, h, w]``.
+        points: ``[N, Q, 2]`` normalised ``(x, y)`` in [0, 1].
+    Returns:
+        ``[N, Q, C]``.
+    """
+    grid = (points * 2 - 1)[:, :, None, :].to(feature_map.dtype)  # [N, Q, 1, 2]
+    out = F.grid_sample(feature_map, grid, mode="bilinear", padding_mode="zeros",
+                        align_corners=False)  # [N, C, Q, 1]
+    return out[..., 0].transpose(1, 2)
 
 
 class GaussianHead(nn.Module):
@@ -53,12 +69,17 @@ class GaussianHead(nn.Module):
         scale_focal: ``"original"``: ``f_x`` of ``cam2img`` (the authors' code: the original,
             un-augmented intrinsics, so a Gaussian's metric size does not depend on the input
             resize); ``"augmented"``: ``f_x`` of the augmented intrinsics.
+        feature_lift: beyond the paper (``model.feature_lift``; False in the paper presets): a
+            Gaussian's feature is the frame's VFM feature map bilinearly sampled at its final 2D
+            point plus ``lift_gate * feature_head(hidden)``, a residual whose learnable scalar
+            gate starts at 0 (so training starts from the lifted per-pixel features). False:
+            ``feature_head(hidden)`` alone (the paper) and no ``lift_gate`` parameter.
     """
 
     def __init__(self, embed_dim: int = 256, feature_dim: int = 768, seg_classes: int = 0,
                  seg_in_dim: int = 128, depth_max: float = 51.2, scale_range: float = 15.0,
                  scale_factor: float = 7.5, reapply_regression: bool = True,
-                 scale_focal: str = "original"):
+                 scale_focal: str = "original", feature_lift: bool = False):
         super().__init__()
         self.opacity_head = MLP(embed_dim, 4 * embed_dim, 1)
         self.feature_head = MLP(embed_dim, 4 * embed_dim, feature_dim)
@@ -71,10 +92,14 @@ class GaussianHead(nn.Module):
         if scale_focal not in ("original", "augmented"):
             raise ValueError(f"scale_focal must be 'original' or 'augmented', got {scale_focal!r}")
         self.scale_focal = scale_focal
+        self.feature_lift = feature_lift
+        if feature_lift:
+            self.lift_gate = nn.Parameter(torch.zeros(()))
 
     def forward(self, hidden: Tensor, refined: Tensor, delta: Tensor, depth: Tensor,
                 cam2img: Tensor, cam2ego: Tensor, img_aug_mat: Tensor | None,
-                image_size: tuple[int, int]) -> tuple[Gaussians, Tensor]:
+                image_size: tuple[int, int],
+                feature_map: Tensor | None = None) -> tuple[Gaussians, Tensor]:
         """
         Args:
             hidden: ``[B, V, Q, E]`` the layer's normed output.
@@ -85,6 +110,8 @@ class GaussianHead(nn.Module):
             depth: ``[B, V, H, W]`` depth maps (metres).
             cam2img, cam2ego, img_aug_mat: ``[B, V, 4, 4]`` cameras (see ``gausstr.geometry``).
             image_size: ``(H, W)`` of the (augmented) input, pixels.
+            feature_map: ``[B*V, C, h, w]`` the VFM features (needed with ``feature_lift``,
+                ignored without).
         Returns:
             ``(gaussians, points)``: :class:`Gaussians` with ``M = V * Q`` per frame (float32)
             and the final 2D points ``[B, V, Q, 2]`` in [0, 1].
@@ -107,6 +134,11 @@ class GaussianHead(nn.Module):
                           None if img_aug_mat is None else img_aug_mat.float())
         opacities = self.opacity_head(hidden).float().sigmoid()[..., 0]
         features = self.feature_head(hidden).float()
+        if self.feature_lift:
+            if feature_map is None:
+                raise ValueError("feature_lift needs the feature map [B*V, C, h, w]")
+            lifted = sample_features(feature_map.float(), points.flatten(0, 1)).view(B, V, Q, -1)
+            features = lifted + self.lift_gate * features
         if self.scale_focal == "augmented":
             fx = augmented_intrinsics(cam2img.float(), None if img_aug_mat is None
                                       else img_aug_mat.float())[..., 0, 0]

@@ -10,7 +10,9 @@ model:
   embed_dim: 64
   neck_channels: 64
   num_layers: 2
-  num_queries: 100
+  # 200 per view (1,200 Gaussians): train split IoU / mIoU15 25.43 / 11.71 (100) -> 25.52 / 12.76,
+  # no measurable step-time cost on the 2-core CPU
+  num_queries: 200
   num_heads: 4
   num_levels: 4
   num_points: 4
@@ -22,6 +24,10 @@ model:
   scale_factor: 1.0
   render:
     backend: torch
+  # beyond the paper (README "Beyond the paper"): each Gaussian's feature is the VFM feature map
+  # sampled at its 2D point + a gated residual of feature_head. Chosen on the train split
+  # (160 steps from scratch, 100 queries): IoU 19.69 -> 25.43, mIoU15 3.15 -> 11.71.
+  feature_lift: true
 vocab:
   prototypes: ""
 data:
@@ -40,9 +46,10 @@ train:
   amp: false
   log_interval: 5
   checkpoint_interval: 100
-  # beyond the paper (README "Beyond the paper"): off here too. In a 40-step fine-tune of this
-  # preset (train split) neither the 3D loss (lifted_loss_weight 2.0) nor temporal rendering
-  # (temporal_weight 0.5, data.adjacent [-1, 1] + data.adjacent_maps) improved IoU / mIoU15.
+  # beyond the paper (README "Beyond the paper"): off here. On top of model.feature_lift (160
+  # steps from scratch, train split) the 3D loss (lifted_loss_weight 2.0) lowered IoU / mIoU15
+  # 25.43 / 11.71 -> 21.05 / 10.87; temporal rendering (temporal_weight 0.5, data.adjacent
+  # [-1, 1] + data.adjacent_maps) gave 25.62 / 12.02, within noise, at ~1.5x the step time.
   lifted_loss_weight: 0.0
   temporal_weight: 0.0
 eval:

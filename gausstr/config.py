@@ -102,6 +102,9 @@ class ModelConfig:
     # averaged (their Gaussians together, opacities / N); 1 = the paper's single draw
     test_draws: int = 1
     render: RenderConfig = field(default_factory=RenderConfig)
+    # beyond the paper (off in the paper presets): a Gaussian's feature = the VFM feature map
+    # sampled at its 2D point + a gated residual of feature_head (model/head.py)
+    feature_lift: bool = False
 
 
 @dataclass

@@ -565,7 +565,8 @@ def with_overrides(cfg: Config, *overrides: str | tuple[str, Any]) -> Config:
 
 
 # model keys that may differ between a checkpoint and the config used to run it
-_MODEL_KEYS_FREE = {"render", "dropout", "vit.checkpoint"}
+# (test_draws: inference only, any trained network takes any value)
+_MODEL_KEYS_FREE = {"render", "dropout", "vit.checkpoint", "test_draws"}
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -580,8 +581,8 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 def model_config_diff(a: Config, b: Config) -> list[str]:
     """``"model.key: a vs b"`` for every architecture key of ``model`` that differs between
-    two configs (render settings, dropout and the backbone's file path excluded): empty when a
-    checkpoint trained with ``a`` is the network ``b`` describes."""
+    two configs (render settings, dropout, test_draws and the backbone's file path excluded):
+    empty when a checkpoint trained with ``a`` is the network ``b`` describes."""
     fa = _flatten(config_to_dict(a)["model"])
     fb = _flatten(config_to_dict(b)["model"])
     diffs = []

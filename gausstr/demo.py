@@ -194,13 +194,17 @@ def compare_sentence(model_r: dict, unproject_r: dict, free_r: dict) -> str:
     small = ", ".join(f"{c} {pc.get(c) or 0:.2f} (unproject {upc.get(c) or 0:.2f})"
                       for c in SMALL_CLASSES)
     above_free = model_r["iou"] > free_r["iou"] and model_r["miou_15"] > free_r["miou_15"]
+    wins = [f"{c} {pc[c]:.2f} (unproject {upc[c]:.2f})" for c in pc
+            if pc.get(c) is not None and upc.get(c) is not None and pc[c] > upc[c] + 0.005]
+    where = (f" Classes above `unproject`: {', '.join(wins)}." if wins else
+             " No class is above `unproject`.")
     return (f"GaussTR (demo) has IoU {model_r['iou']:.2f} and mIoU15 {model_r['miou_15']:.2f}: "
             f"{_points(model_r['iou'], unproject_r['iou'])} (IoU) and "
             f"{_points(model_r['miou_15'], unproject_r['miou_15'])} (mIoU15) the `unproject` "
             f"baseline (depth + nearest prompt lifted, no learning: IoU {unproject_r['iou']:.2f}, "
             f"mIoU15 {unproject_r['miou_15']:.2f}), and "
             f"{'above' if above_free else 'NOT above'} the `free` baseline (0). "
-            f"Small classes (IoU %): {small}.")
+            f"Small classes (IoU %): {small}.{where}")
 
 
 def hit_lines(hits: dict) -> list[str]:
@@ -224,7 +228,8 @@ def hit_lines(hits: dict) -> list[str]:
 
 def estimate_training(cfg: Config) -> dict:
     """``{"steps", "step_s", "train_s"}``: the run's optimizer steps and one measured training
-    step (forward + backward of one training sample on the CPU, seconds) times them."""
+    step (forward + backward of one training sample on the CPU, seconds, the second of two)
+    times them."""
     import torch
 
     from .data.dataset import collate
@@ -242,9 +247,10 @@ def estimate_training(cfg: Config) -> dict:
         torch.manual_seed(cfg.seed)
         model = build_model(cfg).train()
         batch = collate([ds[0]])
-        t0 = time.perf_counter()
-        sum(model(batch).values()).backward()
-        step_s = (time.perf_counter() - t0) * cfg.data.batch_size * tc.accumulate
+        for _ in range(2):  # the first step pays the warm-up (allocator, oneDNN primitives)
+            t0 = time.perf_counter()
+            sum(model(batch).values()).backward()
+            step_s = (time.perf_counter() - t0) * cfg.data.batch_size * tc.accumulate
     finally:
         torch.random.set_rng_state(state)
     return {"steps": steps, "step_s": step_s, "train_s": steps * step_s}

@@ -23,3 +23,19 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
     assert not list(out.rglob("*.tmp"))
     # a second run reuses the data and the finished training
     assert main(["demo", "--quick", "--out", str(out)]) == 0
+
+
+def test_the_report_verdict_names_both_baselines_and_the_classes_above_unproject():
+    from gausstr.demo import compare_sentence
+
+    model = {"iou": 31.4, "miou_15": 14.9,
+             "per_class": {"car": 8.5, "pedestrian": 0.0, "terrain": 37.0, "bus": None}}
+    unproject = {"iou": 35.9, "miou_15": 24.3,
+                 "per_class": {"car": 21.0, "pedestrian": 11.4, "terrain": 33.5, "bus": 35.2}}
+    free = {"iou": 0.0, "miou_15": 0.0, "per_class": {}}
+    s = compare_sentence(model, unproject, free)
+    assert "below by 4.50 points (IoU)" in s and "below by 9.40 points (mIoU15)" in s
+    assert "above the `free` baseline" in s
+    assert "Classes above `unproject`: terrain 37.00 (unproject 33.50)." in s
+    model["per_class"]["terrain"] = 30.0
+    assert "No class is above `unproject`." in compare_sentence(model, unproject, free)

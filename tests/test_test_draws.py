@@ -78,3 +78,12 @@ def test_one_draw_and_given_reference_points_are_the_paper_path():
 def test_test_draws_must_be_a_positive_integer():
     with pytest.raises(GausstrError, match="model.test_draws"):
         gausstr.load_config("demo", ["model.test_draws=0"])
+
+
+def test_a_checkpoint_evaluates_with_any_number_of_draws(tmp_path):
+    # inference-only: not part of the network a checkpoint describes
+    from gausstr.config import model_config_diff, with_overrides
+
+    cfg = gausstr.load_config("demo")
+    assert model_config_diff(cfg, with_overrides(cfg, "model.test_draws=8")) == []
+    assert model_config_diff(cfg, with_overrides(cfg, "model.num_queries=7")) != []

@@ -28,6 +28,11 @@ model:
   # sampled at its 2D point + a gated residual of feature_head. Chosen on the train split
   # (160 steps from scratch, 100 queries): IoU 19.69 -> 25.43, mIoU15 3.15 -> 11.71.
   feature_lift: true
+  # beyond the paper, inference only: the occupancy averaged over 16 draws of random reference
+  # points (Gaussians of all draws, opacities / 16). Chosen on the train split with the
+  # 200-query feature-lift model: IoU / mIoU15 25.52 / 12.76 (1 draw) -> 33.68 / 15.77 (8)
+  # -> 34.58 / 16.33 (16)
+  test_draws: 16
 vocab:
   prototypes: ""
 data:

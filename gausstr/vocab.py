@@ -406,14 +406,14 @@ def labels_from_probabilities(probs: Tensor, density: Tensor, vocab: Vocabulary,
                               density_threshold: float = 0.04) -> Tensor:
     """Occ3D labels ``[...]`` uint8 from prompt probabilities ``[..., K]`` and density ``[...]``:
     group merge by max, argmax over groups, ``group_labels``, ``density <= threshold`` -> 17."""
+    if probs.shape[:-1] != density.shape:
+        raise GausstrError(f"prompt probabilities {tuple(probs.shape)} and density "
+                           f"{tuple(density.shape)} do not share the voxel grid")
     lut = torch.tensor(vocab.group_labels, dtype=torch.uint8, device=probs.device)
     # only the voxels above the threshold get a class (the rest, most of the grid, are free):
     # the group merge and argmax run on those alone
     occupied = ~(density <= density_threshold)
     labels = torch.full(density.shape, FREE, dtype=torch.uint8, device=probs.device)
-    if probs.shape[:-1] != density.shape:
-        raise GausstrError(f"prompt probabilities {tuple(probs.shape)} and density "
-                           f"{tuple(density.shape)} do not share the voxel grid")
     labels[occupied] = lut[merge_groups(probs[occupied], vocab).argmax(-1)]
     return labels
 

@@ -360,25 +360,57 @@ def prompt_probabilities(features: Tensor, prototypes: Tensor) -> Tensor:
     return logits.softmax(-1)
 
 
-def denoise_prompts(probs: Tensor, threshold: float = 0.1, temperature: float = 100.0) -> Tensor:
-    """Prompt denoising per frame: ``probs [B, X, Y, Z, K]`` with prompt ``k`` set to 0 in frame
-    ``b`` when ``max over voxels of softmax(temperature * probs[b])_k < threshold``."""
+def _column_max(x: Tensor) -> Tensor:
+    """``x [n, K]`` -> ``[K]``: the maximum of every column (``x.amax(0)``, the same values).
+
+    A max over the long first dimension of a narrow map runs ~20x slower than over the rows
+    of a wide view of it: the first ``64 * (n // 64)`` rows are read as ``[n // 64, 64 * K]``
+    (a free view of contiguous memory), reduced over its rows, then over the 64 row groups; the
+    tail rows apart (max is exact, so the order does not change the values)."""
+    n, K = x.shape
+    x = x.contiguous()
+    m = 64 * (n // 64)
+    best = x[m:].amax(0) if m < n else None
+    if m:
+        head = x[:m].view(-1, 64 * K).amax(0).view(64, K).amax(0)
+        best = head if best is None else torch.maximum(head, best)
+    return best
+
+
+def _prompt_keep(probs: Tensor, threshold: float, temperature: float) -> Tensor:
+    """``[B, K]`` bool: which prompts :func:`denoise_prompts` keeps in each frame of ``probs
+    [B, ..., K]`` (``max over voxels of softmax(temperature * probs[b])_k >= threshold``)."""
     B, K = probs.shape[0], probs.shape[-1]
     flat = probs.reshape(B, -1, K)
     keep = torch.empty(B, K, dtype=torch.bool, device=probs.device)
-    # the softmax of an all-zero voxel (empty space, most of the grid) is exactly the uniform
-    # softmax(0): the max over voxels needs the others only (same values, ~20x less work)
+    # the softmax of an all-zero voxel (empty space) is exactly the uniform softmax(0): when
+    # most voxels are empty the max over voxels needs the others only (same values, ~20x less
+    # work); when most are not (judged on every 61st voxel), filtering them out is a copy of
+    # nearly the whole grid for nothing, and the softmax runs on every voxel, the empty ones
+    # giving exactly that uniform row
     uniform = torch.softmax(torch.zeros(K, dtype=probs.dtype, device=probs.device), -1)
     for b in range(B):
-        nz = flat[b].ne(0).any(-1)  # [voxels]
-        sharp = torch.softmax(temperature * flat[b][nz], dim=-1)  # [n, K]
-        # (the max over the voxel dimension of a [n, K] map with a small K runs ~3x faster
-        # on its transposed copy)
-        best = sharp.T.contiguous().amax(1) if sharp.shape[0] else \
-            torch.full_like(uniform, -math.inf)
+        x = flat[b]  # [voxels, K]
+        if x.shape[0] and bool(x[::61].ne(0).any(-1).float().mean() > 0.5):
+            sharp = torch.mul(x, temperature)
+            sharp = torch.softmax(sharp, -1, out=sharp)  # in place: the rows are independent
+            keep[b] = _column_max(sharp) >= threshold
+            continue
+        nz = x.ne(0).any(-1)  # [voxels]
+        sharp = torch.softmax(temperature * x[nz], dim=-1)  # [n, K]
+        best = _column_max(sharp) if sharp.shape[0] else torch.full_like(uniform, -math.inf)
         if bool((~nz).any()):
             best = torch.maximum(best, uniform)
         keep[b] = best >= threshold
+    return keep
+
+
+def denoise_prompts(probs: Tensor, threshold: float = 0.1, temperature: float = 100.0) -> Tensor:
+    """Prompt denoising per frame: ``probs [B, X, Y, Z, K]`` with prompt ``k`` set to 0 in frame
+    ``b`` when ``max over voxels of softmax(temperature * probs[b])_k < threshold``. Returns a
+    new tensor of the same shape."""
+    B, K = probs.shape[0], probs.shape[-1]
+    keep = _prompt_keep(probs, threshold, temperature)
     return probs * keep.to(probs.dtype).view(B, *([1] * (probs.dim() - 2)), K)
 
 
@@ -405,16 +437,31 @@ def merge_groups(probs: Tensor, vocab: Vocabulary) -> Tensor:
 def labels_from_probabilities(probs: Tensor, density: Tensor, vocab: Vocabulary,
                               density_threshold: float = 0.04) -> Tensor:
     """Occ3D labels ``[...]`` uint8 from prompt probabilities ``[..., K]`` and density ``[...]``:
-    group merge by max, argmax over groups, ``group_labels``, ``density <= threshold`` -> 17."""
+    group merge by max, argmax over groups, ``group_labels``, ``density <= threshold`` -> 17.
+
+    The groups are consecutive runs of prompts, so the first group holding the largest merged
+    value is the group of the first prompt holding the largest probability: the label is that
+    of the argmax over the prompts (no merged copy; ties and NaN pick as the group argmax
+    does)."""
     if probs.shape[:-1] != density.shape:
         raise GausstrError(f"prompt probabilities {tuple(probs.shape)} and density "
                            f"{tuple(density.shape)} do not share the voxel grid")
-    lut = torch.tensor(vocab.group_labels, dtype=torch.uint8, device=probs.device)
-    # only the voxels above the threshold get a class (the rest, most of the grid, are free):
-    # the group merge and argmax run on those alone
+    K = probs.shape[-1]
+    if K != len(vocab.prompts):
+        raise GausstrError(f"{K} prompt channels for a vocabulary of {len(vocab.prompts)} prompts")
+    dev = probs.device
+    lut = torch.tensor(vocab.group_labels, dtype=torch.uint8, device=dev)
+    lut = lut[vocab.prompt_group.to(dev)]  # [K]: the label of each prompt's group
     occupied = ~(density <= density_threshold)
-    labels = torch.full(density.shape, FREE, dtype=torch.uint8, device=probs.device)
-    labels[occupied] = lut[merge_groups(probs[occupied], vocab).argmax(-1)]
+    free = torch.full((), FREE, dtype=torch.uint8, device=dev)
+    if probs.numel() and 3 * int(occupied.sum()) > occupied.numel():
+        # most voxels get a class: the argmax on the whole grid, no filtered copy
+        # (max(-1).indices: the first maximal index, as argmax, at half its time on a CPU)
+        return torch.where(occupied, lut[probs.max(-1).indices], free)
+    # only the voxels above the threshold get a class (the rest, most of the grid, are free):
+    # the argmax runs on those alone
+    labels = torch.full(density.shape, FREE, dtype=torch.uint8, device=dev)
+    labels[occupied] = lut[probs[occupied].argmax(-1)]
     return labels
 
 
@@ -512,7 +559,11 @@ def predict_occupancy(gaussians, prototypes: Tensor, vocab: Vocabulary | None = 
     probs = prompt_probabilities(feats, protos)  # [B, N, K]
     density, grid = _voxelize_channels(gaussians, probs, cfg)
     if cfg.denoise:
-        grid = denoise_prompts(grid, cfg.denoise_threshold, cfg.denoise_temperature)
+        # denoise_prompts in place: the grid is this call's own
+        keep = _prompt_keep(grid, cfg.denoise_threshold, cfg.denoise_temperature)
+        if not bool(keep.all()):
+            k = keep.to(grid.dtype).view(keep.shape[0], *([1] * (grid.dim() - 2)), -1)
+            grid = grid * k if grid.requires_grad else grid.mul_(k)
     labels = labels_from_probabilities(grid, density, vocab, cfg.density_threshold)
     return labels, density
 

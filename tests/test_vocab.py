@@ -11,6 +11,7 @@ from gausstr.geometry import covariance
 from gausstr.model.gaussians import Gaussians
 from gausstr.vocab import (
     Vocabulary,
+    _column_max,
     denoise_prompts,
     labels_from_probabilities,
     load_prototypes,
@@ -150,6 +151,49 @@ def test_denoise_and_labels_on_a_mostly_empty_grid_equal_the_dense_formulas(thre
     dense = torch.where(density <= 0.3, torch.full(density.shape, FREE, dtype=torch.uint8),
                         lut[merged.argmax(-1)])
     assert torch.equal(labels_from_probabilities(probs, density, v, 0.3), dense)
+
+
+@pytest.mark.parametrize("threshold", [0.1, 1 / 5, 0.01])
+def test_denoise_and_labels_on_a_mostly_occupied_grid_equal_the_dense_formulas(threshold):
+    # most voxels non-empty: the decision runs on the whole grid (no filtered copies); the
+    # same values as the plain formulas, also with ties, a few empty voxels (their softmax is
+    # the uniform one; threshold 1/5 sits exactly on it) and an odd voxel count (the column
+    # max's tail rows)
+    g = torch.Generator().manual_seed(4)
+    B, K = 2, 5
+    probs = (torch.rand(B, 9, 7, 5, K, generator=g) * 4).floor() / 4  # many exact ties
+    empty = torch.rand(B, 9, 7, 5, generator=g) < 0.1
+    probs[empty] = 0
+    probs[0, 0, 0, 0] = 0.25  # a tie across every prompt
+    density = torch.rand(B, 9, 7, 5, generator=g)
+    density[0, 0, 0, 1] = float("nan")
+    sharp = torch.softmax(100.0 * probs.reshape(B, -1, K), -1)
+    keep = sharp.amax(1) >= threshold
+    expect = probs * keep.float().view(B, 1, 1, 1, K)
+    assert torch.equal(denoise_prompts(probs, threshold, 100.0), expect)
+    v = Vocabulary([["a"], ["b", "c"], ["d", "e"]], [4, 16, 17])
+    merged = torch.stack([expect[..., 0], expect[..., 1:3].amax(-1), expect[..., 3:].amax(-1)],
+                         -1)
+    lut = torch.tensor([4, 16, 17], dtype=torch.uint8)
+    dense = torch.where(density <= 0.3, torch.full(density.shape, FREE, dtype=torch.uint8),
+                        lut[merged.argmax(-1)])
+    assert torch.equal(labels_from_probabilities(expect, density, v, 0.3), dense)
+    # NaN probabilities pick the first group holding one, as the group argmax does
+    nan = expect.clone()
+    nan[1, 2, 3, 4, 2] = nan[1, 2, 3, 4, 4] = float("nan")
+    merged = torch.stack([nan[..., 0], nan[..., 1:3].amax(-1), nan[..., 3:].amax(-1)], -1)
+    ref = torch.where(density <= 0.3, torch.full(density.shape, FREE, dtype=torch.uint8),
+                      lut[merged.argmax(-1)])
+    assert torch.equal(labels_from_probabilities(nan, density, v, 0.3), ref)
+
+
+def test_column_max_equals_amax():
+    g = torch.Generator().manual_seed(5)
+    for n in (1, 63, 64, 65, 64 * 7 + 13, 3000):
+        x = torch.randn(n, 21, generator=g)
+        assert torch.equal(_column_max(x), x.amax(0)), n
+    x = torch.randn(200, 5, generator=g)
+    assert torch.equal(_column_max(x.T.contiguous().T), x.amax(0))  # a strided input
 
 
 # ----------------------------------------------------------------------------- end to end

@@ -97,14 +97,14 @@ def msda_channel_first(value: Tensor | Sequence[Tensor],
     return out.contiguous()
 
 
-def msda_gather(value: Sequence[Tensor], spatial_shapes: Sequence[tuple[int, int]],
+def msda_gather(value: Tensor | Sequence[Tensor], spatial_shapes: Sequence[tuple[int, int]],
                 sampling_locations: Tensor, attention_weights: Tensor) -> Tensor:
     """The attention-weighted bilinear samples of the *unprojected* value, every head's points
     read from all ``C`` channels: ``[B, Q, heads, C]``.
 
     Sampling is linear, so ``MSDA(value @ W^T) = (per-head weighted samples of value) @ W_h^T``
-    (:meth:`MSDeformAttn.forward` applies each head's rows of ``value_proj`` afterwards). Each
-    level's four bilinear corners of every point become rows of a weighted gather-sum
+    (:meth:`MSDeformAttn.forward` applies each head's rows of ``value_proj`` afterwards). The
+    four bilinear corners of every point become rows of a weighted gather-sum
     (``F.embedding_bag`` with per-sample weights = bilinear weight x attention weight; corners
     outside the map get weight 0, the zero padding): no projected copy of the whole value and
     no per-channel gather. On a CPU that is ~4x faster than projecting first for GaussTR's
@@ -112,7 +112,7 @@ def msda_gather(value: Sequence[Tensor], spatial_shapes: Sequence[tuple[int, int
 
     Args:
         value: one ``[B, h_l * w_l, C]`` per level (row-major cells; e.g. the NHWC view of a
-            channels-last map).
+            channels-last map), or the levels concatenated, ``[B, S, C]``.
         spatial_shapes: ``[(h_l, w_l), ...]``.
         sampling_locations: ``[B, Q, heads, L, P, 2]`` normalised ``(x, y)`` (as
             :func:`multi_scale_deformable_attention`).
@@ -122,34 +122,90 @@ def msda_gather(value: Sequence[Tensor], spatial_shapes: Sequence[tuple[int, int
     """
     B, Q, H, L, P, _ = sampling_locations.shape
     shapes = [(int(h), int(w)) for h, w in spatial_shapes]
-    if len(shapes) != L or len(value) != L:
-        raise ValueError(f"{len(value)} value levels / {len(shapes)} shapes for {L} levels")
-    C = value[0].shape[-1]
-    boff = torch.arange(B, device=sampling_locations.device).view(B, 1, 1, 1)
+    if len(shapes) != L:
+        raise ValueError(f"{len(shapes)} shapes for {L} levels")
+    size = torch.tensor([[w, h] for h, w in shapes], dtype=sampling_locations.dtype,
+                        device=sampling_locations.device)
+    # level-major pixel coordinates [L, 2, B, Q * H, P] (cell i's centre at i)
+    pix = (sampling_locations.permute(3, 5, 0, 1, 2, 4) * size.view(L, 2, 1, 1, 1, 1)
+           - 0.5).reshape(L, 2, B, Q * H, P)
+    a = attention_weights.permute(3, 0, 1, 2, 4).reshape(L, B, Q * H, P)
+    return _gather_pixels(value, shapes, pix[:, 0], pix[:, 1], a)[0].view(B, Q, H, -1)
+
+
+def _gather_pixels(value: Tensor | Sequence[Tensor], shapes: list[tuple[int, int]], px: Tensor,
+                   py: Tensor, a: Tensor) -> tuple[Tensor, Tensor]:
+    """The core of :func:`msda_gather` on level-major pixel coordinates.
+
+    Args:
+        value: as :func:`msda_gather` (levels ``[B, h_l * w_l, C]`` or ``[B, S, C]``).
+        shapes: ``[(h_l, w_l), ...]`` ints.
+        px, py: ``[L, B, N, P]`` pixel coordinates of the points on their level (cells; cell
+            ``i``'s centre at ``i``, so ``x = loc_x * w - 0.5``), ``N`` bags per frame (queries x
+            heads).
+        a: ``[L, B, N, P]`` the points' attention weights.
+    Returns:
+        ``(out [B * N, C], share [B, N])``: the weighted sums, and the attention-weighted share
+        of the bilinear corners inside the maps (:func:`inside_weight` times the weights,
+        summed over levels and points: what a constant added to every cell contributes).
+    """
+    L, B, N, P = px.shape
+    dev, dt = px.device, px.dtype
+    cat = isinstance(value, Tensor)
+    cells = [h * w for h, w in shapes]
+    if cat:
+        if value.shape[:2] != (B, sum(cells)):
+            raise ValueError(f"value {tuple(value.shape)} is not [{B}, {sum(cells)}, C] for the "
+                             f"shapes {shapes}")
+    else:
+        if len(value) != L:
+            raise ValueError(f"{len(value)} value levels for {L} levels")
+        for v, (h, w) in zip(value, shapes):
+            if v.shape[:2] != (B, h * w) or v.shape[-1] != value[0].shape[-1]:
+                raise ValueError(f"value level {tuple(v.shape)} is not [{B}, {h * w}, "
+                                 f"{value[0].shape[-1]}]")
+    wl = torch.tensor([w for _, w in shapes], dtype=dt, device=dev).view(L, 1, 1, 1)
+    hl = torch.tensor([h for h, _ in shapes], dtype=dt, device=dev).view(L, 1, 1, 1)
+    x0, y0 = px.floor(), py.floor()
+    fx, fy = px - x0, py - y0
+    # corner weights: each axis' two taps, zero where the tap is off the map (zero padding)
+    wx0 = (1 - fx) * ((x0 >= 0) & (x0 <= wl - 1))
+    wx1 = fx * ((x0 >= -1) & (x0 <= wl - 2))
+    wy0 = (1 - fy) * a * ((y0 >= 0) & (y0 <= hl - 1))
+    wy1 = fy * a * ((y0 >= -1) & (y0 <= hl - 2))
+    wts = torch.stack([wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1], -1)  # [L, B, N, P, 4]
+    share = wts.sum((0, 3, 4))
+    # corner rows, clamped into the map (their weight is 0 where they were off it); integer
+    # arithmetic from the clamped floor (exact: |x0| <= w + 1)
+    itype = torch.int32 if B * sum(cells) < 2**31 else torch.int64
+    wi = wl.to(itype)
+    xa = torch.minimum(x0.clamp(min=0).to(itype), wi - 1)
+    xb = torch.minimum((x0 + 1).clamp(min=0).to(itype), wi - 1)
+    ya = torch.minimum(y0.clamp(min=0).to(itype), hl.to(itype) - 1)
+    yb = torch.minimum((y0 + 1).clamp(min=0).to(itype), hl.to(itype) - 1)
+    # the first row of each frame's level: b * h * w in the level's matrix, or b * S + start
+    # in the concatenated one
+    starts = [sum(cells[:i]) for i in range(L)] if cat else [0] * L
+    per_b = [sum(cells)] * L if cat else cells
+    row0 = (torch.tensor(starts, dtype=itype, device=dev).view(L, 1, 1, 1)
+            + torch.arange(B, dtype=itype, device=dev).view(1, B, 1, 1)
+            * torch.tensor(per_b, dtype=itype, device=dev).view(L, 1, 1, 1))
+    ra, rb = ya * wi + row0, yb * wi + row0
+    idx = torch.stack([ra + xa, ra + xb, rb + xa, rb + xb], -1)  # [L, B, N, P, 4]
+    if cat:  # one gather-sum over every level's corners, each bag's samples together
+        C = value.shape[-1]
+        idx = idx.permute(1, 2, 0, 3, 4).reshape(B * N, L * P * 4)
+        wts = wts.permute(1, 2, 0, 3, 4).reshape(B * N, L * P * 4).to(value.dtype)
+        out = F.embedding_bag(idx, value.reshape(-1, C), mode="sum", per_sample_weights=wts)
+        return out, share
     out = None
     for lvl, (h, w) in enumerate(shapes):
-        if value[lvl].shape != (B, h * w, C):
-            raise ValueError(f"value level {tuple(value[lvl].shape)} is not [{B}, {h * w}, {C}]")
-        # pixel coordinates of the points (align_corners=False: cell i's centre at i + 0.5)
-        px = sampling_locations[:, :, :, lvl, :, 0] * w - 0.5  # [B, Q, H, P]
-        py = sampling_locations[:, :, :, lvl, :, 1] * h - 0.5
-        x0, y0 = px.floor(), py.floor()
-        fx, fy = px - x0, py - y0
-        x0, y0 = x0.long(), y0.long()
-        a = attention_weights[:, :, :, lvl]
-        idx, wts = [], []
-        for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
-            xi, yi = x0 + dx, y0 + dy
-            ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-            idx.append(torch.where(ok, yi * w + xi, 0) + boff * (h * w))
-            wt = (fx if dx else 1 - fx) * (fy if dy else 1 - fy) * a
-            wts.append(torch.where(ok, wt, torch.zeros((), dtype=wt.dtype, device=wt.device)))
-        idx = torch.stack(idx, -1).view(B * Q * H, P * 4)
-        wts = torch.stack(wts, -1).view(B * Q * H, P * 4).to(value[lvl].dtype)
-        term = F.embedding_bag(idx, value[lvl].reshape(B * h * w, C), mode="sum",
-                               per_sample_weights=wts)  # [B*Q*H, C]
-        out = term if out is None else out + term
-    return out.view(B, Q, H, C)
+        v = value[lvl]
+        term = F.embedding_bag(idx[lvl].view(B * N, P * 4), v.reshape(B * h * w, v.shape[-1]),
+                               mode="sum", per_sample_weights=wts[lvl].view(B * N, P * 4)
+                               .to(v.dtype))  # [B * N, C]
+        out = term if out is None else out.add_(term)
+    return out, share
 
 
 def inside_weight(sampling_locations: Tensor, spatial_shapes: Sequence[tuple[int, int]]) -> Tensor:
@@ -242,22 +298,29 @@ class MSDeformAttn(nn.Module):
         offsets = self.sampling_offsets(query).view(B, Q, H, L, P, 2)
         weights = self.attention_weights(query).view(B, Q, H, L * P).softmax(-1)
         weights = weights.view(B, Q, H, L, P)
+        if self._sample_first(value, spatial_shapes, Q):
+            shapes = [(int(h), int(w)) for h, w in spatial_shapes]
+            # level-major pixel coordinates [L, B, Q * H, P] straight from the offsets (which
+            # are in cells): x = ref_x * w + dx - 0.5 (cell i's centre at i)
+            size = offsets.new_tensor([[w, h] for h, w in shapes]).view(L, 2, 1, 1, 1, 1)
+            ref = reference_points.permute(2, 0, 1).to(offsets.dtype)[None, :, :, :, None, None]
+            pix = (offsets.permute(3, 5, 0, 1, 2, 4) + (ref * size - 0.5))  # [L, 2, B, Q, H, P]
+            pix = pix.reshape(L, 2, B, Q * H, P)
+            a = weights.permute(3, 0, 1, 2, 4).reshape(L, B, Q * H, P)
+            v0 = value if isinstance(value, Tensor) else value[0]
+            dt = v0.dtype
+            acc, share = _gather_pixels(value, shapes, pix[:, 0].to(dt), pix[:, 1].to(dt),
+                                        a.to(dt))  # [B * Q * H, C], [B, Q * H]
+            w = self.value_proj.weight.view(H, -1, acc.shape[-1])  # [H, D, C]: head h's rows
+            out = torch.bmm(acc.view(B * Q, H, -1).transpose(0, 1), w.mT.to(dt))  # [H, BQ, D]
+            out = out.transpose(0, 1).view(B, Q, H, -1)
+            out = out + share.view(B, Q, H, 1) * self.value_proj.bias.view(H, -1).to(dt)
+            return identity + self.dropout(self.output_proj(out.reshape(B, Q, -1)))
         shapes = torch.as_tensor([[int(h), int(w)] for h, w in spatial_shapes],
                                  dtype=offsets.dtype, device=offsets.device)
         normalizer = shapes.flip(-1)  # (w, h) per level
         loc = reference_points[:, :, None, None, None, :] + \
             offsets / normalizer[None, None, None, :, None, :]
-        if self._sample_first(value, spatial_shapes, Q):
-            levels = value if not isinstance(value, Tensor) else \
-                value.split([int(h) * int(w) for h, w in spatial_shapes], dim=1)
-            dt = levels[0].dtype
-            acc = msda_gather(levels, spatial_shapes, loc.to(dt), weights.to(dt))  # [B,Q,H,C]
-            w = self.value_proj.weight.view(H, -1, acc.shape[-1])  # [H, D, C]: head h's rows
-            out = torch.bmm(acc.permute(2, 0, 1, 3).reshape(H, B * Q, -1), w.mT.to(dt))
-            out = out.view(H, B, Q, -1).permute(1, 2, 0, 3)  # [B, Q, H, D]
-            share = (inside_weight(loc, spatial_shapes) * weights).sum((-2, -1))
-            out = out + share[..., None].to(dt) * self.value_proj.bias.view(H, -1).to(dt)
-            return identity + self.dropout(self.output_proj(out.reshape(B, Q, -1)))
         v = self.project_value(value)  # per level [B, E, h*w], without the bias
         v = [x.view(B * H, -1, x.shape[-1]) for x in v]
         dt = v[0].dtype

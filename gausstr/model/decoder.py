@@ -89,7 +89,12 @@ class FFN(nn.Module):
                                     nn.Linear(hidden_dim, embed_dim))
 
     def forward(self, x: Tensor) -> Tensor:
-        return x + self.layers(x)
+        """``x [..., E]`` -> ``[..., E]``. The ReLU and the residual add run in place on the
+        linear layers' fresh outputs (neither's backward needs what they overwrite; the add
+        out of place when it would promote, e.g. a half output under autocast)."""
+        h = torch.relu_(self.layers[0][0](x))
+        y = self.layers[1](h)
+        return y.add_(x) if y.dtype == torch.promote_types(y.dtype, x.dtype) else x + y
 
 
 class DecoderLayer(nn.Module):

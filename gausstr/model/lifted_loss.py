@@ -28,7 +28,6 @@ from torch import Tensor
 
 from ..errors import GausstrError
 from ..lifting import PseudoOccupancy, merge_pseudo_occupancy, pseudo_occupancy
-from ..voxelize import grid_shape, voxelize
 from .gaussians import Gaussians
 
 __all__ = ["lifted_targets", "lifted_losses", "lifted_terms", "applies_to_layer"]
@@ -54,6 +53,8 @@ def lifted_targets(cfg, batch) -> list[PseudoOccupancy]:
     if batch.depth is None or batch.features is None:
         raise GausstrError("train.lifted_loss_weight > 0 needs depth maps and precomputed "
                            "features in the batch (model.feature_source: precomputed)")
+    from ..voxelize import grid_shape  # (deferred: building the model needs no voxelizer)
+
     vc, tc = cfg.vocab, cfg.train
     kw = dict(vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
               shape=grid_shape(vc.vol_range, vc.voxel_size), depth_max=cfg.model.depth_max,
@@ -152,6 +153,8 @@ def lifted_losses(cfg, gaussians: Gaussians, targets: list[PseudoOccupancy],
             None for ``gaussians.features``.
         basis: ``[C, q]`` the same projection for the targets' ``[K, C]`` features, or None.
     """
+    from ..voxelize import voxelize
+
     tc, vc = cfg.train, cfg.vocab
     feats = gaussians.features if features is None else features
     w_feat = tc.lifted_feat_weight

@@ -15,7 +15,12 @@ import torch.nn.functional as F
 import gausstr
 from gausstr.bench.model import synthetic_batch
 from gausstr.model import build_model
-from gausstr.model.attention import MSDeformAttn, inside_weight, msda_channel_first
+from gausstr.model.attention import (
+    MSDeformAttn,
+    inside_weight,
+    msda_channel_first,
+    msda_gather,
+)
 from gausstr.model.neck import LayerNorm2d, SimpleFPN, channel_norm, deconv2x2
 
 TINY = ["model.feature_dim=32", "model.neck_channels=16", "model.embed_dim=16",
@@ -249,6 +254,55 @@ def test_inside_weight_is_grid_sample_of_ones():
         ones = torch.ones(4, 1, h, w, dtype=torch.float64)
         ref = F.grid_sample(ones, 2 * loc[:, lvl, None] - 1, align_corners=False)[:, 0, 0]
         assert torch.allclose(got[:, lvl], ref, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("as_levels", [True, False])
+def test_msda_gather_is_the_sampling_of_the_raw_value(as_levels):
+    # msda_gather (one gather-sum per level, or one over the concatenated value) against the
+    # grid_sample reference with one "head" per channel block: points inside, across the
+    # edges, far outside (large offsets clamp to the map and get weight 0), on exact cell
+    # centres and edges; values and gradients (locations, weights, value) in float64
+    g = torch.Generator().manual_seed(2)
+    shapes = [(6, 9), (3, 5), (2, 2), (1, 3)]
+    B, Q, H, L, P, C = 2, 5, 3, 4, 3, 7
+    S = sum(h * w for h, w in shapes)
+    loc = torch.rand(B, Q, H, L, P, 2, generator=g, dtype=torch.float64) * 1.4 - 0.2
+    loc[0, 0, 0, :, 0] = torch.tensor([-1e6, 1e6], dtype=torch.float64)  # far off the map
+    loc[0, 1, 0, 0, 0] = torch.tensor([0.5 / 9, 0.5 / 6], dtype=torch.float64)  # a cell centre
+    loc[0, 1, 0, 0, 1] = torch.tensor([0.0, 1.0], dtype=torch.float64)  # the map's corner
+    loc[1, 2, 1, 1, 2] = torch.tensor([1.0 + 0.5 / 5, 0.5], dtype=torch.float64)  # half off
+    loc.requires_grad_(True)
+    wts = torch.rand(B, Q, H, L, P, generator=g, dtype=torch.float64, requires_grad=True)
+    value = torch.randn(B, S, C, generator=g, dtype=torch.float64, requires_grad=True)
+    v_in = list(value.split([h * w for h, w in shapes], dim=1)) if as_levels else value
+    out = msda_gather(v_in, shapes, loc, wts)  # [B, Q, H, C]
+    # the reference samples every channel for every head: value [B, S, H, C] (heads repeated)
+    ref = ref_msda(value[:, :, None].expand(B, S, H, C), shapes, loc, wts).view(B, Q, H, C)
+    assert _rel(out, ref) < 1e-12
+    cot = torch.randn(B, Q, H, C, generator=g, dtype=torch.float64)
+    grads = torch.autograd.grad((out * cot).sum(), [loc, wts, value])
+    grads_ref = torch.autograd.grad((ref * cot).sum(), [loc, wts, value])
+    # on an exact cell centre the bilinear sample has a kink: either one-sided derivative is
+    # right (the reference's normalisation rounds to the other side), so that one is left out
+    for a in (grads[0], grads_ref[0]):
+        a[0, 1, 0, 0, 0] = 0
+    for a, b in zip(grads, grads_ref):
+        assert _rel(a, b) < 1e-10
+
+
+def test_ffn_in_place_is_the_plain_ffn():
+    from gausstr.model.decoder import FFN
+
+    torch.manual_seed(0)
+    ffn = FFN(8, 16).double()
+    x = torch.randn(3, 4, 8, dtype=torch.float64, requires_grad=True)
+    lin0, lin1 = ffn.layers[0][0], ffn.layers[1]
+    ref = x + lin1(torch.relu(lin0(x)))
+    out = ffn(x)
+    assert torch.equal(out, ref)
+    params = [x] + list(ffn.parameters())
+    for a, b in zip(torch.autograd.grad(out.sum(), params), torch.autograd.grad(ref.sum(), params)):
+        assert torch.equal(a, b)
 
 
 # ----------------------------------------------------------------- the whole model

@@ -405,6 +405,65 @@ def _prompt_keep(probs: Tensor, threshold: float, temperature: float) -> Tensor:
     return keep
 
 
+def _dense_decision(probs: Tensor, density: Tensor, vocab: Vocabulary, cfg) -> Tensor | None:
+    """Steps 4-7 of :func:`predict_occupancy` (denoising, group merge, labels) on a grid that is
+    mostly occupied, without the softmax of every voxel: ``probs [B, X, Y, Z, K]``, ``density
+    [B, X, Y, Z]`` -> labels ``[B, X, Y, Z]`` uint8, the same as :func:`denoise_prompts` then
+    :func:`labels_from_probabilities`; None when the grid is not mostly occupied (the caller
+    then runs those).
+
+    Denoising: a prompt kept on a sample of the voxels (every 61st) is kept (its max over all
+    voxels is at least that). For each other prompt ``k`` the softmax can reach the threshold
+    only where ``y_k - max(y) >= log(threshold)`` (``y = temperature * p``, the values the
+    softmax exponentiates; its denominator is at least 1): the softmax runs on those voxels
+    alone (a safety margin of 1e-3 in ``y`` keeps every voxel float rounding could matter
+    for), each row exactly as on the whole grid. Labels: the argmax over the prompts (the group argmax,
+    see :func:`labels_from_probabilities`) of the raw probabilities is that of the denoised
+    ones wherever its prompt is kept (zeroing other prompts cannot make them win, and an
+    earlier zeroed one cannot tie); the other voxels are recomputed with the zeroed prompts."""
+    B, K = probs.shape[0], probs.shape[-1]
+    if K != len(vocab.prompts) or probs.shape[:-1] != density.shape or not probs.numel():
+        return None
+    occupied = ~(density <= cfg.density_threshold)
+    if not 3 * int(occupied.sum()) > occupied.numel():
+        return None
+    T, thr = float(cfg.denoise_temperature), float(cfg.denoise_threshold)
+    if not (T > 0 and math.isfinite(T)):
+        return None
+    dev = probs.device
+    lut = torch.tensor(vocab.group_labels, dtype=torch.uint8, device=dev)
+    lut = lut[vocab.prompt_group.to(dev)]  # [K]: the label of each prompt's group
+    flat = probs.reshape(B, -1, K)
+    args = []
+    for b in range(B):
+        x = flat[b]  # [voxels, K]
+        vals, arg = x.max(-1)  # [voxels]: the largest probability and its (first) prompt
+        if not bool(torch.isfinite(vals).all()):  # (a NaN / inf anywhere shows in its row's max)
+            return None
+        sample = torch.softmax(torch.mul(x[::61], T), -1)
+        keep = _column_max(sample) >= thr  # [K]
+        open_ = (~keep).nonzero().squeeze(1)
+        if open_.numel():
+            if thr > 0:
+                # p_k >= max(p) + (log(threshold) - 1e-3) / temperature; the margin (1e-5 for
+                # the defaults) is far above the float rounding of p (~1e-7)
+                bound = vals + (math.log(thr) - 1e-3) / T
+                rows = (x.index_select(1, open_) >= bound[:, None]).any(-1)
+                rows = rows.nonzero().squeeze(1)
+            else:
+                rows = torch.arange(x.shape[0], device=dev)
+            if rows.numel():
+                sharp = torch.softmax(torch.mul(x[rows], T), -1)
+                keep[open_] = _column_max(sharp)[open_] >= thr
+        if not bool(keep.all()):
+            fix = (~keep[arg]).nonzero().squeeze(1)  # voxels whose largest prompt is zeroed
+            if fix.numel():
+                arg[fix] = (x[fix] * keep.to(x.dtype)).max(-1).indices
+        args.append(arg)
+    arg = torch.stack(args).view(density.shape)
+    return torch.where(occupied, lut[arg], torch.full((), FREE, dtype=torch.uint8, device=dev))
+
+
 def denoise_prompts(probs: Tensor, threshold: float = 0.1, temperature: float = 100.0) -> Tensor:
     """Prompt denoising per frame: ``probs [B, X, Y, Z, K]`` with prompt ``k`` set to 0 in frame
     ``b`` when ``max over voxels of softmax(temperature * probs[b])_k < threshold``. Returns a
@@ -558,6 +617,10 @@ def predict_occupancy(gaussians, prototypes: Tensor, vocab: Vocabulary | None = 
     protos = vocab.select(prototypes, prompts)
     probs = prompt_probabilities(feats, protos)  # [B, N, K]
     density, grid = _voxelize_channels(gaussians, probs, cfg)
+    if cfg.denoise and not grid.requires_grad:
+        labels = _dense_decision(grid, density, vocab, cfg)
+        if labels is not None:
+            return labels, density
     if cfg.denoise:
         # denoise_prompts in place: the grid is this call's own
         keep = _prompt_keep(grid, cfg.denoise_threshold, cfg.denoise_temperature)

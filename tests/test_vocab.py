@@ -12,6 +12,7 @@ from gausstr.model.gaussians import Gaussians
 from gausstr.vocab import (
     Vocabulary,
     _column_max,
+    _dense_decision,
     denoise_prompts,
     labels_from_probabilities,
     load_prototypes,
@@ -185,6 +186,46 @@ def test_denoise_and_labels_on_a_mostly_occupied_grid_equal_the_dense_formulas(t
     ref = torch.where(density <= 0.3, torch.full(density.shape, FREE, dtype=torch.uint8),
                       lut[merged.argmax(-1)])
     assert torch.equal(labels_from_probabilities(nan, density, v, 0.3), ref)
+
+
+@pytest.mark.parametrize("threshold", [0.1, 0.3, 1 / 6, 0.0, 1.5])
+def test_the_dense_decision_equals_denoise_then_labels(threshold):
+    # predict_occupancy's path for mostly occupied grids (the softmax on the voxels that can
+    # reach the threshold only, the raw argmax with fix-ups) against the plain steps: sharp
+    # and flat voxels, prompts zeroed while being some voxels' argmax, ties, empty voxels
+    g = torch.Generator().manual_seed(6)
+    B, K = 2, 6
+    logits = torch.randn(B, 11, 9, 4, K, generator=g) * 3
+    logits[..., 5] -= 8  # a prompt that is tiny everywhere but in a few flat voxels
+    probs = torch.softmax(logits, -1)
+    probs[0, :2] = 1 / K  # flat voxels (uniform softmax)
+    probs[1, 0, 0, 0] = torch.tensor([0.3, 0.3, 0.1, 0.1, 0.1, 0.1])  # a tie
+    # nearly flat voxels that prompt 5 wins by a little: softmax(20 p)_5 = 0.215, zeroed at
+    # threshold 0.3 while being these voxels' argmax (the fix-up path)
+    probs[:, 3, 4, :2] = torch.tensor([0.17, 0.16, 0.17, 0.16, 0.16, 0.18])
+    probs[torch.rand(B, 11, 9, 4, generator=g) < 0.05] = 0  # empty voxels
+    density = torch.rand(B, 11, 9, 4, generator=g) + 0.02
+    v = Vocabulary([["a"], ["b", "c"], ["d"], ["e", "f"]], [4, 16, 11, 17])
+    cfg = VocabConfig(denoise_threshold=threshold, denoise_temperature=20.0)
+    sharp = torch.softmax(20.0 * probs.reshape(B, -1, K), -1)
+    keep = sharp.amax(1) >= threshold
+    if threshold == 0.3:
+        assert not bool(keep[:, 5].any())  # prompt 5 zeroed in both frames ...
+        assert bool((probs.argmax(-1) == 5).any())  # ... while some voxels' argmax
+    if threshold == 1.5:
+        assert not bool(keep.any())
+    den = probs * keep.float().view(B, 1, 1, 1, K)
+    expect = labels_from_probabilities(den, density, v, cfg.density_threshold)
+    merged = torch.stack([den[..., 0], den[..., 1:3].amax(-1), den[..., 3],
+                          den[..., 4:].amax(-1)], -1)
+    lut = torch.tensor([4, 16, 11, 17], dtype=torch.uint8)
+    plain = torch.where(density <= cfg.density_threshold,
+                        torch.full(density.shape, FREE, dtype=torch.uint8), lut[merged.argmax(-1)])
+    assert torch.equal(expect, plain)
+    got = _dense_decision(probs, density, v, cfg)
+    assert got is not None and torch.equal(got, plain)
+    # a mostly free grid is left to the plain steps
+    assert _dense_decision(probs, density * 0, v, cfg) is None
 
 
 def test_column_max_equals_amax():

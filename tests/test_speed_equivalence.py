@@ -290,6 +290,19 @@ def test_msda_gather_is_the_sampling_of_the_raw_value(as_levels):
         assert _rel(a, b) < 1e-10
 
 
+def test_msda_gather_treats_non_finite_points_as_off_the_map():
+    # a NaN / infinite location samples nothing (as a point far off the map), never a bad row
+    g = torch.Generator().manual_seed(3)
+    shapes = [(3, 4), (1, 2)]
+    value = [torch.randn(2, 12, 5, generator=g), torch.randn(2, 2, 5, generator=g)]
+    loc = torch.rand(2, 3, 2, 2, 2, 2, generator=g)
+    wts = torch.rand(2, 3, 2, 2, 2, generator=g)
+    bad, far = loc.clone(), loc.clone()
+    bad[0, 0, 0, 0, 0, 0], bad[1, 1, 1, 1, 1] = float("nan"), float("inf")
+    far[0, 0, 0, 0, 0], far[1, 1, 1, 1, 1] = 5.0, 5.0
+    assert torch.equal(msda_gather(value, shapes, bad, wts), msda_gather(value, shapes, far, wts))
+
+
 def test_ffn_in_place_is_the_plain_ffn():
     from gausstr.model.decoder import FFN
 

@@ -168,21 +168,21 @@ def _gather_pixels(value: Tensor | Sequence[Tensor], shapes: list[tuple[int, int
     hl = torch.tensor([h for h, _ in shapes], dtype=dt, device=dev).view(L, 1, 1, 1)
     x0, y0 = px.floor(), py.floor()
     fx, fy = px - x0, py - y0
-    # corner weights: each axis' two taps, zero where the tap is off the map (zero padding)
-    wx0 = (1 - fx) * ((x0 >= 0) & (x0 <= wl - 1))
-    wx1 = fx * ((x0 >= -1) & (x0 <= wl - 2))
-    wy0 = (1 - fy) * a * ((y0 >= 0) & (y0 <= hl - 1))
-    wy1 = fy * a * ((y0 >= -1) & (y0 <= hl - 2))
-    wts = torch.stack([wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1], -1)  # [L, B, N, P, 4]
+    x1, y1 = x0 + 1, y0 + 1
+    # each tap's cell clamped into the map (fmax / fmin: a NaN coordinate lands on cell 0,
+    # never on an invalid row; float integers, exact) and its bilinear weight, zero where the
+    # tap is off the map (the zero padding; also for an infinite or NaN coordinate)
+    zero = px.new_zeros(())
+    cx0, cx1 = (torch.fmin(torch.fmax(t, zero), wl - 1) for t in (x0, x1))
+    cy0, cy1 = (torch.fmin(torch.fmax(t, zero), hl - 1) for t in (y0, y1))
+    wx0 = torch.where(cx0 == x0, 1 - fx, zero)
+    wx1 = torch.where(cx1 == x1, fx, zero)
+    wy0 = torch.where(cy0 == y0, (1 - fy) * a, zero)
+    wy1 = torch.where(cy1 == y1, fy * a, zero)
+    # the 4 corners (y, x) = (0, 0), (0, 1), (1, 0), (1, 1) of every point: [L, B, N, P, 4]
+    wts = torch.stack([wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1], -1)
     share = wts.sum((0, 3, 4))
-    # corner rows, clamped into the map (their weight is 0 where they were off it); integer
-    # arithmetic from the clamped floor (exact: |x0| <= w + 1)
     itype = torch.int32 if B * sum(cells) < 2**31 else torch.int64
-    wi = wl.to(itype)
-    xa = torch.minimum(x0.clamp(min=0).to(itype), wi - 1)
-    xb = torch.minimum((x0 + 1).clamp(min=0).to(itype), wi - 1)
-    ya = torch.minimum(y0.clamp(min=0).to(itype), hl.to(itype) - 1)
-    yb = torch.minimum((y0 + 1).clamp(min=0).to(itype), hl.to(itype) - 1)
     # the first row of each frame's level: b * h * w in the level's matrix, or b * S + start
     # in the concatenated one
     starts = [sum(cells[:i]) for i in range(L)] if cat else [0] * L
@@ -190,7 +190,9 @@ def _gather_pixels(value: Tensor | Sequence[Tensor], shapes: list[tuple[int, int
     row0 = (torch.tensor(starts, dtype=itype, device=dev).view(L, 1, 1, 1)
             + torch.arange(B, dtype=itype, device=dev).view(1, B, 1, 1)
             * torch.tensor(per_b, dtype=itype, device=dev).view(L, 1, 1, 1))
-    ra, rb = ya * wi + row0, yb * wi + row0
+    wi = wl.to(itype)
+    ra, rb = cy0.to(itype) * wi + row0, cy1.to(itype) * wi + row0
+    xa, xb = cx0.to(itype), cx1.to(itype)
     idx = torch.stack([ra + xa, ra + xb, rb + xa, rb + xb], -1)  # [L, B, N, P, 4]
     if cat:  # one gather-sum over every level's corners, each bag's samples together
         C = value.shape[-1]

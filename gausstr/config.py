@@ -101,10 +101,21 @@ class ModelConfig:
     # beyond the paper, inference only: the occupancy of N draws of random reference points
     # averaged (their Gaussians together, opacities / N); 1 = the paper's single draw
     test_draws: int = 1
+    # beyond the paper, inference only (1 = the paper): the mean's depth d0 * (1 + k * dd) with
+    # k = test_depth_refine, and every scale times test_scale
+    test_depth_refine: float = 1.0
+    test_scale: float = 1.0
     render: RenderConfig = field(default_factory=RenderConfig)
     # beyond the paper (off in the paper presets): a Gaussian's feature = the VFM feature map
     # sampled at its 2D point + a gated residual of feature_head (model/head.py)
     feature_lift: bool = False
+    # beyond the paper (the paper: "accumulated"): the depth the depth loss compares on pixels
+    # with a valid target. "accumulated": sum(w_i z_i) (the authors'; below the surface's depth
+    # wherever alpha < 1, so the learned dd pushes Gaussians behind surfaces to make up for it);
+    # "expected": sum(w_i z_i) / alpha. Sky / invalid pixels keep the accumulated depth
+    # (its target 1e-3 is what keeps the sky empty)
+    depth_render: str = "accumulated"
+    alpha_loss_weight: float = 1.0  # with depth_render "expected": weight of mean |alpha - surface|
 
 
 @dataclass
@@ -394,6 +405,8 @@ _RULES: dict[str, tuple] = {
     "model.num_layers": _int(1),
     "model.num_queries": _int(1),
     "model.test_draws": _int(1),
+    "model.test_depth_refine": _num(0),
+    "model.test_scale": _num(0, lo_open=True),
     "model.num_heads": _int(1),
     "model.self_attn_heads": _int(0),
     "model.num_levels": _int(1),
@@ -404,6 +417,8 @@ _RULES: dict[str, tuple] = {
     "model.scale_range": _num(0),
     "model.scale_factor": _num(0, lo_open=True),
     "model.scale_focal": _choice("original", "augmented"),
+    "model.depth_render": _choice("accumulated", "expected"),
+    "model.alpha_loss_weight": _num(0),
     "model.pca_dim": _int(0),
     "model.feat_loss_weight": _num(0),
     "model.depth_loss_weight": _num(0),
@@ -565,8 +580,9 @@ def with_overrides(cfg: Config, *overrides: str | tuple[str, Any]) -> Config:
 
 
 # model keys that may differ between a checkpoint and the config used to run it
-# (test_draws: inference only, any trained network takes any value)
-_MODEL_KEYS_FREE = {"render", "dropout", "vit.checkpoint", "test_draws"}
+# (test_draws, test_depth_refine, test_scale: inference only, any trained network takes any value)
+_MODEL_KEYS_FREE = {"render", "dropout", "vit.checkpoint", "test_draws", "test_depth_refine",
+                    "test_scale"}
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:

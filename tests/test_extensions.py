@@ -440,3 +440,49 @@ def test_feature_lift_trains_gate_then_head_and_travels_in_checkpoints(tmp_path)
     ga = model.gaussians(batch, ref, last_only=True)[-1]
     gb = m2.gaussians(batch, ref, last_only=True)[-1]
     assert torch.equal(ga.features, gb.features)
+
+
+# ------------------------------------------------------------------ expected depth
+
+
+def test_expected_depth_divides_by_alpha_on_valid_pixels_only():
+    from gausstr.model.losses import expected_depth
+
+    acc = torch.tensor([[[2.0, 3.0, 0.01, 0.2]]])
+    alpha = torch.tensor([[[0.5, 1.0, 0.001, 0.01]]])
+    depth = torch.tensor([[[4.0, 3.0, 100.0, 8.0]]])  # the third pixel is sky (>= 51.2 m)
+    out = expected_depth(acc, alpha, depth, depth_max=51.2, min_alpha=0.05)
+    # 2 / 0.5 = 4; 3 / 1 = 3; sky keeps the accumulated 0.01; alpha 0.01 is floored at 0.05
+    assert torch.allclose(out, torch.tensor([[[4.0, 3.0, 0.01, 4.0]]]))
+
+
+def test_expected_depth_of_a_half_transparent_gaussian_is_its_depth():
+    """One Gaussian of opacity 0.5 straight ahead at 10 m: the accumulated depth at its centre
+    is alpha x 10 with alpha <= 0.5 (a loss against a 10 m target then pushes the Gaussian
+    behind the surface, as the learned dd does), the expected depth 10."""
+    from gausstr.model.losses import expected_depth
+    from gausstr.render import rasterize
+
+    K = torch.eye(4)
+    K[0, 0] = K[1, 1] = 20.0
+    K[0, 2], K[1, 2] = 8.0, 8.0
+    T = torch.eye(4)
+    out = rasterize(torch.tensor([[[0.0, 0.0, 10.0]]]), torch.tensor([[[1.0, 0, 0, 0]]]),
+                    torch.full((1, 1, 3), 0.5), torch.tensor([[0.5]]), torch.ones(1, 1, 1),
+                    K[None, None], T[None, None], image_size=(16, 16), backend="torch")
+    acc, alpha = out.depth[0, :, 8, 8], out.alpha[0, :, 8, 8]
+    # below 1 (at most the opacity): the accumulated depth is alpha x 10 m, not 10 m
+    assert 0.3 < alpha.item() <= 0.5 and abs(acc.item() - 10.0 * alpha.item()) < 1e-4
+    e = expected_depth(acc.view(1, 1, 1), alpha.view(1, 1, 1), torch.full((1, 1, 1), 10.0))
+    assert abs(e.item() - 10.0) < 1e-4
+
+
+def test_depth_render_switch_is_checked_and_off_in_the_paper_presets():
+    from gausstr.errors import GausstrError
+
+    for name in ("gausstr_talk2dino", "gausstr_featup"):
+        assert load_config(name).model.depth_render == "accumulated"
+    with pytest.raises(GausstrError, match="model.depth_render"):
+        _tiny_model("model.depth_render=mean")
+    m = _tiny_model("model.depth_render=expected")
+    assert m.cfg.model.depth_render == "expected"

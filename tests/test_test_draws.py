@@ -17,7 +17,9 @@ pytestmark = pytest.mark.usefixtures("single_thread")
 TINY = ["model.feature_dim=32", "model.neck_channels=16", "model.embed_dim=16",
         "model.num_heads=4", "model.ffn_dim=32", "model.pca_dim=8", "model.num_queries=24",
         "data.image_size=[32,64]", "model.patch_size=8", "model.scale_factor=40",
-        "vocab.vol_range=[-8,-8,-1,8,8,2.2]"]
+        "vocab.vol_range=[-8,-8,-1,8,8,2.2]",
+        # the paper's depth refinement and scales at inference (the demo preset changes them)
+        "model.test_depth_refine=1", "model.test_scale=1"]
 
 
 def _setup(draws: int):
@@ -87,3 +89,68 @@ def test_a_checkpoint_evaluates_with_any_number_of_draws(tmp_path):
     cfg = gausstr.load_config("demo")
     assert model_config_diff(cfg, with_overrides(cfg, "model.test_draws=8")) == []
     assert model_config_diff(cfg, with_overrides(cfg, "model.num_queries=7")) != []
+
+
+# ------------------------------------------------------------------ test_depth_refine, test_scale
+
+
+def test_depth_refine_and_scale_act_on_the_heads_output_only_at_inference():
+    from gausstr.geometry import unproject
+    from gausstr.model.head import GaussianHead, sample_depth
+
+    g = torch.Generator().manual_seed(0)
+    B, V, Q, E, H, W = 1, 2, 6, 8, 16, 24
+    hidden = torch.randn(B, V, Q, E, generator=g)
+    pts = torch.rand(B, V, Q, 2, generator=g) * 0.8 + 0.1
+    depth = 5 + 10 * torch.rand(B, V, H, W, generator=g)
+    K = torch.eye(4).expand(B, V, 4, 4).clone()
+    K[..., 0, 0] = K[..., 1, 1] = 30.0
+    K[..., 0, 2], K[..., 1, 2] = W / 2, H / 2
+    T = torch.eye(4).expand(B, V, 4, 4).clone()
+    torch.manual_seed(1)
+    head = GaussianHead(embed_dim=E, feature_dim=3, scale_factor=1.0)
+    args = (hidden, pts, torch.zeros(B, V, Q, 3), depth, K, T, None, (H, W))
+    paper, p = head(*args)
+    same, _ = head(*args, depth_refine=1.0, scale_mult=1.0)
+    for k in ("means", "scales", "covariances", "opacities", "features"):
+        assert torch.equal(getattr(paper, k), getattr(same, k))
+    # k = 0: the mean sits at the sampled depth d0 of its point (no refinement), by hand
+    flat, _ = head(*args, depth_refine=0.0)
+    d0 = sample_depth(depth.flatten(0, 1), p.flatten(0, 1)).view(B, V, Q)
+    uvd = torch.cat([p * torch.tensor([W, H]), d0[..., None]], -1)
+    assert torch.allclose(flat.means, unproject(uvd, K, T, None).reshape(B, V * Q, 3), atol=1e-5)
+    # k = 0.5: half the refinement dd = d / d0 - 1 of the paper's mean (depth along z here)
+    half, _ = head(*args, depth_refine=0.5)
+    dd = paper.means[..., 2] / flat.means[..., 2] - 1
+    assert dd.abs().min() > 1e-3
+    assert torch.allclose(half.means[..., 2] / flat.means[..., 2] - 1, dd / 2, atol=1e-5)
+    # scales times 0.75 (and the covariances follow: times 0.75 ** 2)
+    small, _ = head(*args, scale_mult=0.75)
+    assert torch.allclose(small.scales, 0.75 * paper.scales)
+    assert torch.allclose(small.covariances, 0.5625 * paper.covariances, rtol=1e-5, atol=1e-9)
+    assert torch.equal(small.means, paper.means)
+
+
+def test_inference_switches_leave_training_alone_and_any_checkpoint_takes_them():
+    from gausstr.config import model_config_diff
+
+    cfg, model, batch, protos = _setup(1)
+    torch.manual_seed(5)
+    with torch.no_grad():
+        base = model.predict(batch, protos)
+    torch.manual_seed(5)
+    train_g = model.gaussians(batch)[-1]
+    model.cfg.model.test_scale, model.cfg.model.test_depth_refine = 0.5, 0.0
+    torch.manual_seed(5)
+    with torch.no_grad():
+        shrunk = model.predict(batch, protos)
+    torch.manual_seed(5)
+    assert torch.equal(model.gaussians(batch)[-1].scales, train_g.scales)  # training path
+    assert torch.allclose(shrunk.gaussians.scales, 0.5 * base.gaussians.scales)
+    assert not torch.allclose(shrunk.gaussians.means, base.gaussians.means)
+    other = gausstr.load_config("demo", TINY + ["model.test_scale=0.5",
+                                                "model.test_depth_refine=0"])
+    assert model_config_diff(cfg, other) == []
+    for bad in ("model.test_scale=0", "model.test_depth_refine=-1"):
+        with pytest.raises(GausstrError, match=bad.split("=")[0]):
+            gausstr.load_config("demo", TINY + [bad])

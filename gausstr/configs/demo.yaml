@@ -33,6 +33,14 @@ model:
   # 200-query feature-lift model: IoU / mIoU15 25.52 / 12.76 (1 draw) -> 33.68 / 15.77 (8)
   # -> 34.58 / 16.33 (16)
   test_draws: 16
+  # beyond the paper, inference only: the paper's depth loss on the *accumulated* rendered
+  # depth makes the heads learn to put the Gaussians behind surfaces (dd +13.5 % on average),
+  # which loses small objects; half that refinement and 0.75x the scales. Chosen on the train
+  # split with the 16-draw model above (IoU / mIoU15): 35.56 / 17.44 (1, 1) -> 44.82 / 20.50
+  # (scale 0.75) -> 40.48 / 23.40 (scale 0.75, refine 0.5); refine 0.25: 36.37 / 22.82, 0:
+  # 32.32 / 21.26; scale 0.85 with refine 0.5: 35.89 / 21.20
+  test_depth_refine: 0.5
+  test_scale: 0.75
 vocab:
   prototypes: ""
 data:

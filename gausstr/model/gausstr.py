@@ -95,6 +95,9 @@ class GaussTR(nn.Module):
         if m.self_attn_heads < 0 or (m.self_attn_heads and m.embed_dim % m.self_attn_heads):
             raise GausstrError(f"model.self_attn_heads={m.self_attn_heads}: must divide "
                                f"model.embed_dim={m.embed_dim} (0: same as model.num_heads)")
+        if m.depth_render not in ("accumulated", "expected"):
+            raise GausstrError(f"model.depth_render={m.depth_render!r}: use 'accumulated' (the "
+                               "paper: sum of w_i z_i) or 'expected' (divided by alpha)")
         self.backbone = None
         if m.feature_source == "dinov2":
             v = m.vit
@@ -167,7 +170,8 @@ class GaussTR(nn.Module):
     # ------------------------------------------------------------------ network
 
     def _decode(self, batch: Batch, feats: Tensor, ref_points: Tensor | None,
-                last_only: bool = False, levels: list[Tensor] | None = None) -> list[Gaussians]:
+                last_only: bool = False, levels: list[Tensor] | None = None,
+                test: bool = False) -> list[Gaussians]:
         B, V = batch.batch_size, batch.num_views
         if batch.depth is None:
             raise GausstrError("GaussTR needs depth maps in the batch (batch.depth is None)")
@@ -182,13 +186,17 @@ class GaussTR(nn.Module):
                                                [h.regress_head for h in self.gauss_heads], V)
         out = []
         image_size = batch.image_size
+        m = self.cfg.model  # inference-only settings (beyond the paper; 1 = the paper)
+        extra = dict(depth_refine=float(m.test_depth_refine), scale_mult=float(m.test_scale)) \
+            if test else {}
         layers = list(zip(self.gauss_heads, hidden, refined, deltas))
         with _no_autocast(feats.device):
             for head, hd, rf, dl in layers[-1:] if last_only else layers:
                 Q = hd.shape[1]
                 g, _ = head(hd.float().view(B, V, Q, -1), rf.float().view(B, V, Q, 2),
                             dl.float().view(B, V, Q, 3), batch.depth, batch.cam2img,
-                            batch.cam2ego, batch.img_aug_mat, image_size, feature_map=feats)
+                            batch.cam2ego, batch.img_aug_mat, image_size, feature_map=feats,
+                            **extra)
                 out.append(g)
         return out
 
@@ -198,13 +206,15 @@ class GaussTR(nn.Module):
         together, ``[B, N*V*Q, ...]``, each opacity divided by ``N``: the voxelised density
         (linear in the opacities) is then the mean of the ``N`` draws' densities, and each
         voxel's prompt probabilities their density-weighted mean. ``N = 1``: the paper's
-        single draw."""
+        single draw. ``model.test_depth_refine`` / ``model.test_scale`` (inference only, beyond
+        the paper; 1 = the paper) scale the heads' depth refinement and the Gaussians' scales
+        (:class:`GaussianHead`)."""
         draws = max(1, int(self.cfg.model.test_draws)) if ref_points is None else 1
         feats = self.extract_features(batch)
         if draws == 1:
-            return self._decode(batch, feats, ref_points, last_only=True)[-1]
+            return self._decode(batch, feats, ref_points, last_only=True, test=True)[-1]
         levels = self.neck(feats)  # shared by the draws
-        gs = [self._decode(batch, feats, None, last_only=True, levels=levels)[-1]
+        gs = [self._decode(batch, feats, None, last_only=True, levels=levels, test=True)[-1]
               for _ in range(draws)]
         cat = {k: torch.cat([getattr(g, k) for g in gs], 1)
                for k in ("means", "quats", "scales", "covariances", "opacities", "features")}
@@ -358,8 +368,14 @@ class _LayerLosses:
                 rendered, self.target, m.feat_loss_weight, seg_head=self.seg_head,
                 labels=None if self.seg_head is None else self.batch.seg.flatten(0, 1),
                 values=values)
-            dep = L.depth_loss(out.depth.flatten(0, 1), self.depth, m.depth_max,
-                               m.depth_loss_weight, m.l1_loss_weight)
+            pred = out.depth.flatten(0, 1)
+            if m.depth_render == "expected":
+                alpha = out.alpha.flatten(0, 1)
+                pred = L.expected_depth(pred, alpha, self.depth, m.depth_max)
+            dep = L.depth_loss(pred, self.depth, m.depth_max, m.depth_loss_weight,
+                               m.l1_loss_weight)
+            if m.depth_render == "expected" and m.alpha_loss_weight > 0:
+                dep = dep + m.alpha_loss_weight * L.alpha_loss(alpha, self.depth, m.depth_max)
         return (feat, dep) if seg is None else (feat, dep, seg)
 
 

@@ -98,8 +98,8 @@ class GaussianHead(nn.Module):
 
     def forward(self, hidden: Tensor, refined: Tensor, delta: Tensor, depth: Tensor,
                 cam2img: Tensor, cam2ego: Tensor, img_aug_mat: Tensor | None,
-                image_size: tuple[int, int],
-                feature_map: Tensor | None = None) -> tuple[Gaussians, Tensor]:
+                image_size: tuple[int, int], feature_map: Tensor | None = None,
+                depth_refine: float = 1.0, scale_mult: float = 1.0) -> tuple[Gaussians, Tensor]:
         """
         Args:
             hidden: ``[B, V, Q, E]`` the layer's normed output.
@@ -112,6 +112,9 @@ class GaussianHead(nn.Module):
             image_size: ``(H, W)`` of the (augmented) input, pixels.
             feature_map: ``[B*V, C, h, w]`` the VFM features (needed with ``feature_lift``,
                 ignored without).
+            depth_refine, scale_mult: beyond the paper, inference only (``model.test_depth_refine``
+                / ``model.test_scale``; 1 = the paper): the mean's depth is ``d0 * (1 +
+                depth_refine * dd)`` and the scales are multiplied by ``scale_mult``.
         Returns:
             ``(gaussians, points)``: :class:`Gaussians` with ``M = V * Q`` per frame (float32)
             and the final 2D points ``[B, V, Q, 2]`` in [0, 1].
@@ -127,7 +130,7 @@ class GaussianHead(nn.Module):
         points, delta = points.float(), delta.float()
         d0 = sample_depth(depth.clamp(max=self.depth_max).flatten(0, 1).float(),
                           points.flatten(0, 1)).view(B, V, Q)
-        d = d0 * (1 + delta[..., 2])
+        d = d0 * (1 + (delta[..., 2] if depth_refine == 1.0 else depth_refine * delta[..., 2]))
         wh = torch.tensor([W, H], dtype=points.dtype, device=points.device)
         uvd = torch.cat([points * wh, d[..., None]], dim=-1)
         means = unproject(uvd, cam2img.float(), cam2ego.float(),
@@ -147,6 +150,8 @@ class GaussianHead(nn.Module):
         # the sampled depth d0, not the refined d (the authors' rule)
         unit = (d0 * self.scale_factor / fx[..., None]).clamp(min=1e-6)  # [B, V, Q]
         scales = (1 + self.scale_range * self.scale_head(hidden).float().sigmoid()) * unit[..., None]
+        if scale_mult != 1.0:
+            scales = scales * scale_mult
         quats = rotmat_to_quat(cam2ego[..., :3, :3].float())[:, :, None].expand(B, V, Q, 4)
         cov = covariance(scales, quats)
         g = Gaussians(means=means.reshape(B, V * Q, 3), quats=quats.reshape(B, V * Q, 4),

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["pca_basis", "project_features", "upsample_features", "feature_loss",
+__all__ = ["alpha_loss", "expected_depth", "pca_basis", "project_features", "upsample_features", "feature_loss",
            "pixel_losses", "recompute_in_backward", "depth_target", "silog_loss", "l1_loss", "depth_loss", "seg_loss"]
 
 # pixels per chunk of pixel_losses (the segmentation head's hidden layer of a chunk: 65536 x
@@ -261,6 +261,31 @@ def l1_loss(pred: Tensor, target: Tensor) -> Tensor:
     mask = target != 0
     diff = (pred.float() - target.float()).abs()
     return (diff * mask).sum() / mask.sum().clamp(min=1)
+
+
+def expected_depth(accumulated: Tensor, alpha: Tensor, depth: Tensor, depth_max: float = 51.2,
+                   min_alpha: float = 0.05) -> Tensor:
+    """Beyond the paper (``model.depth_render = "expected"``): the rendered depth divided by
+    the rendered alpha, ``sum(w_i z_i) / max(alpha, min_alpha)``, on the pixels whose depth
+    map is valid (``0 < depth < depth_max``); elsewhere (sky) the accumulated depth itself.
+
+    Args:
+        accumulated: ``[N, H, W]`` rendered ``sum(w_i z_i)`` (metres); alpha: ``[N, H, W]``
+            ``sum(w_i)``; depth: ``[N, H, W]`` the depth maps (metres).
+    Returns:
+        ``[N, H, W]`` metres.
+    """
+    valid = (depth > 0) & (depth < depth_max)
+    return torch.where(valid, accumulated / alpha.clamp(min=min_alpha), accumulated)
+
+
+def alpha_loss(alpha: Tensor, depth: Tensor, depth_max: float = 51.2) -> Tensor:
+    """Beyond the paper (with ``model.depth_render = "expected"``): mean ``|alpha - valid|``
+    with ``valid = 1`` where the depth map has a surface (``0 < depth < depth_max``) and 0 on
+    the sky: the expected depth does not see alpha, so this keeps surfaces opaque. ``alpha,
+    depth: [N, H, W]``. Scalar."""
+    valid = ((depth > 0) & (depth < depth_max)).to(alpha.dtype)
+    return (alpha - valid).abs().mean()
 
 
 def depth_loss(pred: Tensor, depth: Tensor, depth_max: float = 51.2, silog_weight: float = 1.0,

@@ -35,12 +35,14 @@ model:
   test_draws: 16
   # beyond the paper, inference only: the paper's depth loss on the *accumulated* rendered
   # depth makes the heads learn to put the Gaussians behind surfaces (dd +13.5 % on average),
-  # which loses small objects; half that refinement and 0.75x the scales. Chosen on the train
+  # which loses small objects; half that refinement and 0.65x the scales. Chosen on the train
   # split with the 16-draw model above (IoU / mIoU15): 35.56 / 17.44 (1, 1) -> 44.82 / 20.50
   # (scale 0.75) -> 40.48 / 23.40 (scale 0.75, refine 0.5); refine 0.25: 36.37 / 22.82, 0:
-  # 32.32 / 21.26; scale 0.85 with refine 0.5: 35.89 / 21.20
+  # 32.32 / 21.26; scale 0.85 with refine 0.5: 35.89 / 21.20. Then on the retrained model of
+  # this preset (refine 0.5): scale 0.75 / 0.65 / 0.55: 41.12 / 23.42, 45.15 / 24.74,
+  # 43.68 / 23.86
   test_depth_refine: 0.5
-  test_scale: 0.75
+  test_scale: 0.65
 vocab:
   prototypes: ""
 data:

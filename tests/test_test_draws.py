@@ -97,16 +97,10 @@ def test_a_checkpoint_evaluates_with_any_number_of_draws(tmp_path):
 def test_depth_refine_and_scale_act_on_the_heads_output_only_at_inference():
     from gausstr.geometry import unproject
     from gausstr.model.head import GaussianHead, sample_depth
+    from tests.test_extensions import _head_inputs
 
-    g = torch.Generator().manual_seed(0)
-    B, V, Q, E, H, W = 1, 2, 6, 8, 16, 24
-    hidden = torch.randn(B, V, Q, E, generator=g)
-    pts = torch.rand(B, V, Q, 2, generator=g) * 0.8 + 0.1
-    depth = 5 + 10 * torch.rand(B, V, H, W, generator=g)
-    K = torch.eye(4).expand(B, V, 4, 4).clone()
-    K[..., 0, 0] = K[..., 1, 1] = 30.0
-    K[..., 0, 2], K[..., 1, 2] = W / 2, H / 2
-    T = torch.eye(4).expand(B, V, 4, 4).clone()
+    hidden, pts, depth, K, T, _, (H, W) = _head_inputs(Q=6)
+    B, V, Q, E = hidden.shape
     torch.manual_seed(1)
     head = GaussianHead(embed_dim=E, feature_dim=3, scale_factor=1.0)
     args = (hidden, pts, torch.zeros(B, V, Q, 3), depth, K, T, None, (H, W))

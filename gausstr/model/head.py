@@ -130,7 +130,8 @@ class GaussianHead(nn.Module):
         points, delta = points.float(), delta.float()
         d0 = sample_depth(depth.clamp(max=self.depth_max).flatten(0, 1).float(),
                           points.flatten(0, 1)).view(B, V, Q)
-        d = d0 * (1 + (delta[..., 2] if depth_refine == 1.0 else depth_refine * delta[..., 2]))
+        dd = delta[..., 2] if depth_refine == 1.0 else depth_refine * delta[..., 2]
+        d = d0 * (1 + dd)
         wh = torch.tensor([W, H], dtype=points.dtype, device=points.device)
         uvd = torch.cat([points * wh, d[..., None]], dim=-1)
         means = unproject(uvd, cam2img.float(), cam2ego.float(),

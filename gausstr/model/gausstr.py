@@ -368,13 +368,13 @@ class _LayerLosses:
                 rendered, self.target, m.feat_loss_weight, seg_head=self.seg_head,
                 labels=None if self.seg_head is None else self.batch.seg.flatten(0, 1),
                 values=values)
-            pred = out.depth.flatten(0, 1)
-            if m.depth_render == "expected":
-                alpha = out.alpha.flatten(0, 1)
+            pred, alpha = out.depth.flatten(0, 1), out.alpha.flatten(0, 1)
+            expected = m.depth_render == "expected"
+            if expected:
                 pred = L.expected_depth(pred, alpha, self.depth, m.depth_max)
             dep = L.depth_loss(pred, self.depth, m.depth_max, m.depth_loss_weight,
                                m.l1_loss_weight)
-            if m.depth_render == "expected" and m.alpha_loss_weight > 0:
+            if expected and m.alpha_loss_weight > 0:
                 dep = dep + m.alpha_loss_weight * L.alpha_loss(alpha, self.depth, m.depth_max)
         return (feat, dep) if seg is None else (feat, dep, seg)
 

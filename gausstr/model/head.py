@@ -130,8 +130,7 @@ class GaussianHead(nn.Module):
         points, delta = points.float(), delta.float()
         d0 = sample_depth(depth.clamp(max=self.depth_max).flatten(0, 1).float(),
                           points.flatten(0, 1)).view(B, V, Q)
-        dd = delta[..., 2] if depth_refine == 1.0 else depth_refine * delta[..., 2]
-        d = d0 * (1 + dd)
+        d = d0 * (1 + depth_refine * delta[..., 2])  # x 1.0 is exact: the paper's d
         wh = torch.tensor([W, H], dtype=points.dtype, device=points.device)
         uvd = torch.cat([points * wh, d[..., None]], dim=-1)
         means = unproject(uvd, cam2img.float(), cam2ego.float(),
@@ -150,9 +149,8 @@ class GaussianHead(nn.Module):
             fx = cam2img[..., 0, 0].float()
         # the sampled depth d0, not the refined d (the authors' rule)
         unit = (d0 * self.scale_factor / fx[..., None]).clamp(min=1e-6)  # [B, V, Q]
-        scales = (1 + self.scale_range * self.scale_head(hidden).float().sigmoid()) * unit[..., None]
-        if scale_mult != 1.0:
-            scales = scales * scale_mult
+        scales = (1 + self.scale_range * self.scale_head(hidden).float().sigmoid()) * \
+            (unit[..., None] * scale_mult)
         quats = rotmat_to_quat(cam2ego[..., :3, :3].float())[:, :, None].expand(B, V, Q, 4)
         cov = covariance(scales, quats)
         g = Gaussians(means=means.reshape(B, V * Q, 3), quats=quats.reshape(B, V * Q, 4),

@@ -16,8 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["alpha_loss", "expected_depth", "pca_basis", "project_features", "upsample_features", "feature_loss",
-           "pixel_losses", "recompute_in_backward", "depth_target", "silog_loss", "l1_loss", "depth_loss", "seg_loss"]
+__all__ = ["alpha_loss", "expected_depth", "pca_basis", "project_features", "upsample_features",
+           "feature_loss", "pixel_losses", "recompute_in_backward", "depth_target", "silog_loss", "l1_loss", "depth_loss", "seg_loss"]
 
 # pixels per chunk of pixel_losses (the segmentation head's hidden layer of a chunk: 65536 x
 # 4 x 128 float32 = 128 MiB)

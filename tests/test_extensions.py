@@ -268,7 +268,7 @@ def test_dataset_links_scenes_and_the_model_trains_with_both_switches(tmp_path):
     grads = [p.grad for p in model.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(x).all() for x in grads)
     # the paper's losses are unchanged by the switches
-    cfg0 = load_config("demo", tiny_overrides(root))
+    cfg0 = load_config("demo", tiny_overrides(root) + ["train.lifted_loss_weight=0"])
     torch.manual_seed(0)
     model0 = build_model(cfg0).train()
     torch.manual_seed(0)

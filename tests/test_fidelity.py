@@ -29,8 +29,8 @@ from gausstr.model.neck import LayerNorm2d, SimpleFPN
 SMALL = ["model.feature_dim=32", "model.neck_channels=16", "model.embed_dim=16",
          "model.num_heads=4", "model.ffn_dim=32", "model.pca_dim=8", "model.num_queries=12",
          "model.num_layers=2", "data.image_size=[16,32]", "model.patch_size=8",
-         # the paper's method: the demo preset's beyond-the-paper feature lift off
-         "model.feature_lift=false"]
+         # the paper's method: the demo preset's beyond-the-paper feature lift and 3D loss off
+         "model.feature_lift=false", "train.lifted_loss_weight=0"]
 
 
 def _cfg(*extra):

@@ -61,6 +61,8 @@ def _check_forward(model: GaussTR, batch, layers: int):
     model.train()
     losses = model(batch)
     kinds = ["feat", "depth"] + (["seg"] if model.cfg.model.seg_classes else [])
+    # the 3D loss through the voxelizer (train.lifted_loss_weight, on in the demo preset)
+    kinds += ["lift_occ", "lift_feat"] if model.cfg.train.lifted_loss_weight > 0 else []
     assert sorted(losses) == sorted(f"{k}_{i}" for k in kinds for i in range(layers))
     for k, v in losses.items():
         assert v.ndim == 0 and v.dtype == torch.float32 and torch.isfinite(v), k

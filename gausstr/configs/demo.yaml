@@ -33,16 +33,15 @@ model:
   # 200-query feature-lift model: IoU / mIoU15 25.52 / 12.76 (1 draw) -> 33.68 / 15.77 (8)
   # -> 34.58 / 16.33 (16)
   test_draws: 16
-  # beyond the paper, inference only: the paper's depth loss on the *accumulated* rendered
-  # depth makes the heads learn to put the Gaussians behind surfaces (dd +13.5 % on average),
-  # which loses small objects; half that refinement and 0.65x the scales. Chosen on the train
-  # split with the 16-draw model above (IoU / mIoU15): 35.56 / 17.44 (1, 1) -> 44.82 / 20.50
-  # (scale 0.75) -> 40.48 / 23.40 (scale 0.75, refine 0.5); refine 0.25: 36.37 / 22.82, 0:
-  # 32.32 / 21.26; scale 0.85 with refine 0.5: 35.89 / 21.20. Then on the retrained model of
-  # this preset (refine 0.5): scale 0.75 / 0.65 / 0.55: 41.12 / 23.42, 45.15 / 24.74,
-  # 43.68 / 23.86
-  test_depth_refine: 0.5
-  test_scale: 0.65
+  # beyond the paper, inference only: the depth refinement's weight and a factor on the scales.
+  # Without the 3D loss the paper's accumulated-depth loss puts the Gaussians behind surfaces
+  # (dd +13.5 %) and 0.5 / 0.65 were best (train split IoU / mIoU15 45.15 / 24.74); with the
+  # 3D loss below the refinement is kept whole (1, the paper) and the scales shrink to 0.5x.
+  # Chosen on the train split with the 3D-loss model (test_depth_refine, test_scale): (0.5,
+  # 0.65) 42.23 / 22.76, (1, 0.8) 36.88 / 19.61, (1, 0.65) 46.29 / 23.90, (1, 0.57) 51.29 /
+  # 25.94, (0.75, 0.57) 49.97 / 25.81, (1, 0.5) 53.95 / 27.11, (1, 0.4) 49.99 / 25.26
+  test_depth_refine: 1.0
+  test_scale: 0.5
 vocab:
   prototypes: ""
 data:
@@ -61,11 +60,15 @@ train:
   amp: false
   log_interval: 5
   checkpoint_interval: 100
-  # beyond the paper (README "Beyond the paper"): off here. On top of model.feature_lift (160
-  # steps from scratch, train split) the 3D loss (lifted_loss_weight 2.0) lowered IoU / mIoU15
-  # 25.43 / 11.71 -> 21.05 / 10.87; temporal rendering (temporal_weight 0.5, data.adjacent
-  # [-1, 1] + data.adjacent_maps) gave 25.62 / 12.02, within noise, at ~1.5x the step time.
-  lifted_loss_weight: 0.0
+  # beyond the paper (README "Beyond the paper"): the 3D loss through the voxelizer, on.
+  # On the train split (160 steps from scratch, the model above, 16 test draws) at each model's
+  # best test-time setting: without it 45.15 / 24.74 (refine 0.5, scale 0.65), with weight 0.5
+  # 53.95 / 27.11 (refine 1, scale 0.5); unproject 35.68 / 28.02. It doubles the step
+  # (~1.2 -> ~2.4 s). (Earlier, on single-draw models without the test-time scale, weight 2
+  # lowered IoU / mIoU15 25.43 / 11.71 -> 21.05 / 10.87.) Temporal rendering (temporal_weight
+  # 0.5, data.adjacent [-1, 1] + data.adjacent_maps) gave 25.62 / 12.02 there, within noise,
+  # at ~1.5x the step time: off.
+  lifted_loss_weight: 0.5
   temporal_weight: 0.0
 eval:
   mask: camera

@@ -172,6 +172,35 @@ def test_neck_matches_the_convolution_reference_and_its_gradients():
             assert _rel(o, r) < 1e-5
 
 
+@pytest.mark.parametrize("views", [5, 6])
+def test_neck_without_autograd_runs_in_groups_of_views_equal_to_the_reference(views, monkeypatch):
+    # SimpleFPN.inference_group: under no_grad the views go through in groups (an odd count
+    # leaves a short last group); the levels equal the float64 reference, and every group
+    # size gives the same maps as one pass
+    torch.manual_seed(1)
+    fpn = SimpleFPN(32, 16).double()
+    _randomise_norms(fpn)
+    x = torch.randn(views, 32, 6, 10, dtype=torch.float64)
+    ref = ref_neck(fpn, x)
+    calls = []
+    levels = fpn._levels
+    monkeypatch.setattr(fpn, "_levels", lambda t, m: calls.append(t.shape[0]) or levels(t, m))
+    with torch.no_grad():
+        out = fpn(x)
+        assert calls == [2] * (views // 2) + [views % 2] * (views % 2)
+        for o, r in zip(out, ref):
+            assert o.shape == r.shape and o.is_contiguous(memory_format=torch.channels_last)
+            assert _rel(o, r) < 1e-12
+        for k in (0, 1, 4, views):
+            monkeypatch.setattr(SimpleFPN, "inference_group", k)
+            for o, r in zip(fpn(x), out):
+                assert _rel(o, r) < 1e-14
+    calls.clear()
+    monkeypatch.setattr(SimpleFPN, "inference_group", 2)
+    fpn(x.requires_grad_())  # with autograd: one pass
+    assert calls == [views]
+
+
 @pytest.mark.parametrize("sampling", ["project", "gather"])
 def test_channel_first_deformable_attention_matches_the_reference(sampling, monkeypatch):
     # both paths of MSDeformAttn: project the value then sample (msda_channel_first), or

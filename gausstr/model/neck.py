@@ -120,11 +120,12 @@ class SimpleFPN(nn.Module):
                                         for _ in level_in])
 
     # without autograd the maps go through in groups of this many images (views), the groups'
-    # levels concatenated: every image is computed on its own anyway (no op mixes images), and
-    # smaller intermediates run faster and lower the peak. Measured on the 2-core CPU (FeatUp,
-    # 6 views at 108 x 192 for the 4x level, 2 threads, fresh processes, interleaved): predict
-    # 1.94-2.50 s -> 1.85-2.19 s, peak RSS 1005-1031 -> 917-920 MB with 2; 1 and 3 were slower
-    # than 2. Training keeps one pass (the backward holds every intermediate either way).
+    # levels concatenated: every image is computed on its own anyway (no op mixes images), so
+    # the maps are bit-identical, and the smaller intermediates lower the peak memory. Measured
+    # on the 2-core CPU (FeatUp predict, 6 views, 108 x 192 for the 4x level, 2 threads, fresh
+    # processes, 4 interleaved pairs): peak RSS 992-1047 -> 902-990 MB, time within noise
+    # (1.86-2.23 -> 1.82-2.27 s); groups of 1 and 3 were no faster. Training keeps one pass
+    # (the backward holds every intermediate either way).
     inference_group = 2
 
     def forward(self, x: Tensor) -> list[Tensor]:

@@ -32,6 +32,14 @@ def _setup(draws: int):
     return cfg, model, batch, protos
 
 
+def _seeded(seed, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` without autograd after ``torch.manual_seed(seed)`` (the same
+    random reference points for every call with the same seed)."""
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        return fn(*args, **kwargs)
+
+
 def _density(cfg, g):
     v = cfg.vocab
     return voxelize(g.means.double(), g.covariances.double(), g.opacities.double(),
@@ -41,13 +49,9 @@ def _density(cfg, g):
 
 def test_the_density_is_the_mean_of_the_draws_densities():
     cfg, model, batch, protos = _setup(3)
-    torch.manual_seed(11)
-    with torch.no_grad():
-        pred = model.predict(batch, protos)
+    pred = _seeded(11, model.predict, batch, protos)
     # the same three draws one at a time (each decode draws its reference points in turn)
-    torch.manual_seed(11)
-    with torch.no_grad():
-        singles = [model.gaussians(batch, last_only=True)[-1] for _ in range(3)]
+    singles = _seeded(11, lambda: [model.gaussians(batch, last_only=True)[-1] for _ in range(3)])
     assert pred.gaussians.means.shape[1] == 3 * singles[0].means.shape[1]
     mean = sum(_density(cfg, g) for g in singles) / 3
     assert mean.max() > 0.1  # the Gaussians reach the grid
@@ -62,12 +66,8 @@ def test_the_density_is_the_mean_of_the_draws_densities():
 def test_one_draw_and_given_reference_points_are_the_paper_path():
     cfg1, model1, batch, protos = _setup(1)
     cfg3, model3, _, _ = _setup(3)
-    torch.manual_seed(11)
-    with torch.no_grad():
-        a = model1.predict(batch, protos)
-    torch.manual_seed(11)
-    with torch.no_grad():
-        b = model1.gaussians(batch, last_only=True)[-1]
+    a = _seeded(11, model1.predict, batch, protos)
+    b = _seeded(11, model1.gaussians, batch, last_only=True)[-1]
     assert torch.equal(a.gaussians.means, b.means)
     assert torch.equal(a.gaussians.opacities, b.opacities)
     ref = torch.rand(1, 3, cfg3.model.num_queries, 2, generator=torch.Generator().manual_seed(2))
@@ -129,15 +129,11 @@ def test_inference_switches_leave_training_alone_and_any_checkpoint_takes_them()
     from gausstr.config import model_config_diff
 
     cfg, model, batch, protos = _setup(1)
-    torch.manual_seed(5)
-    with torch.no_grad():
-        base = model.predict(batch, protos)
+    base = _seeded(5, model.predict, batch, protos)
     torch.manual_seed(5)
     train_g = model.gaussians(batch)[-1]
     model.cfg.model.test_scale, model.cfg.model.test_depth_refine = 0.5, 0.0
-    torch.manual_seed(5)
-    with torch.no_grad():
-        shrunk = model.predict(batch, protos)
+    shrunk = _seeded(5, model.predict, batch, protos)
     torch.manual_seed(5)
     assert torch.equal(model.gaussians(batch)[-1].scales, train_g.scales)  # training path
     assert torch.allclose(shrunk.gaussians.scales, 0.5 * base.gaussians.scales)

@@ -105,6 +105,10 @@ class ModelConfig:
     # k = test_depth_refine, and every scale times test_scale
     test_depth_refine: float = 1.0
     test_scale: float = 1.0
+    # beyond the paper, inference only: how the depth map is sampled at each Gaussian's point,
+    # bilinear (the paper) | nearest (the pixel's own depth: no point lands between a thin
+    # object and the background behind it)
+    test_depth_sample: str = "bilinear"
     render: RenderConfig = field(default_factory=RenderConfig)
     # beyond the paper (off in the paper presets): a Gaussian's feature = the VFM feature map
     # sampled at its 2D point + a gated residual of feature_head (model/head.py)
@@ -192,6 +196,9 @@ class TrainConfig:
     lifted_free_weight: float = 1.0  # its free-space part, relative to its occupied part
     lifted_adjacent: bool = False  # accumulate the pseudo-occupancy over data.adjacent frames
     lifted_stride: int = 1  # pixel stride of the lifted occupied voxels (free space: 2x)
+    # more free-space samples at these distances (metres) in front of each surface, beside
+    # the fractions of its depth (gausstr.lifting.pseudo_occupancy's free_offsets); []: none
+    lifted_free_offsets: list[float] = field(default_factory=list)
     # temporal rendering: each frame's Gaussians rendered into the data.adjacent frames'
     # cameras (static scene), the same feature / depth losses there, times this; 0: off
     temporal_weight: float = 0.0
@@ -407,6 +414,7 @@ _RULES: dict[str, tuple] = {
     "model.test_draws": _int(1),
     "model.test_depth_refine": _num(0),
     "model.test_scale": _num(0, lo_open=True),
+    "model.test_depth_sample": _choice("bilinear", "nearest"),
     "model.num_heads": _int(1),
     "model.self_attn_heads": _int(0),
     "model.num_levels": _int(1),
@@ -456,6 +464,14 @@ _RULES: dict[str, tuple] = {
     "train.log_interval": _int(0),
     "train.checkpoint_interval": _int(0),
     "train.keep_checkpoints": _int(0),
+    "train.lifted_loss_weight": _num(0),
+    "train.lifted_feat_weight": _num(0),
+    "train.lifted_free_weight": _num(0),
+    "train.lifted_stride": _int(1),
+    "train.lifted_free_offsets": ((lambda v: isinstance(v, list) and all(
+        _is_num(x) and math.isfinite(x) and x > 0 for x in v)),
+        "a list of distances in metres (> 0), e.g. [1.0, 2.0]"),
+    "train.temporal_weight": _num(0),
     "eval.mask": _choice("camera", "lidar", "both", "none"),
     "eval.batch_size": _int(1),
 }
@@ -580,9 +596,10 @@ def with_overrides(cfg: Config, *overrides: str | tuple[str, Any]) -> Config:
 
 
 # model keys that may differ between a checkpoint and the config used to run it
-# (test_draws, test_depth_refine, test_scale: inference only, any trained network takes any value)
+# (test_draws, test_depth_refine, test_scale, test_depth_sample: inference only, any trained
+# network takes any value)
 _MODEL_KEYS_FREE = {"render", "dropout", "vit.checkpoint", "test_draws", "test_depth_refine",
-                    "test_scale"}
+                    "test_scale", "test_depth_sample"}
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:

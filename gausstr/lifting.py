@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from .classes import OCC3D_RANGE
+from .errors import GausstrError
 from .geometry import unproject
 
 __all__ = ["LiftedPixels", "lift_pixels", "PseudoOccupancy", "pseudo_occupancy",
@@ -141,7 +142,8 @@ def pseudo_occupancy(depth: Tensor, cam2img: Tensor, cam2ego: Tensor, img_aug_ma
                      features: Tensor | None = None, *, vol_range=OCC3D_RANGE,
                      voxel_size: float = 0.4, shape=(200, 200, 16), depth_max: float = 51.2,
                      stride: int = 1, free_stride: int = 2,
-                     free_fractions=FREE_FRACTIONS, free_margin: float = 0.8) -> PseudoOccupancy:
+                     free_fractions=FREE_FRACTIONS, free_margin: float = 0.8,
+                     free_offsets=()) -> PseudoOccupancy:
     """Lifted pseudo-occupancy of ``V`` views: occupied voxels with mean features, free voxels.
 
     Args:
@@ -152,6 +154,10 @@ def pseudo_occupancy(depth: Tensor, cam2img: Tensor, cam2ego: Tensor, img_aug_ma
         free_fractions: each ray is sampled at these fractions of its depth (sky pixels,
             depth ``>= depth_max``, at fractions of ``depth_max``); samples less than
             ``free_margin`` metres in front of the surface are dropped.
+        free_offsets: more free samples at these distances (metres, > 0) in front of each
+            non-sky pixel's surface (depth ``d - offset``, kept where positive): the band just
+            in front of a far surface, which the fractions leave out (at 40 m, 0.9 of the
+            depth is 4 m short of it).
     Returns:
         :class:`PseudoOccupancy`.
     """
@@ -173,6 +179,12 @@ def pseudo_occupancy(depth: Tensor, cam2img: Tensor, cam2ego: Tensor, img_aug_ma
     for f in free_fractions:
         keep = (d_free * (1 - f) >= free_margin)
         free.append(lift_pixels(d_free, cam2img, cam2ego, img_aug_mat, keep, scale=f,
+                                stride=free_stride, **kw).voxel)
+    for off in free_offsets:
+        if not off > 0:
+            raise GausstrError(f"free_offsets must be > 0 metres, got {off}")
+        near = d - float(off)
+        free.append(lift_pixels(near, cam2img, cam2ego, img_aug_mat, ~sky & (near > 0),
                                 stride=free_stride, **kw).voxel)
     free = torch.unique(torch.cat(free)) if free else occ.new_zeros(0)
     free = free[~torch.isin(free, occ)]

@@ -63,6 +63,33 @@ def test_lift_pixels_and_pseudo_occupancy_of_one_pixel():
     assert near.free.numel() == 0 and near.features is None
 
 
+def test_free_offsets_sample_metres_in_front_of_the_surface():
+    K, c2e = forward_camera()
+    depth = torch.zeros(1, 16, 32)
+    depth[0, 8, 16] = 40.0  # a far surface straight ahead: 0.9 of it is 4 m short
+    lo = torch.tensor(VOL[:3], dtype=torch.float64)
+
+    def vox(x):  # the voxel x metres ahead on the centre pixel's ray (u, v = 16.5, 8.5)
+        return flat(torch.floor((torch.tensor([x, -0.01 * x, 1.1 - 0.01 * x], dtype=torch.float64) - lo)
+                                / 0.4).long().tolist())
+
+    po = pseudo_occupancy(depth, K, c2e, None, vol_range=VOL, free_stride=1, free_fractions=(),
+                          free_offsets=(1.0, 2.5))
+    assert po.free.tolist() == sorted([vox(39.0), vox(37.5)])
+    both = pseudo_occupancy(depth, K, c2e, None, vol_range=VOL, free_stride=1,
+                            free_fractions=(0.9,), free_offsets=(1.0,))
+    assert both.free.tolist() == sorted([vox(36.0), vox(39.0)])
+    # an offset beyond the surface's depth gives no sample; sky rays get none (no surface)
+    assert pseudo_occupancy(depth * 0.02, K, c2e, None, vol_range=VOL, free_stride=1,
+                            free_fractions=(), free_offsets=(1.0,)).free.numel() == 0
+    sky = torch.full((1, 16, 32), 0.0)
+    sky[0, 8, 16] = 51.2
+    assert pseudo_occupancy(sky, K, c2e, None, vol_range=VOL, free_stride=1, free_fractions=(),
+                            free_offsets=(1.0,)).free.numel() == 0
+    with pytest.raises(Exception, match="free_offsets"):
+        pseudo_occupancy(depth, K, c2e, None, vol_range=VOL, free_offsets=(0.0,))
+
+
 def test_merge_adds_counts_and_occupied_is_never_free():
     K, c2e = forward_camera()
     d1 = torch.zeros(1, 16, 32)
@@ -141,7 +168,10 @@ def test_switches_are_off_in_the_paper_presets():
     for name in ("gausstr_talk2dino", "gausstr_featup"):
         t = load_config(name).train
         assert t.lifted_loss_weight == 0 and t.temporal_weight == 0 and not t.lifted_adjacent
-        assert load_config(name).model.feature_lift is False
+        assert t.lifted_free_offsets == []
+        m = load_config(name).model
+        assert m.feature_lift is False and m.test_draws == 1
+        assert m.test_depth_refine == 1 and m.test_scale == 1 and m.test_depth_sample == "bilinear"
 
 
 # ------------------------------------------------------------------ temporal rendering

@@ -19,7 +19,7 @@ TINY = ["model.feature_dim=32", "model.neck_channels=16", "model.embed_dim=16",
         "data.image_size=[32,64]", "model.patch_size=8", "model.scale_factor=40",
         "vocab.vol_range=[-8,-8,-1,8,8,2.2]",
         # the paper's depth refinement and scales at inference (the demo preset changes them)
-        "model.test_depth_refine=1", "model.test_scale=1"]
+        "model.test_depth_refine=1", "model.test_scale=1", "model.test_depth_sample=bilinear"]
 
 
 def _setup(draws: int):
@@ -144,3 +144,46 @@ def test_inference_switches_leave_training_alone_and_any_checkpoint_takes_them()
     for bad in ("model.test_scale=0", "model.test_depth_refine=-1"):
         with pytest.raises(GausstrError, match=bad.split("=")[0]):
             gausstr.load_config("demo", TINY + [bad])
+
+
+# ------------------------------------------------------------------ test_depth_sample
+
+
+def test_nearest_depth_sampling_takes_the_pixel_the_point_lies_in():
+    from gausstr.model.head import sample_depth
+
+    g = torch.Generator().manual_seed(4)
+    depth = torch.rand(2, 5, 7, generator=g, dtype=torch.float64) * 50
+    pts = torch.rand(2, 40, 2, generator=g, dtype=torch.float64)
+    got = sample_depth(depth, pts, "nearest")
+    for n in range(2):
+        for q in range(40):
+            i, j = int(pts[n, q, 1] * 5), int(pts[n, q, 0] * 7)  # the pixel [i, i + 1) x [j, j + 1)
+            assert got[n, q] == depth[n, i, j]
+    # a thin near object in front of a far wall: bilinear puts the point between them
+    wall = torch.full((1, 4, 4), 40.0, dtype=torch.float64)
+    wall[0, :, 1] = 5.0
+    edge = torch.tensor([[[1.95 / 4, 0.5]]], dtype=torch.float64)  # x = 1.95 pixels: in pixel 1
+    assert sample_depth(wall, edge, "nearest").item() == 5.0
+    assert abs(sample_depth(wall, edge).item() - (0.55 * 5 + 0.45 * 40)) < 1e-9  # in between
+    with pytest.raises(GausstrError, match="nearest"):
+        sample_depth(wall, edge, "bicubic")
+
+
+def test_depth_sample_switch_acts_only_at_inference():
+    from gausstr.config import model_config_diff
+
+    cfg, model, batch, protos = _setup(1)
+    torch.manual_seed(5)
+    train_g = model.gaussians(batch)[-1]
+    base = _seeded(5, model.predict, batch, protos)
+    model.cfg.model.test_depth_sample = "nearest"
+    near = _seeded(5, model.predict, batch, protos)
+    torch.manual_seed(5)
+    assert torch.equal(model.gaussians(batch)[-1].means, train_g.means)  # training path
+    assert torch.equal(near.gaussians.opacities, base.gaussians.opacities)
+    assert not torch.allclose(near.gaussians.means, base.gaussians.means)
+    other = gausstr.load_config("demo", TINY + ["model.test_depth_sample=nearest"])
+    assert model_config_diff(cfg, other) == []
+    with pytest.raises(GausstrError, match="test_depth_sample"):
+        gausstr.load_config("demo", TINY + ["model.test_depth_sample=cubic"])

@@ -187,8 +187,8 @@ class GaussTR(nn.Module):
         out = []
         image_size = batch.image_size
         m = self.cfg.model  # inference-only settings (beyond the paper; 1 = the paper)
-        extra = dict(depth_refine=float(m.test_depth_refine), scale_mult=float(m.test_scale)) \
-            if test else {}
+        extra = dict(depth_refine=float(m.test_depth_refine), scale_mult=float(m.test_scale),
+                     depth_sample=m.test_depth_sample) if test else {}
         layers = list(zip(self.gauss_heads, hidden, refined, deltas))
         with _no_autocast(feats.device):
             for head, hd, rf, dl in layers[-1:] if last_only else layers:

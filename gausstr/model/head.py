@@ -11,6 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..errors import GausstrError
 from ..geometry import augmented_intrinsics, covariance, rotmat_to_quat, unproject
 from .decoder import MLP, inverse_sigmoid
 from .gaussians import Gaussians
@@ -18,18 +19,22 @@ from .gaussians import Gaussians
 __all__ = ["GaussianHead", "sample_depth", "sample_features"]
 
 
-def sample_depth(depth: Tensor, points: Tensor) -> Tensor:
-    """Bilinear sample of depth maps at normalised points.
+def sample_depth(depth: Tensor, points: Tensor, mode: str = "bilinear") -> Tensor:
+    """Sample depth maps at normalised points.
 
     Args:
         depth: ``[N, H, W]`` metres.
         points: ``[N, Q, 2]`` normalised ``(x, y)`` in [0, 1] (``align_corners=False``: pixel
             ``i``'s centre is at ``(i + 0.5) / W``; outside the map the depth is 0).
+        mode: ``bilinear`` (the paper) or ``nearest`` (the depth of the pixel the point lies
+            in).
     Returns:
         ``[N, Q]`` metres.
     """
+    if mode not in ("bilinear", "nearest"):
+        raise GausstrError(f"depth sampling must be 'bilinear' or 'nearest', got {mode!r}")
     grid = (points * 2 - 1)[:, :, None, :].to(depth.dtype)  # [N, Q, 1, 2]
-    out = F.grid_sample(depth[:, None], grid, mode="bilinear", padding_mode="zeros",
+    out = F.grid_sample(depth[:, None], grid, mode=mode, padding_mode="zeros",
                         align_corners=False)
     return out[:, 0, :, 0]
 
@@ -99,7 +104,8 @@ class GaussianHead(nn.Module):
     def forward(self, hidden: Tensor, refined: Tensor, delta: Tensor, depth: Tensor,
                 cam2img: Tensor, cam2ego: Tensor, img_aug_mat: Tensor | None,
                 image_size: tuple[int, int], feature_map: Tensor | None = None,
-                depth_refine: float = 1.0, scale_mult: float = 1.0) -> tuple[Gaussians, Tensor]:
+                depth_refine: float = 1.0, scale_mult: float = 1.0,
+                depth_sample: str = "bilinear") -> tuple[Gaussians, Tensor]:
         """
         Args:
             hidden: ``[B, V, Q, E]`` the layer's normed output.
@@ -114,7 +120,8 @@ class GaussianHead(nn.Module):
                 ignored without).
             depth_refine, scale_mult: beyond the paper, inference only (``model.test_depth_refine``
                 / ``model.test_scale``; 1 = the paper): the mean's depth is ``d0 * (1 +
-                depth_refine * dd)`` and the scales are multiplied by ``scale_mult``.
+                depth_refine * dd)`` and the scales are multiplied by ``scale_mult``;
+                ``depth_sample`` (``model.test_depth_sample``): :func:`sample_depth`'s mode.
         Returns:
             ``(gaussians, points)``: :class:`Gaussians` with ``M = V * Q`` per frame (float32)
             and the final 2D points ``[B, V, Q, 2]`` in [0, 1].
@@ -129,7 +136,7 @@ class GaussianHead(nn.Module):
             points = refined
         points, delta = points.float(), delta.float()
         d0 = sample_depth(depth.clamp(max=self.depth_max).flatten(0, 1).float(),
-                          points.flatten(0, 1)).view(B, V, Q)
+                          points.flatten(0, 1), depth_sample).view(B, V, Q)
         d = d0 * (1 + depth_refine * delta[..., 2])  # x 1.0 is exact: the paper's d
         wh = torch.tensor([W, H], dtype=points.dtype, device=points.device)
         uvd = torch.cat([points * wh, d[..., None]], dim=-1)

@@ -58,7 +58,8 @@ def lifted_targets(cfg, batch) -> list[PseudoOccupancy]:
     vc, tc = cfg.vocab, cfg.train
     kw = dict(vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
               shape=grid_shape(vc.vol_range, vc.voxel_size), depth_max=cfg.model.depth_max,
-              stride=max(1, tc.lifted_stride), free_stride=2 * max(1, tc.lifted_stride))
+              stride=max(1, tc.lifted_stride), free_stride=2 * max(1, tc.lifted_stride),
+              free_offsets=tuple(tc.lifted_free_offsets))
     out = []
     for b in range(batch.batch_size):
         parts = [pseudo_occupancy(batch.depth[b], batch.cam2img[b], batch.cam2ego[b],

@@ -42,6 +42,12 @@ model:
   # 25.94, (0.75, 0.57) 49.97 / 25.81, (1, 0.5) 53.95 / 27.11, (1, 0.4) 49.99 / 25.26
   test_depth_refine: 1.0
   test_scale: 0.5
+  # beyond the paper, inference only: each Gaussian's depth is its pixel's own (nearest), not
+  # the bilinear mix that puts points on a thin object's edge into the free space between it
+  # and the background. Chosen on the train split with the 3D-loss model (bilinear -> nearest):
+  # seed 0 53.95 / 27.11 -> 53.63 / 27.60 (pedestrian 8.1 -> 9.2, bicycle 19.7 -> 20.7), seed 1
+  # 45.06 / 24.86 -> 44.94 / 25.63; nearest with scale 0.45 / 0.55: 53.30 / 27.50, 51.99 / 26.84
+  test_depth_sample: nearest
 vocab:
   prototypes: ""
 data:

@@ -579,6 +579,31 @@ def test_the_cli_takes_every_bench_option():
 
     a = build_parser().parse_args(["bench", "model", "--preset", "gausstr_featup", "--preset",
                                    "gausstr_talk2dino", "--no-vit", "--train", "--threads", "2",
-                                   "--reps", "2", "--compete", "1", "--out", "x.json"])
-    assert (a.what, a.preset, a.no_vit, a.train, a.threads, a.reps, a.compete, a.out) == \
-        ("model", ["gausstr_featup", "gausstr_talk2dino"], True, True, 2, 2, 1, "x.json")
+                                   "--reps", "2", "--compete", "1", "--switches", "--out",
+                                   "x.json"])
+    assert (a.what, a.preset, a.no_vit, a.train, a.threads, a.reps, a.compete, a.switches,
+            a.out) == ("model", ["gausstr_featup", "gausstr_talk2dino"], True, True, 2, 2, 1,
+                       True, "x.json")
+
+
+def test_switch_bench_neighbours_are_the_key_frame_moved_and_feed_temporal_rendering():
+    from gausstr.bench.model import SWITCHES, synthetic_batch, with_static_neighbours
+    from gausstr.model import build_model
+
+    tiny = ["model.feature_dim=32", "model.neck_channels=16", "model.embed_dim=16",
+            "model.num_heads=4", "model.ffn_dim=32", "model.pca_dim=8", "model.num_queries=8",
+            "model.num_layers=1", "data.image_size=[32,64]", "model.patch_size=8",
+            "vocab.vol_range=[-8,-8,-1,8,8,2.2]"]
+    cfg = gausstr.load_config("demo", tiny + SWITCHES["both"])
+    batch = with_static_neighbours(synthetic_batch(cfg, num_views=2), offsets=(-1.0, 2.0))
+    adj = batch.meta[0]["adjacent"]
+    assert adj["valid"].tolist() == [True, True] and adj["depth"].shape == (2, 2, 32, 64)
+    moved = adj["cam2key"][:, :, :3, 3] - batch.cam2ego[0][None, :, :3, 3]  # [T, V, 3]
+    assert torch.allclose(moved, torch.tensor([[-1.0, 0, 0], [2.0, 0, 0]])[:, None].expand(
+        2, 2, 3))
+    assert torch.equal(adj["cam2key"][:, :, :3, :3], batch.cam2ego[0][None, :, :3, :3].expand(
+        2, -1, -1, -1))
+    torch.manual_seed(0)
+    losses = build_model(cfg)(batch)
+    assert {"lift_occ_0", "tfeat_0", "tdepth_0"} <= set(losses)
+    assert all(torch.isfinite(v) for v in losses.values())

@@ -47,6 +47,9 @@ def add_arguments(p) -> None:
     p.add_argument("--compete", type=int, default=0, metavar="N",
                    help="model: the demo training step idle and beside N busy processes "
                         "(started and stopped here), and the ratio")
+    p.add_argument("--switches", action="store_true",
+                   help="model: the demo training step with each beyond-the-paper loss: "
+                        "neither, the 3D loss, temporal rendering, both")
 
 
 def available() -> list[str]:

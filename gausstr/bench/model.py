@@ -225,6 +225,61 @@ def _case(name: str, device: str, reps: int, overrides=()) -> dict:
     return res
 
 
+# the demo's training step with each beyond-the-paper loss (label -> overrides of the preset)
+_TEMPORAL = ["data.adjacent=[-1, 1]", "data.adjacent_maps=true", "train.temporal_weight=0.5"]
+SWITCHES = {
+    "neither (the demo network, paper losses)": ["train.lifted_loss_weight=0",
+                                                 "train.temporal_weight=0"],
+    "+ 3D loss (the demo preset)": ["train.temporal_weight=0"],
+    "+ temporal (frames -1, +1)": ["train.lifted_loss_weight=0"] + _TEMPORAL,
+    "both": list(_TEMPORAL),
+}
+
+
+def with_static_neighbours(batch: Batch, offsets=(-1.0, 1.0)) -> Batch:
+    """``batch`` with ``meta[b]["adjacent"]`` for temporal rendering: one neighbour per offset,
+    the same cameras moved by ``offset`` metres along the ego x axis (a static scene seen from
+    a car driving on) with the key frame's own maps (the cost of the step, not its meaning)."""
+    T = len(offsets)
+    for b in range(batch.batch_size):
+        shift = torch.eye(4).repeat(T, 1, 1)
+        shift[:, 0, 3] = torch.tensor(offsets)
+        cam2key = shift[:, None].to(batch.cam2ego) @ batch.cam2ego[b][None]  # [T, V, 4, 4]
+        batch.meta[b]["adjacent"] = {
+            "valid": torch.ones(T, dtype=torch.bool),
+            "tokens": [f"{batch.tokens[b]}-adj{i}" for i in range(T)],
+            "cam2key": cam2key, "cam2img": batch.cam2img[b][None].expand(T, -1, -1, -1),
+            "img_aug_mat": batch.img_aug_mat[b][None].expand(T, -1, -1, -1),
+            "depth": batch.depth[b][None].expand(T, -1, -1, -1),
+            "features": None if batch.features is None else
+            batch.features[b][None].expand(T, *batch.features.shape[1:])}
+    return batch
+
+
+def switches_case(device: str = "cpu", reps: int = 3) -> dict:
+    """The ``demo`` preset's training step (forward + backward, min over ``reps`` after a
+    warm-up) with each of :data:`SWITCHES`, on :func:`synthetic_batch` (with
+    :func:`with_static_neighbours` where temporal rendering is on); also the ratio to the
+    first."""
+    from ..model import build_model
+
+    rows = {}
+    for label, over in SWITCHES.items():
+        cfg = load_config("demo", over)
+        torch.manual_seed(0)
+        model = build_model(cfg).to(device).train()
+        batch = synthetic_batch(cfg, device=device)
+        if cfg.train.temporal_weight > 0:
+            batch = with_static_neighbours(batch)
+        _step(model, batch, device, True)  # warm-up
+        ts = [_step(model, batch, device, True)[0] for _ in range(reps)]
+        rows[label] = {"step_s": round(min(ts), 4), "overrides": over}
+    base = next(iter(rows.values()))["step_s"]
+    for r in rows.values():
+        r["ratio"] = round(r["step_s"] / base, 2)
+    return {"threads": torch.get_num_threads(), "steps": rows}
+
+
 # ---------------------------------------------------------------------------- measurement
 
 
@@ -663,9 +718,10 @@ def run(args) -> dict:
     threads = getattr(args, "threads", None) or torch.get_num_threads()
     presets = list(getattr(args, "preset", None) or [])
     compete = int(getattr(args, "compete", 0) or 0)
+    switches = bool(getattr(args, "switches", False))
     out: dict = {"load_average": [round(x, 2) for x in os.getloadavg()],
                  "threads": threads}
-    if not presets and not compete:
+    if not presets and not compete and not switches:
         cases = [_case("demo", "cpu", reps)]
         if device.startswith("cuda"):
             for name in ("gausstr_talk2dino", "gausstr_featup"):
@@ -697,6 +753,11 @@ def run(args) -> dict:
         if not quick:  # the runtime's default, for comparison (slow when contended)
             res["spin"] = _python(code.format(n=compete, r=1, k=2), threads=threads, spin=True)
         out["compete"] = res
+    if switches:
+        out["switches"] = _python("import json, torch; from gausstr.bench import model as m; "
+                                  f"torch.set_num_threads({threads}); print(json.dumps("
+                                  f"m.switches_case({device!r}, {1 if quick else reps})))",
+                                  threads=threads)
     out["load_average_after"] = [round(x, 2) for x in os.getloadavg()]
     return out
 

@@ -8,9 +8,11 @@ Voxels with activation ``<= 1e-6`` count as misses, so a model that never activa
 scores 0. *Chance* is the share of the ground-truth occupied voxels (camera mask) within the same
 radius: what picking occupied voxels at random would give.
 
-Methods compared: a GaussTR checkpoint (:func:`gausstr.viz.pictures.voxel_query_activations`)
-and the ``unproject`` lifting (each lifted voxel's mean per-pixel feature through the same
-temperature softmax over the prototypes, :func:`gausstr.lifting.pseudo_occupancy`).
+Methods compared: a GaussTR checkpoint (:func:`gausstr.viz.pictures.voxel_query_activations`:
+each voxel's density-weighted mean of its Gaussians' prompt probabilities) and the ``unproject``
+lifting (each lifted voxel's mean of its pixels' prompt probabilities,
+:func:`gausstr.lifting.pseudo_occupancy`); a probability is the softmax over the prototypes of
+the temperature times the cosine similarities, for a Gaussian's or a pixel's feature.
 """
 
 from __future__ import annotations
@@ -114,7 +116,7 @@ def query_hit_rates(cfg, prompts: list[str], checkpoint=None, *, split: str | No
 
     from .data.dataset import collate
     from .data.loader import open_dataset
-    from .lifting import pseudo_occupancy
+    from .lifting import pixel_features, pseudo_occupancy
     from .seeding import seed_everything
     from .viz.pictures import QUERY_TEMPERATURE, _load_model, voxel_query_activations
     from .vocab import load_prototypes
@@ -141,14 +143,17 @@ def query_hit_rates(cfg, prompts: list[str], checkpoint=None, *, split: str | No
             g = model.mean_gaussians(batch)
             act = voxel_query_activations(g, protos, q_idx, cfg, T).cpu()  # [X, Y, Z, Q]
         else:
+            # each pixel's probabilities (softmax of T x its feature's cosines), averaged per
+            # lifted voxel: the same mean of probabilities as the model's Gaussians
+            H, W = batch.depth.shape[-2:]
+            pf = F.normalize(pixel_features(batch.features[0].float(), (H, W)), dim=-1)
+            probs = torch.softmax(T * (pf @ F.normalize(protos.float(), dim=-1).T), dim=-1)
             po = pseudo_occupancy(batch.depth[0], batch.cam2img[0], batch.cam2ego[0],
-                                  batch.img_aug_mat[0], batch.features[0].float(),
+                                  batch.img_aug_mat[0], probs.permute(0, 3, 1, 2),
                                   vol_range=vr, voxel_size=vs, shape=shape,
                                   depth_max=cfg.model.depth_max, free_fractions=())
-            cos = F.normalize(po.features, dim=-1) @ F.normalize(protos.float(), dim=-1).T
-            p = torch.softmax(T * cos, dim=-1)[:, q_idx]
             act = torch.zeros(math.prod(shape), len(q_idx))
-            act[po.occupied.cpu()] = p.cpu()
+            act[po.occupied.cpu()] = po.features[:, q_idx].cpu()
             act = act.view(*shape, len(q_idx))
         meta = item["meta"]
         for k, prompt in enumerate(prompts):

@@ -413,7 +413,7 @@ def test_training_losses_and_gradients_equal_the_reference_forward(sampling, mon
         model.zero_grad(set_to_none=True)
         losses = model(batch, ref_points=ref)
         sum(losses.values()).backward()
-        return {k: float(v) for k, v in losses.items()}, \
+        return {k: float(v.detach()) for k, v in losses.items()}, \
             {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
 
     loss_fast, g_fast = grads()

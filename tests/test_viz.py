@@ -588,3 +588,34 @@ def test_viz_imports_light():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.split()
     assert out == ["False", "True", "[]"]
+
+
+def test_voxel_query_activation_is_the_mean_of_the_gaussians_probabilities():
+    """A weak small-object Gaussian (prompt 0, opacity 0.3) inside a strong neighbour (prompt 1,
+    opacity 0.9), same mean and shape: the shared voxel's activation of prompt 0 is their
+    opacity-weighted mean probability (~0.25), computed here by hand in float64; a softmax of
+    the mean cosine would give prompt 0 almost nothing."""
+    from gausstr.config import load_config
+    from gausstr.geometry import covariance
+    from gausstr.model.gaussians import Gaussians
+    from gausstr.viz.pictures import voxel_query_activations
+
+    protos = torch.nn.functional.normalize(torch.randn(5, 16, generator=torch.Generator()
+                                                       .manual_seed(0)), dim=-1)
+    means = torch.tensor([[[10.2, 4.2, 1.0]] * 2])  # a voxel centre of the demo grid
+    scales = torch.full((1, 2, 3), 0.5)
+    quats = torch.tensor([[[1.0, 0, 0, 0]] * 2])
+    feats = protos[[0, 1]][None] * torch.tensor([2.0, 0.7])[None, :, None]  # norms play no part
+    g = Gaussians(means=means, quats=quats, scales=scales, covariances=covariance(scales, quats),
+                  opacities=torch.tensor([[0.3, 0.9]]), features=feats)
+    cfg = load_config("demo")
+    act = voxel_query_activations(g, protos, [0, 1], cfg, temperature=50.0)
+    P = protos.double()
+    cos = torch.nn.functional.normalize(feats[0].double(), dim=-1) @ P.T  # [2, 5]
+    p = torch.softmax(50.0 * cos, dim=-1)
+    want = (0.3 * p[0] + 0.9 * p[1]) / 1.2
+    i, j, k = int((10.2 + 40) / 0.4), int((4.2 + 40) / 0.4), int((1.0 + 1) / 0.4)
+    assert torch.allclose(act[i, j, k].double(), want[[0, 1]], atol=1e-4)
+    assert 0.2 < float(act[i, j, k, 0]) < 0.3
+    mixed = torch.softmax(50.0 * (0.3 * cos[0] + 0.9 * cos[1]) / 1.2, dim=-1)
+    assert float(mixed[0]) < 0.01  # what the softmax of the mean cosine would have said

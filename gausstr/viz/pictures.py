@@ -369,19 +369,18 @@ def query_maps(model, batch, gaussians, prototypes, query_idx: list[int], cfg,
                temperature: float = QUERY_TEMPERATURE):
     """Per-prompt activation of one frame, in the images and in bird's-eye view.
 
-    The activation of prompt ``k`` at a place is its softmax probability over the whole
-    vocabulary of ``temperature x`` the (weighted mean) cosine similarity between the Gaussians
-    there and the prototypes: cosines are independent of the features' norms, which the
-    self-supervised losses leave free, and the temperature makes the winner visible (a plain
-    softmax of dot products is close to uniform for unit-scale features).
+    Each Gaussian's probability of prompt ``k`` is its softmax over the whole vocabulary of
+    ``temperature x`` its cosine similarities to the prototypes: cosines are independent of the
+    features' norms, which the self-supervised losses leave free, and the temperature makes the
+    winner visible (a plain softmax of dot products is close to uniform for unit-scale
+    features). A place's activation is the weighted mean of its Gaussians' probabilities, as
+    inference mixes each voxel's prompt probabilities: a small object's Gaussians keep their
+    share where they overlap a larger neighbour (a softmax of the mean cosine would hand the
+    voxel to the neighbour whole).
 
-    * images: every Gaussian's cosines to the ``K`` prototypes are rendered like features
-      (alpha-composited), divided by the pixel's alpha (a weighted mean), soft-maxed over
-      ``K`` and multiplied by alpha, so pixels with nothing rendered are 0;
-    * bird's-eye: :func:`gausstr.vocab.prompt_activations` (``mode="cosine"``: the density-
-      weighted mean cosine per voxel; computed here in the same voxelisation as the density),
-      soft-maxed over ``K``, 0 in free voxels (density <= ``cfg.vocab.density_threshold``),
-      max over z.
+    * images: the probabilities of the ``Q`` queried prompts rendered like features
+      (alpha-composited: the weighted mean times alpha), so pixels with nothing rendered are 0;
+    * bird's-eye: :func:`voxel_query_activations`, max over z.
 
     Args:
         model: the GaussTR model (its ``render`` splats into the batch's cameras).
@@ -393,24 +392,36 @@ def query_maps(model, batch, gaussians, prototypes, query_idx: list[int], cfg,
     Returns:
         ``(image maps [Q, V, H, W], bird's-eye maps [Q, X, Y])`` in [0, 1], on the CPU.
     """
-    import torch.nn.functional as F
-
-    protos = prototypes.to(gaussians.features.device).float()
-    cos = F.normalize(gaussians.features.float(), dim=-1) @ F.normalize(protos, dim=-1).T
-    r = model.render(batch, gaussians, features=cos)  # [1, V, K, H, W]
-    alpha = r.alpha[0].clamp(0, 1)  # [V, H, W]
-    mean_cos = r.features[0] / alpha.clamp_min(1e-6)[:, None]
-    img = torch.softmax(temperature * mean_cos, dim=1)[:, query_idx] * alpha[:, None]
+    probs = gaussian_query_probabilities(gaussians, prototypes, query_idx, temperature)
+    img = model.render(batch, gaussians, features=probs).features[0]  # [V, Q, H, W]
     p = voxel_query_activations(gaussians, prototypes, query_idx, cfg, temperature)
     bev = p.amax(dim=2).permute(2, 0, 1)  # [Q, X, Y]
     return img.permute(1, 0, 2, 3).clamp(0, 1).cpu(), bev.clamp(0, 1).cpu()
 
 
+def gaussian_query_probabilities(gaussians, prototypes, query_idx: list[int],
+                                 temperature: float = QUERY_TEMPERATURE):
+    """Each Gaussian's probability of the queried prompts: ``softmax(temperature x cos(f_G,
+    T_k))`` over all ``K`` prototypes, the ``Q`` queried columns.
+
+    Args:
+        gaussians: ``[B, M, ...]`` (``features [B, M, C]``); prototypes: ``[K, C]``;
+        query_idx: the ``Q`` queried rows of ``prototypes``.
+    Returns:
+        ``[B, M, Q]`` in [0, 1] (float32).
+    """
+    import torch.nn.functional as F
+
+    protos = prototypes.to(gaussians.features.device).float()
+    cos = F.normalize(gaussians.features.float(), dim=-1) @ F.normalize(protos, dim=-1).T
+    return torch.softmax(temperature * cos, dim=-1)[..., list(query_idx)]
+
+
 def voxel_query_activations(gaussians, prototypes, query_idx: list[int], cfg,
                             temperature: float = QUERY_TEMPERATURE):
-    """The voxel grid of :func:`query_maps`: per voxel, the softmax over the ``K`` prototypes
-    of ``temperature x`` the density-weighted mean cosine, for the ``Q`` queried rows, 0 in
-    free voxels (density ``<= cfg.vocab.density_threshold``).
+    """The voxel grid of :func:`query_maps`: per voxel, the density-weighted mean of its
+    Gaussians' :func:`gaussian_query_probabilities`, 0 in free voxels (density ``<=
+    cfg.vocab.density_threshold``).
 
     Args:
         gaussians: one frame's :class:`Gaussians` (``B = 1``, ego frame, metres).
@@ -418,23 +429,17 @@ def voxel_query_activations(gaussians, prototypes, query_idx: list[int], cfg,
     Returns:
         ``[X, Y, Z, Q]`` probabilities in [0, 1] (``[200, 200, 16, Q]`` on the Occ3D grid).
     """
-    import torch.nn.functional as F
-
     from ..voxelize import voxelize
 
     vc = cfg.vocab
-    protos = prototypes.to(gaussians.features.device).float()
-    cos = F.normalize(gaussians.features.float(), dim=-1) @ F.normalize(protos, dim=-1).T
-    # one voxelisation gives both the density and the density-weighted mean cosines, i.e.
-    # exactly gausstr.vocab.prompt_activations(gaussians, prototypes, vc, mode="cosine")
-    density, act = voxelize(gaussians.means, gaussians.covariances, gaussians.opacities, cos,
+    probs = gaussian_query_probabilities(gaussians, prototypes, query_idx, temperature)
+    # one voxelisation gives both the density and the density-weighted mean probabilities
+    density, act = voxelize(gaussians.means, gaussians.covariances, gaussians.opacities, probs,
                             vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
                             memory_cap_mb=vc.memory_cap_mb, filter=vc.filter_gaussians,
                             filter_opacity=vc.filter_opacity, filter_scale=vc.filter_scale)
-    act = act[0]  # [X, Y, Z, K]
     occupied = (density[0] > vc.density_threshold).to(act.dtype)
-    return (torch.softmax(temperature * act, dim=-1)[..., query_idx]
-            * occupied[..., None]).clamp(0, 1)
+    return (act[0] * occupied[..., None]).clamp(0, 1)
 
 
 def _index_extras(cfg, dim: int, prompts: list[str]):

@@ -456,7 +456,7 @@ def test_chunked_pixel_losses_equal_the_plain_ones(chunk):
     # both forms compute the cosine and the cross-entropy in float32 (the losses cast): the
     # sums in another order move the values by an ulp; the per-pixel gradients are the same ops
     for a, b in zip(new[0], ref[0]):
-        assert abs(float(a) - float(b)) < 1e-6 * float(b)
+        assert abs(float(a.detach()) - float(b.detach())) < 1e-6 * float(b.detach())
     for a, b in zip(new[1], ref[1]):
         assert _rel(a, b) < 1e-6
     # without a segmentation head: the feature loss alone, its gradient only to the render
@@ -483,7 +483,7 @@ def test_recomputed_render_and_losses_give_the_same_gradients(monkeypatch):
         model.zero_grad(set_to_none=True)
         losses = model(batch, ref_points=ref)
         sum(losses.values()).backward()
-        return {k: float(v) for k, v in losses.items()}, \
+        return {k: float(v.detach()) for k, v in losses.items()}, \
             {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
 
     loss_plain, g_plain = grads()

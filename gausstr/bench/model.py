@@ -237,7 +237,8 @@ SWITCHES = {
 
 
 def with_static_neighbours(batch: Batch, offsets=(-1.0, 1.0)) -> Batch:
-    """``batch`` with ``meta[b]["adjacent"]`` for temporal rendering: one neighbour per offset,
+    """``batch`` (its ``meta`` set in place, and returned) with ``meta[b]["adjacent"]`` for
+    temporal rendering: one neighbour per offset,
     the same cameras moved by ``offset`` metres along the ego x axis (a static scene seen from
     a car driving on) with the key frame's own maps (the cost of the step, not its meaning)."""
     T = len(offsets)

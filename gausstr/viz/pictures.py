@@ -394,7 +394,7 @@ def query_maps(model, batch, gaussians, prototypes, query_idx: list[int], cfg,
     """
     probs = gaussian_query_probabilities(gaussians, prototypes, query_idx, temperature)
     img = model.render(batch, gaussians, features=probs).features[0]  # [V, Q, H, W]
-    p = voxel_query_activations(gaussians, prototypes, query_idx, cfg, temperature)
+    p = _voxel_mean(gaussians, probs, cfg)
     bev = p.amax(dim=2).permute(2, 0, 1)  # [Q, X, Y]
     return img.permute(1, 0, 2, 3).clamp(0, 1).cpu(), bev.clamp(0, 1).cpu()
 
@@ -429,10 +429,16 @@ def voxel_query_activations(gaussians, prototypes, query_idx: list[int], cfg,
     Returns:
         ``[X, Y, Z, Q]`` probabilities in [0, 1] (``[200, 200, 16, Q]`` on the Occ3D grid).
     """
+    probs = gaussian_query_probabilities(gaussians, prototypes, query_idx, temperature)
+    return _voxel_mean(gaussians, probs, cfg)
+
+
+def _voxel_mean(gaussians, probs, cfg):
+    """``probs [1, M, Q]`` of one frame's Gaussians -> their density-weighted mean per voxel
+    ``[X, Y, Z, Q]``, 0 in free voxels (:func:`voxel_query_activations`)."""
     from ..voxelize import voxelize
 
     vc = cfg.vocab
-    probs = gaussian_query_probabilities(gaussians, prototypes, query_idx, temperature)
     # one voxelisation gives both the density and the density-weighted mean probabilities
     density, act = voxelize(gaussians.means, gaussians.covariances, gaussians.opacities, probs,
                             vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,

@@ -2,8 +2,8 @@
 
 For a prompt such as "traffic light", the *hit rate* of one frame is the share of its
 ``top`` (100) most activated voxels whose centre lies within ``radius`` (1 m) of a box of the
-synthetic world carrying that prompt (the box list is regenerated from the dataset's seed, a
-deterministic function of ``(seed, scene index)``, :func:`gausstr.data.synth.world.generate_scene`).
+synthetic world carrying that prompt (the box list is regenerated from the dataset's seed, read
+from the scene name, a deterministic function of ``(seed, scene index)``, :func:`gausstr.data.synth.world.generate_scene`).
 Voxels with activation ``<= 1e-6`` count as misses, so a model that never activates the prompt
 scores 0. *Chance* is the share of the ground-truth occupied voxels (camera mask) within the same
 radius: what picking occupied voxels at random would give.
@@ -42,10 +42,12 @@ def box_distance(points: Tensor, centre: Tensor, half: Tensor, yaw: Tensor) -> T
     return q.clamp(min=0).norm(dim=-1)
 
 
-def prompt_boxes(scene_name: str, ego2global, prompt: str, seed: int, frames: int):
+def prompt_boxes(scene_name: str, ego2global, prompt: str, frames: int):
     """``(centre [M, 3], half [M, 3], yaw [M])`` float64 of the synthetic scene's boxes carrying
-    ``prompt``, in the frame's ego coordinates (``ego2global [4, 4]``). The scene index is read
-    from ``scene_name`` (``scene-<seed>-<index>``)."""
+    ``prompt``, in the frame's ego coordinates (``ego2global [4, 4]``, metres). The dataset's
+    seed and the scene index are read from ``scene_name`` (``scene-<seed>-<index>``), so the
+    boxes do not depend on the seed a model was trained with; ``frames``: the dataset's frames
+    per scene (the scene is regenerated with it)."""
     from .data.synth.world import PROMPT_INDEX, generate_scene
 
     m = re.fullmatch(r"scene-(\d+)-(\d+)", scene_name)
@@ -53,7 +55,7 @@ def prompt_boxes(scene_name: str, ego2global, prompt: str, seed: int, frames: in
         raise GausstrError(f"'{scene_name}' is not a synthetic scene name (scene-<seed>-<index>)")
     if prompt not in PROMPT_INDEX:
         raise GausstrError(f"'{prompt}' is not a prompt of the synthetic world")
-    scene = generate_scene(seed, int(m.group(2)), frames)
+    scene = generate_scene(int(m.group(1)), int(m.group(2)), frames)
     sel = scene.prompt == PROMPT_INDEX[prompt]
     E = np.asarray(ego2global, dtype=np.float64)
     Ei = np.linalg.inv(E)
@@ -97,17 +99,32 @@ def _chance(occ: Tensor, mask: Tensor | None, boxes, vol_range, voxel_size, radi
 
 
 @torch.no_grad()
+def _generator_frames(index_dir) -> int:
+    """``generator.frames`` of a ``gausstr synth`` dataset's ``index.json``."""
+    import json
+    from pathlib import Path
+
+    path = Path(index_dir) / "index.json"
+    try:
+        frames = json.loads(path.read_text())["generator"]["frames"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise GausstrError(f"query hit rates need a 'gausstr synth' dataset: cannot read "
+                           f"generator.frames from {path} ({e}); pass frames_per_scene") from None
+    return int(frames)
+
+
 def query_hit_rates(cfg, prompts: list[str], checkpoint=None, *, split: str | None = None,
-                    top: int = 100, radius: float = 1.0, frames_per_scene: int = 5,
+                    top: int = 100, radius: float = 1.0, frames_per_scene: int | None = None,
                     device: str = "cpu", temperature: float | None = None) -> dict:
     """Mean hit rate per prompt over the frames of ``split`` (default ``cfg.data.val_split``).
 
     Args:
         cfg: the demo's config (``data.index``: a ``gausstr synth`` dataset with
-            ``prototypes_all.pt``; ``seed``: the dataset's seed).
+            ``prototypes_all.pt``; ``seed``: the seed of the model's reference-point draws).
         prompts: the queried prompts (each among the dataset's prompts).
         checkpoint: a GaussTR checkpoint, or None for the ``unproject`` lifting.
-        frames_per_scene: the dataset's frames per scene (the scene is regenerated with it).
+        frames_per_scene: the dataset's frames per scene (the scene is regenerated with it);
+            None: the ``generator.frames`` of the dataset's ``index.json``.
     Returns:
         ``{prompt: {"hit": mean hit rate, "chance": mean chance, "frames": n}}`` (frames
         without such an object in the grid are skipped).
@@ -126,7 +143,12 @@ def query_hit_rates(cfg, prompts: list[str], checkpoint=None, *, split: str | No
     split = split or cfg.data.val_split
     protos, names = load_prototypes(Path(cfg.data.index) / "prototypes_all.pt")
     names = [n.lower().strip() for n in names or []]
+    missing = [p for p in prompts if p.lower().strip() not in names]
+    if missing:
+        raise GausstrError(f"prompts {missing} are not in {Path(cfg.data.index) / 'prototypes_all.pt'}"
+                           f"; query one of {names}")
     q_idx = [names.index(p.lower().strip()) for p in prompts]
+    frames = frames_per_scene if frames_per_scene is not None else _generator_frames(cfg.data.index)
     vc = cfg.vocab
     vr, vs = tuple(vc.vol_range), vc.voxel_size
     shape = grid_shape(vr, vs)
@@ -157,8 +179,7 @@ def query_hit_rates(cfg, prompts: list[str], checkpoint=None, *, split: str | No
             act = act.view(*shape, len(q_idx))
         meta = item["meta"]
         for k, prompt in enumerate(prompts):
-            boxes = prompt_boxes(meta["scene_name"], meta["ego2global"], prompt, cfg.seed,
-                                 frames_per_scene)
+            boxes = prompt_boxes(meta["scene_name"], meta["ego2global"], prompt, frames)
             occ = item.get("occ")
             if occ is None:
                 raise GausstrError("query hit rates need the ground truth (occ) of the split")

@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from gausstr.config import load_config
+from gausstr.errors import GausstrError
 from gausstr.lifting import lift_pixels, merge_pseudo_occupancy, pseudo_occupancy
 from gausstr.model.lifted_loss import lifted_terms
 from gausstr.voxelize import voxelize
@@ -323,6 +325,25 @@ def test_box_distance_and_hit_rate():
     act[150, 150, 5] = 0.8  # 20 m away
     rate = hit_rate(act, boxes, (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), 0.4, top=4)
     assert rate == 0.25  # 1 hit of the top 4; the 2 voxels at activation 0 are misses
+
+
+def test_prompt_boxes_take_the_dataset_seed_from_the_scene_name():
+    # a model trained with another seed on the same data must be scored against the data's
+    # boxes: the seed comes from the scene name, not from the config
+    from gausstr.data.synth.world import PROMPT_INDEX, generate_scene
+    from gausstr.query_hits import prompt_boxes
+
+    E = np.eye(4)
+    E[:3, 3] = [5.0, -2.0, 0.0]  # ego 5 m along x, -2 m along y of the world
+    for seed in (0, 3):
+        scene = generate_scene(seed, 1, 2)
+        sel = scene.prompt == PROMPT_INDEX["fire hydrant"]
+        c, half, yaw = prompt_boxes(f"scene-{seed}-1", E, "fire hydrant", 2)
+        expect = scene.centre[sel] - np.array([5.0, -2.0, 0.0])
+        assert c.shape == (int(sel.sum()), 3) and np.allclose(c.numpy(), expect)
+        assert np.allclose(half.numpy(), scene.half[sel]) and np.allclose(yaw.numpy(), scene.yaw[sel])
+    with pytest.raises(GausstrError, match="scene-<seed>-<index>"):
+        prompt_boxes("my-scene", E, "fire hydrant", 2)
 
 
 def test_query_verdict_reads_the_fixed_threshold():

@@ -98,7 +98,6 @@ def _chance(occ: Tensor, mask: Tensor | None, boxes, vol_range, voxel_size, radi
     return float((d.min(1).values <= radius).float().mean())
 
 
-@torch.no_grad()
 def _generator_frames(index_dir) -> int:
     """``generator.frames`` of a ``gausstr synth`` dataset's ``index.json``."""
     import json
@@ -113,6 +112,7 @@ def _generator_frames(index_dir) -> int:
     return int(frames)
 
 
+@torch.no_grad()
 def query_hit_rates(cfg, prompts: list[str], checkpoint=None, *, split: str | None = None,
                     top: int = 100, radius: float = 1.0, frames_per_scene: int | None = None,
                     device: str = "cpu", temperature: float | None = None) -> dict:

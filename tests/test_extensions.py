@@ -327,6 +327,23 @@ def test_box_distance_and_hit_rate():
     assert rate == 0.25  # 1 hit of the top 4; the 2 voxels at activation 0 are misses
 
 
+def test_query_hit_rates_run_without_autograd(monkeypatch):
+    # 32 draws of Gaussians kept in an autograd graph took the demo's peak RSS to 4 GB
+    import gausstr.vocab
+    from gausstr.query_hits import query_hit_rates
+
+    seen = []
+
+    def probe(path):
+        seen.append(torch.is_grad_enabled())
+        raise GausstrError("probe")
+
+    monkeypatch.setattr(gausstr.vocab, "load_prototypes", probe)
+    with pytest.raises(GausstrError, match="probe"):
+        query_hit_rates(load_config("demo"), ["car"])
+    assert seen == [False]
+
+
 def test_prompt_boxes_take_the_dataset_seed_from_the_scene_name():
     # a model trained with another seed on the same data must be scored against the data's
     # boxes: the seed comes from the scene name, not from the config

@@ -31,8 +31,10 @@ model:
   # beyond the paper, inference only: the occupancy averaged over 16 draws of random reference
   # points (Gaussians of all draws, opacities / 16). Chosen on the train split with the
   # 200-query feature-lift model: IoU / mIoU15 25.52 / 12.76 (1 draw) -> 33.68 / 15.77 (8)
-  # -> 34.58 / 16.33 (16)
-  test_draws: 16
+  # -> 34.58 / 16.33 (16); with the 3D-loss model below (nearest depth): 16 -> 32 draws, seed 0
+  # 53.63 / 27.60 -> 54.18 / 28.02, seed 1 44.94 / 25.63 -> 45.47 / 26.15 (48: 45.58 / 26.18);
+  # query hits (traffic light / fire hydrant / street sign) 5.9 / 11.8 / 8.3 -> 7.0 / 12.9 / 8.8 %
+  test_draws: 32
   # beyond the paper, inference only: the depth refinement's weight and a factor on the scales.
   # Without the 3D loss the paper's accumulated-depth loss puts the Gaussians behind surfaces
   # (dd +13.5 %) and 0.5 / 0.65 were best (train split IoU / mIoU15 45.15 / 24.74); with the

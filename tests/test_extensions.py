@@ -344,6 +344,23 @@ def test_query_hit_rates_run_without_autograd(monkeypatch):
     assert seen == [False]
 
 
+def test_query_hit_rates_read_the_frames_and_name_unknown_prompts(tmp_path, monkeypatch):
+    import json
+
+    import gausstr.vocab
+    from gausstr.query_hits import _generator_frames, query_hit_rates
+
+    (tmp_path / "index.json").write_text(json.dumps({"generator": {"seed": 0, "frames": 3}}))
+    assert _generator_frames(tmp_path) == 3
+    with pytest.raises(GausstrError, match="generator.frames"):
+        _generator_frames(tmp_path / "nowhere")
+    monkeypatch.setattr(gausstr.vocab, "load_prototypes",
+                        lambda path: (torch.zeros(2, 4), ["car", "traffic light"]))
+    cfg = load_config("demo", [f"data.index={tmp_path}"])
+    with pytest.raises(GausstrError, match="'fire hydrant'.*query one of"):
+        query_hit_rates(cfg, ["Car", "fire hydrant"])
+
+
 def test_prompt_boxes_take_the_dataset_seed_from_the_scene_name():
     # a model trained with another seed on the same data must be scored against the data's
     # boxes: the seed comes from the scene name, not from the config

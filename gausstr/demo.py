@@ -119,10 +119,9 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
     try:
         from .query_hits import query_hit_rates
 
-        fps = spec["frames"]
-        hits["baseline: unproject"] = query_hit_rates(cfg, QUERY_PROMPTS, None,
-                                                      frames_per_scene=fps)
-        hits["GaussTR (demo)"] = query_hit_rates(cfg, QUERY_PROMPTS, ckpt, frames_per_scene=fps)
+        # frames per scene from the data's own index (a reused data dir may predate this run)
+        hits["baseline: unproject"] = query_hit_rates(cfg, QUERY_PROMPTS, None)
+        hits["GaussTR (demo)"] = query_hit_rates(cfg, QUERY_PROMPTS, ckpt)
         atomic_write_text(out / "metrics" / "query_hits.json", json.dumps(hits, indent=1))
     except GausstrError as e:  # a bonus, like the pictures' query
         _log(f"query hit rates skipped: {e}")

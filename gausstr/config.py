@@ -105,6 +105,11 @@ class ModelConfig:
     # k = test_depth_refine, and every scale times test_scale
     test_depth_refine: float = 1.0
     test_scale: float = 1.0
+    # beyond the paper, inference only: the factor on the scales of the Gaussians that the
+    # open-vocabulary queries voxelise (query pictures, `gausstr query`, the query hit rates);
+    # null: the occupancy's own (test_scale). A shrink that sharpens the occupancy can push a
+    # thin object's few Gaussians below the density threshold, so its query finds nothing
+    query_scale: float | None = None
     # beyond the paper, inference only: how the depth map is sampled at each Gaussian's point,
     # bilinear (the paper) | nearest (the pixel's own depth: no point lands between a thin
     # object and the background behind it)
@@ -414,6 +419,8 @@ _RULES: dict[str, tuple] = {
     "model.test_draws": _int(1),
     "model.test_depth_refine": _num(0),
     "model.test_scale": _num(0, lo_open=True),
+    "model.query_scale": ((lambda v: v is None or _num(0, lo_open=True)[0](v)),
+                          "null (the occupancy's model.test_scale) or a finite number > 0"),
     "model.test_depth_sample": _choice("bilinear", "nearest"),
     "model.num_heads": _int(1),
     "model.self_attn_heads": _int(0),
@@ -596,10 +603,10 @@ def with_overrides(cfg: Config, *overrides: str | tuple[str, Any]) -> Config:
 
 
 # model keys that may differ between a checkpoint and the config used to run it
-# (test_draws, test_depth_refine, test_scale, test_depth_sample: inference only, any trained
-# network takes any value)
+# (test_draws, test_depth_refine, test_scale, query_scale, test_depth_sample: inference only,
+# any trained network takes any value)
 _MODEL_KEYS_FREE = {"render", "dropout", "vit.checkpoint", "test_draws", "test_depth_refine",
-                    "test_scale", "test_depth_sample"}
+                    "test_scale", "query_scale", "test_depth_sample"}
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:

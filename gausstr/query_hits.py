@@ -162,7 +162,7 @@ def query_hit_rates(cfg, prompts: list[str], checkpoint=None, *, split: str | No
         batch = collate([item]).to(device)
         if model is not None:
             seed_everything(cfg.seed)
-            g = model.mean_gaussians(batch)
+            g = model.query_gaussians(batch)
             act = voxel_query_activations(g, protos, q_idx, cfg, T).cpu()  # [X, Y, Z, Q]
         else:
             # each pixel's probabilities (softmax of T x its feature's cosines), averaged per

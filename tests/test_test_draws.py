@@ -146,6 +146,46 @@ def test_inference_switches_leave_training_alone_and_any_checkpoint_takes_them()
             gausstr.load_config("demo", TINY + [bad])
 
 
+# ------------------------------------------------------------------ query_scale
+
+
+def test_query_gaussians_are_the_occupancys_with_only_the_scales_changed():
+    cfg, model, batch, protos = _setup(2)
+    model.cfg.model.test_scale = 0.5
+    occ = _seeded(5, model.mean_gaussians, batch)
+    # null (the default): the queries voxelise exactly the occupancy's Gaussians
+    from gausstr.config import ModelConfig
+
+    assert ModelConfig().query_scale is None
+    model.cfg.model.query_scale = None
+    same = _seeded(5, model.query_gaussians, batch)
+    for k in ("means", "scales", "covariances", "opacities", "features"):
+        assert torch.equal(getattr(same, k), getattr(occ, k))
+    # query_scale 1.0 with test_scale 0.5: twice the scales, four times the covariances, and
+    # the same draws (means, opacities, features) as the occupancy's
+    model.cfg.model.query_scale = 1.0
+    q = _seeded(5, model.query_gaussians, batch)
+    assert torch.allclose(q.scales, 2 * occ.scales)
+    assert torch.allclose(q.covariances, 4 * occ.covariances, rtol=1e-5, atol=1e-9)
+    for k in ("means", "opacities", "features"):
+        assert torch.equal(getattr(q, k), getattr(occ, k))
+    # the occupancy itself does not change
+    again = _seeded(5, model.mean_gaussians, batch)
+    assert torch.equal(again.scales, occ.scales)
+
+
+def test_query_scale_is_validated_and_free_between_checkpoint_and_config():
+    from gausstr.config import model_config_diff
+
+    cfg = gausstr.load_config("demo", TINY)
+    other = gausstr.load_config("demo", TINY + ["model.query_scale=0.7"])
+    assert other.model.query_scale == 0.7 and model_config_diff(cfg, other) == []
+    assert gausstr.load_config("demo", TINY + ["model.query_scale=null"]).model.query_scale is None
+    for bad in ("model.query_scale=0", "model.query_scale=-1", "model.query_scale=big"):
+        with pytest.raises(GausstrError, match="model.query_scale"):
+            gausstr.load_config("demo", TINY + [bad])
+
+
 # ------------------------------------------------------------------ test_depth_sample
 
 

@@ -50,6 +50,15 @@ model:
   # seed 0 53.95 / 27.11 -> 53.63 / 27.60 (pedestrian 8.1 -> 9.2, bicycle 19.7 -> 20.7), seed 1
   # 45.06 / 24.86 -> 44.94 / 25.63; nearest with scale 0.45 / 0.55: 53.30 / 27.50, 51.99 / 26.84
   test_depth_sample: nearest
+  # beyond the paper, inference only: the open-vocabulary queries voxelise the same Gaussians
+  # with 0.85x their trained scales instead of the occupancy's 0.5x: the shrink leaves a thin
+  # object's few Gaussians below the density threshold. Chosen on the train split (query hit
+  # rates traffic light / fire hydrant / street sign / car at query scale 0.5 -> 0.85 -> 1.0,
+  # by the mean of the four): 4 epochs seed 0 7.0 / 12.9 / 8.8 / 96.2 -> 15.2 / 20.2 / 14.8 /
+  # 85.8 -> 16.8 / 19.3 / 14.8 / 76.7 %; seed 1 8.8 / 13.5 / 9.2 / 94.4 -> 14.0 / 20.8 / 14.2
+  # / 86.6 -> 13.1 / 21.7 / 14.5 / 78.1 %; 6 epochs seed 0 5.7 / 12.2 / 4.9 / 95.7 -> 14.6 /
+  # 20.6 / 14.2 / 86.7 -> 17.6 / 19.4 / 17.2 / 82.5 %
+  query_scale: 0.85
 vocab:
   prototypes: ""
 data:
@@ -61,10 +70,13 @@ data:
   batch_size: 1
   num_workers: 0
 train:
-  epochs: 4
+  # 240 steps (40 frames x 6), the learning rate x 0.1 after epoch 5. Chosen on the train split
+  # (4 epochs with the drop after 3 -> 6 epochs, 32 test draws): seed 0 54.18 / 28.02 -> 59.46
+  # / 29.86, seed 1 45.47 / 26.15 -> 54.04 / 28.11 (5 epochs, seed 0: 56.83 / 28.50)
+  epochs: 6
   lr: 1.0e-3
   warmup_iters: 20
-  lr_steps: [3]
+  lr_steps: [5]
   amp: false
   log_interval: 5
   checkpoint_interval: 100

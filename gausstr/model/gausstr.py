@@ -171,7 +171,7 @@ class GaussTR(nn.Module):
 
     def _decode(self, batch: Batch, feats: Tensor, ref_points: Tensor | None,
                 last_only: bool = False, levels: list[Tensor] | None = None,
-                test: bool = False) -> list[Gaussians]:
+                test: bool = False, scale: float | None = None) -> list[Gaussians]:
         B, V = batch.batch_size, batch.num_views
         if batch.depth is None:
             raise GausstrError("GaussTR needs depth maps in the batch (batch.depth is None)")
@@ -187,7 +187,8 @@ class GaussTR(nn.Module):
         out = []
         image_size = batch.image_size
         m = self.cfg.model  # inference-only settings (beyond the paper; 1 = the paper)
-        extra = dict(depth_refine=float(m.test_depth_refine), scale_mult=float(m.test_scale),
+        scale = m.test_scale if scale is None else scale
+        extra = dict(depth_refine=float(m.test_depth_refine), scale_mult=float(scale),
                      depth_sample=m.test_depth_sample) if test else {}
         layers = list(zip(self.gauss_heads, hidden, refined, deltas))
         with _no_autocast(feats.device):
@@ -200,7 +201,8 @@ class GaussTR(nn.Module):
                 out.append(g)
         return out
 
-    def mean_gaussians(self, batch: Batch, ref_points: Tensor | None = None) -> Gaussians:
+    def mean_gaussians(self, batch: Batch, ref_points: Tensor | None = None,
+                       scale: float | None = None) -> Gaussians:
         """The last layer's Gaussians that inference voxelises: with ``model.test_draws = N >
         1`` (and no ``ref_points`` given) those of ``N`` draws of random reference points
         together, ``[B, N*V*Q, ...]``, each opacity divided by ``N``: the voxelised density
@@ -208,18 +210,28 @@ class GaussTR(nn.Module):
         voxel's prompt probabilities their density-weighted mean. ``N = 1``: the paper's
         single draw. ``model.test_depth_refine`` / ``model.test_scale`` (inference only, beyond
         the paper; 1 = the paper) scale the heads' depth refinement and the Gaussians' scales
-        (:class:`GaussianHead`)."""
+        (:class:`GaussianHead`); ``scale``: another factor on the scales instead of
+        ``model.test_scale`` (:meth:`query_gaussians`)."""
         draws = max(1, int(self.cfg.model.test_draws)) if ref_points is None else 1
         feats = self.extract_features(batch)
         if draws == 1:
-            return self._decode(batch, feats, ref_points, last_only=True, test=True)[-1]
+            return self._decode(batch, feats, ref_points, last_only=True, test=True,
+                                scale=scale)[-1]
         levels = self.neck(feats)  # shared by the draws
-        gs = [self._decode(batch, feats, None, last_only=True, levels=levels, test=True)[-1]
+        gs = [self._decode(batch, feats, None, last_only=True, levels=levels, test=True,
+                           scale=scale)[-1]
               for _ in range(draws)]
         cat = {k: torch.cat([getattr(g, k) for g in gs], 1)
                for k in ("means", "quats", "scales", "covariances", "opacities", "features")}
         cat["opacities"] = cat["opacities"] / draws
         return Gaussians(**cat)
+
+    def query_gaussians(self, batch: Batch, ref_points: Tensor | None = None) -> Gaussians:
+        """The Gaussians that the open-vocabulary queries voxelise: :meth:`mean_gaussians` with
+        the scales times ``model.query_scale`` (null: ``model.test_scale``, the occupancy's own).
+        With the same seed they are the occupancy's Gaussians (same draws, means, opacities and
+        features), only their scales differ."""
+        return self.mean_gaussians(batch, ref_points, scale=self.cfg.model.query_scale)
 
     def gaussians(self, batch: Batch, ref_points: Tensor | None = None,
                   last_only: bool = False) -> list[Gaussians]:

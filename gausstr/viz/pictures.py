@@ -516,7 +516,7 @@ def query_batch(model, batch, queries: Sequence[str], out_dir: str | Path, cfg, 
     b = batch.to(dev)
     seed_everything(cfg.seed)  # the same Gaussians as `gausstr viz` draws
     with torch.no_grad():
-        g = model.mean_gaussians(b)
+        g = model.query_gaussians(b)
         img_maps, bev_maps = query_maps(model, b, g, torch.as_tensor(prototypes), q_idx, cfg,
                                         temperature=temperature)
     out = Path(out_dir)

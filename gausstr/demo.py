@@ -138,10 +138,18 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
         print(path)
     qdir = out / "query"
     try:
-        for path in query(QUERY_PROMPTS, qdir, checkpoint=ckpt, cfg=cfg, sample=0,
-                          split=cfg.data.val_split, device="cpu"):
-            print(path)
+        from .query_hits import prompt_frames
+
+        # each prompt on the val frame that shows the most of its objects (chosen from the
+        # synthetic world, not from the model; sample 0 when no frame has one)
+        query_frames = prompt_frames(cfg, QUERY_PROMPTS)
+        for prompt in QUERY_PROMPTS:
+            for path in query([prompt], qdir, checkpoint=ckpt, cfg=cfg,
+                              sample=query_frames[prompt] or 0, split=cfg.data.val_split,
+                              device="cpu"):
+                print(path)
     except GausstrError as e:  # the query is a bonus; the demo's result stands without it
+        query_frames = {}
         _log(f"query skipped: {e}")
     timings["pictures_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_start
@@ -157,7 +165,7 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
         f"Model: preset '{cfg.name}', trained without 3D labels; checkpoint `{ckpt}`.", "",
         "```", table, "```", "",
         verdict, "",
-        *hit_lines(hits),
+        *hit_lines(hits, query_frames),
         "## Files", "",
         f"- data: `{data_dir}` (index.json, images, depth, features, gts)",
         f"- training run: `{out / 'run'}` (log.jsonl, checkpoints)",
@@ -206,23 +214,31 @@ def compare_sentence(model_r: dict, unproject_r: dict, free_r: dict) -> str:
             f"Small classes (IoU %): {small}.{where}")
 
 
-def hit_lines(hits: dict) -> list[str]:
-    """Markdown lines of the query hit rates (:func:`gausstr.query_hits.query_hit_rates`)."""
-    if not hits:
-        return []
-    prompts = list(next(iter(hits.values())))
-    lines = ["Open-vocabulary queries on the val frames: share of the 100 most activated voxels "
-             "within 1 m of an object of the prompt (chance: share of the occupied voxels "
-             "within 1 m).", "",
-             "| method | " + " | ".join(prompts) + " |",
-             "|---|" + "---|" * len(prompts)]
-    for name, h in hits.items():
-        lines.append(f"| {name} | " + " | ".join(f"{100 * h[p]['hit']:.1f} %" for p in prompts)
-                     + " |")
-    first = next(iter(hits.values()))
-    lines.append("| chance | " + " | ".join(f"{100 * first[p]['chance']:.2f} %" for p in prompts)
-                 + " |")
-    return lines + [""]
+def hit_lines(hits: dict, frames: dict | None = None) -> list[str]:
+    """Markdown lines of the query hit rates (:func:`gausstr.query_hits.query_hit_rates`) and,
+    with ``frames`` (``{prompt: val position | None}``, :func:`gausstr.query_hits.prompt_frames`),
+    which frame each query picture shows."""
+    lines = []
+    if hits:
+        prompts = list(next(iter(hits.values())))
+        lines += ["Open-vocabulary queries on the val frames: share of the 100 most activated "
+                  "voxels within 1 m of an object of the prompt (chance: share of the occupied "
+                  "voxels within 1 m).", "",
+                  "| method | " + " | ".join(prompts) + " |",
+                  "|---|" + "---|" * len(prompts)]
+        for name, h in hits.items():
+            lines.append(f"| {name} | "
+                         + " | ".join(f"{100 * h[p]['hit']:.1f} %" for p in prompts) + " |")
+        first = next(iter(hits.values()))
+        lines += ["| chance | " + " | ".join(f"{100 * first[p]['chance']:.2f} %"
+                                             for p in prompts) + " |", ""]
+    if frames:
+        where = ", ".join(f"{p}: val sample {i}" if i is not None else f"{p}: val sample 0 "
+                          "(no val frame has one)" for p, i in frames.items())
+        lines += ["Query pictures (`query/`): each prompt on the val frame that shows the most of "
+                  "its objects (the most ground-truth voxels within 1 m of them; chosen from the "
+                  f"synthetic world, not from the model): {where}.", ""]
+    return lines
 
 
 def estimate_training(cfg: Config) -> dict:

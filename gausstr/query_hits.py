@@ -27,7 +27,7 @@ from torch import Tensor
 
 from .errors import GausstrError
 
-__all__ = ["prompt_boxes", "box_distance", "hit_rate", "query_hit_rates"]
+__all__ = ["prompt_boxes", "box_distance", "hit_rate", "query_hit_rates", "prompt_frames"]
 
 
 def box_distance(points: Tensor, centre: Tensor, half: Tensor, yaw: Tensor) -> Tensor:
@@ -87,15 +87,22 @@ def hit_rate(activation: Tensor, boxes, vol_range, voxel_size: float, top: int =
     return float((d.min(1).values <= radius).sum()) / top
 
 
-def _chance(occ: Tensor, mask: Tensor | None, boxes, vol_range, voxel_size, radius) -> float:
+def _near(occ: Tensor, mask: Tensor | None, boxes, vol_range, voxel_size, radius) -> Tensor:
+    """``[N]`` bool: for each ground-truth occupied voxel (under ``mask``), whether its centre
+    lies within ``radius`` of one of ``boxes``."""
     keep = occ != 17
     if mask is not None:
         keep &= mask
     flat = keep.reshape(-1).nonzero().squeeze(1)
     if flat.numel() == 0 or boxes[0].numel() == 0:
-        return 0.0
+        return torch.zeros(0, dtype=torch.bool)
     d = box_distance(_centres(flat, vol_range, voxel_size, tuple(occ.shape)), *boxes)
-    return float((d.min(1).values <= radius).float().mean())
+    return d.min(1).values <= radius
+
+
+def _chance(occ: Tensor, mask: Tensor | None, boxes, vol_range, voxel_size, radius) -> float:
+    near = _near(occ, mask, boxes, vol_range, voxel_size, radius)
+    return float(near.float().mean()) if near.numel() else 0.0
 
 
 def _generator_frames(index_dir) -> int:
@@ -194,3 +201,40 @@ def query_hit_rates(cfg, prompts: list[str], checkpoint=None, *, split: str | No
         v["hit"] /= n
         v["chance"] /= n
     return acc
+
+
+def prompt_frames(cfg, prompts: list[str], *, split: str | None = None, radius: float = 1.0,
+                  frames_per_scene: int | None = None) -> dict:
+    """Per prompt, the frame of ``split`` (default ``cfg.data.val_split``) that shows the most
+    of the prompt's objects: its position in the split, the one whose ground-truth occupied
+    voxels (camera mask) within ``radius`` metres of those objects are the most (ties: the
+    earliest); None when no frame has any. It depends on the synthetic world only, never on a
+    model, so a query picture drawn there shows a frame that contains the object.
+
+    Args:
+        cfg: the demo's config (``data.index``: a ``gausstr synth`` dataset).
+        prompts: prompts of the synthetic world (e.g. "traffic light").
+        frames_per_scene: as in :func:`query_hit_rates`.
+    Returns:
+        ``{prompt: position | None}``.
+    """
+    from .data.loader import open_dataset
+
+    split = split or cfg.data.val_split
+    frames = frames_per_scene if frames_per_scene is not None else _generator_frames(cfg.data.index)
+    vr, vs = tuple(cfg.vocab.vol_range), cfg.vocab.voxel_size
+    ds = open_dataset(cfg, split, train=False)
+    best = {p: (0, None) for p in prompts}
+    for i in range(len(ds)):
+        item = ds[i]
+        occ = item.get("occ")
+        if occ is None:
+            raise GausstrError("choosing the query frames needs the ground truth (occ) of the "
+                               "split")
+        meta = item["meta"]
+        for p in prompts:
+            boxes = prompt_boxes(meta["scene_name"], meta["ego2global"], p, frames)
+            n = int(_near(occ, item.get("mask_camera"), boxes, vr, vs, radius).sum())
+            if n > best[p][0]:
+                best[p] = (n, i)
+    return {p: b[1] for p, b in best.items()}

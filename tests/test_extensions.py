@@ -380,6 +380,44 @@ def test_prompt_boxes_take_the_dataset_seed_from_the_scene_name():
         prompt_boxes("my-scene", E, "fire hydrant", 2)
 
 
+def test_prompt_frames_pick_the_frame_with_the_most_voxels_near_the_object(monkeypatch):
+    # the query pictures are drawn on the frame that shows the most of the prompt's objects:
+    # counted from the ground truth and the world's boxes only (no model involved)
+    import gausstr.data.loader
+    import gausstr.query_hits as QH
+
+    cfg = load_config("demo", ["vocab.vol_range=[-2,-2,-1,2,2,0.6]"])  # 10 x 10 x 4 voxels
+
+    def grid(cells, masked=()):
+        occ = torch.full((10, 10, 4), 17, dtype=torch.uint8)
+        mask = torch.ones(10, 10, 4, dtype=torch.bool)
+        for c in cells:
+            occ[c] = 15
+        for c in masked:
+            occ[c], mask[c] = 15, False
+        return {"occ": occ, "mask_camera": mask, "meta": {"scene_name": "scene-0-0",
+                                                          "ego2global": np.eye(4)}}
+    # a 0.2 m cube at the centre of voxel (5, 5, 2) = (0.2, 0.2, 0.0) m: within 1 m lie the
+    # voxels whose centres are at most 1 m from the cube (e.g. (7, 5, 2): 0.8 - 0.1 = 0.7 m),
+    # not (9, 5, 2) (1.6 - 0.1 = 1.5 m)
+    items = [grid([(9, 5, 2), (0, 0, 0)]),                        # nothing near: 0
+             grid([(5, 5, 2), (7, 5, 2)], masked=[(6, 5, 2)]),   # 2 (the masked one not counted)
+             grid([(5, 5, 2), (6, 5, 2), (4, 5, 2)]),            # 3
+             grid([(5, 5, 2), (5, 6, 2), (5, 4, 2)])]            # 3 again: the earlier wins
+    monkeypatch.setattr(gausstr.data.loader, "open_dataset", lambda cfg, split, train: items)
+    box = (torch.tensor([[0.2, 0.2, 0.0]], dtype=torch.float64),
+           torch.full((1, 3), 0.1, dtype=torch.float64), torch.zeros(1, dtype=torch.float64))
+    none = tuple(torch.zeros((0,) + t.shape[1:], dtype=torch.float64) for t in box)
+    monkeypatch.setattr(QH, "prompt_boxes",
+                        lambda scene, ego, prompt, frames: box if prompt == "car" else none)
+    assert QH.prompt_frames(cfg, ["car", "fire hydrant"], frames_per_scene=1) == {
+        "car": 2, "fire hydrant": None}
+    # by hand: the count of frame 1 is 2
+    near = QH._near(items[1]["occ"], items[1]["mask_camera"], box, (-2, -2, -1, 2, 2, 0.6), 0.4,
+                    1.0)
+    assert int(near.sum()) == 2
+
+
 def test_query_verdict_reads_the_fixed_threshold():
     from gausstr.viz.pictures import QUERY_FOUND, query_verdict
 

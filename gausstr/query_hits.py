@@ -9,7 +9,8 @@ scores 0. *Chance* is the share of the ground-truth occupied voxels (camera mask
 radius: what picking occupied voxels at random would give.
 
 Methods compared: a GaussTR checkpoint (:func:`gausstr.viz.pictures.voxel_query_activations`:
-each voxel's density-weighted mean of its Gaussians' prompt probabilities) and the ``unproject``
+each voxel's density-weighted mean of its Gaussians' prompt probabilities, the Gaussians of
+:meth:`gausstr.model.GaussTR.query_gaussians`, i.e. at ``model.query_scale``) and the ``unproject``
 lifting (each lifted voxel's mean of its pixels' prompt probabilities,
 :func:`gausstr.lifting.pseudo_occupancy`); a probability is the softmax over the prototypes of
 the temperature times the cosine similarities, for a Gaussian's or a pixel's feature.

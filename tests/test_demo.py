@@ -20,6 +20,10 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
     for png in ("images", "bev", "voxels_3d", "renders", "gaussians"):
         assert (out / "pictures" / f"{png}.png").stat().st_size > 1000
     assert (out / "run" / "model.pt").is_file()
+    # one query picture per prompt, each on a named val frame
+    for q in ("traffic_light", "fire_hydrant", "street_sign", "car"):
+        assert (out / "query" / f"query_{q}.png").stat().st_size > 1000
+    assert "Query pictures (`query/`)" in report and "traffic light: val sample" in report
     assert not list(out.rglob("*.tmp"))
     # a second run reuses the data and the finished training
     assert main(["demo", "--quick", "--out", str(out)]) == 0

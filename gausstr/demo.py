@@ -143,10 +143,12 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
         # each prompt on the val frame that shows the most of its objects (chosen from the
         # synthetic world, not from the model; sample 0 when no frame has one)
         query_frames = prompt_frames(cfg, QUERY_PROMPTS)
+        by_frame: dict[int, list[str]] = {}  # one query call per frame (prompts sharing one)
         for prompt in QUERY_PROMPTS:
-            for path in query([prompt], qdir, checkpoint=ckpt, cfg=cfg,
-                              sample=query_frames[prompt] or 0, split=cfg.data.val_split,
-                              device="cpu"):
+            by_frame.setdefault(query_frames[prompt] or 0, []).append(prompt)
+        for sample, prompts in by_frame.items():
+            for path in query(prompts, qdir, checkpoint=ckpt, cfg=cfg, sample=sample,
+                              split=cfg.data.val_split, device="cpu"):
                 print(path)
     except GausstrError as e:  # the query is a bonus; the demo's result stands without it
         query_frames = {}

@@ -4,6 +4,7 @@ across ranks."""
 
 import os
 import socket
+import sys
 
 import numpy as np
 import pytest
@@ -101,6 +102,13 @@ def ddp_run(tmp_path_factory, plane_world):
 
 def _child(_index, world, port, out, world_dir):
     _worker(1, world, port, out, world_dir)
+    # every output is written and the process group destroyed: leave without the interpreter's
+    # finalisation, where gloo's worker threads can still abort the process ("terminate called
+    # without an active exception", SIGABRT; seen once in CI after a good run, a known
+    # teardown problem of gloo, pytorch/pytorch#179291). An error above still propagates.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def test_two_gloo_processes_match_one_process(ddp_run, tmp_path):

@@ -230,8 +230,9 @@ def prompt_frames(cfg, prompts: list[str], *, split: str | None = None, radius: 
         item = ds[i]
         occ = item.get("occ")
         if occ is None:
-            raise GausstrError("choosing the query frames needs the ground truth (occ) of the "
-                               "split")
+            raise GausstrError(f"choosing the query frames needs the ground truth (occ) of "
+                               f"split '{split}': use a `gausstr synth` dataset, which writes it, "
+                               "or pass --sample to `gausstr query`")
         meta = item["meta"]
         for p in prompts:
             boxes = prompt_boxes(meta["scene_name"], meta["ego2global"], p, frames)

@@ -416,6 +416,11 @@ def test_prompt_frames_pick_the_frame_with_the_most_voxels_near_the_object(monke
     near = QH._near(items[1]["occ"], items[1]["mask_camera"], box, (-2, -2, -1, 2, 2, 0.6), 0.4,
                     1.0)
     assert int(near.sum()) == 2
+    # without ground truth: one message naming the split and the way out
+    monkeypatch.setattr(gausstr.data.loader, "open_dataset",
+                        lambda cfg, split, train: [{"meta": items[0]["meta"]}])
+    with pytest.raises(GausstrError, match="ground truth.*'val'.*gausstr synth"):
+        QH.prompt_frames(cfg, ["car"], frames_per_scene=1)
 
 
 def test_query_verdict_reads_the_fixed_threshold():

@@ -286,6 +286,64 @@ def test_worker_threads_match_single_thread_and_restore_threads(monkeypatch):
     _assert_close(m.grad, m1.grad.double(), 1e-5)  # per-worker sums: same up to rounding
 
 
+@pytest.mark.parametrize("bad", [0, -1, 1.5, True, "2"])
+def test_workers_must_be_a_positive_int(bad):
+    means, covs, opac, feats = random_gaussians(1, 5, 2, SMALL, seed=3)
+    with pytest.raises(GausstrError, match="workers"):
+        voxelize(means, covs, opac, feats, SMALL, S, workers=bad)
+
+
+def test_workers_set_the_threads_of_forward_and_backward(monkeypatch):
+    # workers=k: k worker threads whatever torch's thread count (the backward uses the
+    # forward's k); outputs equal exactly, gradients up to rounding; torch's thread count is
+    # left as it was; workers=1 gradients are reproducible bit for bit
+    import threading
+
+    rng = (-8.0, -8.0, -1.0, 8.0, 8.0, 5.4)
+    means, covs, opac, feats = (t.float() for t in random_gaussians(1, 60, 5, rng, seed=7,
+                                                                     scale=(0.1, 2.0)))
+    r_f = torch.randn(1, 40, 40, 16, 5, generator=torch.Generator().manual_seed(3))
+    started = []
+
+    class Spy(threading.Thread):
+        def start(self):
+            started.append(self)
+            super().start()
+
+    monkeypatch.setattr(threading, "Thread", Spy)
+
+    def run(workers, threads_in_backward=2):
+        leaves = [t.clone().requires_grad_() for t in (means, covs, opac, feats)]
+        d, f = voxelize(*leaves, rng, 0.4, memory_cap_mb=0.5, workers=workers)
+        assert torch.get_num_threads() == 2
+        n_fwd = len(started)
+        torch.set_num_threads(threads_in_backward)
+        try:
+            (d.sum() + (f * r_f).sum()).backward()
+        finally:
+            assert torch.get_num_threads() == threads_in_backward
+            torch.set_num_threads(2)
+        return d.detach(), f.detach(), [t.grad for t in leaves], n_fwd, len(started) - n_fwd
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        d1, f1, g1, *n1 = run(1)
+        started.clear()
+        d2, f2, g2, *n2 = run(2, threads_in_backward=1)  # the backward keeps 2 workers
+        started.clear()
+        d1b, f1b, g1b, *_ = run(1)
+    finally:
+        torch.set_num_threads(before)
+    assert n1 == [0, 0] and n2 == [2, 4]  # (the backward runs the forward again)
+    assert torch.equal(d1, d2) and torch.equal(f1, f2)
+    for a, b in zip(g1, g2):
+        assert a.abs().max() > 0
+        _assert_close(b, a.double(), 1e-5)  # per-worker sums: same up to rounding
+    assert torch.equal(d1, d1b) and torch.equal(f1, f1b)
+    assert all(torch.equal(a, b) for a, b in zip(g1, g1b))
+
+
 def test_bench_loop_reference_matches_the_equations():
     # the per-Gaussian loop (both box variants) is the tests' reference and the benchmark's
     # yardstick of the speed target: it must compute the same grid as the equations, written

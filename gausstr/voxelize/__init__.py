@@ -62,12 +62,12 @@ features, so they cost no stored per-pair memory. Both keep each batch's working
 Gaussian simply spans many blocks). Plain torch ops, the same code on CPU and CUDA (the CUDA
 path is covered by the ``cuda``-marked ``test_cuda_matches_cpu``); on CPU the exp, the small
 matmuls and the block writes go through numpy on the same memory, with the BLAS held to one
-thread and the batches spread over worker threads, and the scratch buffers (~40 MB for Occ3D,
-at most 256 MiB) are kept between calls instead of being page-faulted in again on every call
-(measurements behind these choices: :mod:`gausstr.bench.voxelize`). Per-Gaussian set-up (box,
-Cholesky factor of ``Sigma``) runs in float64; the per-pair work runs in the input's dtype,
-with offsets taken relative to each box's first voxel so that float32 keeps its precision far
-from the origin.
+thread and the batches spread over worker threads (``voxelize(workers=...)``; the backward
+uses its forward's count), and the scratch buffers (~40 MB for Occ3D, at most 256 MiB) are kept
+between calls instead of being page-faulted in again on every call (measurements behind these
+choices: :mod:`gausstr.bench.voxelize`). Per-Gaussian set-up (box, Cholesky factor of
+``Sigma``) runs in float64; the per-pair work runs in the input's dtype, with offsets taken
+relative to each box's first voxel so that float32 keeps its precision far from the origin.
 """
 
 from __future__ import annotations
@@ -193,11 +193,19 @@ def _check_inputs(means, covariances, opacities, features):
                                "non-finite values (NaN / inf); the Gaussians must be finite")
 
 
+def _check_workers(workers):
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
+                                or workers < 1):
+        raise GausstrError(f"voxelize: workers must be an int >= 1 (CPU worker threads) or None "
+                           f"(torch.get_num_threads()), got {workers!r}; pass e.g. workers=1")
+
+
 def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Tensor | None = None,
              vol_range: Sequence[float] = OCC3D_RANGE, voxel_size: float = 0.4,
              memory_cap_mb: float = 512, *, mask: Tensor | None = None, filter: bool = False,
              filter_opacity: float = 0.6, filter_scale: float = 1.5e-2,
-             eps: float = DENSITY_EPS) -> tuple[Tensor, Tensor | None]:
+             eps: float = DENSITY_EPS, workers: int | None = None
+             ) -> tuple[Tensor, Tensor | None]:
     """Splat Gaussians into a dense voxel grid: density and density-weighted mean features.
 
     Args:
@@ -217,6 +225,14 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
         mask: optional ``[B, N]`` bool; False Gaussians are left out.
         filter: also apply :func:`filter_gaussians` with ``filter_opacity`` / ``filter_scale``.
         eps: voxels with density below this get feature 0.
+        workers: number of Python worker threads the CPU path spreads its block batches over,
+            in the forward and in its backward (which uses the forward's count); None: torch's
+            thread count (``torch.get_num_threads()``) at the call. Either way torch itself
+            runs single-threaded inside the call (restored on exit). Ignored on other devices.
+            Pass 1 for results reproducible bit for bit: with several workers the backward
+            adds up per-worker partial gradients in an order that depends on thread
+            scheduling, so the gradients can differ in the last bits from run to run (the
+            forward's outputs do not depend on it).
 
     Returns:
         ``density [B, X, Y, Z]`` and ``features [B, X, Y, Z, C]`` (None when ``features`` is
@@ -224,7 +240,8 @@ def voxelize(means: Tensor, covariances: Tensor, opacities: Tensor, features: Te
         covariances, opacities and features (first order; the boxes are piecewise constant).
     """
     _check_inputs(means, covariances, opacities, features)
-    with _one_thread(means.device) as ot:
+    _check_workers(workers)
+    with _one_thread(means.device, workers) as ot:
         return _voxelize(means, covariances, opacities, features, vol_range, voxel_size,
                          memory_cap_mb, mask, filter, filter_opacity, filter_scale, eps,
                          ot.workers)
@@ -294,5 +311,5 @@ def _voxelize(means, covariances, opacities, features, vol_range, voxel_size, me
                               float(voxel_size), workers, ws) if M else None)
         # the features normalised block by block (the backward knows how)
         density, fout = _VoxelizeFn.apply(params, feats, geo, blocks, (B, X, Y, Z),
-                                          int(memory_cap_mb * 2**20), eps)
+                                          int(memory_cap_mb * 2**20), eps, workers)
     return density, (fout if C else None)

@@ -104,15 +104,45 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     TY, s = _TY, float(voxel_size)
     T = -(-Y // TY)  # y tiles per (b, x)
     M = params.shape[0]
-    x0, y0, z0 = i_lo.unbind(1)
-    nx, ny, nz = dims.unbind(1)
+    ws = ws if ws is not None else _Workspace()
+    block, pg, ids, first, count = _piece_order(i_lo, dims, bidx, B, X, T, M, ws)
+    P = block.shape[0]
+    coef_t, gtab = _gaussian_tables(params, feats, i_lo, dims, Z, s)
+    basis, penalty = _row_basis(TY, dev)
+    # ptab [P + 1, 2 TY]: every piece's rows (a' [TY], h [TY]); the last is the padding piece
+    ptab = ws.get("ptab", (P + 1) * 2 * TY, dt, dev).view(P + 1, 2 * TY)
+    ptab[P, :TY], ptab[P, TY:] = 0.0, -math.inf
+    pterm = None
+    if terms:  # [P + 1, 4] (u0, u1, dx, dy); the padding piece's are 0
+        pterm = ws.get("pterm", (P + 1) * 4, torch.float64, dev).view(P + 1, 4)
+        pterm[P] = 0.0
+    rows = _PieceRows(block=block, pg=pg, coef_t=coef_t, basis=basis, penalty=penalty,
+                      ptab=ptab, pterm=pterm, X=X, T=T, s=s, ws=ws)
+    _parallel(-(-P // _PLAN_PIECES), rows, workers)
+
+    return _Blocks(pg=pg, ptab=ptab, gtab=gtab, pterm=pterm, ids=ids, first=first[ids],
+                   count=count, P=P, TY=TY, T=T, C=feats.shape[1], s=s, workers=workers,
+                   ws=ws)
+
+
+def _piece_order(i_lo: Tensor, dims: Tensor, bidx: Tensor, B: int, X: int, T: int, M: int,
+                 ws: _Workspace) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The pieces of the ``M`` Gaussians' boxes ``i_lo, dims`` (frames ``bidx``) in block
+    order, by one stable sort of their block indices ``(b * X + x) * T + t``:
+    ``(block [P], pg [P + 1], ids [U], first [B X T], count [U])``: each piece's block and
+    Gaussian (the last of ``pg``, index P, is the padding piece: Gaussian M), the non-empty
+    blocks sorted by piece count (descending), every block's first piece and the non-empty
+    ones' piece counts. The [P] integer arrays live in the workspace ``ws`` (no page
+    faults), int32 when they fit."""
+    dev = i_lo.device
+    TY = _TY
+    x0, y0, _ = i_lo.unbind(1)
+    nx, ny, _ = dims.unbind(1)
     t0 = torch.div(y0, TY, rounding_mode="floor")
     nt = torch.div(y0 + ny - 1, TY, rounding_mode="floor") - t0 + 1
     npc = nx * nt  # [M] pieces per Gaussian
     P = int(npc.sum())
-    # piece q of Gaussian g: local index l = jx * nt + jt -> block base_g + jx * T + jt.
-    # The [P] integer arrays live in the workspace (no page faults), int32 when they fit.
-    ws = ws if ws is not None else _Workspace()
+    # piece q of Gaussian g: local index l = jx * nt + jt -> block base_g + jx * T + jt
     idt = torch.int32 if max(B * X * T, P + 1, M + 1) < 2**31 else torch.int64
     startg = torch.cumsum(npc, 0) - npc
     gp = ws.get("gp", P, idt, dev)  # Gaussian of each piece: cumsum of its start marks
@@ -139,8 +169,17 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     first = torch.cumsum(count, 0) - count
     count, ids = torch.sort(count, descending=True, stable=True)
     U = int((count > 0).sum())
-    ids, count = ids[:U], count[:U]
+    return block, pg, ids[:U], first, count[:U]
 
+
+def _gaussian_tables(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, Z: int,
+                     s: float) -> tuple[Tensor, Tensor]:
+    """Per Gaussian: ``coef_t [11, M]`` float64, the coefficients of its pieces' row terms
+    (:class:`_PieceRows`), and ``gtab [M + 1, Z + C + 1]`` (:attr:`_Blocks.gtab`)."""
+    dev, dt = params.device, params.dtype
+    M = params.shape[0]
+    x0, y0, z0 = i_lo.unbind(1)
+    _, ny, nz = dims.unbind(1)
     # per Gaussian, float64: the row terms of a piece in block (x, t) are, with the absolute
     # offsets dx = DX0 + s x and dy = DY0 + s TY t of the block's first row from the mean,
     #   u0 = w00 dx,  u1 = w10 dx + w11 dy,  a' = w20' dx + w21' dy + w22' cz   (' = / sqrt 2)
@@ -161,46 +200,65 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
     gtab[M, :Z] = math.inf
     gtab[:M, Z:Z + C] = feats * o
     gtab[:M, Z + C] = o[:, 0]
+    return coef.T.contiguous(), gtab  # coef_t: gathered columns are contiguous rows
 
-    # rows' basis: [a'(i) | h(i)] = [a', w21' s, h0, h1, h2, pen_0..pen_TY-1] @ basis,
-    # i = 0..TY-1, pen_i = 0 for the tile's rows inside the box, else _FAR (exp -> 0)
+
+def _row_basis(TY: int, dev) -> tuple[Tensor, Tensor]:
+    """``(basis [5 + TY, 2 TY], penalty [TY, (TY + 1)^2])`` float64: a tile's rows
+    ``[a'(i) | h(i)] = [a', w21' s, h0, h1, h2, pen_0..pen_TY-1] @ basis``, i = 0..TY-1,
+    and the row penalties pen by code ``first * (TY + 1) + end`` of the rows [first, end)
+    inside the box (0 there, else _FAR: exp -> 0)."""
     i = torch.arange(TY, device=dev, dtype=torch.float64)
     basis = torch.zeros(5 + TY, 2 * TY, dtype=torch.float64, device=dev)
     basis[0, :TY], basis[1, :TY] = 1.0, i
     basis[2, TY:], basis[3, TY:], basis[4, TY:] = 1.0, i, i * i
     basis[5:, TY:] = torch.eye(TY, dtype=torch.float64, device=dev)
-    # the penalties by (first, end) row inside the box in the tile, code = first * W1 + end
     W1 = TY + 1
     lo_hi = torch.arange(W1 * W1, device=dev)
     lo, hi = lo_hi // W1, lo_hi % W1
     penalty = torch.where((i[:, None] >= lo) & (i[:, None] < hi), 0.0,
                           _FAR).to(torch.float64)  # [TY, W1^2]
-    coef_t = coef.T.contiguous()  # [11, M]: gathered columns are contiguous rows
-    # ptab [P + 1, 2 TY]: every piece's rows (a' [TY], h [TY]); the last is the padding piece
-    ptab = ws.get("ptab", (P + 1) * 2 * TY, dt, dev).view(P + 1, 2 * TY)
-    ptab[P, :TY], ptab[P, TY:] = 0.0, -math.inf
-    pterm = None
-    if terms:  # [P + 1, 4] (u0, u1, dx, dy); the padding piece's are 0
-        pterm = ws.get("pterm", (P + 1) * 4, torch.float64, dev).view(P + 1, 4)
-        pterm[P] = 0.0
+    return basis, penalty
 
-    def piece_rows(q, state):  # in slices, parallel; the slice buffers in the workspace
+
+@dataclass(frozen=True, eq=False)
+class _PieceRows:
+    """``rows(q, state)``: the rows of the pieces of slice ``q`` (``_PLAN_PIECES`` pieces)
+    into ``ptab`` (and their terms into ``pterm``), for :func:`_parallel`; ``rows(None, k)``
+    is worker ``k``'s slice buffers (in the workspace)."""
+
+    block: Tensor  # [P] each piece's block
+    pg: Tensor  # [P + 1] each piece's Gaussian
+    coef_t: Tensor  # [11, M] float64 per-Gaussian coefficients (:func:`_gaussian_tables`)
+    basis: Tensor  # [5 + TY, 2 TY] (:func:`_row_basis`)
+    penalty: Tensor  # [TY, (TY + 1)^2]
+    ptab: Tensor  # [P + 1, 2 TY] out: a' [TY], h [TY]
+    pterm: Tensor | None  # [P + 1, 4] out: u0, u1, dx, dy (or None)
+    X: int
+    T: int
+    s: float
+    ws: _Workspace
+
+    def __call__(self, q, state):
+        TY, T, X, s, dev = _TY, self.T, self.X, self.s, self.block.device
+        P = self.block.shape[0]
+        W1 = TY + 1
         if q is None:  # state = the worker's index: its buffers
             n = min(P, _PLAN_PIECES)
-            return (ws.get((state, "c"), 11 * n, torch.float64, dev),
-                    ws.get((state, "cm"), (5 + TY) * n, torch.float64, dev),
-                    ws.get((state, "rows"), 2 * TY * n, torch.float64, dev))
+            return (self.ws.get((state, "c"), 11 * n, torch.float64, dev),
+                    self.ws.get((state, "cm"), (5 + TY) * n, torch.float64, dev),
+                    self.ws.get((state, "rows"), 2 * TY * n, torch.float64, dev))
         b_c, b_cm, b_rows = state
         sl = slice(q * _PLAN_PIECES, min(P, (q + 1) * _PLAN_PIECES))
-        blk = block[sl]
+        blk = self.block[sl]
         xt = torch.div(blk, T, rounding_mode="floor")
         t = (blk - xt * T).double()  # the piece's tile and x
         x = (xt % X).double()
-        g = pg[sl]
+        g = self.pg[sl]
         n = g.shape[0]
         c = b_c[:11 * n].view(11, n)  # [11, n]: row by row (faster than a dim-1 gather)
         for r in range(11):
-            torch.index_select(coef_t[r], 0, g, out=c[r])
+            torch.index_select(self.coef_t[r], 0, g, out=c[r])
         w00, w10, w11, w20, w21, w22cz, dx0, dy0, sl1, y0_, y1_ = c
         dx = torch.addcmul(dx0, x, dx0.new_tensor(s))
         dy = torch.addcmul(dy0, t, dy0.new_tensor(s * TY))
@@ -215,17 +273,12 @@ def _block_plan(params: Tensor, feats: Tensor, i_lo: Tensor, dims: Tensor, bidx:
         code = torch.addcmul((y1_ - ty0).clamp_(0, TY), (y0_ - ty0).clamp_(0, TY),
                              ty0.new_tensor(W1)).long()
         for r in range(TY):
-            torch.index_select(penalty[r], 0, code, out=cm[5 + r])
+            torch.index_select(self.penalty[r], 0, code, out=cm[5 + r])
         # float64 -> working dtype: one rounding
-        ptab[sl] = _bmm(cm.T, basis, b_rows[:n * 2 * TY].view(n, 2 * TY))
-        if pterm is not None:
+        self.ptab[sl] = _bmm(cm.T, self.basis, b_rows[:n * 2 * TY].view(n, 2 * TY))
+        if self.pterm is not None:
             for r, v in enumerate((u0, u1, dx, dy)):
-                pterm[sl, r] = v
-
-    _parallel(-(-P // _PLAN_PIECES), piece_rows, workers)
-
-    return _Blocks(pg=pg, ptab=ptab, gtab=gtab, pterm=pterm, ids=ids, first=first[ids],
-                   count=count, P=P, TY=TY, T=T, C=C, s=s, workers=workers, ws=ws)
+                self.pterm[sl, r] = v
 
 
 @dataclass(frozen=True, eq=False)
@@ -411,12 +464,11 @@ def _backward_blocks(bl: _Blocks, params: Tensor, feats: Tensor, g_d: Tensor | N
     dL/da'_i = -2 sum_k G t, dL/db' = -2 sum_ik G t k, then the chain to (W, c) through
     u0 = w00 dx, u1 = w10 dx + w11 dy, a' = (w20 dx + w21 dy + w22 cz) / sqrt 2,
     sl1 = w11 s, sla = w21 s / sqrt 2, b' = w22 s / sqrt 2 (dx, dy: the tile's offsets)."""
-    TY, C, C1, s = bl.TY, bl.C, bl.gtab.shape[1] - Z, bl.s
+    TY, C, C1 = bl.TY, bl.C, bl.gtab.shape[1] - Z
     dev, dt = bl.gtab.device, bl.gtab.dtype
     e = bl.gtab.element_size()
     V = TY * Z
     M = params.shape[0]
-    use_f = C and g_f is not None
     bt = _batches(bl, cap_bytes, e * (3 * V + Z + C1 + 4 * TY + 2 * C + 16) + 8 * 8,
                   e * V * (2 * C + 2) + 8 * 3)
     n_pc, n_bl = bt.n_pc, bt.n_bl
@@ -426,36 +478,70 @@ def _backward_blocks(bl: _Blocks, params: Tensor, feats: Tensor, g_d: Tensor | N
     krel = torch.arange(Z, device=dev, dtype=dt)[None] - pad_p[:, 10:11]  # [M + 1, Z]
     i = torch.arange(TY, device=dev, dtype=dt)
     mom = torch.stack([torch.ones_like(i), i, i * i], 1)  # [TY, 3]: sums of i^0, i^1, i^2
-    r2 = _RSQRT2
+    spans = _BackwardSpans(bl=bl, bt=bt, pad_p=pad_p, pad_f=pad_f, krel=krel, mom=mom, g_d=g_d,
+                           g_f=g_f, norm=norm, Z=Z, need_p=need_p, need_f=need_f)
     acc = {}  # per worker: (g_params [M + 1, 10], g_feats [M + 1, C])
 
-    def do_span(span, buf, k):
-        s_t, s_gd, s_gf, s_a, s_g, s_fo = buf[6:12]
-        gp_acc, gf_acc = acc[k]
+    def batch(i, buf):
+        if i is None:  # worker buf's scratch and gradient accumulators
+            acc[buf] = (params.new_zeros(M + 1, 10), feats.new_zeros(M + 1, C))
+            return _scratch(bl, buf, [
+                (n_pc * 2 * TY, dt), (n_pc * (Z + C1), dt), (n_pc * V, dt), (1, dt), (1, dt),
+                (1, dt), (n_pc * V, dt), (n_bl * V, dt), (n_bl * V * C, dt), (n_pc * C, dt),
+                (n_pc * V, dt), (n_bl * V * C if norm is not None else 1, dt),
+                (n_pc, bl.pg.dtype)]) + (buf,)
+        *bufs, k = buf
+        for span in bt.spans[i]:
+            spans(span, bufs, acc[k])
+
+    _parallel(len(bt.spans), batch, bl.workers if len(bt.spans) >= 4 else 1)
+    g_params = g_feats = None
+    if need_p:
+        g_params = params.new_zeros(params.shape)
+        g_params[:, :10] = sum(a[0] for a in acc.values())[:M]  # z0, nz: no gradient
+    if need_f:
+        g_feats = sum(a[1] for a in acc.values())[:M]
+    return g_params, g_feats
+
+
+@dataclass(frozen=True, eq=False)
+class _BackwardSpans:
+    """``spans(span, buf, acc)``: one span's gradients (:func:`_backward_blocks`, which has
+    the equations) added into a worker's accumulators ``acc = (g_params [M + 1, 10],
+    g_feats [M + 1, C])``, with its scratch buffers ``buf``."""
+
+    bl: _Blocks
+    bt: _Batches
+    pad_p: Tensor  # [M + 1, 12] params, the padding Gaussian's 0
+    pad_f: Tensor  # [M + 1, C] feats, likewise
+    krel: Tensor  # [M + 1, Z] z offsets in each Gaussian's box
+    mom: Tensor  # [TY, 3] i^0, i^1, i^2
+    g_d: Tensor | None  # [NB, V]
+    g_f: Tensor | None  # [NB, V, C]
+    norm: tuple | None  # (inv [NB, V], features [NB, V, C])
+    Z: int
+    need_p: bool
+    need_f: bool
+
+    def __call__(self, span, buf, acc):
+        bl, bt, Z, need_p = self.bl, self.bt, self.Z, self.need_p
+        TY, C, V = bl.TY, bl.C, bl.TY * Z
+        s_t, s_a, s_g = buf[6], buf[9], buf[10]
+        gp_acc, gf_acc = acc
         u0, u1, j0, j1 = span
         Ub, mb = u1 - u0, j1 - j0
         n = Ub * mb
         idx = (bt.slots[bt.off[u0]:bt.off[u0] + n] if not bt.split[bt.batch_of[u0]]
-               else torch.arange(j0, j1, device=dev) + bl.first[u0])
+               else torch.arange(j0, j1, device=bl.gtab.device) + bl.first[u0])
         t = s_t[:n * V].view(n, TY, Z)
         w, gt, g = _piece_weights(bl, Z, idx, Ub, buf, t_out=t if need_p else None)
-        ids = bl.ids[u0:u1]
         o = gt[..., Z + C]  # [Ub, m]
-        G = gfb = gdb = None
-        if use_f:
-            gfb = torch.index_select(g_f, 0, ids, out=s_gf[:Ub * V * C].view(Ub, V, C))
-        if g_d is not None:
-            gdb = torch.index_select(g_d, 0, ids, out=s_gd[:Ub * V].view(Ub, V))
-        if norm is not None and gfb is not None:  # through f = numerator * inv
-            inv_b = norm[0][ids]  # [Ub, V]
-            f_b = torch.index_select(norm[1], 0, ids, out=s_fo[:Ub * V * C].view(Ub, V, C))
-            corr = (gfb * f_b).sum(-1).mul_(inv_b)
-            gdb = corr.neg_() if gdb is None else gdb.sub_(corr)
-            gfb.mul_(inv_b[..., None])
+        G = None
+        gdb, gfb = self._output_grads(bl.ids[u0:u1], buf)
         if gfb is not None:
             A = torch.bmm(w, gfb, out=s_a[:n * C].view(Ub, mb, C))  # sum_v w g_f [Ub, m, C]
-            f_g = pad_f[g].view(Ub, mb, C)
-            if need_f:
+            f_g = self.pad_f[g].view(Ub, mb, C)
+            if self.need_f:
                 gf_acc.index_add_(0, g, (A * o[..., None]).view(n, C))
             if need_p:
                 go = (A * f_g).sum(-1)  # [Ub, m]
@@ -472,17 +558,43 @@ def _backward_blocks(bl: _Blocks, params: Tensor, feats: Tensor, g_d: Tensor | N
         elif G is None:  # nothing flows back
             return
         G.mul_(w)  # dL/dE [Ub, m, V]
-        G3 = G.view(n, TY, Z)
+        gp_acc.index_add_(0, g, self._param_grads(G.view(n, TY, Z), t, idx, g, go.reshape(n)))
+
+    def _output_grads(self, ids: Tensor, buf) -> tuple[Tensor | None, Tensor | None]:
+        """``(g_density [Ub, V], g_numerator [Ub, V, C])`` (None where none flows) of the
+        blocks ``ids``, gathered into ``buf``; through the normalisation with ``norm``."""
+        Ub, V, C = ids.shape[0], self.bl.TY * self.Z, self.bl.C
+        s_gd, s_gf, s_fo = buf[7], buf[8], buf[11]
+        gfb = gdb = None
+        if C and self.g_f is not None:
+            gfb = torch.index_select(self.g_f, 0, ids, out=s_gf[:Ub * V * C].view(Ub, V, C))
+        if self.g_d is not None:
+            gdb = torch.index_select(self.g_d, 0, ids, out=s_gd[:Ub * V].view(Ub, V))
+        if self.norm is not None and gfb is not None:  # through f = numerator * inv
+            inv_b = self.norm[0][ids]  # [Ub, V]
+            f_b = torch.index_select(self.norm[1], 0, ids,
+                                     out=s_fo[:Ub * V * C].view(Ub, V, C))
+            corr = (gfb * f_b).sum(-1).mul_(inv_b)
+            gdb = corr.neg_() if gdb is None else gdb.sub_(corr)
+            gfb.mul_(inv_b[..., None])
+        return gdb, gfb
+
+    def _param_grads(self, G3: Tensor, t: Tensor, idx: Tensor, g: Tensor, go: Tensor
+                     ) -> Tensor:
+        """``[n, 10]`` gradients of the ``n`` pieces ``idx`` (Gaussians ``g``) w.r.t. params
+        0..9 from dL/dE ``G3 [n, TY, Z]``, t ``[n, TY, Z]`` (overwritten) and dL/do ``go [n]``:
+        the chain through the rows' terms."""
+        s, r2, dt = self.bl.s, _RSQRT2, G3.dtype
         Gh = G3.sum(2)  # [n, TY]
         # (t = +inf outside the z-range, where G = 0: the NaN of inf * 0 is set to 0)
         Gt = torch.nan_to_num_(t.mul_(G3), nan=0.0)
         Ga = Gt.sum(2).mul_(-2.0)  # dL/da'_i [n, TY]
-        Gb = (Gt.sum(1) * krel[g]).sum(1).mul_(-2.0)  # dL/db' [n]
-        S = Gh @ mom  # [n, 3]: sum_i G_h i^0, i^1, i^2
-        Aa = Ga @ mom[:, :2]  # [n, 2]
-        pt = bl.pterm.index_select(0, idx).to(dt)  # [n, 4] u0, u1, dx, dy
+        Gb = (Gt.sum(1) * self.krel[g]).sum(1).mul_(-2.0)  # dL/db' [n]
+        S = Gh @ self.mom  # [n, 3]: sum_i G_h i^0, i^1, i^2
+        Aa = Ga @ self.mom[:, :2]  # [n, 2]
+        pt = self.bl.pterm.index_select(0, idx).to(dt)  # [n, 4] u0, u1, dx, dy
         pu0, pu1, dx, dy = pt.unbind(1)
-        p = pad_p[g]
+        p = self.pad_p[g]
         w00, w10, w11, w20, w21, w22, cz = p[:, 0], p[:, 1], p[:, 2], p[:, 3], p[:, 4], \
             p[:, 5], p[:, 8]
         sl1 = w11 * s
@@ -490,33 +602,11 @@ def _backward_blocks(bl: _Blocks, params: Tensor, feats: Tensor, g_d: Tensor | N
         gu1 = -(pu1 * S[:, 0] + sl1 * S[:, 1])
         gsl1 = -(pu1 * S[:, 1] + sl1 * S[:, 2])
         ga, gsla = Aa[:, 0], Aa[:, 1]
-        vals = torch.stack([
+        return torch.stack([
             gu0 * dx, gu1 * dx, gu1 * dy + gsl1 * s,
             ga * dx * r2, ga * dy * r2 + gsla * (s * r2), ga * cz * r2 + Gb * (s * r2),
             gu0 * w00 + gu1 * w10 + ga * w20 * r2, gu1 * w11 + ga * w21 * r2, ga * w22 * r2,
-            go.reshape(n)], 1)
-        gp_acc.index_add_(0, g, vals)
-
-    def batch(i, buf):
-        if i is None:  # worker buf's scratch and gradient accumulators
-            acc[buf] = (params.new_zeros(M + 1, 10), feats.new_zeros(M + 1, C))
-            return _scratch(bl, buf, [
-                (n_pc * 2 * TY, dt), (n_pc * (Z + C1), dt), (n_pc * V, dt), (1, dt), (1, dt),
-                (1, dt), (n_pc * V, dt), (n_bl * V, dt), (n_bl * V * C, dt), (n_pc * C, dt),
-                (n_pc * V, dt), (n_bl * V * C if norm is not None else 1, dt),
-                (n_pc, bl.pg.dtype)]) + (buf,)
-        *bufs, k = buf
-        for span in bt.spans[i]:
-            do_span(span, bufs, k)
-
-    _parallel(len(bt.spans), batch, bl.workers if len(bt.spans) >= 4 else 1)
-    g_params = g_feats = None
-    if need_p:
-        g_params = params.new_zeros(params.shape)
-        g_params[:, :10] = sum(a[0] for a in acc.values())[:M]  # z0, nz: no gradient
-    if need_f:
-        g_feats = sum(a[1] for a in acc.values())[:M]
-    return g_params, g_feats
+            go], 1)
 
 
 class _VoxelizeFn(torch.autograd.Function):
@@ -527,7 +617,7 @@ class _VoxelizeFn(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, params: Tensor, feats: Tensor, geo: tuple, blocks: _Blocks | None,
-                shape: tuple, cap_bytes: int, eps: float):
+                shape: tuple, cap_bytes: int, eps: float, workers: int):
         B, X, Y, Z = shape
         C = feats.shape[1]
         if blocks is None:  # nothing in the volume
@@ -538,6 +628,7 @@ class _VoxelizeFn(torch.autograd.Function):
             density = density.view(B, X, Yp, Z)[:, :, :Y].contiguous()
             fout = fout.view(B, X, Yp, Z, C)[:, :, :Y].contiguous()
         ctx.geo, ctx.shape, ctx.cap_bytes, ctx.eps = geo, shape, cap_bytes, eps
+        ctx.workers = workers  # the backward spreads its batches over as many threads
         # (the outputs are recomputed in the backward, not saved: no 54 MB kept per call, and
         # callers may modify them in place)
         ctx.save_for_backward(params, feats)
@@ -551,11 +642,11 @@ class _VoxelizeFn(torch.autograd.Function):
         B, X, Y, Z = ctx.shape
         need_p, need_f = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         M, C = params.shape[0], feats.shape[1]
-        none = (None,) * 5
+        none = (None,) * 6
         if not M:
             return (torch.zeros_like(params) if need_p else None,
                     torch.zeros_like(feats) if need_f else None) + none
-        with _one_thread(params.device) as ot, _workspace() as ws:
+        with _one_thread(params.device, ctx.workers) as ot, _workspace() as ws:
             bl = _block_plan(params.detach(), feats.detach(), i_lo, dims, bidx, B, X, Y, Z,
                              voxel_size, ot.workers, ws, terms=True)
             Yp, NB, V = bl.T * bl.TY, B * X * bl.T, bl.TY * Z

@@ -128,20 +128,22 @@ def _zeros(shape: tuple, like: Tensor) -> Tensor:
 
 class _one_thread:
     """On CPU, torch (and numpy's BLAS) single-threaded inside the block (restored on exit);
-    ``.workers`` is the torch thread count there was. The voxelizer's ops are small:
-    intra-op parallelism barely pays on them, and each parallel op is a barrier that stalls
-    for a whole scheduler time slice whenever another process holds one of the cores; BLAS
-    threads of two workers' concurrent matmuls oversubscribe the cores. The block batches are
-    spread over ``workers`` Python threads instead (:func:`_parallel`), which need no barrier
-    but the final join."""
+    ``.workers`` is the number of Python worker threads for the block batches: ``workers``
+    when given, else the torch thread count there was (1 on other devices). The voxelizer's
+    ops are small: intra-op parallelism barely pays on them, and each parallel op is a barrier
+    that stalls for a whole scheduler time slice whenever another process holds one of the
+    cores; BLAS threads of two workers' concurrent matmuls oversubscribe the cores. The block
+    batches are spread over ``.workers`` Python threads instead (:func:`_parallel`), which
+    need no barrier but the final join."""
 
-    def __init__(self, device: torch.device):
+    def __init__(self, device: torch.device, workers: int | None = None):
         self.cpu = device.type == "cpu"
-        self.workers = torch.get_num_threads() if self.cpu else 1
+        self.threads = torch.get_num_threads() if self.cpu else 1  # restored on exit
+        self.workers = (self.threads if workers is None else workers) if self.cpu else 1
         self._blas = None
 
     def __enter__(self):
-        if self.cpu and self.workers > 1:
+        if self.cpu and self.threads > 1:
             torch.set_num_threads(1)
         if self.cpu:
             ctl = _blas_controller()
@@ -153,8 +155,8 @@ class _one_thread:
         if self._blas is not None:
             self._blas.restore_original_limits()
             self._blas = None
-        if self.cpu and self.workers > 1:
-            torch.set_num_threads(self.workers)
+        if self.cpu and self.threads > 1:
+            torch.set_num_threads(self.threads)
         return False
 
 

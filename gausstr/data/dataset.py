@@ -381,30 +381,9 @@ class OccDataset(torch.utils.data.Dataset):
     def _view(self, cam, root: Path, aug=None, maps: bool = True):
         """One camera: image, depth, features, seg through one augmentation. ``aug``: reuse
         ``(crop_x, flip)`` (adjacent frames); ``maps=False``: the image only."""
-        from PIL import Image
-
         d = self.cfg.data
         ipath = self._image_path(cam, root)
-        size = _pair(cam, "image_size", self.index_dir, positive=True, integer=True)
-        img = None
-        if self.load_images or size is None:
-            if not ipath.is_file():
-                where = (f"data.dataroot={self.dataroot}" if self.dataroot
-                         else f"the index's dataroot {root}")
-                raise _missing("image", ipath, f"image paths are relative to {where}; "
-                                               f"{self._hint}")
-            try:
-                img = Image.open(ipath)
-            except OSError as e:
-                raise GausstrError(f"image file {ipath} is not a readable image ({e}); "
-                                   f"{self._hint}") from None
-            W0, H0 = img.size
-            if size is not None and size != (H0, W0):
-                raise GausstrError(f"image file {ipath} is {H0}x{W0} but the index gives camera "
-                                   f"{cam.get('name')} the image_size {list(size)} (its "
-                                   "cam2img is for that size); fix the index or the image")
-        else:
-            H0, W0 = size
+        img, (H0, W0) = self._open_image(cam, root, ipath)
         H, W = self.out_size
         newW = max(1, int(round(W0 * d.resize)))
         newH = max(1, int(round(H0 * d.resize)))
@@ -413,30 +392,81 @@ class OccDataset(torch.utils.data.Dataset):
                                f"camera {cam.get('name')} ({H0}x{W0}) resized by data.resize="
                                f"{d.resize:g} ({newH}x{newW}); the crop must lie inside the "
                                "resized image: lower data.image_size or raise data.resize")
-        if aug is not None:
-            crop_x, flip = aug
-        else:
-            if self.train and d.random_crop and newW > W:
-                crop_x = int(torch.randint(0, newW - W + 1, ()).item())
-            else:
-                crop_x = None
-            flip = bool(self.train and d.flip and torch.rand(()).item() < 0.5)
+        crop_x, flip = aug if aug is not None else self._draw_augmentation(newW)
         A, (newW, newH), (x0, y0) = augmentation_matrix((H0, W0), d.resize, (H, W), crop_x, flip)
         out = {"img_aug_mat": A, "aug": (crop_x, flip)}
         if self.load_images:
-            try:
-                im = img.convert("RGB")
-            except OSError as e:
-                raise GausstrError(f"image file {ipath} is corrupt or truncated ({e}); "
-                                   f"{self._hint}") from None
-            if (newW, newH) != (W0, H0):
-                im = im.resize((newW, newH), Image.BILINEAR)
-            im = im.crop((x0, y0, x0 + W, y0 + H))
-            if flip:
-                im = im.transpose(Image.FLIP_LEFT_RIGHT)
-            out["image"] = np.asarray(im, dtype=np.float32).transpose(2, 0, 1) / 255.0
+            out["image"] = self._augment_image(img, ipath, (newW, newH), (x0, y0), flip)
         if not maps:
             return out
+        out["depth"] = self._depth(cam, root, ipath, A, (H0, W0))
+        if self.load_features:
+            out["features"] = self._features(cam, root, ipath, A, (H0, W0))
+        if d.seg_dir:
+            out["seg"] = self._seg(cam, A, (H0, W0))
+        return out
+
+    def _open_image(self, cam, root: Path, ipath: Path):
+        """``(PIL image or None, (H0, W0))``: the image opened when images are loaded or the
+        index gives no ``image_size`` (pixels), checked against that size."""
+        from PIL import Image
+
+        size = _pair(cam, "image_size", self.index_dir, positive=True, integer=True)
+        if not (self.load_images or size is None):
+            return None, size
+        if not ipath.is_file():
+            where = (f"data.dataroot={self.dataroot}" if self.dataroot
+                     else f"the index's dataroot {root}")
+            raise _missing("image", ipath, f"image paths are relative to {where}; "
+                                           f"{self._hint}")
+        try:
+            img = Image.open(ipath)
+        except OSError as e:
+            raise GausstrError(f"image file {ipath} is not a readable image ({e}); "
+                               f"{self._hint}") from None
+        W0, H0 = img.size
+        if size is not None and size != (H0, W0):
+            raise GausstrError(f"image file {ipath} is {H0}x{W0} but the index gives camera "
+                               f"{cam.get('name')} the image_size {list(size)} (its "
+                               "cam2img is for that size); fix the index or the image")
+        return img, (H0, W0)
+
+    def _draw_augmentation(self, newW: int) -> tuple[int | None, bool]:
+        """``(crop_x, flip)`` from torch's global RNG for an image resized to width ``newW`` px
+        (crop offset None: centred; no draws when not training)."""
+        d = self.cfg.data
+        W = self.out_size[1]
+        if self.train and d.random_crop and newW > W:
+            crop_x = int(torch.randint(0, newW - W + 1, ()).item())
+        else:
+            crop_x = None
+        flip = bool(self.train and d.flip and torch.rand(()).item() < 0.5)
+        return crop_x, flip
+
+    def _augment_image(self, img, ipath: Path, new_size: tuple[int, int],
+                       corner: tuple[int, int], flip: bool) -> np.ndarray:
+        """``[3, H, W]`` float32 in [0, 1]: ``img`` resized to ``new_size = (newW, newH)``,
+        cropped at ``corner = (x0, y0)`` (resized pixels) and optionally flipped."""
+        from PIL import Image
+
+        H, W = self.out_size
+        x0, y0 = corner
+        try:
+            im = img.convert("RGB")
+        except OSError as e:
+            raise GausstrError(f"image file {ipath} is corrupt or truncated ({e}); "
+                               f"{self._hint}") from None
+        if new_size != img.size:
+            im = im.resize(new_size, Image.BILINEAR)
+        im = im.crop((x0, y0, x0 + W, y0 + H))
+        if flip:
+            im = im.transpose(Image.FLIP_LEFT_RIGHT)
+        return np.asarray(im, dtype=np.float32).transpose(2, 0, 1) / 255.0
+
+    def _depth(self, cam, root: Path, ipath: Path, A: np.ndarray,
+               orig_size: tuple[int, int]) -> np.ndarray:
+        """The camera's depth map (m), checked, resampled through ``A [4, 4]`` to ``[H, W]``
+        (``orig_size``: the image's ``(H0, W0)``)."""
         dpath = self._depth_path(cam, root)
         if not dpath.is_file():
             raise _missing("depth", dpath,
@@ -451,72 +481,90 @@ class OccDataset(torch.utils.data.Dataset):
             raise GausstrError(f"depth map {dpath} has negative values (min {float(low):g}, "
                                f"{int((depth < 0).sum())} pixels); depth must be z-depth in "
                                f"metres >= 0 (0 = no value); {hint}")
-        out["depth"] = _nearest(depth, A @ _map_scale(depth.shape, (H0, W0), dpath, "depth"),
-                                (H, W))
-        if self.load_features:
-            fpath = self._feature_path(cam, root)
-            if not fpath.is_file():
-                raise _missing("feature", fpath,
-                               f"(the feature map of image {ipath.name}); {self._hint}")
-            hint = (f"it is the feature map of image {ipath.name}: write it again or "
-                    f"{self._hint}")
-            feat = _load_array(fpath, "feature", hint)
-            if feat.ndim != 3 or feat.size == 0:
-                raise GausstrError(f"feature map {fpath} must be [C, h, w], got "
-                                   f"{list(feat.shape)}")
-            want = int(self.cfg.model.feature_dim)
-            if feat.shape[0] != want:
-                raise GausstrError(f"feature map {fpath} has width (channels) {feat.shape[0]} but "
-                                   f"the config's model.feature_dim is {want}; point "
-                                   f"data.feature_dir at features of the preset's VFM or set "
-                                   f"model.feature_dim={feat.shape[0]}")
-            feat = feat.astype(np.float32)
-            finite = np.isfinite(feat)
-            if not finite.all():
-                raise GausstrError(f"feature map {fpath} has {int((~finite).sum())} non-finite "
-                                   f"values (NaN / inf); {hint}")
-            _, h0, w0 = feat.shape
-            g = self._feature_grids.get(f"{H0}x{W0}") or {}
-            if list(g.get("grid", ())) != [h0, w0]:
-                g = {}
-            stride = (_pair(cam, "feature_stride", self.index_dir, positive=True)
-                      or g.get("feature_stride"))
-            if stride is None:  # the grid spans the image: its cells must be (nearly) square
-                stride = (W0 / w0, H0 / h0)
-                if abs(stride[0] / stride[1] - 1) > 0.01 + 1 / h0 + 1 / w0:
-                    raise GausstrError(
-                        f"feature map {fpath} is a {h0}x{w0} grid, which does not fit its image "
-                        f"{H0}x{W0} (cells of {stride[0]:.3g}x{stride[1]:.3g} px); write the "
-                        "features of this image, or give the camera feature_stride / "
-                        "feature_origin in the index")
-            origin = tuple(_pair(cam, "feature_origin", self.index_dir)
-                           or g.get("feature_origin") or (0.0, 0.0))
-            out["features"] = _resample_features(feat, A, (H // self.patch, W // self.patch),
-                                                 self.patch, tuple(stride), origin, fpath)
-        if d.seg_dir:
-            stem = self._stem(cam)
-            cands = [Path(d.seg_dir) / f"{stem}.png", Path(d.seg_dir) / f"{stem}.npy"]
-            spath = next((p for p in cands if p.is_file()), None)
-            if spath is None:
-                raise _missing("segmentation", cands[0], "fix data.seg_dir or set it to ''")
-            hint = "write it again or fix data.seg_dir"
-            if spath.suffix == ".npy":
-                seg = _load_array(spath, "segmentation", hint)
-            else:
-                try:
-                    seg = np.asarray(Image.open(spath))
-                except OSError as e:
-                    raise GausstrError(f"segmentation file {spath} is not a readable image "
-                                       f"({e}); {hint}") from None
-            seg = _plane(seg, spath, "segmentation", "one integer label")
-            if not (np.issubdtype(seg.dtype, np.integer) or seg.dtype == np.bool_):
-                if not (np.isfinite(seg).all() and np.array_equal(seg, np.round(seg))):
-                    raise GausstrError(f"segmentation map {spath} holds non-integer labels; "
-                                       f"{hint}")
-            seg = seg.astype(np.int64)
-            out["seg"] = _nearest(seg, A @ _map_scale(seg.shape, (H0, W0), spath, "segmentation"),
-                                  (H, W))
-        return out
+        return _nearest(depth, A @ _map_scale(depth.shape, orig_size, dpath, "depth"),
+                        self.out_size)
+
+    def _features(self, cam, root: Path, ipath: Path, A: np.ndarray,
+                  orig_size: tuple[int, int]) -> np.ndarray:
+        """The camera's precomputed features, checked, ``[C, h0, w0]`` -> ``[C, H // p, W // p]``
+        float32 through ``A [4, 4]`` (``orig_size``: the image's ``(H0, W0)``)."""
+        fpath = self._feature_path(cam, root)
+        if not fpath.is_file():
+            raise _missing("feature", fpath,
+                           f"(the feature map of image {ipath.name}); {self._hint}")
+        hint = (f"it is the feature map of image {ipath.name}: write it again or "
+                f"{self._hint}")
+        feat = _load_array(fpath, "feature", hint)
+        if feat.ndim != 3 or feat.size == 0:
+            raise GausstrError(f"feature map {fpath} must be [C, h, w], got "
+                               f"{list(feat.shape)}")
+        want = int(self.cfg.model.feature_dim)
+        if feat.shape[0] != want:
+            raise GausstrError(f"feature map {fpath} has width (channels) {feat.shape[0]} but "
+                               f"the config's model.feature_dim is {want}; point "
+                               f"data.feature_dir at features of the preset's VFM or set "
+                               f"model.feature_dim={feat.shape[0]}")
+        feat = feat.astype(np.float32)
+        finite = np.isfinite(feat)
+        if not finite.all():
+            raise GausstrError(f"feature map {fpath} has {int((~finite).sum())} non-finite "
+                               f"values (NaN / inf); {hint}")
+        stride, origin = self._feature_cells(cam, fpath, feat.shape[1:], orig_size)
+        H, W = self.out_size
+        return _resample_features(feat, A, (H // self.patch, W // self.patch), self.patch,
+                                  stride, origin, fpath)
+
+    def _feature_cells(self, cam, fpath: Path, grid: tuple[int, int],
+                       orig_size: tuple[int, int]) -> tuple[tuple, tuple]:
+        """``(feature_stride, feature_origin)`` in original pixels of a stored feature grid
+        ``(h0, w0)``: the camera's, else ``features.json``'s, else a grid spanning the image."""
+        h0, w0 = grid
+        H0, W0 = orig_size
+        g = self._feature_grids.get(f"{H0}x{W0}") or {}
+        if list(g.get("grid", ())) != [h0, w0]:
+            g = {}
+        stride = (_pair(cam, "feature_stride", self.index_dir, positive=True)
+                  or g.get("feature_stride"))
+        if stride is None:  # the grid spans the image: its cells must be (nearly) square
+            stride = (W0 / w0, H0 / h0)
+            if abs(stride[0] / stride[1] - 1) > 0.01 + 1 / h0 + 1 / w0:
+                raise GausstrError(
+                    f"feature map {fpath} is a {h0}x{w0} grid, which does not fit its image "
+                    f"{H0}x{W0} (cells of {stride[0]:.3g}x{stride[1]:.3g} px); write the "
+                    "features of this image, or give the camera feature_stride / "
+                    "feature_origin in the index")
+        origin = tuple(_pair(cam, "feature_origin", self.index_dir)
+                       or g.get("feature_origin") or (0.0, 0.0))
+        return tuple(stride), origin
+
+    def _seg(self, cam, A: np.ndarray, orig_size: tuple[int, int]) -> np.ndarray:
+        """The camera's segmentation (``data.seg_dir``, ``.png`` or ``.npy``), checked, int64
+        ``[H, W]`` resampled through ``A [4, 4]`` (``orig_size``: the image's ``(H0, W0)``)."""
+        from PIL import Image
+
+        d = self.cfg.data
+        stem = self._stem(cam)
+        cands = [Path(d.seg_dir) / f"{stem}.png", Path(d.seg_dir) / f"{stem}.npy"]
+        spath = next((p for p in cands if p.is_file()), None)
+        if spath is None:
+            raise _missing("segmentation", cands[0], "fix data.seg_dir or set it to ''")
+        hint = "write it again or fix data.seg_dir"
+        if spath.suffix == ".npy":
+            seg = _load_array(spath, "segmentation", hint)
+        else:
+            try:
+                seg = np.asarray(Image.open(spath))
+            except OSError as e:
+                raise GausstrError(f"segmentation file {spath} is not a readable image "
+                                   f"({e}); {hint}") from None
+        seg = _plane(seg, spath, "segmentation", "one integer label")
+        if not (np.issubdtype(seg.dtype, np.integer) or seg.dtype == np.bool_):
+            if not (np.isfinite(seg).all() and np.array_equal(seg, np.round(seg))):
+                raise GausstrError(f"segmentation map {spath} holds non-integer labels; "
+                                   f"{hint}")
+        seg = seg.astype(np.int64)
+        return _nearest(seg, A @ _map_scale(seg.shape, orig_size, spath, "segmentation"),
+                        self.out_size)
 
     def _adjacent(self, s, views) -> dict:
         """Neighbouring frames (``data.adjacent`` offsets, e.g. ``[-1, 1]``) of sample ``s``:

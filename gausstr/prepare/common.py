@@ -353,75 +353,105 @@ def run_images(items: Sequence[ImageItem], out_dir, ext: str,
                    file=sys.stderr, disable=None)
     t0 = time.perf_counter()
     pool = ThreadPoolExecutor(max_workers=max(1, workers))
-    pending_writes: deque = deque()
     try:
-        ahead = max(2 * batch_size, 4)
-        queue: deque = deque()
-        it_iter = iter(todo)
-
-        def refill():
-            while len(queue) < ahead:
-                nxt = next(it_iter, None)
-                if nxt is None:
-                    return
-                queue.append((nxt, pool.submit(_decode, nxt, transform)))
-
-        refill()
-        batch_items, batch_imgs = [], []
-
-        def flush():
-            if not batch_items:
-                return
-            try:
-                outs = process(list(batch_items), list(batch_imgs))
-            except Exception as e:  # noqa: BLE001 - re-raised unless out of memory
-                if _is_oom(e):
-                    smaller = max(1, batch_size // 2)
-                    tip = (f"try --batch-size {smaller}" if batch_size > 1 else
-                           "batch size is already 1: use a smaller model, --fp16, or a GPU "
-                           "with more memory")
-                    raise GausstrError(f"out of GPU memory at --batch-size {batch_size} "
-                                       f"({len(batch_items)} images of "
-                                       f"{batch_imgs[0].shape[1]}x{batch_imgs[0].shape[0]}); "
-                                       f"{tip}") from None
-                raise
-            for bi, arr in zip(batch_items, outs):
-                pending_writes.append(pool.submit(writer, out_dir / f"{bi.stem}{ext}", arr))
-            while len(pending_writes) > 2 * ahead:
-                pending_writes.popleft().result()
-            summary.written += len(batch_items)
-            if bar is not None:
-                bar.update(len(batch_items))
-                el = time.perf_counter() - t0
-                bar.set_postfix_str(f"{summary.written / max(el, 1e-9):.1f} images/s")
-            batch_items.clear()
-            batch_imgs.clear()
-
-        while queue:
-            item, fut = queue.popleft()
-            refill()
-            img, err = fut.result()
-            if img is None:
-                summary.failed.append((str(item.path), err))
-                if bar is not None:
-                    bar.write(f"cannot decode {item.path}: {err} (skipped)")
-                    bar.update(1)
-                continue
-            if same_size_batches and batch_imgs and batch_imgs[0].shape != img.shape:
-                flush()
-            batch_items.append(item)
-            batch_imgs.append(img)
-            if len(batch_items) >= batch_size:
-                flush()
-        flush()
-        while pending_writes:
-            pending_writes.popleft().result()
+        loop = _BatchLoop(pool, todo, process, batch_size, transform,
+                          lambda item: out_dir / f"{item.stem}{ext}", writer, summary, bar, t0)
+        loop.run(same_size_batches)
     finally:
         pool.shutdown(wait=True)
         if bar is not None:
             bar.close()
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+class _BatchLoop:
+    """The body of :func:`run_images`: decoding ahead in ``pool``, batching, writing behind."""
+
+    def __init__(self, pool: ThreadPoolExecutor, todo: list[ImageItem], process, batch_size: int,
+                 transform, out_path: Callable[[ImageItem], Path], writer, summary: RunSummary,
+                 bar, t0: float):
+        self.pool = pool
+        self.process = process  # (items, images) -> one array per item
+        self.batch_size = batch_size
+        self.transform = transform
+        self.out_path = out_path  # item -> its output file
+        self.writer = writer  # (path, array) -> None
+        self.summary = summary
+        self.bar = bar  # tqdm bar or None
+        self.t0 = t0  # perf_counter() at the start (s)
+        self.ahead = max(2 * batch_size, 4)  # images decoded ahead of the model
+        self.queue: deque = deque()  # (item, decode future), in order
+        self.todo = iter(todo)
+        self.pending_writes: deque = deque()
+        self.batch_items: list[ImageItem] = []
+        self.batch_imgs: list[np.ndarray] = []
+
+    def run(self, same_size_batches: bool) -> None:
+        """Decode, batch, process and write every item; wait for the last writes."""
+        self.refill()
+        while self.queue:
+            item, fut = self.queue.popleft()
+            self.refill()
+            img, err = fut.result()
+            if img is None:
+                self.summary.failed.append((str(item.path), err))
+                if self.bar is not None:
+                    self.bar.write(f"cannot decode {item.path}: {err} (skipped)")
+                    self.bar.update(1)
+                continue
+            if same_size_batches and self.batch_imgs and self.batch_imgs[0].shape != img.shape:
+                self.flush()
+            self.batch_items.append(item)
+            self.batch_imgs.append(img)
+            if len(self.batch_items) >= self.batch_size:
+                self.flush()
+        self.flush()
+        while self.pending_writes:
+            self.pending_writes.popleft().result()
+
+    def refill(self) -> None:
+        """Submit decodes until ``ahead`` items are queued (or none are left)."""
+        while len(self.queue) < self.ahead:
+            nxt = next(self.todo, None)
+            if nxt is None:
+                return
+            self.queue.append((nxt, self.pool.submit(_decode, nxt, self.transform)))
+
+    def flush(self) -> None:
+        """Process the pending batch, submit its writes (at most ``2 * ahead`` in flight) and
+        count it."""
+        batch_items, batch_imgs = self.batch_items, self.batch_imgs
+        if not batch_items:
+            return
+        try:
+            outs = self.process(list(batch_items), list(batch_imgs))
+        except Exception as e:  # noqa: BLE001 - re-raised unless out of memory
+            if _is_oom(e):
+                raise self._oom_error() from None
+            raise
+        for bi, arr in zip(batch_items, outs):
+            self.pending_writes.append(self.pool.submit(self.writer, self.out_path(bi), arr))
+        while len(self.pending_writes) > 2 * self.ahead:
+            self.pending_writes.popleft().result()
+        self.summary.written += len(batch_items)
+        if self.bar is not None:
+            self.bar.update(len(batch_items))
+            el = time.perf_counter() - self.t0
+            self.bar.set_postfix_str(f"{self.summary.written / max(el, 1e-9):.1f} images/s")
+        batch_items.clear()
+        batch_imgs.clear()
+
+    def _oom_error(self) -> GausstrError:
+        """The out-of-memory message for the pending batch, naming a smaller batch size."""
+        batch_size, img = self.batch_size, self.batch_imgs[0]
+        smaller = max(1, batch_size // 2)
+        tip = (f"try --batch-size {smaller}" if batch_size > 1 else
+               "batch size is already 1: use a smaller model, --fp16, or a GPU "
+               "with more memory")
+        return GausstrError(f"out of GPU memory at --batch-size {batch_size} "
+                            f"({len(self.batch_items)} images of "
+                            f"{img.shape[1]}x{img.shape[0]}); {tip}")
 
 
 def report(summary: RunSummary, what: str, out_dir, shard: tuple[int, int]) -> int:

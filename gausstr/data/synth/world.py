@@ -461,6 +461,14 @@ def _place_along(b: _Builder, piece, s, offset, fn, *args, yaw_extra=0.0, **kw) 
     return fn(b, *args, float(xy[0]), float(xy[1]), float(h) + yaw_extra, **kw)
 
 
+_LAYOUTS = ("straight", "bend", "intersection", "junction")
+_ROAD_VEHICLES = (CAR, TRUCK, BUS, TRAILER, CONSTRUCTION)
+# guaranteed near the start of the ego path, in this order (the RNG draws follow it)
+_REQUIRED_CLASSES = (CAR, CAR, TRUCK, BUS, TRAILER, CONSTRUCTION, PEDESTRIAN, PEDESTRIAN,
+                     BICYCLE, MOTORCYCLE, BARRIER, BARRIER, CONE, CONE)
+_REQUIRED_STATICS = ("traffic light", "street sign", "fire hydrant", "pole", "tree")
+
+
 def generate_scene(seed: int, index: int, frames: int) -> Scene:
     """Build scene ``index`` of a dataset seeded by ``seed`` (deterministic).
 
@@ -468,164 +476,227 @@ def generate_scene(seed: int, index: int, frames: int) -> Scene:
     from its ends; objects are placed along all roads within ~70 m of the ego's path.
     """
     rng = np.random.default_rng([int(seed), int(index), 0x5EED])
-    hw = float(rng.choice([6.5, 7.0, 8.0]))
-    sw = float(rng.uniform(2.5, 4.0))
-    kind = ["straight", "bend", "intersection", "junction"][(index + int(rng.integers(4))) % 4]
+    half_width = float(rng.choice([6.5, 7.0, 8.0]))
+    sidewalk = float(rng.uniform(2.5, 4.0))
+    layout = _LAYOUTS[(index + int(rng.integers(4))) % 4]
+    main, side_roads = _road_network(rng, layout, half_width, sidewalk)
+    scene = _new_scene(rng, f"scene-{seed:03d}-{index:04d}", layout, main, side_roads,
+                       half_width)
+    ego_xy = np.array([scene.ego_pose(f)[:2, 3] for f in range(frames)])
+    builder = _Builder(scene, rng, _ego_lane_path(scene, main, frames))
+    # 1. guaranteed objects of every class near the start of the ego path
+    _place_required(builder, main, scene.ego_s0, half_width, sidewalk)
+    # 2. roadside: buildings / walls / hedges / parks, both sides of every piece
+    _place_roadside(builder, ego_xy)
+    # 3. street furniture and trees on the sidewalks, traffic lights at junction corners
+    _place_street_furniture(builder, ego_xy)
+    _place_junction_lights(builder, main)
+    # 4. more traffic and people
+    for piece, s in _piece_samples(builder, ego_xy, 5.0, 14.0):
+        _place_traffic(builder, piece, s)
+    builder.finish()
+    return scene
+
+
+def _road_network(rng: np.random.Generator, layout: str, half_width: float,
+                  sidewalk: float) -> tuple[list, list]:
+    """``(main road pieces, side roads as single Segs)`` of a layout (half width, sidewalk in m)."""
     main: list = []
-    extra: list = []
-    if kind == "bend":
-        L1 = float(rng.uniform(80, 100))
-        R = float(rng.uniform(30, 55))
+    side_roads: list = []
+    if layout == "bend":
+        lead_in = float(rng.uniform(80, 100))  # length of the straight before the bend (m)
+        radius = float(rng.uniform(30, 55))
         sweep = float(rng.choice([-1, 1]) * rng.uniform(math.radians(40), math.radians(90)))
-        main.append(Seg((-L1, 0.0), (rng.uniform(0, 10), 0.0), hw, sw))
+        main.append(Seg((-lead_in, 0.0), (rng.uniform(0, 10), 0.0), half_width, sidewalk))
         end = main[0].p1
         sgn = 1.0 if sweep > 0 else -1.0
-        centre = (end[0], end[1] + sgn * R)
-        arc = Arc(centre, R, -sgn * math.pi / 2, sweep, hw, sw)
+        centre = (end[0], end[1] + sgn * radius)
+        arc = Arc(centre, radius, -sgn * math.pi / 2, sweep, half_width, sidewalk)
         main.append(arc)
         p, h = arc.frame(arc.length)
-        main.append(Seg(tuple(p), tuple(p + 100 * np.array([math.cos(h), math.sin(h)])), hw, sw))
-    else:
-        main.append(Seg((-100.0, 0.0), (140.0, 0.0), hw, sw))
-        if kind in ("intersection", "junction"):
-            x0 = float(rng.uniform(18, 40))
-            hw2 = float(rng.choice([5.0, 6.0, 7.0]))
-            y1 = -90.0 if kind == "intersection" else 0.0
-            if kind == "junction" and rng.random() < 0.5:
-                extra.append(Seg((x0, 0.0), (x0, -90.0), hw2, sw))
-            else:
-                extra.append(Seg((x0, y1), (x0, 90.0), hw2, sw))
-    ph = tuple(float(v) for v in rng.uniform(0, 2 * math.pi, 4))
-    scene = Scene(name=f"scene-{seed:03d}-{index:04d}", roads=[main] + [[e] for e in extra],
-                  ego_s0=100.0 if kind != "bend" else float(main[0].length - rng.uniform(15, 40)),
-                  speed=float(rng.uniform(3.5, 6.0)), lane_offset=-hw / 2, grass_phase=ph)
-    if kind == "bend":
+        main.append(Seg(tuple(p), tuple(p + 100 * np.array([math.cos(h), math.sin(h)])),
+                        half_width, sidewalk))
+        return main, side_roads
+    main.append(Seg((-100.0, 0.0), (140.0, 0.0), half_width, sidewalk))
+    if layout in ("intersection", "junction"):
+        x0 = float(rng.uniform(18, 40))
+        side_half_width = float(rng.choice([5.0, 6.0, 7.0]))
+        y1 = -90.0 if layout == "intersection" else 0.0
+        if layout == "junction" and rng.random() < 0.5:
+            side_roads.append(Seg((x0, 0.0), (x0, -90.0), side_half_width, sidewalk))
+        else:
+            side_roads.append(Seg((x0, y1), (x0, 90.0), side_half_width, sidewalk))
+    return main, side_roads
+
+
+def _new_scene(rng: np.random.Generator, name: str, layout: str, main: list, side_roads: list,
+               half_width: float) -> Scene:
+    """The box-less :class:`Scene`: grass phase (rad), ego start (m along ``main``), speed (m)."""
+    grass_phase = tuple(float(v) for v in rng.uniform(0, 2 * math.pi, 4))
+    bend = layout == "bend"
+    ego_s0 = float(main[0].length - rng.uniform(15, 40)) if bend else 100.0
+    scene = Scene(name=name, roads=[main] + [[road] for road in side_roads], ego_s0=ego_s0,
+                  speed=float(rng.uniform(3.5, 6.0)), lane_offset=-half_width / 2,
+                  grass_phase=grass_phase)
+    if bend:
         scene.ego_s0 = max(scene.ego_s0, 60.0)
     else:
         scene.ego_s0 = 100.0 - float(rng.uniform(0, 10))
-    poses = [scene.ego_pose(f) for f in range(frames)]
+    return scene
+
+
+def _ego_lane_path(scene: Scene, main: list, frames: int) -> np.ndarray:
+    """``[P, 2]`` global xy (m) of the ego lane every 0.75 m, 10 m beyond both end frames."""
     s_lo = scene.ego_s0 - 10
     s_hi = scene.ego_s0 + (frames - 1) * scene.speed + 10
-    path = np.array([_pieces_frame(main, s)[0] + scene.lane_offset * np.array(
-        [-math.sin(_pieces_frame(main, s)[1]), math.cos(_pieces_frame(main, s)[1])])
-        for s in np.arange(s_lo, s_hi + 0.5, 0.75)])
-    b = _Builder(scene, rng, path)
-    ego_xy = np.array([T[:2, 3] for T in poses])
+    points = []
+    for s in np.arange(s_lo, s_hi + 0.5, 0.75):
+        p, h = _pieces_frame(main, s)
+        points.append(p + scene.lane_offset * np.array([-math.sin(h), math.cos(h)]))
+    return np.array(points)
 
-    def near_ego(piece, s, reach=75.0):
-        p, _ = piece.frame(s)
-        return float(np.min(np.linalg.norm(ego_xy - p, axis=1))) < reach
 
-    def piece_samples(step_lo, step_hi):
-        """(piece, s) pairs along all pieces within reach of the ego, random spacing."""
-        for pc in scene.pieces:
-            s = float(rng.uniform(0, step_hi))
-            while s < pc.length:
-                if near_ego(pc, s):
-                    yield pc, s
-                s += float(rng.uniform(step_lo, step_hi))
+def _near_ego(ego_xy: np.ndarray, piece, s, reach: float = 75.0) -> bool:
+    """True when ``piece``'s centre at ``s`` (m) is within ``reach`` (m) of ``ego_xy [F, 2]``."""
+    p, _ = piece.frame(s)
+    return float(np.min(np.linalg.norm(ego_xy - p, axis=1))) < reach
 
-    # 1. guaranteed objects of every class near the start of the ego path
-    start_piece_s = scene.ego_s0
-    road0 = main
-    req = [CAR, CAR, TRUCK, BUS, TRAILER, CONSTRUCTION, PEDESTRIAN, PEDESTRIAN, BICYCLE,
-           MOTORCYCLE, BARRIER, BARRIER, CONE, CONE]
-    for kind_ in req:
+
+def _piece_samples(builder: _Builder, ego_xy: np.ndarray, step_lo: float, step_hi: float):
+    """Lazy (piece, s) pairs near ``ego_xy [F, 2]``, random ``step_lo..step_hi`` m apart."""
+    rng = builder.rng
+    for piece in builder.sc.pieces:
+        s = float(rng.uniform(0, step_hi))
+        while s < piece.length:
+            if _near_ego(ego_xy, piece, s):
+                yield piece, s
+            s += float(rng.uniform(step_lo, step_hi))
+
+
+def _place_required(builder: _Builder, main: list, s0: float, half_width: float,
+                    sidewalk: float) -> None:
+    """Every class within -15..35 m of arc length ``s0`` (m) on ``main``, 60 tries each."""
+    rng = builder.rng
+    for obj_class in _REQUIRED_CLASSES:
         for _ in range(60):
-            s = start_piece_s + float(rng.uniform(-15, 35))
-            pc, s_loc = _locate(road0, s)
-            if kind_ in (CAR, TRUCK, BUS, TRAILER, CONSTRUCTION):
-                off = float(rng.choice([hw / 2, -(hw - 1.4), hw - 1.4]))
-                flip = math.pi if off > 0 and rng.random() < 0.8 else 0.0
-                if _place_along(b, pc, s_loc, off, _vehicle, kind_, yaw_extra=flip):
-                    break
-            elif kind_ in (BARRIER, CONE):
-                off = float(rng.choice([-1, 1])) * (hw - float(rng.uniform(0.3, 1.0)))
-                if _place_along(b, pc, s_loc, off, _small, kind_,
-                                yaw_extra=float(rng.normal(0, 0.1))):
-                    break
-            else:
-                off = float(rng.choice([-1, 1])) * (hw + float(rng.uniform(0.4, sw - 0.3)))
-                y_ex = float(rng.uniform(-math.pi, math.pi)) if kind_ == PEDESTRIAN else 0.0
-                if _place_along(b, pc, s_loc, off, _small, kind_, yaw_extra=y_ex,
-                                need_sidewalk=True):
-                    break
-    for what in ("traffic light", "street sign", "fire hydrant", "pole", "tree"):
+            piece, s_local = _locate(main, s0 + float(rng.uniform(-15, 35)))
+            if _try_required_object(builder, piece, s_local, obj_class, half_width, sidewalk):
+                break
+    for what in _REQUIRED_STATICS:
         for _ in range(60):
-            pc, s_loc = _locate(road0, start_piece_s + float(rng.uniform(-15, 35)))
+            piece, s_local = _locate(main, s0 + float(rng.uniform(-15, 35)))
             side = float(rng.choice([-1.0, 1.0]))
-            off = side * (hw + (float(rng.uniform(0.3, 0.7)) if what != "tree" else sw))
-            if _place_along(b, pc, s_loc, off, _static, what,
+            offset = side * (half_width + (float(rng.uniform(0.3, 0.7)) if what != "tree"
+                                           else sidewalk))
+            if _place_along(builder, piece, s_local, offset, _static, what,
                             yaw_extra=0.0 if side > 0 else math.pi):
                 break
-    # 2. roadside: buildings / walls / hedges / parks, both sides of every piece
-    for pc in scene.pieces:
+
+
+def _try_required_object(builder: _Builder, piece, s: float, obj_class: int, half_width: float,
+                         sidewalk: float) -> bool:
+    """One try at class ``obj_class`` at ``s`` (m) of ``piece``: lane, kerb or sidewalk."""
+    rng = builder.rng
+    if obj_class in _ROAD_VEHICLES:
+        offset = float(rng.choice([half_width / 2, -(half_width - 1.4), half_width - 1.4]))
+        flip = math.pi if offset > 0 and rng.random() < 0.8 else 0.0
+        return _place_along(builder, piece, s, offset, _vehicle, obj_class, yaw_extra=flip)
+    if obj_class in (BARRIER, CONE):
+        offset = float(rng.choice([-1, 1])) * (half_width - float(rng.uniform(0.3, 1.0)))
+        return _place_along(builder, piece, s, offset, _small, obj_class,
+                            yaw_extra=float(rng.normal(0, 0.1)))
+    offset = float(rng.choice([-1, 1])) * (half_width + float(rng.uniform(0.4, sidewalk - 0.3)))
+    yaw_extra = float(rng.uniform(-math.pi, math.pi)) if obj_class == PEDESTRIAN else 0.0
+    return _place_along(builder, piece, s, offset, _small, obj_class, yaw_extra=yaw_extra,
+                        need_sidewalk=True)
+
+
+def _place_roadside(builder: _Builder, ego_xy: np.ndarray) -> None:
+    """Roadside blocks on both sides of every piece within 90 m of ``ego_xy [F, 2]``."""
+    rng = builder.rng
+    for piece in builder.sc.pieces:
         for side in (-1.0, 1.0):
             s = float(rng.uniform(0, 10))
-            while s < pc.length:
-                if not near_ego(pc, s, 90.0):
+            while s < piece.length:
+                if not _near_ego(ego_xy, piece, s, 90.0):
                     s += 10.0
                     continue
-                style = rng.choice(["building", "building", "building", "wall", "hedge",
-                                    "fence", "park"])
-                L = float(rng.uniform(8, 26)) if style == "building" else float(
-                    rng.uniform(5, 15))
-                verge = float(rng.uniform(0.5, 5.0))
-                if style == "building":
-                    W = float(rng.uniform(8, 16))
-                    H = float(rng.uniform(5, 22))
-                    off = side * (pc.hw + pc.sw + verge + W / 2)
-                    _place_along(b, pc, s + L / 2, off, _static, "building", size=(L, W, H))
-                elif style == "park":
-                    for _ in range(int(rng.integers(2, 6))):
-                        off = side * (pc.hw + pc.sw + float(rng.uniform(2.5, 12)))
-                        _place_along(b, pc, s + float(rng.uniform(0, L)), off, _static, "tree")
-                else:
-                    off = side * (pc.hw + pc.sw + verge)
-                    _place_along(b, pc, s + L / 2, off, _static, style, size=(L,))
-                s += L + float(rng.uniform(0.5, 6.0))
-    # 3. street furniture and trees on the sidewalks
-    for pc, s in piece_samples(6.0, 16.0):
+                s += _place_roadside_block(builder, piece, s, side) + float(rng.uniform(0.5, 6.0))
+
+
+def _place_roadside_block(builder: _Builder, piece, s: float, side: float) -> float:
+    """One block at ``s`` (m) on ``side`` (+1 left) of ``piece``; returns its length (m)."""
+    rng = builder.rng
+    style = rng.choice(["building", "building", "building", "wall", "hedge", "fence", "park"])
+    length = float(rng.uniform(8, 26)) if style == "building" else float(rng.uniform(5, 15))
+    verge = float(rng.uniform(0.5, 5.0))
+    if style == "building":
+        width = float(rng.uniform(8, 16))
+        height = float(rng.uniform(5, 22))
+        offset = side * (piece.hw + piece.sw + verge + width / 2)
+        _place_along(builder, piece, s + length / 2, offset, _static, "building",
+                     size=(length, width, height))
+    elif style == "park":
+        for _ in range(int(rng.integers(2, 6))):
+            offset = side * (piece.hw + piece.sw + float(rng.uniform(2.5, 12)))
+            _place_along(builder, piece, s + float(rng.uniform(0, length)), offset, _static,
+                         "tree")
+    else:
+        offset = side * (piece.hw + piece.sw + verge)
+        _place_along(builder, piece, s + length / 2, offset, _static, style, size=(length,))
+    return length
+
+
+def _place_street_furniture(builder: _Builder, ego_xy: np.ndarray) -> None:
+    """Trees, poles, signs, hydrants, lights on sidewalks near ``ego_xy [F, 2]``."""
+    rng = builder.rng
+    for piece, s in _piece_samples(builder, ego_xy, 6.0, 16.0):
         side = float(rng.choice([-1.0, 1.0]))
         what = rng.choice(["tree", "tree", "pole", "street sign", "fire hydrant",
                            "traffic light"], p=[0.3, 0.2, 0.2, 0.12, 0.1, 0.08])
         if what == "tree":
-            off = side * (pc.hw + pc.sw - 0.2 + float(rng.uniform(0.0, 3.0)))
+            offset = side * (piece.hw + piece.sw - 0.2 + float(rng.uniform(0.0, 3.0)))
         else:
-            off = side * (pc.hw + float(rng.uniform(0.3, 0.7)))
-        yaw_ex = 0.0 if side > 0 else math.pi
-        _place_along(b, pc, s, off, _static, str(what), yaw_extra=yaw_ex)
-    # traffic lights at the corners of junctions
-    for road in scene.roads[1:]:
-        pc = road[0]
-        for s in (pc.hw + main[0].hw + 1.0, pc.length - pc.hw - main[0].hw - 1.0):
+            offset = side * (piece.hw + float(rng.uniform(0.3, 0.7)))
+        yaw_extra = 0.0 if side > 0 else math.pi
+        _place_along(builder, piece, s, offset, _static, str(what), yaw_extra=yaw_extra)
+
+
+def _place_junction_lights(builder: _Builder, main: list) -> None:
+    """Traffic lights at both corners of both ends of every side road (0.5 m off its edge)."""
+    for road in builder.sc.roads[1:]:
+        piece = road[0]
+        for s in (piece.hw + main[0].hw + 1.0, piece.length - piece.hw - main[0].hw - 1.0):
             for side in (-1.0, 1.0):
-                _place_along(b, pc, min(max(s, 0.5), pc.length - 0.5),
-                             side * (pc.hw + 0.5), _static, "traffic light")
-    # 4. more traffic and people
-    for pc, s in piece_samples(5.0, 14.0):
-        r = rng.random()
-        if r < 0.55:
-            kind_ = int(rng.choice([CAR, CAR, CAR, CAR, TRUCK, BUS, TRAILER, CONSTRUCTION]))
-            off = float(rng.choice([pc.hw / 2, -pc.hw / 2, pc.hw - 1.4, -(pc.hw - 1.4)]))
-            flip = math.pi if off > 0 else 0.0
-            _place_along(b, pc, s, off, _vehicle, kind_,
-                         yaw_extra=flip + float(rng.normal(0, 0.03)))
-        elif r < 0.85:
-            kind_ = int(rng.choice([PEDESTRIAN, PEDESTRIAN, PEDESTRIAN, BICYCLE, MOTORCYCLE]))
-            side = float(rng.choice([-1.0, 1.0]))
-            off = side * (pc.hw + float(rng.uniform(0.4, pc.sw - 0.3)))
-            y_ex = float(rng.uniform(-math.pi, math.pi)) if kind_ == PEDESTRIAN else 0.0
-            _place_along(b, pc, s, off, _small, kind_, yaw_extra=y_ex, need_sidewalk=True)
-        else:
-            side = float(rng.choice([-1.0, 1.0]))
-            kind_ = int(rng.choice([BARRIER, CONE]))
-            for k in range(int(rng.integers(2, 5))):
-                off = side * (pc.hw - 0.6)
-                _place_along(b, pc, s + k * (2.6 if kind_ == BARRIER else 1.5), off, _small,
-                             kind_)
-    b.finish()
-    return scene
+                _place_along(builder, piece, min(max(s, 0.5), piece.length - 0.5),
+                             side * (piece.hw + 0.5), _static, "traffic light")
+
+
+def _place_traffic(builder: _Builder, piece, s: float) -> None:
+    """Vehicle (55 %), sidewalk person / two-wheeler (30 %) or barrier / cone row at ``s`` (m)."""
+    rng = builder.rng
+    r = rng.random()
+    if r < 0.55:
+        obj_class = int(rng.choice([CAR, CAR, CAR, CAR, TRUCK, BUS, TRAILER, CONSTRUCTION]))
+        offset = float(rng.choice([piece.hw / 2, -piece.hw / 2, piece.hw - 1.4,
+                                   -(piece.hw - 1.4)]))
+        flip = math.pi if offset > 0 else 0.0
+        _place_along(builder, piece, s, offset, _vehicle, obj_class,
+                     yaw_extra=flip + float(rng.normal(0, 0.03)))
+    elif r < 0.85:
+        obj_class = int(rng.choice([PEDESTRIAN, PEDESTRIAN, PEDESTRIAN, BICYCLE, MOTORCYCLE]))
+        side = float(rng.choice([-1.0, 1.0]))
+        offset = side * (piece.hw + float(rng.uniform(0.4, piece.sw - 0.3)))
+        yaw_extra = float(rng.uniform(-math.pi, math.pi)) if obj_class == PEDESTRIAN else 0.0
+        _place_along(builder, piece, s, offset, _small, obj_class, yaw_extra=yaw_extra,
+                     need_sidewalk=True)
+    else:
+        side = float(rng.choice([-1.0, 1.0]))
+        obj_class = int(rng.choice([BARRIER, CONE]))
+        for k in range(int(rng.integers(2, 5))):
+            offset = side * (piece.hw - 0.6)
+            _place_along(builder, piece, s + k * (2.6 if obj_class == BARRIER else 1.5), offset,
+                         _small, obj_class)
 
 
 def _locate(pieces, s):

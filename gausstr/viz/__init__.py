@@ -1,6 +1,8 @@
 """Pictures of what GaussTR sees and predicts (matplotlib, PNG, no display needed).
 
-* :mod:`gausstr.viz.draw`: drawing functions on plain arrays / tensors, one PNG each;
+* :mod:`gausstr.viz.draw`: drawing functions on plain arrays / tensors, one PNG each (camera
+  pictures in :mod:`~gausstr.viz.camera_views`, ego-frame scene pictures in
+  :mod:`~gausstr.viz.scene_views`, re-exported by ``draw``);
 * :mod:`gausstr.viz.pictures`: one sample's pictures and open-vocabulary queries, from files
   (:func:`draw_sample`, :func:`query`) or from a model and a batch in memory
   (:func:`draw_batch`, :func:`query_batch`);

@@ -6,18 +6,18 @@ With GNU OpenMP's default wait policy a thread that reaches the end of a region 
 while before it sleeps, and the region itself ends only when its slowest thread arrives. When
 another process holds one of the cores, the thread that shares a core with it runs only every
 other scheduler time slice, so every parallel op waits for it while the others spin and take
-the CPU the competitor and our own late thread need. A training step is thousands of such ops:
-on the project's 2-core machine the demo's step went from ~1 s idle to ~3 s beside one busy
-process and ~10 s beside another PyTorch job. With ``OMP_WAIT_POLICY=PASSIVE`` waiting threads
-sleep at once and the step degrades like a fair share of the cores (``gausstr bench model
---compete 1`` measures it).
+the CPU the competitor and our own late thread need. A training step is thousands of such ops,
+so beside a busy process, and worse beside another PyTorch job, a step takes several times as
+long as on an idle machine. With ``OMP_WAIT_POLICY=PASSIVE`` waiting threads sleep at once and
+the step degrades like a fair share of the cores (``gausstr bench model --compete 1`` measures
+it; docs/performance.md has the figures).
 
 The variables that matter (OpenMP reads them once, when torch loads its runtime, so they must be
 in the environment before ``import torch``; :func:`apply_env_defaults` does that when called
 first thing, and child processes inherit them):
 
 * ``OMP_WAIT_POLICY`` -- ``PASSIVE`` (the default set here): idle threads sleep instead of
-  spinning; ``ACTIVE`` spins (a few per cent faster on an idle machine, much slower on a shared
+  spinning; ``ACTIVE`` spins (slightly faster on an idle machine, much slower on a shared
   one).
 * ``GOMP_SPINCOUNT`` -- GNU OpenMP's spin iterations before sleeping (``PASSIVE`` means 0); a
   middle ground such as 10000 if passive costs too much on a dedicated machine.
@@ -30,10 +30,10 @@ first thing, and child processes inherit them):
 * ``THP_MEM_ALLOC_ENABLE=1`` (set here) -- torch asks for transparent huge pages for its CPU
   allocations over 2 MiB (when the kernel's ``transparent_hugepage`` mode is ``madvise`` or
   ``always``). Large tensors are fresh memory every time (glibc hands blocks over 32 MiB back to
-  the kernel on free), and touching fresh memory a 4 KiB page at a time is what made every
-  large element-wise op slow: a LayerNorm over a 127 MB map took 123 ms instead of 32 ms, a
-  copy 114 ms instead of 24 ms (1 thread), FeatUp's predict ~20 % longer. Read when torch
-  first allocates, so it too must be set before ``import torch``.
+  the kernel on free), and touching fresh memory a 4 KiB page at a time (a page fault for each)
+  is what made every large element-wise op, such as a LayerNorm or a copy of a whole map,
+  several times slower than on memory already mapped, and FeatUp's predict noticeably longer.
+  Read when torch first allocates, so it too must be set before ``import torch``.
 
 This module does not import torch.
 """

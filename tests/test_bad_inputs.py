@@ -1,6 +1,6 @@
-"""Bad inputs end in one clear message (issue 17, entries 8 and 9): config values out of range,
-malformed sample indexes, corrupt / truncated / pickled / misshapen data files, NaN features,
-an existing file as ``predict --out``, unreadable ``prepare depth --weights``.
+"""Bad inputs end in one clear message (a ``GausstrError``, not a traceback): config values
+out of range, malformed sample indexes, corrupt / truncated / pickled / misshapen data files,
+NaN features, an existing file as ``predict --out``, unreadable ``prepare depth --weights``.
 
 Table-driven per entry point: the config (:func:`gausstr.config.load_config`), the index
 (:func:`gausstr.data.load_index`), the dataset item (``OccDataset[i]``) and a few whole commands

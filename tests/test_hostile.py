@@ -1,4 +1,5 @@
-"""Hostile and malformed files end in one clear error (issue 17, entries 2, 12, 13).
+"""Hostile and malformed files end in one clear error, and nothing in them gets to
+run or alter code:
 
 * crafted official checkpoints: the restricted unpickler refuses pickle BUILD / SETITEM /
   APPEND on anything but the file's own containers and placeholders, so an allowed global (a

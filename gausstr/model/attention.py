@@ -85,7 +85,7 @@ def msda_channel_first(value: Tensor | Sequence[Tensor],
         sampled = F.grid_sample(value[lvl].unflatten(2, (h, w)), grids[lvl], mode="bilinear",
                                 padding_mode="zeros", align_corners=False)  # [B*H, D, Q, P]
         # the weighted sum over the P points as P - 1 adds of [B*H, D, Q] slices: a reduction
-        # over a last dimension of 4 runs ~6x slower than the adds (34 vs 5.6 ms per layer)
+        # over a last dimension this short is much slower than the adds
         weighted = sampled * weights[lvl]
         for p in range(P):
             term = weighted[..., p]
@@ -107,8 +107,9 @@ def msda_gather(value: Tensor | Sequence[Tensor], spatial_shapes: Sequence[tuple
     four bilinear corners of every point become rows of a weighted gather-sum
     (``F.embedding_bag`` with per-sample weights = bilinear weight x attention weight; corners
     outside the map get weight 0, the zero padding): no projected copy of the whole value and
-    no per-channel gather. On a CPU that is ~4x faster than projecting first for GaussTR's
-    sizes (FeatUp: 27.6k cells per view against 300 queries x 8 heads x 16 points).
+    no per-channel gather. On a CPU that is much faster than projecting first for GaussTR's
+    sizes, where the maps have far more cells than the queries have sampled corners (FeatUp:
+    27.6k cells per view against 300 queries x 8 heads x 16 points).
 
     Args:
         value: one ``[B, h_l * w_l, C]`` per level (row-major cells; e.g. the NHWC view of a
@@ -331,8 +332,8 @@ class MSDeformAttn(nn.Module):
         return identity + self.dropout(self.output_proj(out))
 
     # "auto": sample first (msda_gather) on a CPU when the gathered rows cost less than the
-    # projection of every cell (a gathered multiply-add counted as ~7 matmul multiply-adds,
-    # the ratio measured on the 2-core CPU); "gather" / "project": always that path
+    # projection of every cell (a gathered multiply-add counted as 7 matmul multiply-adds, the
+    # cost ratio of the two as measured on a CPU); "gather" / "project": always that path
     sampling = "auto"
 
     def _sample_first(self, value, spatial_shapes, Q: int) -> bool:

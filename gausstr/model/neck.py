@@ -16,12 +16,11 @@ __all__ = ["LayerNorm2d", "ConvNorm", "SimpleFPN", "channel_norm", "deconv2x2", 
 # The neck runs channels-last: every map is an NCHW tensor with NHWC memory, so the channel
 # LayerNorm is ``F.layer_norm`` on the (contiguous) NHWC view, and every convolution, 1 x 1,
 # 3 x 3 and the 2 x 2 / stride-2 transposed ones, runs through oneDNN in channels-last (cuDNN on
-# a GPU). Measured on the 2-core CPU (FeatUp, 6 views, 2 threads): the hand-written
-# channel-first LayerNorm2d took 1.25 s on the largest map where F.layer_norm on the NHWC view
-# takes ~0.03-0.08 s; in channels-last oneDNN beats the same products as matmuls on the NHWC view
-# (1 x 1 at 108 x 192: 145 vs 178 ms; transposed 256 -> 256 at 54 x 96: 125-145 vs 190-210 ms
-# with the pixel shuffle), while on channel-first maps the 1 x 1 and transposed convolutions ran
-# at ~40 % of the matmul rate.
+# a GPU). Why: on the largest map a hand-written channel-first LayerNorm2d was many times slower
+# than ``F.layer_norm`` on the NHWC view (which normalises contiguous rows); and oneDNN runs the
+# 1 x 1 and transposed convolutions faster than the same products as matmuls on the NHWC view
+# (with a pixel shuffle) only in channels-last -- on channel-first maps it is slower than those
+# matmuls. The measurements are in docs/performance.md.
 
 
 def channel_norm(x: Tensor, weight: Tensor | None, bias: Tensor | None, eps: float) -> Tensor:
@@ -121,11 +120,9 @@ class SimpleFPN(nn.Module):
 
     # without autograd the maps go through in groups of this many images (views), the groups'
     # levels concatenated: every image is computed on its own anyway (no op mixes images), so
-    # the maps are bit-identical, and the smaller intermediates lower the peak memory. Measured
-    # on the 2-core CPU (FeatUp predict, 6 views, 108 x 192 for the 4x level, 2 threads, fresh
-    # processes, 4 interleaved pairs): peak RSS 992-1047 -> 902-990 MB, time within noise
-    # (1.86-2.23 -> 1.82-2.27 s); groups of 1 and 3 were no faster. Training keeps one pass
-    # (the backward holds every intermediate either way).
+    # the maps are bit-identical, and the smaller intermediates lower the peak memory without
+    # costing time (groups of 1 or 3 were no faster; docs/performance.md has the A/B). Training
+    # keeps one pass (the backward holds every intermediate either way).
     inference_group = 2
 
     def forward(self, x: Tensor) -> list[Tensor]:

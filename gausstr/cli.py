@@ -97,13 +97,18 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     subs = {name: sub.add_parser(name, help=help_, description=help_)
             for name, (_, help_) in COMMANDS.items()}
+    for name, p in subs.items():
+        _ARGUMENTS[name](p)
+    return parser
 
-    p = subs["demo"]
+
+def _demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="gausstr_demo", help="output directory (default: gausstr_demo)")
     p.add_argument("--quick", action="store_true", help="tiny end-to-end run (under a minute)")
     _add_config(p, default="demo")
 
-    p = subs["synth"]
+
+def _synth_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="dataset directory to write")
     p.add_argument("--scenes", type=int, default=8, help="number of scenes (default 8)")
     p.add_argument("--frames", type=int, default=5, help="frames per scene (default 5)")
@@ -114,7 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-scenes", type=int, default=None,
                    help="scenes held out as 'val' (default: a quarter of them, at least 1)")
 
-    p = subs["train"]
+
+def _train_arguments(p: argparse.ArgumentParser) -> None:
     _add_config(p, required=True)
     p.add_argument("--out", default=None, help="run directory (default: runs/<config name>)")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
@@ -124,7 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "*.unreadable)")
     p.add_argument("--device", default=None, help=_DEVICE_HELP)
 
-    p = subs["eval"]
+
+def _eval_arguments(p: argparse.ArgumentParser) -> None:
     _add_config(p, checkpoint="optional")
     p.add_argument("--checkpoint", "-k", default=None, help="gausstr checkpoint to evaluate")
     p.add_argument("--baseline", choices=["free", "unproject"], default=None,
@@ -145,7 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "lidar poses)")
     p.add_argument("--device", default=None, help=_DEVICE_HELP)
 
-    p = subs["predict"]
+
+def _predict_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", "-k", required=True, help="gausstr checkpoint to run")
     p.add_argument("--index", required=True, help="sample index directory")
     p.add_argument("--split", default="val", help="split of the index (default val)")
@@ -153,7 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None, help=_DEVICE_HELP)
     _add_config(p, checkpoint="required")
 
-    p = subs["query"]
+
+def _query_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", "-k", required=True, help="gausstr checkpoint to run")
     p.add_argument("--sample", required=True, help=_SAMPLE_HELP)
     p.add_argument("--prompt", action="append", required=True, help="a text prompt (repeatable)")
@@ -167,7 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="softmax temperature on cosine similarities (default 50)")
     _add_config(p, checkpoint="required")
 
-    p = subs["viz"]
+
+def _viz_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", "-k", default=None,
                    help="gausstr checkpoint (without: only the inputs and the ground truth)")
     p.add_argument("--sample", default="0", help=_SAMPLE_HELP + "; default 0")
@@ -177,7 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None, help=_DEVICE_HELP)
     _add_config(p, checkpoint="optional")
 
-    p = subs["prepare"]
+
+def _prepare_arguments(p: argparse.ArgumentParser) -> None:
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.epilog = ("steps:\n" + _prepare_listing()
                 + "\n\nRun 'gausstr prepare STEP --help' for a step's options.")
@@ -186,14 +197,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("rest", nargs=argparse.REMAINDER, metavar="...",
                    help="the step's own options")
 
-    p = subs["bench"]
+
+def _bench_arguments(p: argparse.ArgumentParser) -> None:
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.epilog = "benchmarks:\n" + _bench_listing()
     from .bench import add_arguments as bench_arguments  # (no torch import)
 
     bench_arguments(p)
 
-    p = subs["convert"]
+
+def _convert_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--official", metavar="CKPT", default=None,
                    help="an official (mmengine) checkpoint to convert to gausstr")
@@ -212,7 +225,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refuse (instead of ignoring) any non-tensor class in the file")
     p.add_argument("--no-backbone", action="store_true",
                    help="with --to-official: leave the DINOv2 weights out")
-    return parser
+
+
+# subcommand -> the function that adds its arguments to its parser (the keys of COMMANDS)
+_ARGUMENTS = {"demo": _demo_arguments, "synth": _synth_arguments, "train": _train_arguments,
+              "eval": _eval_arguments, "predict": _predict_arguments, "query": _query_arguments,
+              "viz": _viz_arguments, "prepare": _prepare_arguments, "bench": _bench_arguments,
+              "convert": _convert_arguments}
 
 
 def _normalise_overrides(items: list[str]) -> list[str]:

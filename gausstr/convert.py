@@ -185,6 +185,32 @@ def infer_model_config(sd: dict, cfg: Config, input_size=None, patch_size=None) 
             notes.append(f"{name}: {getattr(obj, name)} -> {value} ({why})")
             setattr(obj, name, value)
 
+    _infer_network(sd, m, put)
+    bb = {k[len("backbone."):]: v for k, v in sd.items() if k.startswith("backbone.")}
+    if bb:
+        _infer_backbone(bb, m, put)
+    if patch_size is not None:
+        put(m, "patch_size", int(patch_size), "patch_size option")
+        if m.feature_source == "dinov2" and not bb:
+            put(m.vit, "patch_size", int(patch_size), "patch_size option")
+    if input_size is not None:
+        hw = [int(x) for x in input_size]
+        if len(hw) != 2:
+            raise GausstrError(f"input_size must be (H, W), got {input_size!r}")
+        put(cfg.data, "image_size", hw, "input_size option")
+    H, W = cfg.data.image_size
+    if H % m.patch_size or W % m.patch_size:
+        raise GausstrError(f"input size {H}x{W} is not a multiple of the patch size "
+                           f"{m.patch_size}; pass --input-size / --patch-size that fit")
+    # the official forward: the head's second regression, self-attention within each view
+    put(m, "reapply_regression", True, "official head")
+    put(m, "global_self_attention", False, "official decoder: per-view self-attention")
+    return notes
+
+
+def _infer_network(sd: dict, m, put) -> None:
+    """The neck, decoder and head sizes of :func:`infer_model_config` (``m``: ``cfg.model``;
+    ``put(obj, name, value, why)`` sets a value and notes the change)."""
     s = _shape(sd, "neck.scale_convs.1.weight")
     put(m, "feature_dim", s and s[0], "neck.scale_convs.1.weight")
     s = _shape(sd, "neck.lateral_convs.0.conv.weight")
@@ -221,48 +247,33 @@ def infer_model_config(sd: dict, cfg: Config, input_size=None, patch_size=None) 
     elif not any(".segment_head." in k for k in sd):
         put(m, "seg_classes", 0, "no segment_head in the checkpoint")
 
-    bb = {k[len("backbone."):]: v for k, v in sd.items() if k.startswith("backbone.")}
-    if bb:
-        v = m.vit
-        put(m, "feature_source", "dinov2", "backbone.* in the checkpoint")
-        s = _shape(bb, "cls_token")
-        if s:
-            if v.embed_dim != s[-1] and s[-1] % 64 == 0:
-                put(v, "num_heads", s[-1] // 64, "DINOv2 uses 64-wide heads")
-            put(v, "embed_dim", s[-1], "backbone.cls_token")
-        put(v, "depth", _count(bb, r"^blocks\.(?:\d+\.)?(\d+)\.norm1\.weight$") or None,
-            "backbone.blocks.N")
-        s = _shape(bb, "register_tokens")
-        put(v, "num_registers", s[1] if s else 0, "backbone.register_tokens")
-        s = _shape(bb, "patch_embed.proj.weight")
-        if s:
-            put(v, "patch_size", s[-1], "backbone.patch_embed.proj.weight")
-            put(m, "patch_size", s[-1], "backbone.patch_embed.proj.weight")
-        s = _shape(bb, "pos_embed")
-        if s:
-            g = int(round((s[1] - 1) ** 0.5))
-            put(v, "pretrained_size", g * v.patch_size, "backbone.pos_embed")
-        fc1 = next((t for k, t in bb.items() if re.match(r"^blocks\.(\d+\.)?0\.mlp\.fc1\.weight$", k)),
-                   None)
-        if fc1 is not None:
-            put(v, "mlp_ratio", fc1.shape[0] / fc1.shape[1], "backbone mlp.fc1")
-    if patch_size is not None:
-        put(m, "patch_size", int(patch_size), "patch_size option")
-        if m.feature_source == "dinov2" and not bb:
-            put(m.vit, "patch_size", int(patch_size), "patch_size option")
-    if input_size is not None:
-        hw = [int(x) for x in input_size]
-        if len(hw) != 2:
-            raise GausstrError(f"input_size must be (H, W), got {input_size!r}")
-        put(cfg.data, "image_size", hw, "input_size option")
-    H, W = cfg.data.image_size
-    if H % m.patch_size or W % m.patch_size:
-        raise GausstrError(f"input size {H}x{W} is not a multiple of the patch size "
-                           f"{m.patch_size}; pass --input-size / --patch-size that fit")
-    # the official forward: the head's second regression, self-attention within each view
-    put(m, "reapply_regression", True, "official head")
-    put(m, "global_self_attention", False, "official decoder: per-view self-attention")
-    return notes
+
+def _infer_backbone(bb: dict, m, put) -> None:
+    """The DINOv2 sizes of :func:`infer_model_config` from the ``backbone.*`` entries ``bb``
+    (their keys without the prefix)."""
+    v = m.vit
+    put(m, "feature_source", "dinov2", "backbone.* in the checkpoint")
+    s = _shape(bb, "cls_token")
+    if s:
+        if v.embed_dim != s[-1] and s[-1] % 64 == 0:
+            put(v, "num_heads", s[-1] // 64, "DINOv2 uses 64-wide heads")
+        put(v, "embed_dim", s[-1], "backbone.cls_token")
+    put(v, "depth", _count(bb, r"^blocks\.(?:\d+\.)?(\d+)\.norm1\.weight$") or None,
+        "backbone.blocks.N")
+    s = _shape(bb, "register_tokens")
+    put(v, "num_registers", s[1] if s else 0, "backbone.register_tokens")
+    s = _shape(bb, "patch_embed.proj.weight")
+    if s:
+        put(v, "patch_size", s[-1], "backbone.patch_embed.proj.weight")
+        put(m, "patch_size", s[-1], "backbone.patch_embed.proj.weight")
+    s = _shape(bb, "pos_embed")
+    if s:
+        g = int(round((s[1] - 1) ** 0.5))
+        put(v, "pretrained_size", g * v.patch_size, "backbone.pos_embed")
+    fc1 = next((t for k, t in bb.items() if re.match(r"^blocks\.(\d+\.)?0\.mlp\.fc1\.weight$", k)),
+               None)
+    if fc1 is not None:
+        put(v, "mlp_ratio", fc1.shape[0] / fc1.shape[1], "backbone mlp.fc1")
 
 
 # ----------------------------------------------------------------------------- conversion

@@ -61,20 +61,54 @@ def _data_matches(data_dir: Path, spec: dict, image_size, patch: int, seed: int)
 
 def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False) -> dict:
     """Run the demo into ``out``; returns the metric results ``{method: metric dict}``."""
-    from .data.synth import generate_dataset
-    from .engine import evaluate, train
     from .metrics import format_table
 
     t_start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
-
-    # 1. data -----------------------------------------------------------------------------
     spec = QUICK_DATA if quick else DEMO_DATA
+    t0 = time.perf_counter()
+    data_dir, image_size = _make_data(cfg, out, spec)
+    timings["data_s"] = time.perf_counter() - t0
+    cfg = with_overrides(cfg, ("data.index", str(data_dir)))
+    save_config(cfg, out / "config.yaml")
+    t0 = time.perf_counter()
+    ckpt = _train(cfg, out)
+    timings["train_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    results = _evaluate(cfg, out, ckpt)
+    timings["eval_s"] = time.perf_counter() - t0
+    table = format_table(list(results.items()), title="Occ3D metric on the synthetic val scenes "
+                         "(camera mask)")
+    print(table)
+    t0 = time.perf_counter()
+    hits = _query_hits(cfg, out, ckpt)
+    timings["query_hits_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pics, qdir, query_frames = _pictures(cfg, out, ckpt)
+    timings["pictures_s"] = time.perf_counter() - t0
+    timings["total_s"] = time.perf_counter() - t_start
+
+    # report ------------------------------------------------------------------------------
+    model_r = results["GaussTR (demo)"]
+    verdict = compare_sentence(model_r, results["baseline: unproject"], results["baseline: free"])
+    lines = _report_lines(out, spec, image_size, cfg, ckpt, table, verdict, hits, query_frames,
+                          data_dir, timings)
+    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+    print(f"\nDemo finished in {timings['total_s']:.0f} s. {verdict}\nReport: "
+          f"{out / 'report.md'}; pictures: {pics}, {qdir}.")
+    print("Next: " + lines[-3][2:].strip("`"))
+    return results
+
+
+def _make_data(cfg: Config, out: Path, spec: dict) -> tuple[Path, tuple[int, int]]:
+    """Step 1: the synthetic dataset ``spec`` in ``out/data`` (reused when it matches);
+    returns ``(its directory, its image size)``."""
+    from .data.synth import generate_dataset
+
     data_dir = out / "data"
     image_size = _synth_image_size(cfg)
-    t0 = time.perf_counter()
     if _data_matches(data_dir, spec, image_size, cfg.model.patch_size, cfg.seed):
         _log(f"1/4 synthetic data: reusing {data_dir}")
     else:
@@ -86,22 +120,26 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
         atomic_write_text(data_dir / "demo_data.json",
                           json.dumps(dict(spec, image_size=list(image_size),
                                           patch=cfg.model.patch_size, seed=cfg.seed)))
-    timings["data_s"] = time.perf_counter() - t0
-    cfg = with_overrides(cfg, ("data.index", str(data_dir)))
-    save_config(cfg, out / "config.yaml")
+    return data_dir, image_size
 
-    # 2. train ----------------------------------------------------------------------------
-    t0 = time.perf_counter()
+
+def _train(cfg: Config, out: Path) -> Path:
+    """Step 2: train (or resume) into ``out/run``; returns the final checkpoint."""
+    from .engine import train
+
     _log(f"2/4 training the '{cfg.name}' preset (self-supervised) -> {out / 'run'}")
     if not (out / "run" / "model.pt").is_file():
         est = estimate_training(cfg)
         _log(f"    {est['steps']} steps; one step takes {est['step_s']:.2f} s on this machine "
              f"now: training ~{est['train_s'] / 60:.1f} min (a busy machine is slower)")
-    ckpt = train(cfg, out / "run", resume=True, device="cpu")
-    timings["train_s"] = time.perf_counter() - t0
+    return train(cfg, out / "run", resume=True, device="cpu")
 
-    # 3. evaluate -------------------------------------------------------------------------
-    t0 = time.perf_counter()
+
+def _evaluate(cfg: Config, out: Path, ckpt: Path) -> dict:
+    """Step 3: the model and both baselines on the held-out scenes (one JSON each in
+    ``out/metrics``); returns ``{method: metric dict}``."""
+    from .engine import evaluate
+
     _log("3/4 evaluating on the held-out scenes, next to the input-only baselines")
     results = {}
     for name, kw in (("baseline: free", dict(baseline="free")),
@@ -110,11 +148,12 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
         r = evaluate(cfg, device="cpu", out=out / "metrics" / f"{name.split()[-1].strip('()')}.json",
                      **kw)
         results[name] = r
-    timings["eval_s"] = time.perf_counter() - t0
-    table = format_table(list(results.items()), title="Occ3D metric on the synthetic val scenes "
-                         "(camera mask)")
-    print(table)
-    t0 = time.perf_counter()
+    return results
+
+
+def _query_hits(cfg: Config, out: Path, ckpt: Path) -> dict:
+    """The query hit rates of the unproject baseline and the model (``out/metrics/
+    query_hits.json``); ``{}`` when they cannot be computed (a bonus)."""
     hits = {}
     try:
         from .query_hits import query_hit_rates
@@ -125,10 +164,12 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
         atomic_write_text(out / "metrics" / "query_hits.json", json.dumps(hits, indent=1))
     except GausstrError as e:  # a bonus, like the pictures' query
         _log(f"query hit rates skipped: {e}")
-    timings["query_hits_s"] = time.perf_counter() - t0
+    return hits
 
-    # 4. pictures -------------------------------------------------------------------------
-    t0 = time.perf_counter()
+
+def _pictures(cfg: Config, out: Path, ckpt: Path) -> tuple[Path, Path, dict]:
+    """Step 4: the pictures of val sample 0 (``out/pictures``) and the open-vocabulary queries
+    (``out/query``); returns ``(pictures dir, query dir, {prompt: val frame | None})``."""
     _log("4/4 pictures and an open-vocabulary query")
     from .viz import draw_sample, query
 
@@ -153,14 +194,15 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
     except GausstrError as e:  # the query is a bonus; the demo's result stands without it
         query_frames = {}
         _log(f"query skipped: {e}")
-    timings["pictures_s"] = time.perf_counter() - t0
-    timings["total_s"] = time.perf_counter() - t_start
+    return pics, qdir, query_frames
 
-    # report ------------------------------------------------------------------------------
-    model_r = results["GaussTR (demo)"]
-    verdict = compare_sentence(model_r, results["baseline: unproject"], results["baseline: free"])
+
+def _report_lines(out: Path, spec: dict, image_size, cfg: Config, ckpt: Path, table: str,
+                  verdict: str, hits: dict, query_frames: dict, data_dir: Path,
+                  timings: dict) -> list[str]:
+    """The lines of ``out/report.md`` (its last three: what to run next)."""
     pngs = sorted(str(p.relative_to(out)) for p in out.rglob("*.png") if "data" not in p.parts)
-    lines = [
+    return [
         "# gausstr demo report", "",
         f"Synthetic world: {spec['scenes']} scenes x {spec['frames']} frames "
         f"({spec['val_scenes']} held-out scenes), images {image_size[0]}x{image_size[1]}.",
@@ -182,11 +224,6 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
         "- real data: `gausstr prepare nuscenes ...` then `gausstr train --config "
         "gausstr_talk2dino` (see README)",
     ]
-    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
-    print(f"\nDemo finished in {timings['total_s']:.0f} s. {verdict}\nReport: "
-          f"{out / 'report.md'}; pictures: {pics}, {qdir}.")
-    print("Next: " + lines[-3][2:].strip("`"))
-    return results
 
 
 def _points(a: float, b: float) -> str:

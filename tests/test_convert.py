@@ -15,7 +15,6 @@ import pytest
 import torch
 
 import gausstr
-from gausstr.bench.model import synthetic_batch
 from gausstr.classes import DEFAULT_PROMPTS
 from gausstr.cli import main
 from gausstr.config import config_to_dict
@@ -24,6 +23,7 @@ from gausstr.errors import GausstrError
 from gausstr.model import build_model
 from gausstr.model.backbone import DinoVisionTransformer
 from gausstr.model.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+from gausstr.testing import synthetic_batch
 
 # the authors' state-dict layouts (key, shape, param / buffer), vendored from their model
 OFFICIAL = Path(__file__).resolve().parent / "data" / "official"

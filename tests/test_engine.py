@@ -492,7 +492,7 @@ def test_real_model_resume_after_kill_matches_uninterrupted(trained, plane_world
 def test_tensorboard_events_when_available(tmp_path, monkeypatch):
     import importlib
 
-    T = importlib.import_module("gausstr.engine.train")  # (the package's `train` is the function)
+    T = importlib.import_module("gausstr.engine.run_log")  # (where the run makes its writer)
     seen = []
 
     class Writer:

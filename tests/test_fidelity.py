@@ -15,7 +15,6 @@ import torch
 import torch.nn.functional as F
 
 import gausstr
-from gausstr.bench.model import synthetic_batch
 from gausstr.cli import main
 from gausstr.convert import from_official, to_official
 from gausstr.errors import GausstrError
@@ -25,6 +24,7 @@ from gausstr.model.checkpoint import load_checkpoint, save_checkpoint
 from gausstr.model.decoder import GaussTRDecoder
 from gausstr.model.head import GaussianHead
 from gausstr.model.neck import LayerNorm2d, SimpleFPN
+from gausstr.testing import synthetic_batch
 
 SMALL = ["model.feature_dim=32", "model.neck_channels=16", "model.embed_dim=16",
          "model.num_heads=4", "model.ffn_dim=32", "model.pca_dim=8", "model.num_queries=12",

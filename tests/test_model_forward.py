@@ -12,9 +12,9 @@ import pytest
 import torch
 
 import gausstr
-from gausstr.bench.model import synthetic_batch
 from gausstr.errors import GausstrError
 from gausstr.model import Gaussians, GaussTR, build_model, count_parameters
+from gausstr.testing import synthetic_batch
 
 # the authors' trainable parameter counts (tests/data/official/state_dict_keys_*.tsv, params)
 OFFICIAL_PARAMS = {"gausstr_talk2dino": 15_947_605, "gausstr_featup": 13_743_203}

@@ -13,7 +13,6 @@ import torch
 import torch.nn.functional as F
 
 import gausstr
-from gausstr.bench.model import synthetic_batch
 from gausstr.model import build_model
 from gausstr.model.attention import (
     MSDeformAttn,
@@ -22,6 +21,7 @@ from gausstr.model.attention import (
     msda_gather,
 )
 from gausstr.model.neck import LayerNorm2d, SimpleFPN, channel_norm, deconv2x2
+from gausstr.testing import synthetic_batch
 
 TINY = ["model.feature_dim=32", "model.neck_channels=16", "model.embed_dim=16",
         "model.num_heads=4", "model.ffn_dim=32", "model.pca_dim=8", "model.num_queries=24",
@@ -587,8 +587,9 @@ def test_the_cli_takes_every_bench_option():
 
 
 def test_switch_bench_neighbours_are_the_key_frame_moved_and_feed_temporal_rendering():
-    from gausstr.bench.model import SWITCHES, synthetic_batch, with_static_neighbours
+    from gausstr.bench.model import SWITCHES
     from gausstr.model import build_model
+    from gausstr.testing import synthetic_batch, with_static_neighbours
 
     tiny = ["model.feature_dim=32", "model.neck_channels=16", "model.embed_dim=16",
             "model.num_heads=4", "model.ffn_dim=32", "model.pca_dim=8", "model.num_queries=8",

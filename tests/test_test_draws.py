@@ -6,9 +6,9 @@ import pytest
 import torch
 
 import gausstr
-from gausstr.bench.model import synthetic_batch
 from gausstr.errors import GausstrError
 from gausstr.model import build_model
+from gausstr.testing import synthetic_batch
 from gausstr.vocab import Vocabulary, predict_occupancy
 from gausstr.voxelize import voxelize
 

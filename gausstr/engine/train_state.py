@@ -8,13 +8,15 @@ CUDA), numpy and python's ``random`` as plain tensors and lists, and the config 
 It is written with :func:`gausstr.atomic.atomic_torch_save` (temporary file + rename), so a kill
 at any moment leaves either the old set of checkpoints or the new one, never a half-written file
 under the final name. RNG states come from :mod:`gausstr.seeding`. The model-only checkpoint
-used for evaluation is ``gausstr.model.checkpoint.save_checkpoint``'s format, not this one.
+used for evaluation is ``gausstr.model.checkpoint.save_checkpoint``'s format, not this one; the
+file names (:func:`checkpoint_path`, :func:`list_checkpoints`) are set in
+:mod:`gausstr.model.checkpoint`, which reads these files too. A state holds the trainable
+weights only (:func:`trainable_state`, :func:`load_trainable`).
 """
 
 from __future__ import annotations
 
 import os
-import re
 import warnings
 from pathlib import Path
 
@@ -22,19 +24,15 @@ import torch
 
 from ..atomic import atomic_torch_save
 from ..errors import GausstrError
+from ..model.checkpoint import checkpoint_path, list_checkpoints
 
 __all__ = [
     "FORMAT", "save_train_state", "checkpoint_path", "list_checkpoints", "load_train_state",
-    "newest_valid_checkpoint", "prune_checkpoints", "set_aside",
+    "newest_valid_checkpoint", "prune_checkpoints", "set_aside", "trainable_state",
+    "load_trainable",
 ]
 
 FORMAT = "gausstr-train-state-v1"
-_NAME = re.compile(r"^step_(\d{8,})\.pt$")
-
-
-def checkpoint_path(run_dir: str | os.PathLike, step: int) -> Path:
-    """``<run_dir>/checkpoints/step_<step, 8 digits>.pt``."""
-    return Path(run_dir) / "checkpoints" / f"step_{step:08d}.pt"
 
 
 def save_train_state(run_dir: str | os.PathLike, state: dict, keep: int = 0) -> Path:
@@ -44,19 +42,6 @@ def save_train_state(run_dir: str | os.PathLike, state: dict, keep: int = 0) -> 
     path = atomic_torch_save({"format": FORMAT, **state}, checkpoint_path(run_dir, state["step"]))
     prune_checkpoints(run_dir, keep)
     return path
-
-
-def list_checkpoints(run_dir: str | os.PathLike) -> list[tuple[int, Path]]:
-    """``(step, path)`` of the training checkpoints in ``run_dir``, newest first."""
-    d = Path(run_dir) / "checkpoints"
-    if not d.is_dir():
-        return []
-    found = []
-    for p in d.iterdir():
-        m = _NAME.match(p.name)
-        if m:
-            found.append((int(m.group(1)), p))
-    return sorted(found, reverse=True)
 
 
 def load_train_state(path: str | os.PathLike) -> dict:
@@ -117,3 +102,33 @@ def prune_checkpoints(run_dir: str | os.PathLike, keep: int) -> None:
             path.unlink()
         except FileNotFoundError:
             pass
+
+
+def _frozen_prefixes(model) -> tuple[str, ...]:
+    """Top-level submodules whose parameters are all frozen (the DINOv2 backbone): training
+    states leave them out (they are rebuilt from ``model.vit.checkpoint``)."""
+    out = []
+    for name, child in model.named_children():
+        ps = list(child.parameters())
+        if ps and not any(p.requires_grad for p in ps):
+            out.append(name + ".")
+    return tuple(out)
+
+
+def trainable_state(model) -> dict:
+    """``model.state_dict()`` less the frozen submodules (:func:`_frozen_prefixes`): the
+    ``model`` entry of a training state."""
+    frozen = _frozen_prefixes(model)
+    return {k: v for k, v in model.state_dict().items() if not (frozen and k.startswith(frozen))}
+
+
+def load_trainable(model, sd: dict, path) -> None:
+    """Load a training state's ``model`` entry ``sd`` (from ``path``) into ``model``; a key
+    missing (outside the frozen submodules) or unexpected raises :class:`GausstrError`."""
+    missing, unexpected = model.load_state_dict(sd, strict=False)
+    frozen = _frozen_prefixes(model)
+    bad = [k for k in missing if not (frozen and k.startswith(frozen))]
+    if bad or unexpected:
+        key = (bad or unexpected)[0]
+        raise GausstrError(f"cannot resume from {path}: its weights do not fit this model "
+                           f"('{key}' {'missing' if bad else 'unexpected'}); another config?")

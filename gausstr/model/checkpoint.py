@@ -12,12 +12,15 @@ Format (``torch.save`` of a plain dict, readable with ``torch.load(weights_only=
 
 A checkpoint alone rebuilds the model (:func:`load_checkpoint`); without the backbone weights
 the DINOv2 file named by ``model.vit.checkpoint`` is loaded instead. ``load_checkpoint`` also
-reads the engine's training-state files (``gausstr-train-state-v1``: ``model`` + ``config``).
+reads the engine's training-state files (``gausstr-train-state-v1``: ``model`` + ``config``);
+their names in a run directory (:func:`checkpoint_path`, :func:`list_checkpoints`) are set here,
+below the engine (:mod:`gausstr.engine.train_state` writes and reads them).
 """
 
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import torch
@@ -30,11 +33,12 @@ from ..safe_pickle import load_error_reason
 from .weights import check_state_dict
 
 __all__ = ["FORMAT", "save_checkpoint", "load_checkpoint", "load_weights", "read_checkpoint",
-           "checkpoint_file"]
+           "checkpoint_file", "checkpoint_path", "list_checkpoints"]
 
 FORMAT = "gausstr-model-v1"
 _TRAIN_FORMAT = "gausstr-train-state-v1"
 _SAFE_SCALARS = (str, int, float, bool, type(None))
+_TRAIN_STATE_NAME = re.compile(r"^step_(\d{8,})\.pt$")
 
 
 def _check_safe(obj, where: str) -> None:
@@ -87,12 +91,28 @@ def save_checkpoint(path: str | os.PathLike, model, cfg: Config | None = None,
     return atomic_torch_save(obj, path)
 
 
+def checkpoint_path(run_dir: str | os.PathLike, step: int) -> Path:
+    """``<run_dir>/checkpoints/step_<step, 8 digits>.pt``: the training state of ``step``."""
+    return Path(run_dir) / "checkpoints" / f"step_{step:08d}.pt"
+
+
+def list_checkpoints(run_dir: str | os.PathLike) -> list[tuple[int, Path]]:
+    """``(step, path)`` of the training checkpoints in ``run_dir``, newest first."""
+    d = Path(run_dir) / "checkpoints"
+    if not d.is_dir():
+        return []
+    found = []
+    for p in d.iterdir():
+        m = _TRAIN_STATE_NAME.match(p.name)
+        if m:
+            found.append((int(m.group(1)), p))
+    return sorted(found, reverse=True)
+
+
 def checkpoint_file(path: str | os.PathLike) -> Path:
     """``path`` if it is a file; a missing path raises :class:`GausstrError`, and so does a
     directory, naming the checkpoint inside it to pass instead (a training run's ``model.pt``,
     else its newest ``checkpoints/step_N.pt``)."""
-    from ..engine.train_state import list_checkpoints
-
     path = Path(path)
     if path.is_dir():
         found = ([(0, path / "model.pt")] if (path / "model.pt").is_file() else

@@ -10,14 +10,20 @@ architecture keys in which two configs differ (is a checkpoint the network a con
 Every key is checked: an unknown key, a value of the wrong type or a missing file raises
 :class:`gausstr.errors.ConfigError` naming the key or the path; then :func:`validate_config`
 checks every value against its allowed range (``train.lr > 0``, ``data.image_size`` two positive
-integers, a ``vocab.voxel_size`` that divides ``vocab.vol_range``, ...), so a config that loads
-is one the rest of the package can run.
+integers, a ``vocab.voxel_size`` that divides ``vocab.vol_range``, ...; the rules live in
+:mod:`gausstr.config_ranges`), so a config that loads is one the rest of the package can run.
+
+Sections: ``model`` (the paper's network and loss weights; ``model.quirks``: the authors' code
+where it departs from the paper's text), ``vocab``, ``data``, ``train``, ``eval``. What goes
+beyond the paper lives in the :class:`ExtensionGroup` sections ``model.extensions``,
+``train.extensions``, ``data.extensions`` and ``inference``, every default the paper's
+behaviour (:func:`extension_keys`, docs/extensions.md). Old flat keys (``model.test_draws``,
+``train.lifted_loss_weight``, ...) still load, moved with a note (:mod:`gausstr.config_moves`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -27,11 +33,22 @@ from typing import Any, Union
 import yaml
 
 from .classes import OCC3D_RANGE
+from .config_moves import _NOTED, MOVED_KEYS, migrate_dict, moved_key  # noqa: F401 (re-exported)
+from .config_ranges import (  # noqa: F401 (re-exported)
+    _RULES,
+    _get,
+    validate_config,
+    validate_section,
+    volume_problem,
+)
 from .errors import ConfigError
 
 __all__ = [
     "Config", "ModelConfig", "RenderConfig", "VocabConfig", "DataConfig", "TrainConfig",
-    "EvalConfig", "load_config", "with_overrides", "model_config_diff", "config_from_dict",
+    "EvalConfig", "InferenceConfig", "QuirksConfig", "ModelExtensions", "TrainExtensions",
+    "DataExtensions", "ExtensionGroup", "extension_keys", "extension_values", "MOVED_KEYS",
+    "migrate_dict", "volume_problem", "load_config", "with_overrides", "model_config_diff",
+    "config_from_dict",
     "config_to_dict", "save_config", "preset_names", "validate_config", "PRESET_DIR",
 ]
 
@@ -67,9 +84,34 @@ class RenderConfig:
     chunk_channels: int = 0  # 0: all channels at once
 
 
+class ExtensionGroup:
+    """Marker base of the config groups that go beyond the paper (:func:`extension_keys`):
+    every field of such a group is an extension, and its default is the paper's behaviour."""
+
+
+@dataclass
+class QuirksConfig:
+    """The authors' code where it departs from the paper's text (``model.quirks``). Not
+    extensions: every default is the authors' code, which the published numbers came from."""
+
+    self_attn_heads: int = 0  # heads of the decoder's self-attention (0: model.num_heads)
+    global_self_attention: bool = False  # False: self-attention within each view (published)
+    reapply_regression: bool = True  # regress_head once more on the normed output (model/head.py)
+    scale_focal: str = "original"  # f_x of the scale rule: original cam2img (authors) | augmented
+
+
+@dataclass
+class ModelExtensions(ExtensionGroup):
+    """Architecture extensions beyond the paper (``model.extensions``; docs/extensions.md)."""
+
+    # a Gaussian's feature = the VFM feature map sampled at its 2D point + a gated residual of
+    # feature_head (model/head.py); False: feature_head alone (the paper)
+    feature_lift: bool = False
+
+
 @dataclass
 class ModelConfig:
-    """The GaussTR network (``gausstr.model``)."""
+    """The GaussTR network (``gausstr.model``) and the paper's loss weights."""
 
     feature_source: str = "precomputed"  # precomputed | dinov2
     feature_dim: int = 768  # width C of the VFM features (768 Talk2DINO, 512 FeatUp)
@@ -80,51 +122,42 @@ class ModelConfig:
     num_layers: int = 3
     num_queries: int = 300  # per view
     num_heads: int = 8  # heads of the deformable cross-attention
-    self_attn_heads: int = 0  # heads of the decoder's self-attention (0: same as num_heads)
     num_levels: int = 4
     num_points: int = 4
     ffn_dim: int = 2048
     dropout: float = 0.1
-    global_self_attention: bool = False  # False: self-attention within each view (published)
-    reapply_regression: bool = True  # the authors' quirk: regress_head once more on the normed output (model/head.py)
     depth_max: float = 51.2  # metres; depth maps are clamped to this
     # scale = (1 + scale_range * sigmoid) * s * scale_factor / f_x, s = the sampled depth
     scale_range: float = 15.0
     scale_factor: float = 7.5
-    scale_focal: str = "original"  # f_x of the scale rule: original cam2img (authors) | augmented
     pca_dim: int = 128  # 0 disables the PCA reduction of the feature loss
     feat_loss_weight: float = 5.0
     depth_loss_weight: float = 1.0
     l1_loss_weight: float = 0.2
     seg_classes: int = 0  # 0: no auxiliary segmentation head (FeatUp config: 26)
     seg_loss_weight: float = 1.0
-    # beyond the paper, inference only: the occupancy of N draws of random reference points
-    # averaged (their Gaussians together, opacities / N); 1 = the paper's single draw
-    test_draws: int = 1
-    # beyond the paper, inference only (1 = the paper): the mean's depth d0 * (1 + k * dd) with
-    # k = test_depth_refine, and every scale times test_scale
-    test_depth_refine: float = 1.0
-    test_scale: float = 1.0
-    # beyond the paper, inference only: the factor on the scales of the Gaussians that the
-    # open-vocabulary queries voxelise (query pictures, `gausstr query`, the query hit rates);
-    # null: the occupancy's own (test_scale). A shrink that sharpens the occupancy can push a
-    # thin object's few Gaussians below the density threshold, so its query finds nothing
-    query_scale: float | None = None
-    # beyond the paper, inference only: how the depth map is sampled at each Gaussian's point,
-    # bilinear (the paper) | nearest (the pixel's own depth: no point lands between a thin
-    # object and the background behind it)
-    test_depth_sample: str = "bilinear"
     render: RenderConfig = field(default_factory=RenderConfig)
-    # beyond the paper (off in the paper presets): a Gaussian's feature = the VFM feature map
-    # sampled at its 2D point + a gated residual of feature_head (model/head.py)
-    feature_lift: bool = False
-    # beyond the paper (the paper: "accumulated"): the depth the depth loss compares on pixels
-    # with a valid target. "accumulated": sum(w_i z_i) (the authors'; below the surface's depth
-    # wherever alpha < 1, so the learned dd pushes Gaussians behind surfaces to make up for it);
-    # "expected": sum(w_i z_i) / alpha. Sky / invalid pixels keep the accumulated depth
-    # (its target 1e-3 is what keeps the sky empty)
-    depth_render: str = "accumulated"
-    alpha_loss_weight: float = 1.0  # with depth_render "expected": weight of mean |alpha - surface|
+    quirks: QuirksConfig = field(default_factory=QuirksConfig)
+    extensions: ModelExtensions = field(default_factory=ModelExtensions)
+
+
+@dataclass
+class InferenceConfig(ExtensionGroup):
+    """Test-time options (``inference``), all beyond the paper, shared by ``predict``,
+    ``query``, ``eval``, the pictures and the demo (:class:`gausstr.inference.Inference`);
+    any trained network takes any value."""
+
+    # the occupancy of N draws of random reference points averaged (their Gaussians together,
+    # opacities / N); 1 = the paper's single draw
+    draws: int = 1
+    # the mean's depth d0 * (1 + depth_refine * dd), and every scale times ``scale``
+    depth_refine: float = 1.0
+    scale: float = 1.0
+    # the factor on the scales of the Gaussians the open-vocabulary queries voxelise (query
+    # pictures, `gausstr query`, the query hit rates); null: ``scale``, the occupancy's own
+    query_scale: float | None = None
+    # how the depth map is sampled at each Gaussian's point: bilinear (the paper) | nearest
+    depth_sample: str = "bilinear"
 
 
 @dataclass
@@ -148,6 +181,18 @@ class VocabConfig:
 
 
 @dataclass
+class DataExtensions(ExtensionGroup):
+    """Data loading beyond the paper (``data.extensions``), for the extension losses."""
+
+    # neighbouring frames to load with each sample, as offsets in the scene (e.g. [-1, 1]);
+    # images + poses relative to the key frame land in Batch.meta[i]["adjacent"]
+    adjacent: list = field(default_factory=list)
+    # also load the adjacent frames' depth and feature maps (train.extensions.temporal_weight,
+    # train.extensions.lifted_adjacent need them)
+    adjacent_maps: bool = False
+
+
+@dataclass
 class DataConfig:
     """Where the data lives and how images are augmented (``gausstr.data``)."""
 
@@ -163,14 +208,34 @@ class DataConfig:
     resize: float = 0.56  # resize factor of the original image before the crop
     random_crop: bool = True  # random horizontal crop offset in training (centred at test)
     flip: bool = False
-    # neighbouring frames to load with each sample, as offsets in the scene (e.g. [-1, 1]);
-    # images + poses relative to the key frame land in Batch.meta[i]["adjacent"]
-    adjacent: list = field(default_factory=list)
-    # also load the adjacent frames' depth and feature maps (train.temporal_weight,
-    # train.lifted_adjacent need them)
-    adjacent_maps: bool = False
     batch_size: int = 1  # frames per process
     num_workers: int = 0
+    extensions: DataExtensions = field(default_factory=DataExtensions)
+
+
+@dataclass
+class TrainExtensions(ExtensionGroup):
+    """Losses beyond the paper (``train.extensions``; gausstr.criterion), all off by default."""
+
+    # the depth the depth loss compares on pixels with a valid target. "accumulated":
+    # sum(w_i z_i) (the paper, the authors'); "expected": sum(w_i z_i) / alpha. Sky / invalid
+    # pixels keep the accumulated depth (its target 1e-3 is what keeps the sky empty)
+    depth_render: str = "accumulated"
+    alpha_loss_weight: float = 1.0  # with depth_render "expected": weight of mean |alpha - surface|
+    # 3D loss through the voxelizer: the Gaussians' voxelised density / features against the
+    # lifted pseudo-occupancy of the frame's own depth + features (no ground truth); 0: off
+    lifted_loss_weight: float = 0.0
+    lifted_feat_weight: float = 1.0  # its feature (cosine) term, relative to its density term
+    lifted_free_weight: float = 1.0  # its free-space part, relative to its occupied part
+    lifted_adjacent: bool = False  # accumulate the pseudo-occupancy over data.extensions.adjacent
+    lifted_stride: int = 1  # pixel stride of the lifted occupied voxels (free space: 2x)
+    # more free-space samples at these distances (metres) in front of each surface, beside
+    # the fractions of its depth (gausstr.lifting.pseudo_occupancy's free_offsets); []: none
+    lifted_free_offsets: list[float] = field(default_factory=list)
+    # temporal rendering: each frame's Gaussians rendered into the data.extensions.adjacent
+    # frames' cameras (static scene), the same feature / depth losses there, times this; 0: off
+    temporal_weight: float = 0.0
+    aux_layers: str = "all"  # decoder layers the 3D and temporal losses apply to: all | last
 
 
 @dataclass
@@ -193,21 +258,7 @@ class TrainConfig:
     log_interval: int = 10
     checkpoint_interval: int = 500  # iterations
     keep_checkpoints: int = 2
-    # --- beyond the paper (all off in the paper presets; gausstr.model.lifted_loss / temporal)
-    # 3D loss through the voxelizer: the Gaussians' voxelised density / features against the
-    # lifted pseudo-occupancy of the frame's own depth + features (no ground truth); 0: off
-    lifted_loss_weight: float = 0.0
-    lifted_feat_weight: float = 1.0  # its feature (cosine) term, relative to its density term
-    lifted_free_weight: float = 1.0  # its free-space part, relative to its occupied part
-    lifted_adjacent: bool = False  # accumulate the pseudo-occupancy over data.adjacent frames
-    lifted_stride: int = 1  # pixel stride of the lifted occupied voxels (free space: 2x)
-    # more free-space samples at these distances (metres) in front of each surface, beside
-    # the fractions of its depth (gausstr.lifting.pseudo_occupancy's free_offsets); []: none
-    lifted_free_offsets: list[float] = field(default_factory=list)
-    # temporal rendering: each frame's Gaussians rendered into the data.adjacent frames'
-    # cameras (static scene), the same feature / depth losses there, times this; 0: off
-    temporal_weight: float = 0.0
-    aux_layers: str = "all"  # decoder layers the two losses above apply to: all | last
+    extensions: TrainExtensions = field(default_factory=TrainExtensions)
 
 
 @dataclass
@@ -228,6 +279,7 @@ class Config:
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    inference: InferenceConfig = field(default_factory=InferenceConfig)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -261,6 +313,7 @@ def _read_yaml(path: Path, seen: tuple = ()) -> dict:
     if not isinstance(data, dict):
         raise ConfigError(f"config {path} must be a mapping of sections, got {type(data).__name__}")
     base = data.pop("base", None)
+    data = migrate_dict(data, str(path))  # each file's old keys moved before the merge
     if base is None:
         return data
     local = path.parent / str(base)
@@ -349,183 +402,11 @@ def _build(cls: type, data: dict, prefix: str) -> Any:
     return cls(**kwargs)
 
 
-def config_from_dict(data: dict) -> Config:
+def config_from_dict(data: dict, where: str = "config") -> Config:
     """Build a :class:`Config` from a nested dict, checking every key, type and value
-    (:func:`validate_config`)."""
-    return validate_config(_build(Config, data, ""))
-
-
-# ---------------------------------------------------------------------------------------------
-# value ranges
-
-
-def _is_num(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-def _int(lo: int):
-    """An integer >= ``lo``."""
-    desc = {1: "positive (an integer >= 1)", 0: "0 or more (an integer)"}.get(lo,
-                                                                            f"an integer >= {lo}")
-    return (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= lo), desc
-
-
-def _num(lo: float | None = None, hi: float | None = None, lo_open: bool = False,
-         hi_open: bool = False):
-    """A finite number in the interval ``lo .. hi`` (open ends where asked)."""
-    def ok(v):
-        if not _is_num(v) or not math.isfinite(v):
-            return False
-        if lo is not None and (v <= lo if lo_open else v < lo):
-            return False
-        return not (hi is not None and (v >= hi if hi_open else v > hi))
-    if lo is not None and hi is not None:
-        desc = (f"a number in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}")
-    elif lo is not None:
-        desc = f"a finite number {'>' if lo_open else '>='} {lo:g}"
-    else:
-        desc = "a finite number"
-    return ok, desc
-
-
-def _choice(*options: str):
-    return (lambda v: v in options), "one of " + ", ".join(options)
-
-
-def _int_list(n: int | None, lo: int, what: str):
-    def ok(v):
-        return (isinstance(v, list) and (n is None or len(v) == n)
-                and all(isinstance(x, int) and not isinstance(x, bool) and x >= lo for x in v))
-    return ok, what
-
-
-# key -> (check, description of the allowed values); every key whose value has a range
-_RULES: dict[str, tuple] = {
-    "model.feature_source": _choice("precomputed", "dinov2"),
-    "model.feature_dim": _int(1),
-    "model.patch_size": _int(1),
-    "model.vit.embed_dim": _int(1),
-    "model.vit.depth": _int(1),
-    "model.vit.num_heads": _int(1),
-    "model.vit.mlp_ratio": _num(0, lo_open=True),
-    "model.vit.patch_size": _int(1),
-    "model.vit.num_registers": _int(0),
-    "model.vit.pretrained_size": _int(1),
-    "model.vit.interpolate_offset": _num(),
-    "model.embed_dim": _int(1),
-    "model.neck_channels": _int(1),
-    "model.num_layers": _int(1),
-    "model.num_queries": _int(1),
-    "model.test_draws": _int(1),
-    "model.test_depth_refine": _num(0),
-    "model.test_scale": _num(0, lo_open=True),
-    "model.query_scale": ((lambda v: v is None or _num(0, lo_open=True)[0](v)),
-                          "null (the occupancy's model.test_scale) or a finite number > 0"),
-    "model.test_depth_sample": _choice("bilinear", "nearest"),
-    "model.num_heads": _int(1),
-    "model.self_attn_heads": _int(0),
-    "model.num_levels": _int(1),
-    "model.num_points": _int(1),
-    "model.ffn_dim": _int(1),
-    "model.dropout": _num(0, 1, hi_open=True),
-    "model.depth_max": _num(0, lo_open=True),
-    "model.scale_range": _num(0),
-    "model.scale_factor": _num(0, lo_open=True),
-    "model.scale_focal": _choice("original", "augmented"),
-    "model.depth_render": _choice("accumulated", "expected"),
-    "model.alpha_loss_weight": _num(0),
-    "model.pca_dim": _int(0),
-    "model.feat_loss_weight": _num(0),
-    "model.depth_loss_weight": _num(0),
-    "model.l1_loss_weight": _num(0),
-    "model.seg_classes": _int(0),
-    "model.seg_loss_weight": _num(0),
-    "model.render.backend": _choice("auto", "torch", "gsplat"),
-    "model.render.near": _num(0, lo_open=True),
-    "model.render.far": _num(0, lo_open=True),
-    "model.render.tile_size": _int(1),
-    "model.render.chunk_tiles": _int(0),
-    "model.render.chunk_channels": _int(0),
-    "vocab.voxel_size": _num(0, lo_open=True),
-    "vocab.density_threshold": _num(0),
-    "vocab.denoise_threshold": _num(0),
-    "vocab.denoise_temperature": _num(0, lo_open=True),
-    "vocab.filter_opacity": _num(0, 1),
-    "vocab.filter_scale": _num(0),
-    "vocab.memory_cap_mb": _int(1),
-    "data.image_size": _int_list(2, 1, "two positive integers [H, W] (pixels)"),
-    "data.resize": _num(0, lo_open=True),
-    "data.adjacent": _int_list(None, -(2**31), "a list of integer frame offsets, e.g. [-1, 1]"),
-    "data.batch_size": _int(1),
-    "data.num_workers": _int(0),
-    "train.epochs": _int(1),
-    "train.max_iters": _int(0),
-    "train.lr": _num(0, lo_open=True),
-    "train.weight_decay": _num(0),
-    "train.warmup_iters": _int(0),
-    "train.warmup_ratio": _num(0, 1),
-    "train.lr_steps": _int_list(None, 0, "a list of epochs (integers >= 0), e.g. [16]"),
-    "train.grad_clip": _num(),
-    "train.accumulate": _int(1),
-    "train.forward_batch": _int(0),
-    "train.log_interval": _int(0),
-    "train.checkpoint_interval": _int(0),
-    "train.keep_checkpoints": _int(0),
-    "train.lifted_loss_weight": _num(0),
-    "train.lifted_feat_weight": _num(0),
-    "train.lifted_free_weight": _num(0),
-    "train.lifted_stride": _int(1),
-    "train.lifted_free_offsets": ((lambda v: isinstance(v, list) and all(
-        _is_num(x) and math.isfinite(x) and x > 0 for x in v)),
-        "a list of distances in metres (> 0), e.g. [1.0, 2.0]"),
-    "train.temporal_weight": _num(0),
-    "eval.mask": _choice("camera", "lidar", "both", "none"),
-    "eval.batch_size": _int(1),
-}
-
-
-def _get(cfg: Config, key: str) -> Any:
-    node: Any = cfg
-    for part in key.split("."):
-        node = getattr(node, part)
-    return node
-
-
-def _bad(key: str, value: Any, allowed: str) -> ConfigError:
-    return ConfigError(f"config key {key}={value!r}: must be {allowed}; fix it in the config "
-                       f"file or with --set {key}=...")
-
-
-def validate_config(cfg: Config) -> Config:
-    """Check every value of ``cfg`` against its allowed range; returns ``cfg``.
-
-    Raises:
-        ConfigError: naming the first key out of range and the values it allows.
-    """
-    for key, (ok, allowed) in _RULES.items():
-        value = _get(cfg, key)
-        if not ok(value):
-            raise _bad(key, value, allowed)
-    r = cfg.model.render
-    if not r.far > r.near:
-        raise _bad("model.render.far", r.far, f"> model.render.near ({r.near:g} m)")
-    v = cfg.vocab
-    vr = v.vol_range
-    if (not isinstance(vr, list) or len(vr) != 6
-            or not all(_is_num(x) and math.isfinite(x) for x in vr)):
-        raise _bad("vocab.vol_range", vr, "6 finite numbers [x_min, y_min, z_min, x_max, "
-                                          "y_max, z_max] (metres)")
-    for a in range(3):
-        lo, hi = vr[a], vr[a + 3]
-        if not hi > lo:
-            raise _bad("vocab.vol_range", vr, f"a range with {'xyz'[a]}_min < {'xyz'[a]}_max")
-        n = (hi - lo) / v.voxel_size
-        if abs(n - round(n)) > 1e-6 * max(1.0, n):
-            raise ConfigError(f"config key vocab.voxel_size={v.voxel_size!r}: must divide the "
-                              f"extent of vocab.vol_range on {'xyz'[a]} ({hi - lo:g} m gives "
-                              f"{n:.3f} voxels); choose a voxel size that gives a whole number "
-                              "of voxels")
-    return cfg
+    (:func:`validate_config`); old flat keys move to their groups (:func:`migrate_dict`,
+    ``where`` names the source in its note)."""
+    return validate_config(_build(Config, migrate_dict(data, where), ""))
 
 
 def config_to_dict(cfg: Config) -> dict:
@@ -533,11 +414,39 @@ def config_to_dict(cfg: Config) -> dict:
     return dataclasses.asdict(cfg)
 
 
+def _extension_keys(cls: type, prefix: str, inside: bool) -> list[str]:
+    keys = []
+    hints = typing.get_type_hints(cls)
+    inside = inside or issubclass(cls, ExtensionGroup)
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            keys += _extension_keys(tp, f"{prefix}{f.name}.", inside)
+        elif inside:
+            keys.append(f"{prefix}{f.name}")
+    return keys
+
+
+def extension_keys() -> list[str]:
+    """Every beyond-the-paper key (``"train.extensions.lifted_loss_weight"``, ...): the fields
+    of the :class:`ExtensionGroup` sections of :class:`Config`, in declaration order. The one
+    list tests, the converter's refusal and docs/extensions.md are checked against."""
+    return _extension_keys(Config, "", False)
+
+
+def extension_values(cfg: Config) -> dict[str, Any]:
+    """``{key: value}`` of every extension key of ``cfg`` that is not at its default (the
+    paper's behaviour): empty for a config that is the paper's method."""
+    default = Config()
+    return {k: _get(cfg, k) for k in extension_keys() if _get(cfg, k) != _get(default, k)}
+
+
 def _parse_override(item: str) -> tuple[str, Any]:
     """``"a.b=value"`` -> ``("a.b", value parsed as YAML)``."""
     if "=" not in item:
         raise ConfigError(f"override '{item}' must look like section.key=value")
     key, raw = item.split("=", 1)
+    key = moved_key(key.strip())
     try:
         value = yaml.safe_load(raw) if raw.strip() != "" else ""
     except yaml.YAMLError:
@@ -596,6 +505,7 @@ def with_overrides(cfg: Config, *overrides: str | tuple[str, Any]) -> Config:
     ``with_overrides(cfg, ("data.index", "data/other"))`` is ``cfg`` on another dataset."""
     for item in overrides:
         key, value = item if isinstance(item, tuple) else _parse_override(item)
+        key = moved_key(key)
         fields = _key_fields(key, f"{key}={value}")
         value = _check_type(value, fields[-1][1], key)
         cfg = _replace(cfg, [name for name, _ in fields], value)
@@ -603,10 +513,7 @@ def with_overrides(cfg: Config, *overrides: str | tuple[str, Any]) -> Config:
 
 
 # model keys that may differ between a checkpoint and the config used to run it
-# (test_draws, test_depth_refine, test_scale, query_scale, test_depth_sample: inference only,
-# any trained network takes any value)
-_MODEL_KEYS_FREE = {"render", "dropout", "vit.checkpoint", "test_draws", "test_depth_refine",
-                    "test_scale", "query_scale", "test_depth_sample"}
+_MODEL_KEYS_FREE = {"render", "dropout", "vit.checkpoint"}
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -621,8 +528,9 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 def model_config_diff(a: Config, b: Config) -> list[str]:
     """``"model.key: a vs b"`` for every architecture key of ``model`` that differs between
-    two configs (render settings, dropout, test_draws and the backbone's file path excluded):
-    empty when a checkpoint trained with ``a`` is the network ``b`` describes."""
+    two configs (render settings, dropout and the backbone's file path excluded; the test-time
+    options are the ``inference`` section, not ``model``): empty when a checkpoint trained with
+    ``a`` is the network ``b`` describes."""
     fa = _flatten(config_to_dict(a)["model"])
     fb = _flatten(config_to_dict(b)["model"])
     diffs = []

@@ -25,7 +25,7 @@ parameter names and shapes, so most keys map 1:1):
 Anything else, a missing key or a shape mismatch is a :class:`GausstrError` listing the keys.
 Architecture sizes are read from the shapes (:func:`infer_model_config`); the preset and
 ``KEY=VALUE`` overrides supply the rest (attention heads vs points, the self-attention's heads
-``model.self_attn_heads``, which no shape stores, image size, vocabulary settings, ...).
+``model.quirks.self_attn_heads``, which no shape stores, image size, vocabulary settings, ...).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from torch import Tensor
 
 from .atomic import atomic_torch_save
 from .classes import DEFAULT_PROMPTS
-from .config import Config, config_from_dict, config_to_dict, load_config
+from .config import Config, config_from_dict, config_to_dict, extension_values, load_config
 from .errors import GausstrError
 from .safe_pickle import Opaque, checkpoint_policy, load_error_reason, pickle_module
 
@@ -203,8 +203,8 @@ def infer_model_config(sd: dict, cfg: Config, input_size=None, patch_size=None) 
         raise GausstrError(f"input size {H}x{W} is not a multiple of the patch size "
                            f"{m.patch_size}; pass --input-size / --patch-size that fit")
     # the official forward: the head's second regression, self-attention within each view
-    put(m, "reapply_regression", True, "official head")
-    put(m, "global_self_attention", False, "official decoder: per-view self-attention")
+    put(m.quirks, "reapply_regression", True, "official head")
+    put(m.quirks, "global_self_attention", False, "official decoder: per-view self-attention")
     return notes
 
 
@@ -232,9 +232,10 @@ def _infer_network(sd: dict, m, put) -> None:
         heads = m.num_heads
         if hp % heads or m.embed_dim % heads:
             heads = next((h for h in (8, 4, 2, 1, 16) if hp % h == 0 and m.embed_dim % h == 0), 1)
-            if not m.self_attn_heads and m.embed_dim % m.num_heads == 0:
+            if not m.quirks.self_attn_heads and m.embed_dim % m.num_heads == 0:
                 # the self-attention's heads are a setting of their own: keep the preset's
-                put(m, "self_attn_heads", m.num_heads, "self-attention keeps the preset's heads")
+                put(m.quirks, "self_attn_heads", m.num_heads,
+                    "self-attention keeps the preset's heads")
             put(m, "num_heads", heads, "preset's heads do not divide the attention shapes")
         put(m, "num_points", hp // heads, "attention_weights rows / (heads x levels)")
     s0 = _shape(sd, "gauss_heads.0.segment_head.layers.0.weight")
@@ -326,7 +327,7 @@ def _map_state_dict(off: dict, model, where: str) -> tuple[dict, Tensor | None, 
         raise GausstrError(f"{where}: unexpected (unmapped) keys: {_format_keys(extra_heads)}")
     if missing:
         raise GausstrError(f"{where}: missing keys: {_format_keys(missing)}")
-    C = model.cfg.model.feature_dim
+    C = model.cfg.feature_dim
     last = protos[n_heads - 1]
     if last.ndim != 2 or last.shape[0] != C:
         raise GausstrError(f"{where}: gauss_heads.{n_heads - 1}.text_proto_embeds has shape "
@@ -347,7 +348,7 @@ def from_official(path_or_state_dict, preset=None, input_size=None, patch_size=N
         input_size: ``(H, W)`` network input, pixels (default: the preset's).
         patch_size: pixels per feature cell (default: the preset's / the backbone's).
         overrides: ``KEY=VALUE`` config overrides applied to the preset (after
-            ``model.feature_lift=false``: the authors' layout has no feature lift).
+            ``model.extensions.feature_lift=false``: the authors' layout has no feature lift).
         unknown: see :func:`read_official`.
         return_info: also return a dict of notes (changed sizes, dropped keys, placeholders).
         load_backbone: a DINOv2 checkpoint without ``backbone.*`` loads its ViT from
@@ -376,7 +377,7 @@ def from_official(path_or_state_dict, preset=None, input_size=None, patch_size=N
         cfg = config_from_dict(data)
     else:
         # the authors' weights have no feature lift (beyond the paper; on in the demo preset)
-        cfg = _preset_config(preset, ["model.feature_lift=false", *overrides])
+        cfg = _preset_config(preset, ["model.extensions.feature_lift=false", *overrides])
     has_bb = any(k.startswith("backbone.") for k in off)
     if has_bb and cfg.model.feature_source != "dinov2" and preset is not None:
         raise GausstrError(f"{info['where']} carries a DINOv2 backbone (backbone.*) but preset "
@@ -443,12 +444,14 @@ def _grid_centres(vol_range, shape) -> Tensor:
 
 
 def to_official(source, out=None, prototypes: Tensor | None = None, prompts=None,
-                include_backbone: bool = True) -> dict:
+                include_backbone: bool = True, cfg: Config | None = None) -> dict:
     """Export a gausstr model in the official layout (inverse of :func:`from_official`).
 
     Args:
         source: a gausstr checkpoint path, or a :class:`gausstr.model.GaussTR` (then
-            ``prototypes [K, C]`` and their ``prompts`` are given here).
+            ``prototypes [K, C]`` and their ``prompts`` are given here, and ``cfg``, its whole
+            config, for the grid; None: the network's model section with the defaults
+            elsewhere).
         out: write the result here (``torch.save``, atomic); None: only return it.
         include_backbone: also write the DINOv2 weights as ``backbone.*`` (when present).
     Returns:
@@ -470,11 +473,16 @@ def to_official(source, out=None, prototypes: Tensor | None = None, prompts=None
             prototypes, prm, _ = resolve_prototypes(checkpoint=(protos, prm), checkpoint_cfg=cfg)
         prompts = prm if prompts is None else prompts
     else:
-        model, cfg, inc = source, source.cfg, True
-    if cfg.model.feature_lift:
-        raise GausstrError("model.feature_lift=true (beyond the paper): the authors' code has no "
-                           "feature lift (gauss_heads.N.lift_gate) and would compute other "
-                           "features with these weights; export a model trained without it")
+        model, inc = source, True
+        if cfg is None:
+            cfg = Config(model=source.cfg)
+    arch = [f"{k}={v!r}" for k, v in extension_values(cfg).items()
+            if k.startswith("model.extensions.")]
+    if arch:
+        raise GausstrError(f"{', '.join(arch)} (beyond the paper): the authors' code has no "
+                           "such architecture (e.g. the feature lift's gauss_heads.N.lift_gate) "
+                           "and would compute other features with these weights; export a "
+                           "model trained without it")
     if prototypes is None:
         raise GausstrError("the official layout needs the text prototypes (text_proto_embeds): "
                            "the checkpoint has none (nor has vocab.prototypes / the index's "

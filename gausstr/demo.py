@@ -289,6 +289,7 @@ def estimate_training(cfg: Config) -> dict:
     from .data.dataset import collate
     from .data.loader import open_dataset
     from .model import build_model
+    from .model.criterion import Criterion
 
     ds = open_dataset(cfg, cfg.data.train_split, train=True)
     tc = cfg.train
@@ -300,10 +301,11 @@ def estimate_training(cfg: Config) -> dict:
     try:
         torch.manual_seed(cfg.seed)
         model = build_model(cfg).train()
+        criterion = Criterion(cfg)
         batch = collate([ds[0]])
         for _ in range(2):  # the first step pays the warm-up (allocator, oneDNN primitives)
             t0 = time.perf_counter()
-            sum(model(batch).values()).backward()
+            sum(criterion(model(batch), batch).values()).backward()
             step_s = (time.perf_counter() - t0) * cfg.data.batch_size * tc.accumulate
     finally:
         torch.random.set_rng_state(state)

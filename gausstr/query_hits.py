@@ -8,10 +8,10 @@ Voxels with activation ``<= 1e-6`` count as misses, so a model that never activa
 scores 0. *Chance* is the share of the ground-truth occupied voxels (camera mask) within the same
 radius: what picking occupied voxels at random would give.
 
-Methods compared: a GaussTR checkpoint (:func:`gausstr.viz.pictures.voxel_query_activations`:
+Methods compared: a GaussTR checkpoint (:func:`gausstr.inference.voxel_query_activations`:
 each voxel's density-weighted mean of its Gaussians' prompt probabilities, the Gaussians of
-:meth:`gausstr.model.GaussTR.query_gaussians`, i.e. at ``model.query_scale``) and the ``unproject``
-lifting (each lifted voxel's mean of its pixels' prompt probabilities,
+:meth:`gausstr.inference.Inference.gaussians` with ``query=True``, i.e. at
+``inference.query_scale``) and the ``unproject`` lifting (each lifted voxel's mean of its pixels' prompt probabilities,
 :func:`gausstr.lifting.pseudo_occupancy`); a probability is the softmax over the prototypes of
 the temperature times the cosine similarities, for a Gaussian's or a pixel's feature.
 """
@@ -141,9 +141,10 @@ def query_hit_rates(cfg, prompts: list[str], checkpoint=None, *, split: str | No
 
     from .data.dataset import collate
     from .data.loader import open_dataset
+    from .engine.evaluate import load_model
+    from .inference import QUERY_TEMPERATURE, Inference, voxel_query_activations
     from .lifting import pixel_features, pseudo_occupancy
     from .seeding import seed_everything
-    from .viz.pictures import QUERY_TEMPERATURE, _load_model, voxel_query_activations
     from .vocab import load_prototypes
     from .voxelize import grid_shape
 
@@ -162,7 +163,7 @@ def query_hit_rates(cfg, prompts: list[str], checkpoint=None, *, split: str | No
     shape = grid_shape(vr, vs)
     model = None
     if checkpoint is not None:
-        model, _, _, _ = _load_model(checkpoint, device, cfg)
+        model = load_model(checkpoint, cfg)[0].to(device).eval()
     ds = open_dataset(cfg, split, train=False)
     acc = {p: {"hit": 0.0, "chance": 0.0, "frames": 0} for p in prompts}
     for i in range(len(ds)):
@@ -170,7 +171,7 @@ def query_hit_rates(cfg, prompts: list[str], checkpoint=None, *, split: str | No
         batch = collate([item]).to(device)
         if model is not None:
             seed_everything(cfg.seed)
-            g = model.query_gaussians(batch)
+            g = Inference(cfg).gaussians(model, batch, query=True)
             act = voxel_query_activations(g, protos, q_idx, cfg, T).cpu()  # [X, Y, Z, Q]
         else:
             # each pixel's probabilities (softmax of T x its feature's cosines), averaged per

@@ -363,8 +363,8 @@ def prompt_probabilities(features: Tensor, prototypes: Tensor) -> Tensor:
 def _column_max(x: Tensor) -> Tensor:
     """``x [n, K]`` -> ``[K]``: the maximum of every column (``x.amax(0)``, the same values).
 
-    A max over the long first dimension of a narrow map runs ~20x slower than over the rows
-    of a wide view of it: the first ``64 * (n // 64)`` rows are read as ``[n // 64, 64 * K]``
+    A max over the long first dimension of a narrow map is much slower than over the rows of
+    a wide view of it (docs/performance.md): the first ``64 * (n // 64)`` rows are read as ``[n // 64, 64 * K]``
     (a free view of contiguous memory), reduced over its rows, then over the 64 row groups; the
     tail rows apart (max is exact, so the order does not change the values)."""
     n, K = x.shape
@@ -534,37 +534,17 @@ def _finite(v) -> bool:
 def check_vocab_config(cfg, where: str = "vocab") -> None:
     """Check the numbers of a :class:`gausstr.config.VocabConfig` the occupancy decision uses.
 
-    ``vol_range`` must be 6 finite numbers ``(x0, y0, z0, x1, y1, z1)`` metres with
-    ``x0 < x1`` etc.; ``voxel_size`` a finite number > 0 (metres) that divides every extent of
-    the volume into a whole number of voxels; the thresholds, the temperature and the filter
+    The volume (``vol_range``, ``voxel_size``) by :func:`gausstr.config_ranges.volume_problem`, the
+    one place that rule lives; the thresholds, the temperature and the filter
     values finite (``denoise_temperature`` and ``memory_cap_mb`` > 0). Raises
     :class:`GausstrError` naming the key (``<where>.<key>``) and the fix. Cheap (a few float
     operations)."""
-    from .classes import OCC3D_RANGE, VOXEL_SIZE
+    from .config_ranges import volume_problem
 
-    vr = list(getattr(cfg, "vol_range", ()) or ())
-    if len(vr) != 6 or not all(_finite(v) for v in vr):
-        raise GausstrError(f"{where}.vol_range must be 6 finite numbers [x_min, y_min, z_min, "
-                           f"x_max, y_max, z_max] in metres, got {vr} (Occ3D: "
-                           f"{list(OCC3D_RANGE)})")
-    vr = [float(v) for v in vr]
-    for a in range(3):
-        if not vr[a] < vr[a + 3]:
-            raise GausstrError(f"{where}.vol_range {vr}: {'xyz'[a]}_min {vr[a]:g} must be below "
-                               f"{'xyz'[a]}_max {vr[a + 3]:g}")
-    vs = getattr(cfg, "voxel_size", None)
-    if not _finite(vs) or not float(vs) > 0:
-        raise GausstrError(f"{where}.voxel_size must be a finite number of metres > 0, got "
-                           f"{vs!r} (Occ3D: {VOXEL_SIZE})")
-    vs = float(vs)
-    for a in range(3):
-        n = (vr[a + 3] - vr[a]) / vs
-        if abs(n - round(n)) > 1e-4 * max(1.0, n):
-            raise GausstrError(f"{where}.voxel_size={vs:g} m does not divide the volume "
-                               f"{where}.vol_range: its {'xyz'[a]} extent "
-                               f"{vr[a + 3] - vr[a]:g} m is {n:.2f} voxels; choose a voxel size "
-                               "that divides every extent (Occ3D: 0.4 m over "
-                               f"{list(OCC3D_RANGE)})")
+    problem = volume_problem(getattr(cfg, "vol_range", None), getattr(cfg, "voxel_size", None),
+                             where)
+    if problem:
+        raise GausstrError(f"config {problem}")
     for key, positive in (("density_threshold", False), ("denoise_threshold", False),
                           ("denoise_temperature", True), ("filter_opacity", False),
                           ("filter_scale", False), ("memory_cap_mb", True)):

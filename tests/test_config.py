@@ -75,8 +75,8 @@ def test_unknown_key_is_named(bad, name):
 def test_wrong_type_is_named():
     with pytest.raises(ConfigError, match=r"model\.num_queries"):
         load_config("demo", ["model.num_queries=many"])
-    with pytest.raises(ConfigError, match=r"model\.global_self_attention"):
-        load_config("demo", ["model.global_self_attention=3"])
+    with pytest.raises(ConfigError, match=r"model\.quirks\.global_self_attention"):
+        load_config("demo", ["model.quirks.global_self_attention=3"])
 
 
 def test_missing_file_is_named(tmp_path):

@@ -20,6 +20,7 @@ from gausstr.cli import main
 from gausstr.config import config_to_dict
 from gausstr.convert import Opaque, from_official, read_official, to_official
 from gausstr.errors import GausstrError
+from gausstr.inference import Inference
 from gausstr.model import build_model
 from gausstr.model.backbone import DinoVisionTransformer
 from gausstr.model.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
@@ -140,8 +141,8 @@ def test_featup_official_checkpoint_converts_loads_predicts(tmp_path):
     m = cfg.model
     assert (m.feature_dim, m.embed_dim, m.num_layers, m.num_queries, m.seg_classes,
             m.pca_dim, m.ffn_dim) == (512, 256, 3, 300, 26, 128, 2048)
-    assert cfg.data.image_size == [32, 64] and m.reapply_regression
-    assert not m.global_self_attention
+    assert cfg.data.image_size == [32, 64] and m.quirks.reapply_regression
+    assert not m.quirks.global_self_attention
     # every official key landed on our weight, value for value
     sd = model.state_dict()
     for k, v in off.items():
@@ -152,7 +153,7 @@ def test_featup_official_checkpoint_converts_loads_predicts(tmp_path):
     assert prompts == list(DEFAULT_PROMPTS)
     batch = synthetic_batch(cfg, batch_size=1, num_views=2)
     ref = torch.rand(1, 2, 300, 2, generator=torch.Generator().manual_seed(1))
-    pred = model.predict(batch, protos, prompts=prompts, ref_points=ref)
+    pred = Inference(cfg).predict(model, batch, protos, prompts=prompts, ref_points=ref)
     assert pred.semantics.shape == (1, 200, 200, 16) and pred.semantics.dtype == torch.uint8
     assert torch.isfinite(pred.gaussians.means).all()
 
@@ -180,10 +181,10 @@ def test_talk2dino_with_and_without_its_dinov2_backbone(tmp_path):
     assert torch.equal(model.backbone.vit.blocks[0].attn.qkv.weight,
                        vit.blocks[0].attn.qkv.weight)
     batch = synthetic_batch(cfg, batch_size=1, num_views=2)
-    pred = model.predict(batch, protos, prompts=prompts)
+    pred = Inference(cfg).predict(model, batch, protos, prompts=prompts)
     assert pred.semantics.shape == (1, 200, 200, 16)
     # and back: the official layout (backbone.* hub keys) round-trips exactly
-    obj = to_official(model, prototypes=protos, prompts=prompts)
+    obj = to_official(model, prototypes=protos, prompts=prompts, cfg=cfg)
     assert set(obj["state_dict"]) == set(full)
     back, _, bprotos, _ = from_official(obj, "gausstr_talk2dino", input_size=(28, 56))
     assert all(torch.equal(v, back.state_dict()[k]) for k, v in model.state_dict().items())
@@ -246,14 +247,14 @@ def test_round_trip_through_the_official_layout(tmp_path):
     assert torch.equal(bprotos, protos.flip(0))
     batch = synthetic_batch(cfg, batch_size=1, num_views=2)
     ref = torch.rand(1, 2, 20, 2, generator=g)
-    p1 = model.predict(batch, protos, prompts=prompts, ref_points=ref)
-    p2 = back.predict(batch, bprotos, prompts=bprompts, ref_points=ref)
+    p1 = Inference(cfg).predict(model, batch, protos, prompts=prompts, ref_points=ref)
+    p2 = Inference(bcfg).predict(back, batch, bprotos, prompts=bprompts, ref_points=ref)
     assert torch.equal(p1.semantics, p2.semantics) and torch.equal(p1.density, p2.density)
     assert torch.equal(p1.gaussians.features, p2.gaussians.features)
     # without a preset the config stored by --to-official is used (settings shapes can't tell)
     cfg2 = gausstr.load_config("gausstr_featup", SMALL + ["model.num_heads=4"])
     m2 = build_model(cfg2).eval()
-    obj = to_official(m2, prototypes=protos, prompts=list(DEFAULT_PROMPTS))
+    obj = to_official(m2, prototypes=protos, prompts=list(DEFAULT_PROMPTS), cfg=cfg2)
     m3, cfg3, _, _ = from_official(obj)
     assert cfg3.model.num_heads == 4 and cfg3.model.num_points == 2
     assert all(torch.equal(v, m3.state_dict()[k]) for k, v in m2.state_dict().items())

@@ -25,8 +25,34 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
         assert (out / "query" / f"query_{q}.png").stat().st_size > 1000
     assert "Query pictures (`query/`)" in report and "traffic light: val sample" in report
     assert not list(out.rglob("*.tmp"))
-    # a second run reuses the data and the finished training
+    # a second run reuses the data and the finished training: it says so, takes no training
+    # step, and leaves the dataset's files and the training checkpoints as they were (not
+    # rewritten: the same files, modification times and bytes); the training log and model.pt
+    # are written again (the log up to the resumed step, the model from the last checkpoint),
+    # so only their bytes stay the same
+    run = out / "run"
+    kept = _reused_files(out)
+    steps = [int(p.stem.split("_")[1]) for p in kept if p.name.startswith("step_")]
+    assert len(kept) > 10 and steps
+    before = {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in kept}
+    rewritten = {p: p.read_bytes() for p in (run / "log.jsonl", run / "model.pt")}
     assert main(["demo", "--quick", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert f"synthetic data: reusing {out / 'data'}" in err, err
+    assert "one step takes" not in err, err  # the step-time estimate comes only before training
+    assert f"at step {max(steps)}/{max(steps)}" in err, err  # resumed at its end
+    assert _reused_files(out) == kept
+    for p, (mtime, data) in before.items():
+        assert p.stat().st_mtime_ns == mtime and p.read_bytes() == data, p
+    for p, data in rewritten.items():
+        assert p.read_bytes() == data, p
+
+
+def _reused_files(out):
+    """The files a second demo run into ``out`` must leave untouched: the dataset's and the
+    training checkpoints."""
+    return (sorted(p for p in (out / "data").rglob("*") if p.is_file())
+            + sorted((out / "run" / "checkpoints").glob("step_*.pt")))
 
 
 def test_the_report_verdict_names_both_baselines_and_the_classes_above_unproject():

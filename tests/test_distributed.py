@@ -16,7 +16,7 @@ from gausstr.engine import train
 from gausstr.engine.train_state import load_train_state
 from gausstr.metrics import OccupancyMetric
 from tests import test_engine as E
-from tests.test_engine import Toy, ToyData, tiny_overrides, toy_cfg, toy_collate
+from tests.test_engine import Toy, ToyData, tiny_overrides, toy_cfg, toy_collate, toy_losses
 
 plane_world = E.plane_world  # fixtures shared with test_engine
 pytestmark = pytest.mark.usefixtures("single_thread")
@@ -44,7 +44,8 @@ def _worker(rank, world, port, out, world_dir):
         torch.manual_seed(123)
         model = Toy()
         train(toy_cfg("data.batch_size=1", *OVERRIDES), os.path.join(out, "ddp"), device="cpu",
-              model=model, dataset=ToyData(), collate_fn=toy_collate, progress=False,
+              model=model, criterion=toy_losses, dataset=ToyData(), collate_fn=toy_collate,
+              progress=False,
               final_checkpoint=False)
         torch.save(model.state_dict(), os.path.join(out, f"rank{rank}.pt"))
         # 2. metric merged across ranks
@@ -120,7 +121,8 @@ def test_two_gloo_processes_match_one_process(ddp_run, tmp_path):
     single = Toy()
     init = {k: v.clone() for k, v in single.state_dict().items()}
     train(toy_cfg("data.batch_size=2", *OVERRIDES), tmp_path, device="cpu", model=single,
-          dataset=ToyData(), collate_fn=toy_collate, progress=False, final_checkpoint=False)
+          criterion=toy_losses, dataset=ToyData(), collate_fn=toy_collate, progress=False,
+          final_checkpoint=False)
     ws = single.state_dict()
     assert not all(torch.equal(ws[k], init[k]) for k in ws)  # it did train
     assert all(torch.allclose(w0[k], ws[k], atol=1e-6, rtol=0) for k in w0)

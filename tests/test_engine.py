@@ -26,6 +26,11 @@ pytestmark = pytest.mark.usefixtures("single_thread")
 # random draw in every forward (like the reference points) and dropout
 
 
+def toy_losses(out, batch):
+    """The toy models' criterion: their forward already returns the named losses."""
+    return out
+
+
 class Toy(nn.Module):
     def __init__(self):
         super().__init__()
@@ -68,8 +73,8 @@ def toy_cfg(*extra):
 def run_toy(cfg, out, resume=False):
     torch.manual_seed(123)  # must not matter: train() seeds everything itself
     model = Toy()
-    train(cfg, out, resume=resume, device="cpu", model=model, dataset=ToyData(),
-          collate_fn=toy_collate, progress=False, final_checkpoint=False)
+    train(cfg, out, resume=resume, device="cpu", model=model, criterion=toy_losses,
+          dataset=ToyData(), collate_fn=toy_collate, progress=False, final_checkpoint=False)
     return model.state_dict()
 
 
@@ -536,8 +541,8 @@ def test_training_states_leave_out_the_frozen_backbone(tmp_path):
     def run(out, resume=False):
         torch.manual_seed(7)  # the "pretrained" backbone: the same weights in every run
         model = ToyWithBackbone()
-        train(cfg, out, resume=resume, device="cpu", model=model, dataset=ToyData(),
-              collate_fn=toy_collate, progress=False, final_checkpoint=False)
+        train(cfg, out, resume=resume, device="cpu", model=model, criterion=toy_losses,
+              dataset=ToyData(), collate_fn=toy_collate, progress=False, final_checkpoint=False)
         return model.state_dict()
 
     ref = run(tmp_path / "ref")

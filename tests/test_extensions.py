@@ -1,6 +1,7 @@
 """Beyond-the-paper switches: the shared lifting, the 3D loss through the voxelizer
-(train.lifted_loss_weight), temporal rendering (train.temporal_weight) and the per-pixel feature
-lift into the Gaussians (model.feature_lift), on hand-made cases."""
+(train.extensions.lifted_loss_weight), temporal rendering (train.extensions.temporal_weight) and
+the per-pixel feature lift into the Gaussians (model.extensions.feature_lift), on hand-made
+cases."""
 
 from __future__ import annotations
 
@@ -11,9 +12,11 @@ import pytest
 import torch
 
 from gausstr.config import load_config
-from gausstr.errors import GausstrError
+from gausstr.errors import ConfigError, GausstrError
 from gausstr.lifting import lift_pixels, merge_pseudo_occupancy, pseudo_occupancy
+from gausstr.model.criterion import Criterion
 from gausstr.model.lifted_loss import lifted_terms
+from gausstr.render import render_gaussians
 from gausstr.voxelize import voxelize
 
 pytestmark = pytest.mark.usefixtures("single_thread")
@@ -168,12 +171,13 @@ def test_3d_feature_term_turns_the_gaussian_feature_towards_the_lifted_one():
 
 def test_switches_are_off_in_the_paper_presets():
     for name in ("gausstr_talk2dino", "gausstr_featup"):
-        t = load_config(name).train
+        cfg = load_config(name)
+        t = cfg.train.extensions
         assert t.lifted_loss_weight == 0 and t.temporal_weight == 0 and not t.lifted_adjacent
         assert t.lifted_free_offsets == []
-        m = load_config(name).model
-        assert m.feature_lift is False and m.test_draws == 1
-        assert m.test_depth_refine == 1 and m.test_scale == 1 and m.test_depth_sample == "bilinear"
+        inf = cfg.inference
+        assert cfg.model.extensions.feature_lift is False and inf.draws == 1
+        assert inf.depth_refine == 1 and inf.scale == 1 and inf.depth_sample == "bilinear"
 
 
 # ------------------------------------------------------------------ temporal rendering
@@ -186,13 +190,16 @@ def _pose(yaw, x, y):
     return T
 
 
+def _tiny_cfg(*extra):
+    return load_config("demo", ["model.feature_dim=8", "model.patch_size=4", "model.pca_dim=0",
+                                "model.num_queries=4", "model.num_layers=1", "model.embed_dim=16",
+                                "model.neck_channels=16", "model.ffn_dim=32", *extra])
+
+
 def _tiny_model(*extra):
     from gausstr.model import build_model
 
-    cfg = load_config("demo", ["model.feature_dim=8", "model.patch_size=4", "model.pca_dim=0",
-                               "model.num_queries=4", "model.num_layers=1", "model.embed_dim=16",
-                               "model.neck_channels=16", "model.ffn_dim=32", *extra])
-    return build_model(cfg)
+    return build_model(_tiny_cfg(*extra))
 
 
 def test_temporal_rendering_of_a_static_scene_equals_rendering_in_that_pose():
@@ -234,9 +241,9 @@ def test_temporal_rendering_of_a_static_scene_equals_rendering_in_that_pose():
     assert slots.tolist() == [1] and ab.batch_size == 1
     model = _tiny_model()
     g_key = gaussians_in(E_key)
-    via_key = model.render(ab, repeat_gaussians(g_key, 0, 1))
+    via_key = render_gaussians(ab, repeat_gaussians(g_key, 0, 1), model.cfg.render)
     direct_batch = Batch(cam2img=K, cam2ego=c2e, img_aug_mat=torch.eye(4)[None, None], depth=depth)
-    direct = model.render(direct_batch, gaussians_in(E_adj))
+    direct = render_gaussians(direct_batch, gaussians_in(E_adj), model.cfg.render)
     assert direct.alpha.max() > 0.1  # the camera sees the Gaussians
     for a, b in ((via_key.alpha, direct.alpha), (via_key.depth, direct.depth),
                  (via_key.features, direct.features)):
@@ -245,10 +252,12 @@ def test_temporal_rendering_of_a_static_scene_equals_rendering_in_that_pose():
 
 def test_temporal_loss_with_the_key_frame_as_neighbour_equals_the_key_frame_loss():
     from gausstr.data.batch import Batch
+    from gausstr.model import build_model
     from gausstr.model import losses as L
     from gausstr.model.temporal import temporal_losses
 
-    model = _tiny_model("train.temporal_weight=0.5")
+    cfg = _tiny_cfg("train.extensions.temporal_weight=0.5")
+    model, criterion = build_model(cfg), Criterion(cfg)
     K, c2e = forward_camera(f=20.0, W=24, H=16)
     K, c2e = K.float()[None], c2e.float()[None]
     g = torch.Generator().manual_seed(1)
@@ -260,9 +269,10 @@ def test_temporal_loss_with_the_key_frame_as_neighbour_equals_the_key_frame_loss
                   features=fmap, meta=[{"adjacent": adj}])
     torch.manual_seed(0)
     gs = model.gaussians(batch)[0]
-    t = temporal_losses(model, batch, gs, gs.features, None, 0)
-    out = model.render(batch, gs)
-    m = model.cfg.model
+    t = temporal_losses(criterion.render, cfg.model, cfg.train.extensions.temporal_weight,
+                        batch, gs, gs.features, None, 0)
+    out = render_gaussians(batch, gs, model.cfg.render)
+    m = model.cfg
     feat = L.feature_loss(out.features.flatten(0, 1),
                           L.upsample_features(fmap.flatten(0, 1), (16, 24)), m.feat_loss_weight)
     dep = L.depth_loss(out.depth.flatten(0, 1), depth.flatten(0, 1), m.depth_max,
@@ -281,8 +291,9 @@ def test_dataset_links_scenes_and_the_model_trains_with_both_switches(tmp_path):
 
     root = write_plane_world(tmp_path)
     cfg = load_config("demo", tiny_overrides(root) + [
-        "data.adjacent=[-1, 1]", "data.adjacent_maps=true", "train.lifted_loss_weight=1.0",
-        "train.lifted_adjacent=true", "train.temporal_weight=0.5"])
+        "data.extensions.adjacent=[-1, 1]", "data.extensions.adjacent_maps=true",
+        "train.extensions.lifted_loss_weight=1.0", "train.extensions.lifted_adjacent=true",
+        "train.extensions.temporal_weight=0.5"])
     ds = OccDataset(cfg, "train", train=True)
     item = ds[0]  # scene-a frame 0: no previous frame, the next one is scene-a-1
     adj = item["meta"]["adjacent"]
@@ -292,7 +303,7 @@ def test_dataset_links_scenes_and_the_model_trains_with_both_switches(tmp_path):
     batch = collate([item])
     torch.manual_seed(0)
     model = build_model(cfg).train()
-    losses = model(batch)
+    losses = Criterion(cfg)(model(batch), batch)
     assert {"lift_occ_0", "lift_feat_0", "tfeat_0", "tdepth_0"} <= set(losses)
     total = sum(losses.values())
     total.backward()
@@ -300,11 +311,12 @@ def test_dataset_links_scenes_and_the_model_trains_with_both_switches(tmp_path):
     grads = [p.grad for p in model.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(x).all() for x in grads)
     # the paper's losses are unchanged by the switches
-    cfg0 = load_config("demo", tiny_overrides(root) + ["train.lifted_loss_weight=0"])
+    cfg0 = load_config("demo", tiny_overrides(root) + ["train.extensions.lifted_loss_weight=0"])
     torch.manual_seed(0)
     model0 = build_model(cfg0).train()
     torch.manual_seed(0)
-    base = model0(collate([OccDataset(cfg0, "train", train=True)[0]]))
+    batch0 = collate([OccDataset(cfg0, "train", train=True)[0]])
+    base = Criterion(cfg0)(model0(batch0), batch0)
     assert set(base) == {"feat_0", "depth_0"}
 
 
@@ -523,14 +535,15 @@ def test_feature_lift_off_is_the_paper_head_and_layout():
     b, _ = head(hidden, pts, torch.zeros(B, V, Q, 3), depth, K, T, None, size, feature_map=fmap)
     assert torch.equal(a.features, b.features)
     assert torch.equal(a.features, head.feature_head(hidden).float().reshape(B, V * Q, 3))
-    on, off = _tiny_model("model.feature_lift=true"), _tiny_model("model.feature_lift=false")
+    on = _tiny_model("model.extensions.feature_lift=true")
+    off = _tiny_model("model.extensions.feature_lift=false")
     extra = set(on.state_dict()) - set(off.state_dict())
     assert extra == {"gauss_heads.0.lift_gate"} and set(off.state_dict()) <= set(on.state_dict())
     # the authors' layout has no lift: exporting a lifted model is refused, naming the switch
     from gausstr.convert import to_official
     from gausstr.errors import GausstrError
 
-    with pytest.raises(GausstrError, match="model.feature_lift"):
+    with pytest.raises(GausstrError, match=r"model\.extensions\.feature_lift"):
         to_official(on, prototypes=torch.randn(3, 8))
 
 
@@ -541,24 +554,24 @@ def test_feature_lift_trains_gate_then_head_and_travels_in_checkpoints(tmp_path)
     from tests.test_engine import tiny_overrides, write_plane_world
 
     root = write_plane_world(tmp_path)
-    cfg = load_config("demo", tiny_overrides(root) + ["model.feature_lift=true"])
+    cfg = load_config("demo", tiny_overrides(root) + ["model.extensions.feature_lift=true"])
     batch = collate([OccDataset(cfg, "train", train=True)[0]])
     torch.manual_seed(0)
-    model = build_model(cfg).train()
+    model, criterion = build_model(cfg).train(), Criterion(cfg)
     head = model.gauss_heads[-1]
-    sum(model(batch).values()).backward()
+    sum(criterion(model(batch), batch).values()).backward()
     # a closed gate: the gate learns, the feature head waits for it
     assert head.lift_gate.grad is not None and head.lift_gate.grad.abs() > 0
     with torch.no_grad():
         head.lift_gate.fill_(0.1)
     model.zero_grad()
-    sum(model(batch).values()).backward()
+    sum(criterion(model(batch), batch).values()).backward()
     fh = [p.grad for p in head.feature_head.parameters()]
     assert all(x is not None and torch.isfinite(x).all() for x in fh)
     assert any(x.abs().max() > 0 for x in fh)
     save_checkpoint(tmp_path / "m.pt", model, cfg)
-    m2 = load_checkpoint(tmp_path / "m.pt")[0]
-    assert m2.cfg.model.feature_lift is True
+    m2, cfg2 = load_checkpoint(tmp_path / "m.pt")[:2]
+    assert m2.cfg.extensions.feature_lift is True and cfg2.model.extensions.feature_lift is True
     assert m2.gauss_heads[-1].lift_gate.item() == pytest.approx(0.1)
     # inference goes through the lift too: the same ref points give the same Gaussians
     model.eval()
@@ -606,11 +619,21 @@ def test_expected_depth_of_a_half_transparent_gaussian_is_its_depth():
 
 
 def test_depth_render_switch_is_checked_and_off_in_the_paper_presets():
-    from gausstr.errors import GausstrError
+    from gausstr.testing import synthetic_batch
 
     for name in ("gausstr_talk2dino", "gausstr_featup"):
-        assert load_config(name).model.depth_render == "accumulated"
-    with pytest.raises(GausstrError, match="model.depth_render"):
-        _tiny_model("model.depth_render=mean")
-    m = _tiny_model("model.depth_render=expected")
-    assert m.cfg.model.depth_render == "expected"
+        assert load_config(name).train.extensions.depth_render == "accumulated"
+    # checked when the config loads, naming the key
+    with pytest.raises(ConfigError, match=r"train\.extensions\.depth_render"):
+        _tiny_cfg("train.extensions.depth_render=mean")
+    no_3d = "train.extensions.lifted_loss_weight=0"
+    cfg = _tiny_cfg("train.extensions.depth_render=expected", no_3d)
+    assert cfg.train.extensions.depth_render == "expected"
+    # the criterion reads it: the expected depth's alpha term is a loss of its own
+    batch = synthetic_batch(cfg, num_views=2, image_size=(16, 24))
+    torch.manual_seed(0)
+    model = _tiny_model(no_3d)
+    losses = Criterion(cfg)(model(batch), batch)
+    assert set(losses) == {"feat_0", "depth_0", "alpha_0"}
+    assert all(torch.isfinite(v) for v in losses.values())
+    assert set(Criterion(_tiny_cfg(no_3d))(model(batch), batch)) == {"feat_0", "depth_0"}

@@ -30,7 +30,7 @@ SMALL = ["model.feature_dim=32", "model.neck_channels=16", "model.embed_dim=16",
          "model.num_heads=4", "model.ffn_dim=32", "model.pca_dim=8", "model.num_queries=12",
          "model.num_layers=2", "data.image_size=[16,32]", "model.patch_size=8",
          # the paper's method: the demo preset's beyond-the-paper feature lift and 3D loss off
-         "model.feature_lift=false", "train.lifted_loss_weight=0"]
+         "model.extensions.feature_lift=false", "train.extensions.lifted_loss_weight=0"]
 
 
 def _cfg(*extra):
@@ -94,7 +94,7 @@ def _mha_reference(x, pos, in_w, in_b, out_w, out_b, heads):
 
 
 def test_self_attention_has_its_own_head_count():
-    cfg = _cfg("model.self_attn_heads=2")
+    cfg = _cfg("model.quirks.self_attn_heads=2")
     model = build_model(cfg)
     for layer in model.decoder.layers:
         assert layer.self_attn.attn.num_heads == 2 and layer.cross_attn.num_heads == 4
@@ -119,20 +119,20 @@ def test_self_attention_has_its_own_head_count():
     # default: the cross-attention's count
     assert build_model(_cfg()).decoder.layers[0].self_attn.attn.num_heads == 4
     with pytest.raises(GausstrError, match="self_attn_heads"):
-        build_model(_cfg("model.self_attn_heads=3"))
+        build_model(_cfg("model.quirks.self_attn_heads=3"))
     # explicit decoder construction
     dec = GaussTRDecoder(num_layers=1, embed_dim=16, num_heads=4, self_attn_heads=8)
     assert dec.layers[0].self_attn.attn.num_heads == 8
 
 
 def test_self_attn_heads_travel_through_checkpoints_and_the_converter(tmp_path):
-    cfg = _cfg("model.self_attn_heads=2")
+    cfg = _cfg("model.quirks.self_attn_heads=2")
     torch.manual_seed(0)
     model = build_model(cfg).eval()
     protos = torch.randn(21, 32)
     path = save_checkpoint(tmp_path / "m.pt", model, prototypes=protos)
     back, bcfg, _, _ = load_checkpoint(path)
-    assert bcfg.model.self_attn_heads == 2
+    assert bcfg.model.quirks.self_attn_heads == 2
     assert back.decoder.layers[1].self_attn.attn.num_heads == 2
     # to the authors' layout and back through the converter, the count given by --set
     obj = to_official(model, prototypes=protos)
@@ -140,10 +140,10 @@ def test_self_attn_heads_travel_through_checkpoints_and_the_converter(tmp_path):
     torch.save(obj, off)
     out = tmp_path / "conv.pt"
     assert main(["convert", "--official", str(off), "--preset", "demo", "--input-size", "16",
-                 "32", "--patch-size", "8", "--set", "model.self_attn_heads=2", "--set",
-                 "model.num_heads=4", "--out", str(out)]) == 0
+                 "32", "--patch-size", "8", "--set", "model.quirks.self_attn_heads=2",
+                 "--set", "model.num_heads=4", "--out", str(out)]) == 0
     conv, ccfg, cprotos, prompts = load_checkpoint(out)
-    assert ccfg.model.self_attn_heads == 2
+    assert ccfg.model.quirks.self_attn_heads == 2
     assert conv.decoder.layers[0].self_attn.attn.num_heads == 2
     batch = synthetic_batch(cfg, batch_size=1, num_views=2)
     ref = torch.rand(1, 2, 12, 2, generator=torch.Generator().manual_seed(3))
@@ -211,7 +211,8 @@ def test_scale_uses_the_sampled_depth_not_the_refined_one():
 def test_every_decoder_layer_draws_its_own_pca_basis(monkeypatch):
     cfg = _cfg("model.seg_classes=3")
     torch.manual_seed(0)
-    model = build_model(cfg).train()
+    model, criterion, _ = gausstr.build(cfg)
+    model.train()
     batch = synthetic_batch(cfg, batch_size=1, num_views=2)
     calls, bases = [], []
     real = L.pca_basis
@@ -225,7 +226,7 @@ def test_every_decoder_layer_draws_its_own_pca_basis(monkeypatch):
     monkeypatch.setattr(L, "pca_basis", spy)
     ref = torch.rand(1, 2, 12, 2, generator=torch.Generator().manual_seed(1))
     torch.manual_seed(5)
-    losses = model(batch, ref_points=ref)
+    losses = criterion(model(batch, ref_points=ref), batch)
     assert len(calls) == cfg.model.num_layers == 2
     assert torch.equal(calls[0], calls[1])  # the same targets
     assert not torch.allclose(bases[0], bases[1], atol=1e-4)  # two random draws (signs differ)
@@ -237,7 +238,7 @@ def test_every_decoder_layer_draws_its_own_pca_basis(monkeypatch):
         for i, (g, v) in enumerate(zip(gs, bases)):
             tgt = torch.einsum("nchw,cq->nqhw", feats.double(), v.double())
             tgt = F.interpolate(tgt, size=(H, W), mode="bilinear", align_corners=False)
-            out = model.render(batch, g, (g.features.double() @ v.double()).float())
+            out = criterion.render(batch, g, (g.features.double() @ v.double()).float())
             r = out.features.flatten(0, 1).double()
             cos = (r * tgt).sum(1) / (r.norm(dim=1).clamp(min=1e-8) *
                                       tgt.norm(dim=1).clamp(min=1e-8))
@@ -324,9 +325,10 @@ def test_the_objective_is_the_plain_sum_over_layers():
     training objective is their plain sum (``engine.train`` sums ``losses.values()``)."""
     cfg = _cfg("model.seg_classes=3", "model.seg_loss_weight=1.0")
     torch.manual_seed(0)
-    model = build_model(cfg).train()
+    model, criterion, _ = gausstr.build(cfg)
+    model.train()
     batch = synthetic_batch(cfg, batch_size=1, num_views=2)
-    losses = model(batch)
+    losses = criterion(model(batch), batch)
     assert sorted(losses) == sorted(f"{k}_{i}" for k in ("feat", "depth", "seg")
                                     for i in range(2))
     assert all(v.ndim == 0 and torch.isfinite(v) for v in losses.values())

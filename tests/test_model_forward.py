@@ -13,7 +13,10 @@ import torch
 
 import gausstr
 from gausstr.errors import GausstrError
-from gausstr.model import Gaussians, GaussTR, build_model, count_parameters
+from gausstr.inference import Inference, Prediction
+from gausstr.model import Gaussians, GaussTR, GaussTROutput, build_model, count_parameters
+from gausstr.model.criterion import Criterion
+from gausstr.render import render_gaussians
 from gausstr.testing import synthetic_batch
 
 # the authors' trainable parameter counts (tests/data/official/state_dict_keys_*.tsv, params)
@@ -57,18 +60,29 @@ def test_presets_build_the_papers_models(name):
         assert model.gauss_heads[0].segment_head.layers[1].out_features == 26
 
 
-def _check_forward(model: GaussTR, batch, layers: int):
+def _check_forward(model: GaussTR, cfg, batch, layers: int):
+    criterion = Criterion(cfg)
     model.train()
-    losses = model(batch)
-    kinds = ["feat", "depth"] + (["seg"] if model.cfg.model.seg_classes else [])
-    # the 3D loss through the voxelizer (train.lifted_loss_weight, on in the demo preset)
-    kinds += ["lift_occ", "lift_feat"] if model.cfg.train.lifted_loss_weight > 0 else []
+    out = model(batch)
+    B, V, Q = batch.batch_size, batch.num_views, model.cfg.num_queries
+    C = model.cfg.feature_dim
+    assert isinstance(out, GaussTROutput) and len(out.gaussians) == layers
+    assert len(out.seg_heads) == layers
+    assert all((h is None) == (not model.cfg.seg_classes) for h in out.seg_heads)
+    h, w = batch.image_size[0] // model.cfg.patch_size, batch.image_size[1] // model.cfg.patch_size
+    assert tuple(out.features.shape) == (B * V, C, h, w)
+    losses = criterion(out, batch)
+    kinds = ["feat", "depth"] + (["seg"] if model.cfg.seg_classes else [])
+    # the 3D loss through the voxelizer (train.extensions.lifted_loss_weight, on in the demo
+    # preset)
+    kinds += ["lift_occ", "lift_feat"] if cfg.train.extensions.lifted_loss_weight > 0 else []
     assert sorted(losses) == sorted(f"{k}_{i}" for k in kinds for i in range(layers))
     for k, v in losses.items():
         assert v.ndim == 0 and v.dtype == torch.float32 and torch.isfinite(v), k
     sum(losses.values()).backward()
-    def waits(n):  # model.feature_lift: a closed (0) gate holds the feature head's gradient
-        return (model.cfg.model.feature_lift and ".feature_head." in n
+    def waits(n):  # model.extensions.feature_lift: a closed (0) gate holds the feature head's
+        # gradient
+        return (model.cfg.extensions.feature_lift and ".feature_head." in n
                 and model.gauss_heads[int(n.split(".")[1])].lift_gate.item() == 0)
 
     missing = [n for n, p in model.named_parameters() if p.requires_grad and not waits(n) and
@@ -77,8 +91,6 @@ def _check_forward(model: GaussTR, batch, layers: int):
     model.eval()
     with torch.no_grad():
         gs = model.gaussians(batch)
-    B, V, Q = batch.batch_size, batch.num_views, model.cfg.model.num_queries
-    C = model.cfg.model.feature_dim
     assert len(gs) == layers and all(isinstance(g, Gaussians) for g in gs)
     g = gs[-1]
     shapes = {"means": (B, V * Q, 3), "quats": (B, V * Q, 4), "scales": (B, V * Q, 3),
@@ -86,7 +98,7 @@ def _check_forward(model: GaussTR, batch, layers: int):
     for k, s in shapes.items():
         t = getattr(g, k)
         assert tuple(t.shape) == s and t.dtype == torch.float32 and torch.isfinite(t).all(), k
-    out = model.render(batch, g, features=g.features[..., :5])
+    out = render_gaussians(batch, g, cfg.model.render, features=g.features[..., :5])
     H, W = batch.image_size
     assert tuple(out.features.shape) == (B, V, 5, H, W)
     assert tuple(out.depth.shape) == (B, V, H, W) and tuple(out.alpha.shape) == (B, V, H, W)
@@ -100,7 +112,7 @@ def test_forward_talk2dino_reduced():
     model = build_model(cfg)
     batch = synthetic_batch(cfg, batch_size=1, num_views=2)
     assert batch.features is None and batch.images is not None
-    _check_forward(model, batch, 3)
+    _check_forward(model, cfg, batch, 3)
 
 
 def test_forward_featup_reduced():
@@ -109,32 +121,33 @@ def test_forward_featup_reduced():
     model = build_model(cfg)
     batch = synthetic_batch(cfg, batch_size=2, num_views=2)
     assert batch.seg is not None
-    _check_forward(model, batch, 3)
+    _check_forward(model, cfg, batch, 3)
 
 
 def test_forward_demo():
     cfg = gausstr.load_config("demo")
     torch.manual_seed(0)
     model = build_model(cfg)
-    _check_forward(model, synthetic_batch(cfg, num_views=6), cfg.model.num_layers)
+    _check_forward(model, cfg, synthetic_batch(cfg, num_views=6), cfg.model.num_layers)
 
 
 def test_overfit_one_batch_halves_the_loss():
     cfg = gausstr.load_config("demo", TINY + ["model.seg_classes=5", "model.scale_factor=7.5"])
     torch.manual_seed(0)
-    model = build_model(cfg).train()
+    model, criterion, _ = gausstr.build(cfg)
+    model.train()
     batch = synthetic_batch(cfg, num_views=2, seed=1, pitch_deg=25.0)
     ref = torch.rand(1, 2, 48, 2)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     first = None
     for _ in range(20):
-        losses = model(batch, ref_points=ref)
+        losses = criterion(model(batch, ref_points=ref), batch)
         total = sum(losses.values())
         first = total.item() if first is None else first
         opt.zero_grad()
         total.backward()
         opt.step()
-    final = sum(model(batch, ref_points=ref).values()).item()
+    final = sum(criterion(model(batch, ref_points=ref), batch).values()).item()
     assert final <= 0.5 * first, (first, final)
 
 
@@ -192,6 +205,7 @@ import sys, torch
 torch.set_num_threads(1)
 from gausstr.model.checkpoint import load_checkpoint
 from gausstr.data.batch import Batch
+from gausstr.inference import Inference
 model, cfg, protos, prompts = load_checkpoint(sys.argv[1])
 d = torch.load(sys.argv[2], weights_only=True)
 batch = Batch(**d["batch"])
@@ -199,7 +213,7 @@ g = model.gaussians(batch, d["ref"])[-1]
 out = {"means": g.means, "features": g.features, "name": cfg.name, "prompts": prompts,
        "protos": protos}
 if d["predict"]:
-    p = model.predict(batch, protos, ref_points=d["ref"])
+    p = Inference(cfg).predict(model, batch, protos, ref_points=d["ref"])
     out["semantics"] = p.semantics
     out["density"] = p.density
 torch.save(out, sys.argv[3])
@@ -242,11 +256,13 @@ def test_checkpoint_round_trip_in_a_fresh_process(tmp_path):
     assert torch.equal(out["means"], g.means) and torch.equal(out["features"], g.features)
     assert out["name"] == "demo" and out["prompts"] == prompts and torch.equal(out["protos"], protos)
     if predict:
-        p = model.predict(batch, protos, ref_points=ref)
+        inference = Inference(cfg)
+        p = inference.predict(model, batch, protos, ref_points=ref)
+        assert isinstance(p, Prediction)
         assert p.semantics.dtype == torch.uint8 and tuple(p.semantics.shape) == (1, 200, 200, 16)
         assert torch.equal(out["semantics"], p.semantics)
         assert torch.equal(out["density"], p.density)
-        act = model.activations(batch, protos, ref_points=ref)
+        act = inference.activations(model, batch, protos, ref_points=ref)
         assert tuple(act.shape) == (1, 200, 200, 16, 21)
     # in-process reload equals too, and a matching cfg is accepted
     m2, cfg2, _, _ = load_checkpoint(path, cfg=cfg)
@@ -305,7 +321,7 @@ def test_forward_backward_cuda_amp():
     model = build_model(cfg).cuda().train()
     batch = synthetic_batch(cfg, num_views=2, device="cuda")
     with torch.autocast("cuda", dtype=torch.float16):
-        losses = model(batch)
+        losses = Criterion(cfg)(model(batch), batch)
     assert all(torch.isfinite(v) and v.dtype == torch.float32 for v in losses.values())
     sum(losses.values()).backward()
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)

@@ -367,11 +367,12 @@ def test_augmentation_keeps_image_content(nus, resize, size, train):
 
 def test_dataset_batch_feeds_the_featup_model(nus):
     from gausstr.model import build_model
+    from gausstr.model.criterion import Criterion
 
     # the FeatUp preset (512-d features, patch 16, seg head) at reduced width and size
     cfg = _cfg(nus, "gausstr_featup", "data.image_size=[48,96]", "model.num_queries=8",
                "model.embed_dim=32", "model.ffn_dim=64", "model.pca_dim=16",
-               "data.adjacent=[-1,1]")
+               "data.extensions.adjacent=[-1,1]")
     ds = OccDataset(cfg, "train", train=True)
     item = ds[1]
     batch = collate([item])
@@ -391,7 +392,7 @@ def test_dataset_batch_feeds_the_featup_model(nus):
     torch.manual_seed(0)
     model = build_model(cfg)
     model.train()
-    losses = model(batch)
+    losses = Criterion(cfg)(model(batch), batch)
     assert {"feat_0", "depth_0", "seg_0"} <= set(losses)
     assert all(torch.isfinite(v) for v in losses.values())
 
@@ -478,7 +479,7 @@ def test_dataloader_with_a_worker(nus):
     from gausstr.data import build_dataloader
 
     cfg = _cfg(nus, "gausstr_featup", "data.image_size=[48,96]", "data.num_workers=1",
-               "data.adjacent=[-1]")
+               "data.extensions.adjacent=[-1]")
     batch = next(iter(build_dataloader(cfg, "val", train=True, batch_size=2)))
     assert batch.images.shape == (2, 6, 3, 48, 96) and batch.features.shape[2] == 512
     assert sorted(batch.tokens) == ["scene-0103_s0", "scene-0103_s1"]

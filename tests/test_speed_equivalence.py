@@ -13,7 +13,6 @@ import torch
 import torch.nn.functional as F
 
 import gausstr
-from gausstr.model import build_model
 from gausstr.model.attention import (
     MSDeformAttn,
     inside_weight,
@@ -351,14 +350,16 @@ def test_ffn_in_place_is_the_plain_ffn():
 
 
 def _model_and_batch(extra=()):
+    """``(cfg, model, criterion, inference, batch, ref_points)`` of the tiny demo network."""
     cfg = gausstr.load_config("demo", TINY + list(extra))
     torch.manual_seed(0)
-    model = build_model(cfg).eval()
+    model, criterion, inference = gausstr.build(cfg)
+    model.eval()
     _randomise_norms(model)
     batch = synthetic_batch(cfg, batch_size=1, num_views=3, seed=3)
     g = torch.Generator().manual_seed(5)
     ref = torch.rand(1, 3, cfg.model.num_queries, 2, generator=g)
-    return cfg, model, batch, ref
+    return cfg, model, criterion, inference, batch, ref
 
 
 def _gaussian_fields(g):
@@ -373,13 +374,13 @@ def test_predict_equals_the_reference_forward(sampling, monkeypatch):
     from gausstr.vocab import Vocabulary
 
     monkeypatch.setattr(MSDeformAttn, "sampling", sampling)
-    cfg, model, batch, ref = _model_and_batch()
+    cfg, model, _, inference, batch, ref = _model_and_batch()
     protos = torch.randn(len(Vocabulary.default().prompts), cfg.model.feature_dim,
                          generator=torch.Generator().manual_seed(7))
     with torch.no_grad():
-        fast = model.predict(batch, protos, ref_points=ref)
+        fast = inference.predict(model, batch, protos, ref_points=ref)
         with _Reference(monkeypatch):
-            slow = model.predict(batch, protos, ref_points=ref)
+            slow = inference.predict(model, batch, protos, ref_points=ref)
     for name, t in _gaussian_fields(fast.gaussians).items():
         assert _rel(t, _gaussian_fields(slow.gaussians)[name]) < 1e-5, name
     assert (fast.semantics == slow.semantics).double().mean() >= 0.9999
@@ -389,7 +390,7 @@ def test_predict_equals_the_reference_forward(sampling, monkeypatch):
 
 
 def test_inference_computes_only_the_last_layers_heads():
-    cfg, model, batch, ref = _model_and_batch()
+    cfg, model, _, _, batch, ref = _model_and_batch()
     calls = []
     for i, h in enumerate(model.gauss_heads):
         h.register_forward_hook(lambda m, a, o, i=i: calls.append(i))
@@ -405,13 +406,13 @@ def test_inference_computes_only_the_last_layers_heads():
 @pytest.mark.parametrize("sampling", ["auto", "gather"])
 def test_training_losses_and_gradients_equal_the_reference_forward(sampling, monkeypatch):
     monkeypatch.setattr(MSDeformAttn, "sampling", sampling)
-    cfg, model, batch, ref = _model_and_batch(["model.seg_classes=0"])
+    cfg, model, criterion, _, batch, ref = _model_and_batch(["model.seg_classes=0"])
     model.train()
 
     def grads():
         torch.manual_seed(11)  # the same PCA bases in both runs
         model.zero_grad(set_to_none=True)
-        losses = model(batch, ref_points=ref)
+        losses = criterion(model(batch, ref_points=ref), batch)
         sum(losses.values()).backward()
         return {k: float(v.detach()) for k, v in losses.items()}, \
             {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
@@ -473,7 +474,7 @@ def test_recomputed_render_and_losses_give_the_same_gradients(monkeypatch):
     renders) against the plain graph, segmentation head included."""
     from gausstr.model import losses as L
 
-    cfg, model, batch, ref = _model_and_batch(["model.seg_classes=3"])
+    cfg, model, criterion, _, batch, ref = _model_and_batch(["model.seg_classes=3"])
     model.train()
     g = torch.Generator().manual_seed(2)
     batch.seg = torch.randint(0, 3, (1, 3, *batch.image_size), generator=g)
@@ -481,7 +482,7 @@ def test_recomputed_render_and_losses_give_the_same_gradients(monkeypatch):
     def grads():
         torch.manual_seed(11)
         model.zero_grad(set_to_none=True)
-        losses = model(batch, ref_points=ref)
+        losses = criterion(model(batch, ref_points=ref), batch)
         sum(losses.values()).backward()
         return {k: float(v.detach()) for k, v in losses.items()}, \
             {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
@@ -505,9 +506,10 @@ def test_bench_counts_flops_per_stage_and_clocks_stages():
     from gausstr.bench.model import StageClock, count_flops
     from gausstr.vocab import Vocabulary
 
-    cfg, model, batch, ref = _model_and_batch()
+    cfg, model, criterion, inference, batch, ref = _model_and_batch()
     protos = torch.randn(len(Vocabulary.default().prompts), cfg.model.feature_dim)
-    total, stages = count_flops(model, lambda: model.predict(batch, protos, ref_points=ref))
+    total, stages = count_flops(model, lambda: inference.predict(model, batch, protos,
+                                                                 ref_points=ref))
     assert total > 0 and sum(stages.values()) == total
     # the neck's 3 x 3 convolutions alone: 2 * h * w * C * C * 9 per view and level
     levels = model.neck(batch.features.flatten(0, 1))
@@ -515,12 +517,13 @@ def test_bench_counts_flops_per_stage_and_clocks_stages():
     conv3 = sum(2 * 3 * x.shape[-2] * x.shape[-1] * c * c * 9 for x in levels)
     assert stages["neck"] > conv3 and stages["decoder"] > 0 and stages["heads"] > 0
     assert all(p.requires_grad for p in model.parameters())  # restored after counting
-    with StageClock(model, rss=True) as clock:
-        model.predict(batch, protos, ref_points=ref)
+    with StageClock(model, rss=True, criterion=criterion) as clock:
+        assert "render" in criterion.__dict__  # the criterion's renders are timed
+        inference.predict(model, batch, protos, ref_points=ref)
     s = clock.summary()
     assert {"neck", "decoder", "heads", "voxelize_vocab"} <= set(s)
     assert abs(sum(clock.seconds.values()) - clock.total) < 1e-3
-    assert "render" not in model.__dict__  # the instance wrapper is gone
+    assert "render" not in criterion.__dict__  # the instance wrapper is gone
 
 
 def test_bench_counts_the_cpu_attention_kernel():
@@ -588,7 +591,6 @@ def test_the_cli_takes_every_bench_option():
 
 def test_switch_bench_neighbours_are_the_key_frame_moved_and_feed_temporal_rendering():
     from gausstr.bench.model import SWITCHES
-    from gausstr.model import build_model
     from gausstr.testing import synthetic_batch, with_static_neighbours
 
     tiny = ["model.feature_dim=32", "model.neck_channels=16", "model.embed_dim=16",
@@ -605,6 +607,7 @@ def test_switch_bench_neighbours_are_the_key_frame_moved_and_feed_temporal_rende
     assert torch.equal(adj["cam2key"][:, :, :3, :3], batch.cam2ego[0][None, :, :3, :3].expand(
         2, -1, -1, -1))
     torch.manual_seed(0)
-    losses = build_model(cfg)(batch)
+    model, criterion, _ = gausstr.build(cfg)
+    losses = criterion(model(batch), batch)
     assert {"lift_occ_0", "tfeat_0", "tdepth_0"} <= set(losses)
     assert all(torch.isfinite(v) for v in losses.values())

@@ -1,4 +1,4 @@
-"""``model.test_draws``: inference averages the occupancy of N reference-point draws."""
+"""``inference.draws``: inference averages the occupancy of N reference-point draws."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ import torch
 
 import gausstr
 from gausstr.errors import GausstrError
-from gausstr.model import build_model
 from gausstr.testing import synthetic_batch
 from gausstr.vocab import Vocabulary, predict_occupancy
 from gausstr.voxelize import voxelize
@@ -19,17 +18,18 @@ TINY = ["model.feature_dim=32", "model.neck_channels=16", "model.embed_dim=16",
         "data.image_size=[32,64]", "model.patch_size=8", "model.scale_factor=40",
         "vocab.vol_range=[-8,-8,-1,8,8,2.2]",
         # the paper's depth refinement and scales at inference (the demo preset changes them)
-        "model.test_depth_refine=1", "model.test_scale=1", "model.test_depth_sample=bilinear"]
+        "inference.depth_refine=1", "inference.scale=1", "inference.depth_sample=bilinear"]
 
 
 def _setup(draws: int):
-    cfg = gausstr.load_config("demo", TINY + [f"model.test_draws={draws}"])
+    cfg = gausstr.load_config("demo", TINY + [f"inference.draws={draws}"])
     torch.manual_seed(0)
-    model = build_model(cfg).eval()
+    model, _, inference = gausstr.build(cfg)
+    model.eval()
     batch = synthetic_batch(cfg, batch_size=1, num_views=3, seed=3, pitch_deg=25)
     protos = torch.randn(len(Vocabulary.default().prompts), cfg.model.feature_dim,
                          generator=torch.Generator().manual_seed(7))
-    return cfg, model, batch, protos
+    return cfg, model, inference, batch, protos
 
 
 def _seeded(seed, fn, *args, **kwargs):
@@ -48,8 +48,8 @@ def _density(cfg, g):
 
 
 def test_the_density_is_the_mean_of_the_draws_densities():
-    cfg, model, batch, protos = _setup(3)
-    pred = _seeded(11, model.predict, batch, protos)
+    cfg, model, inference, batch, protos = _setup(3)
+    pred = _seeded(11, inference.predict, model, batch, protos)
     # the same three draws one at a time (each decode draws its reference points in turn)
     singles = _seeded(11, lambda: [model.gaussians(batch, last_only=True)[-1] for _ in range(3)])
     assert pred.gaussians.means.shape[1] == 3 * singles[0].means.shape[1]
@@ -64,21 +64,24 @@ def test_the_density_is_the_mean_of_the_draws_densities():
 
 
 def test_one_draw_and_given_reference_points_are_the_paper_path():
-    cfg1, model1, batch, protos = _setup(1)
-    cfg3, model3, _, _ = _setup(3)
-    a = _seeded(11, model1.predict, batch, protos)
+    cfg1, model1, inference1, batch, protos = _setup(1)
+    cfg3, model3, inference3, _, _ = _setup(3)
+    a = _seeded(11, inference1.predict, model1, batch, protos)
     b = _seeded(11, model1.gaussians, batch, last_only=True)[-1]
     assert torch.equal(a.gaussians.means, b.means)
     assert torch.equal(a.gaussians.opacities, b.opacities)
     ref = torch.rand(1, 3, cfg3.model.num_queries, 2, generator=torch.Generator().manual_seed(2))
     with torch.no_grad():
-        c = model3.predict(batch, protos, ref_points=ref)
-        d = model1.predict(batch, protos, ref_points=ref)
+        c = inference3.predict(model3, batch, protos, ref_points=ref)
+        d = inference1.predict(model1, batch, protos, ref_points=ref)
     assert torch.equal(c.semantics, d.semantics) and torch.equal(c.density, d.density)
 
 
 def test_test_draws_must_be_a_positive_integer():
-    with pytest.raises(GausstrError, match="model.test_draws"):
+    with pytest.raises(GausstrError, match="inference.draws"):
+        gausstr.load_config("demo", ["inference.draws=0"])
+    # the old flat key still loads (moved to inference.draws) and the check names the new key
+    with pytest.raises(GausstrError, match="inference.draws"):
         gausstr.load_config("demo", ["model.test_draws=0"])
 
 
@@ -87,11 +90,11 @@ def test_a_checkpoint_evaluates_with_any_number_of_draws(tmp_path):
     from gausstr.config import model_config_diff, with_overrides
 
     cfg = gausstr.load_config("demo")
-    assert model_config_diff(cfg, with_overrides(cfg, "model.test_draws=8")) == []
+    assert model_config_diff(cfg, with_overrides(cfg, "inference.draws=8")) == []
     assert model_config_diff(cfg, with_overrides(cfg, "model.num_queries=7")) != []
 
 
-# ------------------------------------------------------------------ test_depth_refine, test_scale
+# ------------------------------------------------------------------ depth_refine, scale
 
 
 def test_depth_refine_and_scale_act_on_the_heads_output_only_at_inference():
@@ -128,20 +131,20 @@ def test_depth_refine_and_scale_act_on_the_heads_output_only_at_inference():
 def test_inference_switches_leave_training_alone_and_any_checkpoint_takes_them():
     from gausstr.config import model_config_diff
 
-    cfg, model, batch, protos = _setup(1)
-    base = _seeded(5, model.predict, batch, protos)
+    cfg, model, inference, batch, protos = _setup(1)
+    base = _seeded(5, inference.predict, model, batch, protos)
     torch.manual_seed(5)
     train_g = model.gaussians(batch)[-1]
-    model.cfg.model.test_scale, model.cfg.model.test_depth_refine = 0.5, 0.0
-    shrunk = _seeded(5, model.predict, batch, protos)
+    inference.cfg.scale, inference.cfg.depth_refine = 0.5, 0.0
+    shrunk = _seeded(5, inference.predict, model, batch, protos)
     torch.manual_seed(5)
     assert torch.equal(model.gaussians(batch)[-1].scales, train_g.scales)  # training path
     assert torch.allclose(shrunk.gaussians.scales, 0.5 * base.gaussians.scales)
     assert not torch.allclose(shrunk.gaussians.means, base.gaussians.means)
-    other = gausstr.load_config("demo", TINY + ["model.test_scale=0.5",
-                                                "model.test_depth_refine=0"])
+    other = gausstr.load_config("demo", TINY + ["inference.scale=0.5",
+                                                "inference.depth_refine=0"])
     assert model_config_diff(cfg, other) == []
-    for bad in ("model.test_scale=0", "model.test_depth_refine=-1"):
+    for bad in ("inference.scale=0", "inference.depth_refine=-1"):
         with pytest.raises(GausstrError, match=bad.split("=")[0]):
             gausstr.load_config("demo", TINY + [bad])
 
@@ -150,27 +153,27 @@ def test_inference_switches_leave_training_alone_and_any_checkpoint_takes_them()
 
 
 def test_query_gaussians_are_the_occupancys_with_only_the_scales_changed():
-    cfg, model, batch, protos = _setup(2)
-    model.cfg.model.test_scale = 0.5
-    occ = _seeded(5, model.mean_gaussians, batch)
+    cfg, model, inference, batch, protos = _setup(2)
+    inference.cfg.scale = 0.5
+    occ = _seeded(5, inference.gaussians, model, batch)
     # null (the default): the queries voxelise exactly the occupancy's Gaussians
-    from gausstr.config import ModelConfig
+    from gausstr.config import InferenceConfig
 
-    assert ModelConfig().query_scale is None
-    model.cfg.model.query_scale = None
-    same = _seeded(5, model.query_gaussians, batch)
+    assert InferenceConfig().query_scale is None
+    inference.cfg.query_scale = None
+    same = _seeded(5, inference.gaussians, model, batch, query=True)
     for k in ("means", "scales", "covariances", "opacities", "features"):
         assert torch.equal(getattr(same, k), getattr(occ, k))
-    # query_scale 1.0 with test_scale 0.5: twice the scales, four times the covariances, and
+    # query_scale 1.0 with scale 0.5: twice the scales, four times the covariances, and
     # the same draws (means, opacities, features) as the occupancy's
-    model.cfg.model.query_scale = 1.0
-    q = _seeded(5, model.query_gaussians, batch)
+    inference.cfg.query_scale = 1.0
+    q = _seeded(5, inference.gaussians, model, batch, query=True)
     assert torch.allclose(q.scales, 2 * occ.scales)
     assert torch.allclose(q.covariances, 4 * occ.covariances, rtol=1e-5, atol=1e-9)
     for k in ("means", "opacities", "features"):
         assert torch.equal(getattr(q, k), getattr(occ, k))
     # the occupancy itself does not change
-    again = _seeded(5, model.mean_gaussians, batch)
+    again = _seeded(5, inference.gaussians, model, batch)
     assert torch.equal(again.scales, occ.scales)
 
 
@@ -178,15 +181,17 @@ def test_query_scale_is_validated_and_free_between_checkpoint_and_config():
     from gausstr.config import model_config_diff
 
     cfg = gausstr.load_config("demo", TINY)
-    other = gausstr.load_config("demo", TINY + ["model.query_scale=0.7"])
-    assert other.model.query_scale == 0.7 and model_config_diff(cfg, other) == []
-    assert gausstr.load_config("demo", TINY + ["model.query_scale=null"]).model.query_scale is None
-    for bad in ("model.query_scale=0", "model.query_scale=-1", "model.query_scale=big"):
-        with pytest.raises(GausstrError, match="model.query_scale"):
+    other = gausstr.load_config("demo", TINY + ["inference.query_scale=0.7"])
+    assert other.inference.query_scale == 0.7 and model_config_diff(cfg, other) == []
+    assert gausstr.load_config("demo", TINY + ["inference.query_scale=null"]
+                               ).inference.query_scale is None
+    for bad in ("inference.query_scale=0", "inference.query_scale=-1",
+                "inference.query_scale=big"):
+        with pytest.raises(GausstrError, match="inference.query_scale"):
             gausstr.load_config("demo", TINY + [bad])
 
 
-# ------------------------------------------------------------------ test_depth_sample
+# ------------------------------------------------------------------ depth_sample
 
 
 def test_nearest_depth_sampling_takes_the_pixel_the_point_lies_in():
@@ -213,17 +218,17 @@ def test_nearest_depth_sampling_takes_the_pixel_the_point_lies_in():
 def test_depth_sample_switch_acts_only_at_inference():
     from gausstr.config import model_config_diff
 
-    cfg, model, batch, protos = _setup(1)
+    cfg, model, inference, batch, protos = _setup(1)
     torch.manual_seed(5)
     train_g = model.gaussians(batch)[-1]
-    base = _seeded(5, model.predict, batch, protos)
-    model.cfg.model.test_depth_sample = "nearest"
-    near = _seeded(5, model.predict, batch, protos)
+    base = _seeded(5, inference.predict, model, batch, protos)
+    inference.cfg.depth_sample = "nearest"
+    near = _seeded(5, inference.predict, model, batch, protos)
     torch.manual_seed(5)
     assert torch.equal(model.gaussians(batch)[-1].means, train_g.means)  # training path
     assert torch.equal(near.gaussians.opacities, base.gaussians.opacities)
     assert not torch.allclose(near.gaussians.means, base.gaussians.means)
-    other = gausstr.load_config("demo", TINY + ["model.test_depth_sample=nearest"])
+    other = gausstr.load_config("demo", TINY + ["inference.depth_sample=nearest"])
     assert model_config_diff(cfg, other) == []
-    with pytest.raises(GausstrError, match="test_depth_sample"):
-        gausstr.load_config("demo", TINY + ["model.test_depth_sample=cubic"])
+    with pytest.raises(GausstrError, match="inference.depth_sample"):
+        gausstr.load_config("demo", TINY + ["inference.depth_sample=cubic"])

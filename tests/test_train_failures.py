@@ -22,7 +22,7 @@ from gausstr.engine import train
 from gausstr.engine.train_state import list_checkpoints, load_train_state, save_train_state
 from gausstr.errors import GausstrError
 from tests import test_engine as E
-from tests.test_engine import Toy, ToyData, same, toy_cfg, toy_collate
+from tests.test_engine import Toy, ToyData, same, toy_cfg, toy_collate, toy_losses
 
 plane_world = E.plane_world  # the tiny real dataset of test_engine
 pytestmark = pytest.mark.usefixtures("single_thread")
@@ -32,8 +32,8 @@ def run(cfg, out, model=Toy, data=None, **kw):
     """Train a stand-in ``model`` (its class: built here, from a fixed seed)."""
     torch.manual_seed(123)
     model = model()
-    train(cfg, out, device="cpu", model=model, dataset=data or ToyData(), collate_fn=toy_collate,
-          progress=False, final_checkpoint=False, **kw)
+    train(cfg, out, device="cpu", model=model, criterion=toy_losses, dataset=data or ToyData(),
+          collate_fn=toy_collate, progress=False, final_checkpoint=False, **kw)
     return model.state_dict()
 
 
@@ -345,6 +345,7 @@ def test_a_run_cleans_up_what_killed_writes_left(tmp_path, capsys):
 def test_non_finite_map_pixels_are_masked_and_an_all_invalid_map_reported(plane_world, tmp_path):
     from gausstr.data import collate, open_dataset
     from gausstr.model import build_model
+    from gausstr.model.criterion import Criterion
 
     root = tmp_path / "world"
     shutil.copytree(plane_world, root)
@@ -372,7 +373,7 @@ def test_non_finite_map_pixels_are_masked_and_an_all_invalid_map_reported(plane_
     assert (b.depth[0] == 0).float().mean() > 0.2  # 20% of the other maps' pixels masked
     torch.manual_seed(0)
     model = build_model(cfg)
-    losses = model(b)
+    losses = Criterion(cfg)(model(b), b)
     sum(losses.values()).backward()
     norm = torch.nn.utils.clip_grad_norm_(model.parameters(), float("inf"))
     assert all(math.isfinite(float(v.detach())) for v in losses.values())

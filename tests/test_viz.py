@@ -24,7 +24,7 @@ from gausstr.viz import (
     plot_voxels_3d,
     view_layout,
 )
-from gausstr.viz.draw import _surface
+from gausstr.viz.scene_views import _surface
 
 V, H, W = 6, 24, 40
 
@@ -296,12 +296,34 @@ def test_failed_write_leaves_no_partial_file(tmp_path, monkeypatch):
 
 
 def test_voxels_3d_full_grid(tmp_path):
-    """A realistic full-size scene (the demo's grid) goes through; speed is in the benchmark."""
+    """A realistic full-size scene (the demo's grid) goes through; speed is in the benchmark.
+
+    The picture has the default size, both panels (prediction, ground truth: the same grid
+    here) show every class of the scene in its height-shaded colour, and the legend lists
+    exactly those classes in their plain colours."""
     sem = _scene()
     sem[60:70, :, 1:6] = 15
     p = plot_voxels_3d(sem, sem, tmp_path / "v.png", mask=np.ones(sem.shape, bool))
-    a = np.asarray(Image.open(p).convert("RGB"))
-    assert a.shape[0] > 100
+    a = np.asarray(Image.open(p).convert("RGB")).astype(np.int64)
+    assert a.shape == (500, 1230, 3)  # default figsize (5.2 * 2 + 1.9, 5.0) inches at 100 dpi
+    legend_x = round(a.shape[1] * (1 - 1.9 / 12.3))  # the legend's column is 1.9 inches wide
+    panels = [a[:, : legend_x // 2], a[:, legend_x // 2: legend_x]]
+    cols = np.asarray(OCC3D_COLORS, np.int64)
+    # class -> its voxels' heights (z indices) in the scene
+    heights = {11: [1], 4: range(1, 5), 16: range(1, 12), 15: range(1, 6)}
+    least = {11: 20000, 15: 2000, 16: 500, 4: 100}  # road covers the ground, the car is small
+    for c, zs in heights.items():
+        # the shading of plot_voxels_3d: darker the lower the voxel
+        shaded = [cols[c] * (0.55 + 0.45 * (z + 1) / sem.shape[2]) for z in zs]
+        n = [sum(int((np.abs(pan - s) <= 1).all(-1).sum()) for s in shaded) for pan in panels]
+        assert min(n) > least[c], (c, n)
+        assert abs(n[0] - n[1]) <= 0.05 * max(n), (c, n)  # the same grid in both panels
+    for c in range(FREE):
+        ys, xs = _color_pixels(a.astype(np.uint8), cols[c])
+        if c in heights:  # a legend swatch, and the plain colour nowhere in the panels
+            assert (xs >= legend_x).sum() > 20 and (xs < legend_x).sum() == 0, c
+        elif c != 0:  # classes not in the scene: nowhere (0, black, is also text and ticks)
+            assert len(xs) == 0, c
 
 
 # --------------------------------------------------------------------------------- CLI helpers
@@ -364,7 +386,6 @@ def test_query_maps_light_up_where_the_prompt_is():
     from gausstr.data.synth.rig import cam2ego_matrices, scaled_intrinsics
     from gausstr.geometry import covariance
     from gausstr.model.gaussians import Gaussians
-    from gausstr.render import rasterize
     from gausstr.viz.pictures import query_maps
 
     H, W = 24, 48
@@ -380,15 +401,8 @@ def test_query_maps_light_up_where_the_prompt_is():
     quats = torch.tensor([[[1.0, 0, 0, 0]] * 2])
     g = Gaussians(means=means, quats=quats, scales=scales, covariances=covariance(scales, quats),
                   opacities=torch.full((1, 2), 0.95), features=protos[[0, 1]][None] * 3.0)
-
-    class Stub:
-        def render(self, batch, gaussians, features=None):
-            return rasterize(gaussians.means, gaussians.quats, gaussians.scales,
-                             gaussians.opacities, features, batch.cam2img, batch.cam2ego,
-                             image_size=batch.image_size, backend="torch")
-
-    cfg = load_config("demo")
-    img, bev = query_maps(Stub(), batch, g, protos, [0, 1], cfg)
+    cfg = load_config("demo")  # its renderer: the pure-PyTorch one
+    img, bev = query_maps(batch, g, protos, [0, 1], cfg)
     assert img.shape == (2, 1, H, W) and bev.shape == (2, 200, 200)
     assert 0.0 <= float(img.min()) and float(img.max()) <= 1.0
     left, right = img[..., : W // 2].mean((1, 2, 3)), img[..., W // 2:].mean((1, 2, 3))

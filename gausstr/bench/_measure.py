@@ -53,14 +53,15 @@ class StageClock:
 
     Stages: ``backbone``, ``neck``, ``decoder``, ``heads`` (forward hooks on ``model.backbone``,
     ``model.neck``, ``model.decoder``, each ``model.gauss_heads[i]``), ``render``
-    (``model.render``), ``voxelize_vocab`` (``gausstr.vocab.predict_occupancy``: voxelizer and
+    (``criterion.render``, with a criterion), ``voxelize_vocab`` (``gausstr.vocab.predict_occupancy``: voxelizer and
     vocabulary) and whatever :meth:`stage` marks (``losses``, ``backward``); the rest of the
     block is ``other``. A stage entered inside another is charged to itself only. ``rss``
     starts a thread that reads this process's resident set every 5 ms and keeps each stage's
     peak (MiB, absolute; glibc returns blocks over 32 MiB to the system on free, so the
     resident set follows the tensors closely)."""
 
-    def __init__(self, model, device: str = "cpu", rss: bool = False):
+    def __init__(self, model, device: str = "cpu", rss: bool = False, criterion=None):
+        self.criterion = criterion  # its render calls are the render stage
         self.model, self.sync = model, device.startswith("cuda")
         self.rss = rss and rss_mb() is not None
         self.seconds = dict.fromkeys(STAGES, 0.0)
@@ -131,7 +132,8 @@ class StageClock:
         self._hook(m.decoder, "decoder")
         for h in m.gauss_heads:
             self._hook(h, "heads")
-        self._wrap(m, "render", "render", instance=True)
+        if self.criterion is not None:
+            self._wrap(self.criterion, "render", "render", instance=True)
         self._wrap(vocab_mod, "predict_occupancy", "voxelize_vocab", instance=False)
         self._stop = threading.Event()
         self._thread = None

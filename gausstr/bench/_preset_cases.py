@@ -1,4 +1,4 @@
-"""The paper presets' cases of ``gausstr bench model --preset``: ``model.predict`` per stage
+"""The paper presets' cases of ``gausstr bench model --preset``: ``inference.predict`` per stage
 against its FLOPs floor (:func:`predict_case`), the training step per stage
 (:func:`train_case`) and the start-up time (:func:`startup_case`)."""
 
@@ -48,13 +48,17 @@ def _describe(cfg, batch) -> dict:
 
 
 def predict_case(variant: str, device: str = "cpu", reps: int = 3) -> dict:
-    """``model.predict`` of one synthetic frame: time per stage (min over ``reps``), the FLOPs
+    """``inference.predict`` of one synthetic frame: time per stage (min over ``reps``), the FLOPs
     of one predict, the fp32 matmul rate measured before each repetition, the floor
     ``FLOPs / rate`` and the ratio of the time to it, the peak resident memory."""
     cfg, model, batch, ref, protos = _preset_model(variant, device, train=False)
 
+    from ..inference import Inference
+
+    inference = Inference(cfg)
+
     def predict():
-        return model.predict(batch, protos, ref_points=ref)
+        return inference.predict(model, batch, protos, ref_points=ref)
 
     predict()  # warm-up (oneDNN primitives, allocator)
     flops, stage_flops = count_flops(model, predict)
@@ -117,13 +121,16 @@ def train_case(variant: str, device: str = "cpu", reps: int = 1) -> dict:
     resolution: time and peak resident memory per stage (``losses``: the losses after the
     renders; ``backward``: the whole backward pass). ``reps`` steps; the fastest is reported,
     the peaks are the maxima over all steps."""
+    from ..model.criterion import Criterion
+
     cfg, model, batch, ref, _ = _preset_model(variant, device, train=True)
+    criterion = Criterion(cfg)
     steps = []
     peaks: dict[str, float] = {}
     base = rss_mb()
     for _ in range(reps):
-        with StageClock(model, device, rss=True) as clock:
-            losses = model(batch, ref_points=ref)
+        with StageClock(model, device, rss=True, criterion=criterion) as clock:
+            losses = criterion(model(batch, ref_points=ref), batch)
             with clock.stage("backward"):
                 sum(losses.values()).backward()
         model.zero_grad(set_to_none=True)

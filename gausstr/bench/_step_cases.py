@@ -19,10 +19,11 @@ __all__ = ["step_case", "SWITCHES", "switches_case", "compete_case"]
 
 
 class _RenderTimer:
-    """Times ``model.render`` calls (forward only, seconds) while installed on the instance."""
+    """Times the criterion's ``render`` calls (forward only, seconds) while installed on the
+    instance."""
 
-    def __init__(self, model, device: str):
-        self.model, self.sync = model, device.startswith("cuda")
+    def __init__(self, criterion, device: str):
+        self.model, self.sync = criterion, device.startswith("cuda")
         self.seconds = 0.0
 
     def __enter__(self):
@@ -45,12 +46,12 @@ class _RenderTimer:
         del self.model.render
 
 
-def _step(model, batch, device: str, backward: bool) -> tuple[float, float]:
-    with _RenderTimer(model, device) as timer:
+def _step(model, criterion, batch, device: str, backward: bool) -> tuple[float, float]:
+    with _RenderTimer(criterion, device) as timer:
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         t0 = time.perf_counter()
-        losses = model(batch)
+        losses = criterion(model(batch), batch)
         total = sum(losses.values())
         if backward:
             total.backward()
@@ -61,14 +62,14 @@ def _step(model, batch, device: str, backward: bool) -> tuple[float, float]:
     return dt, timer.seconds
 
 
-def _render_alone(model, batch, device: str, reps: int) -> dict:
+def _render_alone(model, criterion, batch, device: str, reps: int) -> dict:
     """The renderer by itself on the step's Gaussians: one call per decoder layer with
     ``pca_dim``-wide features, forward and forward + backward (gradients to every input)."""
     from dataclasses import fields, replace
 
     with torch.no_grad():
         g = model.gaussians(batch)[-1]
-    q = model.cfg.model.pca_dim or model.cfg.model.feature_dim
+    q = model.cfg.pca_dim or model.cfg.feature_dim
     g = replace(g, **{f.name: getattr(g, f.name).detach().float().requires_grad_(True)
                       for f in fields(g)})
     feats = torch.randn(*g.means.shape[:2], q, device=g.means.device, requires_grad=True)
@@ -79,8 +80,8 @@ def _render_alone(model, batch, device: str, reps: int) -> dict:
             if device.startswith("cuda"):
                 torch.cuda.synchronize()
             t0 = time.perf_counter()
-            for _ in range(model.cfg.model.num_layers):
-                r = model.render(batch, g, feats)
+            for _ in range(model.cfg.num_layers):
+                r = criterion.render(batch, g, feats)
                 if bw:
                     (r.features.sum() + r.depth.sum()).backward()
             if device.startswith("cuda"):
@@ -95,11 +96,13 @@ def step_case(name: str, device: str, reps: int, overrides=()) -> dict:
     forward and forward + backward (min over ``reps`` after a warm-up, seconds), the time inside
     the renderer, the renderer alone, the peak memory."""
     from ..model import build_model, count_parameters
+    from ..model.criterion import Criterion
     from . import peak_rss_mb
 
     cfg = load_config(name, list(overrides) + ["model.vit.checkpoint="])
     torch.manual_seed(0)
     model = build_model(cfg).to(device).train()
+    criterion = Criterion(cfg)
     batch = synthetic_batch(cfg, device=device)
     amp = device.startswith("cuda") and cfg.train.amp
     res = {"config": name, "image_size": list(batch.image_size), "views": batch.num_views,
@@ -108,12 +111,12 @@ def step_case(name: str, device: str, reps: int, overrides=()) -> dict:
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
     with torch.autocast(device_type=torch.device(device).type, dtype=torch.float16, enabled=amp):
-        _step(model, batch, device, True)  # warm-up
+        _step(model, criterion, batch, device, True)  # warm-up
         for key, bw in (("forward", False), ("forward_backward", True)):
-            ts, rs = zip(*[_step(model, batch, device, bw) for _ in range(reps)])
+            ts, rs = zip(*[_step(model, criterion, batch, device, bw) for _ in range(reps)])
             res[f"{key}_s"] = round(min(ts), 4)
             res[f"{key}_render_s"] = round(min(rs), 4)
-        res.update(_render_alone(model, batch, device, reps))
+        res.update(_render_alone(model, criterion, batch, device, reps))
     if device.startswith("cuda"):
         res["peak_mem_mb"] = round(torch.cuda.max_memory_allocated() / 2**20, 1)
     else:
@@ -122,12 +125,13 @@ def step_case(name: str, device: str, reps: int, overrides=()) -> dict:
 
 
 # the demo's training step with each beyond-the-paper loss (label -> overrides of the preset)
-_TEMPORAL = ["data.adjacent=[-1, 1]", "data.adjacent_maps=true", "train.temporal_weight=0.5"]
+_TEMPORAL = ["data.extensions.adjacent=[-1, 1]", "data.extensions.adjacent_maps=true",
+             "train.extensions.temporal_weight=0.5"]
 SWITCHES = {
-    "neither (the demo network, paper losses)": ["train.lifted_loss_weight=0",
-                                                 "train.temporal_weight=0"],
-    "+ 3D loss (the demo preset)": ["train.temporal_weight=0"],
-    "+ temporal (frames -1, +1)": ["train.lifted_loss_weight=0"] + _TEMPORAL,
+    "neither (the demo network, paper losses)": ["train.extensions.lifted_loss_weight=0",
+                                                 "train.extensions.temporal_weight=0"],
+    "+ 3D loss (the demo preset)": ["train.extensions.temporal_weight=0"],
+    "+ temporal (frames -1, +1)": ["train.extensions.lifted_loss_weight=0"] + _TEMPORAL,
     "both": list(_TEMPORAL),
 }
 
@@ -138,17 +142,19 @@ def switches_case(device: str = "cpu", reps: int = 3) -> dict:
     :func:`with_static_neighbours` where temporal rendering is on); also the ratio to the
     first."""
     from ..model import build_model
+    from ..model.criterion import Criterion
 
     rows = {}
     for label, over in SWITCHES.items():
         cfg = load_config("demo", over)
         torch.manual_seed(0)
         model = build_model(cfg).to(device).train()
+        criterion = Criterion(cfg)
         batch = synthetic_batch(cfg, device=device)
-        if cfg.train.temporal_weight > 0:
+        if cfg.train.extensions.temporal_weight > 0:
             batch = with_static_neighbours(batch)
-        _step(model, batch, device, True)  # warm-up
-        ts = [_step(model, batch, device, True)[0] for _ in range(reps)]
+        _step(model, criterion, batch, device, True)  # warm-up
+        ts = [_step(model, criterion, batch, device, True)[0] for _ in range(reps)]
         rows[label] = {"step_s": round(min(ts), 4), "overrides": over}
     base = next(iter(rows.values()))["step_s"]
     for r in rows.values():
@@ -161,19 +167,21 @@ def compete_case(n: int, rounds: int = 3, steps: int = 3, threads: int | None = 
     pass``, started and killed here), alternating ``rounds`` times, ``steps`` steps each:
     medians and their ratio."""
     from ..model import build_model
+    from ..model.criterion import Criterion
 
     cfg = load_config("demo")
     torch.manual_seed(0)
     model = build_model(cfg).train()
+    criterion = Criterion(cfg)
     batch = synthetic_batch(cfg)
-    _step(model, batch, "cpu", True)  # warm-up
+    _step(model, criterion, batch, "cpu", True)  # warm-up
     idle, busy = [], []
     for _ in range(rounds):
-        idle += [_step(model, batch, "cpu", True)[0] for _ in range(steps)]
+        idle += [_step(model, criterion, batch, "cpu", True)[0] for _ in range(steps)]
         procs = busy_processes(n)
         try:
             time.sleep(0.3)
-            busy += [_step(model, batch, "cpu", True)[0] for _ in range(steps)]
+            busy += [_step(model, criterion, batch, "cpu", True)[0] for _ in range(steps)]
         finally:
             stop_processes(procs)
     med = statistics.median

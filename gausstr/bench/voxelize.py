@@ -24,28 +24,11 @@ sampled resident set size; CUDA: ``torch.cuda.max_memory_allocated``); ours with
 (forward + backward); and the number of Gaussian-voxel pairs. The 1-minute load
 average is recorded because on a shared machine it dominates the wall times.
 
-Measurements behind the CPU design of :mod:`gausstr.voxelize` (taken while it was written, on
-the project's shared 2-core x86_64 machine; ``_cpu`` / ``_blocks`` refer to its modules):
-
-- The exp, the small matmuls and the block writes through numpy on the same memory made the
-  forward ~1.5-2x faster than torch's ops: numpy's exp is ~2x torch's, and torch's slows down
-  ~5x on the -inf arguments that mark the voxels outside the boxes; numpy's BLAS matmul is
-  ~1.6x torch's batched matmul for the many small float32 products and ~2x for the set-up's
-  skinny float64 one; numpy's row copies are ~1.5x ``index_copy_``.
-- Torch and the BLAS single-threaded inside a call (``_cpu._one_thread``), the block batches
-  on Python worker threads: the ops are small (~0.1-1 ms), and with 2 intra-op threads the
-  forward was ~10x slower whenever another process held one of the cores (each parallel op is
-  a barrier that waits out a ~5 ms scheduler time slice); BLAS threads of two workers'
-  concurrent matmuls oversubscribed the cores (~1.6x slower).
-- Scratch buffers kept between calls (``_cpu._Workspace``): fresh multi-MB temporaries cost a
-  page fault per 4 KiB on every call, ~10-20 ms of kernel time per Occ3D-sized call.
-- Large output grids allocated by numpy (transparent huge pages, ``_cpu._zeros``): the first
-  touch of the ~54 MB Occ3D feature grid costs ~6 ms instead of ~25 ms of 4 KiB page faults.
-- The set-up gathers its per-Gaussian coefficients row by row from a transposed ``[11, M]``
-  table (``_blocks._block_plan``): ~3x one gather along dim 1.
-- The CUDA path (the same torch code, without the numpy shims) is covered by the
-  ``cuda``-marked ``test_cuda_matches_cpu``, which has not yet been run on a GPU here;
-  ``--device cuda`` benchmarks it.
+The measurements behind the CPU design of :mod:`gausstr.voxelize` (numpy shims, one torch
+thread with Python workers, kept scratch buffers, huge-page output grids, the row-by-row gather)
+are in docs/performance.md ("Voxelizer design measurements"). The CUDA path (the same torch
+code, without the numpy shims) is covered by the ``cuda``-marked ``test_cuda_matches_cpu``;
+``--device cuda`` benchmarks it.
 """
 
 from __future__ import annotations

@@ -14,7 +14,8 @@ model:
   num_points: 4
   ffn_dim: 2048
   dropout: 0.1
-  global_self_attention: false
+  quirks:
+    global_self_attention: false  # the authors' per-view self-attention
   depth_max: 51.2
   pca_dim: 128
   feat_loss_weight: 5.0

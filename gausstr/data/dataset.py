@@ -327,9 +327,10 @@ class OccDataset(torch.utils.data.Dataset):
         self.load_images = load_images
         self.dataroot = Path(d.dataroot) if d.dataroot else None  # overrides the index's root
         self._by_token = {s["token"]: i for i, s in enumerate(self.samples)}
-        if getattr(d, "adjacent", None):
+        ext = d.extensions
+        if ext.adjacent:
             _link_scenes(self.samples)
-        self.adjacent = [int(o) for o in (getattr(d, "adjacent", None) or [])]
+        self.adjacent = [int(o) for o in ext.adjacent]
         self.out_size = (int(d.image_size[0]), int(d.image_size[1]))
         self.patch = int(cfg.model.patch_size)
         self.load_features = cfg.model.feature_source == "precomputed"
@@ -567,23 +568,23 @@ class OccDataset(torch.utils.data.Dataset):
                         self.out_size)
 
     def _adjacent(self, s, views) -> dict:
-        """Neighbouring frames (``data.adjacent`` offsets, e.g. ``[-1, 1]``) of sample ``s``:
+        """Neighbouring frames (``data.extensions.adjacent`` offsets, e.g. ``[-1, 1]``) of sample ``s``:
         images through the key views' augmentation and camera poses relative to the key frame's
         ego (``cam2key [T, V, 4, 4]`` = inv(key ego2global) @ ego2global(cam) @ cam2ego), their
         intrinsics ``cam2img [T, V, 4, 4]`` and ``img_aug_mat [T, V, 4, 4]``; with
-        ``data.adjacent_maps`` also ``depth [T, V, H, W]`` (metres) and, for precomputed
+        ``data.extensions.adjacent_maps`` also ``depth [T, V, H, W]`` (metres) and, for precomputed
         features, ``features [T, V, C, h, w]`` (else None). At a scene end (or when the
         neighbour is not in this split) the key frame stands in (``valid`` False)."""
         def ego2global(sample, cam=None):
             m = (cam or {}).get("ego2global")
             m = m if m is not None else sample.get("ego2global", sample.get("lidar_ego2global"))
             if m is None:
-                raise GausstrError(f"data.adjacent needs ego poses: sample '{sample['token']}' of "
+                raise GausstrError(f"data.extensions.adjacent needs ego poses: sample '{sample['token']}' of "
                                    f"the index {self.index_dir} has no 'ego2global'")
             return np.asarray(m, dtype=np.float64)
 
         g2key = np.linalg.inv(ego2global(s))
-        maps = bool(getattr(self.cfg.data, "adjacent_maps", False))
+        maps = bool(self.cfg.data.extensions.adjacent_maps)
         toks, valid, imgs, c2k, Ks, augs, deps, fts = [], [], [], [], [], [], [], []
         for off in self.adjacent:
             cur, ok = s, True

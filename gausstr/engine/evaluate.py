@@ -22,7 +22,6 @@ with RayIoU, no ray); frames whose visibility mask selects nothing are named in 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import sys
@@ -141,8 +140,8 @@ def load_model(path: str | os.PathLike, cfg: Config | None = None,
 
     The returned config is the checkpoint's own (relative paths that do not exist from the
     working directory looked up next to the checkpoint, see :func:`checkpoint_config`). The
-    model runs with ``cfg`` when given (its ``vocab``, render and data settings apply to
-    ``model.predict``), else with that config. ``cfg``'s model section must describe the same
+    model runs with ``cfg`` when given (its ``inference``, ``vocab``, render and data settings
+    apply), else with that config. ``cfg``'s model section must describe the same
     network as the checkpoint's; otherwise a :class:`GausstrError` names the differing keys.
     Weights holding NaN / inf are refused."""
     from ..model.checkpoint import checkpoint_file, load_checkpoint
@@ -358,8 +357,10 @@ def _check_rays(r, where: str) -> None:
 def _model_method(model, protos, prompts, cfg, dev):
     """The model on ``dev`` predicting Occ3D labels with ``cfg.vocab`` (the run's vocabulary,
     grid and thresholds, not necessarily the checkpoint's)."""
+    from ..inference import Inference
+
     check_vocab_config(cfg.vocab)
-    model.cfg = dataclasses.replace(model.cfg, vocab=cfg.vocab)
+    inference = Inference(cfg.inference, cfg.vocab)
     if protos is None:
         raise GausstrError("no text prototypes: the checkpoint has none, vocab.prototypes is "
                            f"empty and {cfg.data.index}/prototypes.pt does not exist; give "
@@ -369,7 +370,7 @@ def _model_method(model, protos, prompts, cfg, dev):
     model.to(dev)
 
     def run(batch):
-        return model.predict(batch, protos, vocab).semantics
+        return inference.predict(model, batch, protos, vocab).semantics
 
     return run
 

@@ -56,7 +56,7 @@ __all__ = ["train", "cli_train", "lr_factor", "EpochSampler", "final_checkpoint_
 
 def train(cfg: Config, out_dir: str | os.PathLike | None = None, resume: bool = False,
           device: str | None = None, *, restart: bool = False, model: torch.nn.Module | None = None,
-          dataset=None, collate_fn=None, progress: bool = True,
+          criterion=None, dataset=None, collate_fn=None, progress: bool = True,
           final_checkpoint: bool = True) -> Path:
     """Train ``cfg`` into the run directory ``out_dir`` (default ``runs/<cfg.name>``).
 
@@ -78,8 +78,10 @@ def train(cfg: Config, out_dir: str | os.PathLike | None = None, resume: bool = 
     ``COLLAPSE_STEPS`` steps in a row is reported (stderr and the step's ``log.jsonl`` record)
     as a collapsed run. Stale temporary files of killed writes are removed on start.
 
-    ``model`` / ``dataset`` / ``collate_fn`` replace ``build_model(cfg)`` /
-    ``OccDataset(cfg, train_split)`` / ``gausstr.data.collate`` (tests, custom data).
+    ``model`` / ``criterion`` / ``dataset`` / ``collate_fn`` replace ``build_model(cfg)`` /
+    ``Criterion(cfg)`` / ``OccDataset(cfg, train_split)`` / ``gausstr.data.collate`` (tests,
+    custom data): each step's losses are ``criterion(model(batch), batch)``, a dict of named
+    scalars whose sum is minimised.
     Returns the path of the final model checkpoint (``final_checkpoint=False``: no ``model.pt``
     is written and the last training checkpoint's path is returned).
     """
@@ -107,6 +109,10 @@ def train(cfg: Config, out_dir: str | os.PathLike | None = None, resume: bool = 
             from ..model import build_model
 
             model = build_model(cfg)
+        if criterion is None:
+            from ..model.criterion import Criterion
+
+            criterion = Criterion(cfg)
         model.to(dev)
         opt = Optimiser.build(model, tc, plan.steps_per_epoch, dev)
         start = restore(state, state_path, model, opt) if state is not None else 0
@@ -116,8 +122,8 @@ def train(cfg: Config, out_dir: str | os.PathLike | None = None, resume: bool = 
         log = RunLog(out, cfg, start, plan.total, state_path, di.is_main, progress)
         model.train()
         try:
-            step = _run_steps(net, model, opt, health, log, dataset, collate_fn, cfg, plan, dev,
-                              di, out, start)
+            step = _run_steps(net, criterion, model, opt, health, log, dataset, collate_fn, cfg,
+                              plan, dev, di, out, start)
             for line in health.summary(step):
                 log.warn(line)
         finally:
@@ -132,9 +138,9 @@ def _distributed(model, dev: torch.device):
     return DDP(model, device_ids=[dev.index] if dev.type == "cuda" else None)
 
 
-def _run_steps(net, model, opt: Optimiser, health: Health, log: RunLog, dataset, collate_fn,
-               cfg: Config, plan: Plan, dev: torch.device, di: D.DistInfo, out: Path,
-               start: int) -> int:
+def _run_steps(net, criterion, model, opt: Optimiser, health: Health, log: RunLog, dataset,
+               collate_fn, cfg: Config, plan: Plan, dev: torch.device, di: D.DistInfo,
+               out: Path, start: int) -> int:
     """The optimizer steps after step ``start`` up to ``plan.total``: one pass of the loader per
     epoch (a resumed one from its middle), the training state saved every
     ``train.checkpoint_interval`` steps and at each epoch end. Returns the last step."""
@@ -150,8 +156,8 @@ def _run_steps(net, model, opt: Optimiser, health: Health, log: RunLog, dataset,
                                       collate_fn=list))  # collated per forward pass
         for s in range(first, stop):
             passes = _forward_passes(items, sampler, s, fb, cfg.seed)
-            losses = _forward_backward(net, opt, passes, collate_fn, dev, plan.per_rank,
-                                       di.distributed)
+            losses = _forward_backward(net, criterion, opt, passes, collate_fn, dev,
+                                       plan.per_rank, di.distributed)
             grad_norm = clip_gradients(opt)
             lr = opt.optimizer.param_groups[0]["lr"]
             applied, loss = check_gradients(losses, grad_norm, step + 1, health, opt, di,
@@ -190,7 +196,7 @@ def _forward_passes(items, sampler: EpochSampler, step_in_epoch: int, forward_ba
     return passes
 
 
-def _forward_backward(net, opt: Optimiser, passes: list, collate_fn, dev: torch.device,
+def _forward_backward(net, criterion, opt: Optimiser, passes: list, collate_fn, dev: torch.device,
                       per_rank: int, distributed: bool) -> dict[str, float]:
     """The forward and backward passes of one optimizer step on this process's frames.
 
@@ -211,7 +217,7 @@ def _forward_backward(net, opt: Optimiser, passes: list, collate_fn, dev: torch.
             amp = torch.autocast(dev.type, dtype=opt.amp_dtype) if opt.amp_dtype \
                 else contextlib.nullcontext()
             with amp:
-                losses = net(b)
+                losses = criterion(net(b), b)
                 loss = sum(losses.values())
             w = len(items) / per_rank
             opt.scaler.scale(loss.float() * w).backward()

@@ -61,7 +61,8 @@ def _check_safe(obj, where: str) -> None:
 def save_checkpoint(path: str | os.PathLike, model, cfg: Config | None = None,
                     prototypes: Tensor | None = None, prompts: list[str] | None = None,
                     extra: dict | None = None, include_backbone: bool = True) -> Path:
-    """Write ``model``'s weights, ``cfg`` (default ``model.cfg``) and the vocabulary to
+    """Write ``model``'s weights, ``cfg`` (default: a :class:`Config` holding ``model.cfg``, the
+    network's own section, and defaults elsewhere) and the vocabulary to
     ``path`` atomically (temporary file + rename). Returns the path.
 
     Args:
@@ -71,7 +72,8 @@ def save_checkpoint(path: str | os.PathLike, model, cfg: Config | None = None,
         include_backbone: store the frozen DINOv2 weights too (~330 MB for ViT-B); False
             keeps the file small and reloads them from ``model.vit.checkpoint``.
     """
-    cfg = cfg if cfg is not None else model.cfg
+    if cfg is None:
+        cfg = model.cfg if isinstance(model.cfg, Config) else Config(model=model.cfg)
     sd = {k: v.detach().cpu() for k, v in model.state_dict().items()
           if include_backbone or not k.startswith("backbone.")}
     has_backbone = getattr(model, "backbone", None) is not None

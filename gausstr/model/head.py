@@ -7,6 +7,8 @@ with hidden width 4 x input).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -16,7 +18,23 @@ from ..geometry import augmented_intrinsics, covariance, rotmat_to_quat, unproje
 from .decoder import MLP, inverse_sigmoid
 from .gaussians import Gaussians
 
-__all__ = ["GaussianHead", "sample_depth", "sample_features"]
+__all__ = ["GaussianHead", "HeadOptions", "sample_depth", "sample_features"]
+
+
+@dataclass(frozen=True)
+class HeadOptions:
+    """The Gaussian heads' test-time options (``inference.*``, beyond the paper; the defaults
+    are the paper's heads): the mean's depth ``d0 * (1 + depth_refine * dd)``, every scale
+    times ``scale``, the depth map sampled ``bilinear`` (the paper) or ``nearest``."""
+
+    depth_refine: float = 1.0
+    scale: float = 1.0
+    depth_sample: str = "bilinear"
+
+    def head_kwargs(self) -> dict:
+        """The keyword arguments of :meth:`GaussianHead.forward`."""
+        return dict(depth_refine=float(self.depth_refine), scale_mult=float(self.scale),
+                    depth_sample=self.depth_sample)
 
 
 def sample_depth(depth: Tensor, points: Tensor, mode: str = "bilinear") -> Tensor:
@@ -118,10 +136,11 @@ class GaussianHead(nn.Module):
             image_size: ``(H, W)`` of the (augmented) input, pixels.
             feature_map: ``[B*V, C, h, w]`` the VFM features (needed with ``feature_lift``,
                 ignored without).
-            depth_refine, scale_mult: beyond the paper, inference only (``model.test_depth_refine``
-                / ``model.test_scale``; 1 = the paper): the mean's depth is ``d0 * (1 +
+            depth_refine, scale_mult: beyond the paper, inference only
+                (``inference.depth_refine`` / ``inference.scale``; 1 = the paper, see
+                :class:`HeadOptions`): the mean's depth is ``d0 * (1 +
                 depth_refine * dd)`` and the scales are multiplied by ``scale_mult``;
-                ``depth_sample`` (``model.test_depth_sample``): :func:`sample_depth`'s mode.
+                ``depth_sample`` (``inference.depth_sample``): :func:`sample_depth`'s mode.
         Returns:
             ``(gaussians, points)``: :class:`Gaussians` with ``M = V * Q`` per frame (float32)
             and the final 2D points ``[B, V, Q, 2]`` in [0, 1].

@@ -1,10 +1,10 @@
-"""Beyond the paper: a 3D loss through the voxelizer (``train.lifted_loss_weight > 0``).
+"""Beyond the paper: a 3D loss through the voxelizer (``train.extensions.lifted_loss_weight > 0``).
 
 During training each layer's Gaussians are voxelised (:func:`gausstr.voxelize.voxelize`, exact
 and differentiable) and aligned with the *lifted pseudo-occupancy* of the frame's own inputs
 (:func:`gausstr.lifting.pseudo_occupancy`: every pixel's depth estimate lifted into the grid,
 the same lifting as the ``unproject`` baseline; optionally accumulated over the
-``data.adjacent`` frames with their known poses). No ground truth is used.
+``data.extensions.adjacent`` frames with their known poses). No ground truth is used.
 
 With ``p = 1 - exp(-density)`` the voxel's occupancy probability (density = sum of
 ``o * exp(-0.5 * d^T Sigma^-1 d)`` over the Gaussians), per frame::
@@ -15,7 +15,7 @@ With ``p = 1 - exp(-density)`` the voxel's occupancy probability (density = sum 
 ``f_vox``: the voxel's density-weighted mean Gaussian feature, ``f_lift``: the mean per-pixel
 VFM feature of the pixels landing in it, both projected on the layer's PCA basis (as the
 rendered feature loss). Free voxels are those crossed by a pixel's ray in front of its
-surface; ``w_free = train.lifted_free_weight``. The loss is
+surface; ``w_free = lifted_free_weight``. The loss is
 ``lifted_loss_weight * (density + lifted_feat_weight * feature)``, the mean over the batch's
 frames; it is returned as ``lift_occ_i`` and ``lift_feat_i``.
 """
@@ -34,12 +34,9 @@ __all__ = ["lifted_targets", "lifted_losses", "lifted_terms", "applies_to_layer"
 
 
 def applies_to_layer(cfg, layer: int) -> bool:
-    """Whether the extensions' losses apply to decoder layer ``layer`` (``train.aux_layers``:
-    ``all`` or ``last``)."""
-    mode = cfg.train.aux_layers
-    if mode not in ("all", "last"):
-        raise GausstrError(f"train.aux_layers={mode!r}: use 'all' or 'last'")
-    return mode == "all" or layer == cfg.model.num_layers - 1
+    """Whether the extensions' losses apply to decoder layer ``layer``
+    (``train.extensions.aux_layers``: ``all`` or ``last``, checked by the config)."""
+    return cfg.train.extensions.aux_layers == "all" or layer == cfg.model.num_layers - 1
 
 
 @torch.no_grad()
@@ -47,15 +44,16 @@ def lifted_targets(cfg, batch) -> list[PseudoOccupancy]:
     """The pseudo-occupancy of every frame of ``batch`` (one per frame, on its device).
 
     Uses ``batch.depth [B, V, H, W]`` (metres), ``batch.features [B, V, C, h, w]`` and the
-    cameras; with ``train.lifted_adjacent`` also ``meta[b]["adjacent"]`` (``depth``,
-    ``features``, ``cam2key``, ``cam2img``, ``img_aug_mat``; ``data.adjacent_maps: true``).
+    cameras; with ``train.extensions.lifted_adjacent`` also ``meta[b]["adjacent"]`` (``depth``,
+    ``features``, ``cam2key``, ``cam2img``, ``img_aug_mat``; ``data.extensions.adjacent_maps: true``).
     """
     if batch.depth is None or batch.features is None:
-        raise GausstrError("train.lifted_loss_weight > 0 needs depth maps and precomputed "
-                           "features in the batch (model.feature_source: precomputed)")
+        raise GausstrError("train.extensions.lifted_loss_weight > 0 needs depth maps and "
+                           "precomputed features in the batch (model.feature_source: "
+                           "precomputed)")
     from ..voxelize import grid_shape  # (deferred: building the model needs no voxelizer)
 
-    vc, tc = cfg.vocab, cfg.train
+    vc, tc = cfg.vocab, cfg.train.extensions
     kw = dict(vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
               shape=grid_shape(vc.vol_range, vc.voxel_size), depth_max=cfg.model.depth_max,
               stride=max(1, tc.lifted_stride), free_stride=2 * max(1, tc.lifted_stride),
@@ -67,8 +65,9 @@ def lifted_targets(cfg, batch) -> list[PseudoOccupancy]:
         if tc.lifted_adjacent:
             adj = (batch.meta[b] or {}).get("adjacent") if batch.meta else None
             if adj is None or adj.get("depth") is None or adj.get("features") is None:
-                raise GausstrError("train.lifted_adjacent needs the adjacent frames' maps: set "
-                                   "data.adjacent (e.g. [-1, 1]) and data.adjacent_maps: true")
+                raise GausstrError("train.extensions.lifted_adjacent needs the adjacent frames' "
+                                   "maps: set data.extensions.adjacent (e.g. [-1, 1]) and "
+                                   "data.extensions.adjacent_maps: true")
             dev = batch.depth.device
             for t in range(len(adj["valid"])):
                 if not bool(adj["valid"][t]):
@@ -110,39 +109,6 @@ def lifted_terms(density: Tensor, features: Tensor | None, target: PseudoOccupan
     return occ + free_weight * free, feat
 
 
-class _OneThreadBack(torch.autograd.Function):
-    """Identity on the voxelizer's outputs; its backward (just before the voxelizer's) sets
-    torch to one thread, remembering the count for :class:`_ThreadsBack`."""
-
-    @staticmethod
-    def forward(ctx, *xs):
-        return tuple(x.view_as(x) if x is not None else None for x in xs)
-
-    @staticmethod
-    def backward(ctx, *grads):
-        _SAVED.append(torch.get_num_threads())
-        torch.set_num_threads(1)
-        return grads
-
-
-class _ThreadsBack(torch.autograd.Function):
-    """Identity on the voxelizer's inputs; its backward (just after the voxelizer's) restores
-    the thread count :class:`_OneThreadBack` saved."""
-
-    @staticmethod
-    def forward(ctx, *xs):
-        return tuple(x.view_as(x) if x is not None else None for x in xs)
-
-    @staticmethod
-    def backward(ctx, *grads):
-        if _SAVED:
-            torch.set_num_threads(_SAVED.pop())
-        return grads
-
-
-_SAVED: list[int] = []
-
-
 def lifted_losses(cfg, gaussians: Gaussians, targets: list[PseudoOccupancy],
                   features: Tensor | None, basis: Tensor | None, layer: int) -> dict[str, Tensor]:
     """``{"lift_occ_<layer>", "lift_feat_<layer>"}`` of one layer's Gaussians.
@@ -156,21 +122,15 @@ def lifted_losses(cfg, gaussians: Gaussians, targets: list[PseudoOccupancy],
     """
     from ..voxelize import voxelize
 
-    tc, vc = cfg.train, cfg.vocab
+    tc, vc = cfg.train.extensions, cfg.vocab
     feats = gaussians.features if features is None else features
     w_feat = tc.lifted_feat_weight
     # one voxelizer worker in forward and backward: with several, its backward adds per-worker
     # partial gradients split by thread scheduling (machine load): runs would not repeat exactly
-    ins = _ThreadsBack.apply(gaussians.means, gaussians.covariances, gaussians.opacities,
-                             feats.float() if w_feat > 0 else None)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        density, vfeat = voxelize(*ins, vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
-                                  memory_cap_mb=vc.memory_cap_mb)
-    finally:
-        torch.set_num_threads(threads)
-    density, vfeat = _OneThreadBack.apply(density, vfeat)
+    density, vfeat = voxelize(gaussians.means, gaussians.covariances, gaussians.opacities,
+                              feats.float() if w_feat > 0 else None,
+                              vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
+                              memory_cap_mb=vc.memory_cap_mb, workers=1)
     occ, feat = [], []
     for b, tgt in enumerate(targets):
         o, f = lifted_terms(density[b], None if vfeat is None else vfeat[b], tgt, basis,

@@ -265,7 +265,7 @@ def l1_loss(pred: Tensor, target: Tensor) -> Tensor:
 
 def expected_depth(accumulated: Tensor, alpha: Tensor, depth: Tensor, depth_max: float = 51.2,
                    min_alpha: float = 0.05) -> Tensor:
-    """Beyond the paper (``model.depth_render = "expected"``): the rendered depth divided by
+    """Beyond the paper (``train.extensions.depth_render = "expected"``): the rendered depth divided by
     the rendered alpha, ``sum(w_i z_i) / max(alpha, min_alpha)``, on the pixels whose depth
     map is valid (``0 < depth < depth_max``); elsewhere (sky) the accumulated depth itself.
 
@@ -280,7 +280,7 @@ def expected_depth(accumulated: Tensor, alpha: Tensor, depth: Tensor, depth_max:
 
 
 def alpha_loss(alpha: Tensor, depth: Tensor, depth_max: float = 51.2) -> Tensor:
-    """Beyond the paper (with ``model.depth_render = "expected"``): mean ``|alpha - valid|``
+    """Beyond the paper (with ``train.extensions.depth_render = "expected"``): mean ``|alpha - valid|``
     with ``valid = 1`` where the depth map has a surface (``0 < depth < depth_max``) and 0 on
     the sky: the expected depth does not see alpha, so this keeps surfaces opaque. ``alpha,
     depth: [N, H, W]``. Scalar."""

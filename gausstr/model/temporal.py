@@ -1,10 +1,10 @@
-"""Beyond the paper: temporal rendering (``train.temporal_weight > 0``).
+"""Beyond the paper: temporal rendering (``train.extensions.temporal_weight > 0``).
 
 Each frame's Gaussians (key frame's ego coordinates) are splatted into the cameras of its
-``data.adjacent`` frames, whose poses relative to the key frame's ego come with the sample
+``data.extensions.adjacent`` frames, whose poses relative to the key frame's ego come with the sample
 (``meta["adjacent"]["cam2key"]``, :meth:`gausstr.data.dataset.OccDataset._adjacent`), and the
 same feature / depth losses as in the key frame are applied against the adjacent frames' own
-VFM features and depth estimates (``data.adjacent_maps: true``). The scene is assumed static
+VFM features and depth estimates (``data.extensions.adjacent_maps: true``). The scene is assumed static
 (no flow head): a moving object's Gaussians are pulled towards where it was in the key frame.
 Adjacent slots marked invalid (scene ends) are skipped. Returned as ``tfeat_i`` / ``tdepth_i``,
 each ``temporal_weight x`` the key-frame loss of the same kind, averaged over the frames that
@@ -33,13 +33,14 @@ def adjacent_batch(batch: Batch, b: int) -> tuple[Batch | None, Tensor | None]:
         ``(batch, slots)``: a :class:`Batch` of the ``T`` valid neighbours (``cam2img``,
         ``cam2ego`` = ``cam2key`` (camera -> key frame's ego), ``img_aug_mat`` ``[T, V, 4, 4]``,
         ``depth [T, V, H, W]`` metres, ``features [T, V, C, h, w]`` or None) and their ``[T]``
-        slots in ``data.adjacent``; ``(None, None)`` when frame ``b`` has no valid neighbour.
+        slots in ``data.extensions.adjacent``; ``(None, None)`` when frame ``b`` has no valid neighbour.
     """
     meta = batch.meta[b] if batch.meta and len(batch.meta) > b else None
     adj = (meta or {}).get("adjacent")
     if adj is None or adj.get("depth") is None:
-        raise GausstrError("train.temporal_weight > 0 needs the adjacent frames' maps: set "
-                           "data.adjacent (e.g. [-1, 1]) and data.adjacent_maps: true")
+        raise GausstrError("train.extensions.temporal_weight > 0 needs the adjacent frames' "
+                           "maps: set data.extensions.adjacent (e.g. [-1, 1]) and "
+                           "data.extensions.adjacent_maps: true")
     ok = torch.as_tensor(adj["valid"], dtype=torch.bool)
     if not ok.any():
         return None, None
@@ -58,19 +59,22 @@ def repeat_gaussians(g: Gaussians, b: int, n: int) -> Gaussians:
         n, *getattr(g, f.name).shape[1:]) for f in fields(g)})
 
 
-def temporal_losses(model, batch: Batch, gaussians: Gaussians, features: Tensor,
-                    basis: Tensor | None, layer: int) -> dict[str, Tensor]:
+def temporal_losses(render, model_cfg, weight: float, batch: Batch, gaussians: Gaussians,
+                    features: Tensor, basis: Tensor | None, layer: int) -> dict[str, Tensor]:
     """``{"tfeat_<layer>", "tdepth_<layer>"}``: one layer's Gaussians rendered into the adjacent
     frames' cameras against their features and depth.
 
     Args:
-        model: the :class:`GaussTR` (its ``render`` and ``cfg.model`` loss weights).
+        render: ``render(batch, gaussians, features) -> RenderOutput``
+            (:func:`gausstr.render.render_gaussians` with the model's render settings).
+        model_cfg: the :class:`gausstr.config.ModelConfig` (its loss weights, ``depth_max``).
+        weight: ``train.extensions.temporal_weight``.
         batch: the training batch (``meta[b]["adjacent"]`` with maps).
         gaussians: ``[B, M, ...]`` of the layer (key frame's ego, metres).
         features: ``[B, M, q]`` the features to render (projected on ``basis``).
         basis: ``[C, q]`` the layer's PCA basis for the targets (None: the raw features).
     """
-    m, w = model.cfg.model, model.cfg.train.temporal_weight
+    m, w = model_cfg, weight
     zero = features.sum() * 0
     feat, dep = [], []
     for b in range(batch.batch_size):
@@ -78,7 +82,7 @@ def temporal_losses(model, batch: Batch, gaussians: Gaussians, features: Tensor,
         if ab is None:
             continue
         T = ab.batch_size
-        out = model.render(ab, repeat_gaussians(gaussians, b, T),
+        out = render(ab, repeat_gaussians(gaussians, b, T),
                            features[b:b + 1].expand(T, *features.shape[1:]))
         if ab.features is not None:
             tgt = L.upsample_features(L.project_features(ab.features.flatten(0, 1).float(), basis,

@@ -20,7 +20,7 @@ from torch import Tensor
 from ..errors import GausstrError
 from .projection import gaussian_covariances, project_gaussians
 
-__all__ = ["rasterize", "RenderOutput", "project_gaussians"]
+__all__ = ["rasterize", "render_gaussians", "RenderOutput", "project_gaussians", "no_autocast"]
 
 
 class RenderOutput(NamedTuple):
@@ -170,3 +170,38 @@ def rasterize(means: Tensor, quats: Tensor | None, scales: Tensor | None, opacit
     if expected_depth:
         d = d / a.clamp_min(1e-10)
     return RenderOutput(f, d, a)
+
+
+class no_autocast:
+    """Autocast off on ``device`` inside the block: the geometry, the splatting and the losses
+    run in float32 under mixed-precision training."""
+
+    def __init__(self, device):
+        self.ctx = torch.autocast(device_type=torch.device(device).type, enabled=False)
+
+    def __enter__(self):
+        self.ctx.__enter__()
+
+    def __exit__(self, *exc):
+        return self.ctx.__exit__(*exc)
+
+
+def render_gaussians(batch, gaussians, render, features: Tensor | None = None) -> RenderOutput:
+    """Splat ``gaussians`` into the views of ``batch`` (a :class:`gausstr.data.Batch`) at the
+    input size, with the settings ``render`` (a :class:`gausstr.config.RenderConfig`).
+
+    Args:
+        gaussians: :class:`gausstr.model.Gaussians` ``[B, M, ...]`` in the ego frame (metres).
+        features: ``[B, M, C']`` to render instead of ``gaussians.features``.
+    Returns:
+        ``RenderOutput(features [B, V, C', H, W], depth [B, V, H, W] (metres, accumulated
+        ``sum w_i z_i``), alpha [B, V, H, W])``.
+    """
+    feats = gaussians.features if features is None else features
+    with no_autocast(gaussians.means.device):
+        return rasterize(gaussians.means, gaussians.quats, gaussians.scales,
+                         gaussians.opacities, feats.float(), batch.cam2img, batch.cam2ego,
+                         image_size=batch.image_size, img_aug_mat=batch.img_aug_mat,
+                         near=render.near, far=render.far, backend=render.backend,
+                         covars=gaussians.covariances, tile_size=render.tile_size,
+                         chunk_tiles=render.chunk_tiles, chunk_channels=render.chunk_channels)

@@ -48,12 +48,17 @@ import torch
 
 from ..classes import DEFAULT_PROMPTS
 from ..errors import GausstrError
+from ..inference import (  # noqa: F401 (the query activations, re-exported)
+    QUERY_TEMPERATURE,
+    _voxel_mean,
+    gaussian_query_probabilities,
+    voxel_query_activations,
+)
 
 __all__ = ["draw_sample", "draw_batch", "query", "query_batch", "load_sample", "resolve_sample",
            "camera_names", "text_prototypes", "gaussian_classes", "query_maps",
            "QUERY_TEMPERATURE"]
 
-QUERY_TEMPERATURE = 50.0  # softmax temperature on cosine similarities (CLIP uses 100)
 # a query whose largest probability (over the images and the bird's-eye grid) stays below this
 # is drawn as "not found" (every query picture uses the fixed 0-1 colour scale)
 QUERY_FOUND = 0.5
@@ -220,6 +225,8 @@ def draw_batch(batch, out_dir: str | Path, cfg, *, model=None, prototypes=None,
     gt = batch.occ[0] if batch.occ is not None else None
     pred = None
     if model is not None:
+        from ..inference import Inference
+        from ..render import render_gaussians
         from ..seeding import seed_everything
         from ..vocab import Vocabulary
 
@@ -232,11 +239,11 @@ def draw_batch(batch, out_dir: str | Path, cfg, *, model=None, prototypes=None,
         b = batch.to(dev)
         seed_everything(cfg.seed)  # the reference points are random: same picture every run
         with torch.no_grad():
-            prediction = model.predict(b, protos, vocab)
+            prediction = Inference(cfg).predict(model, b, protos, vocab)
             g = prediction.gaussians
             pred = prediction.semantics[0].cpu()
             if batch.depth is not None:
-                r = model.render(b, g)
+                r = render_gaussians(b, g, cfg.model.render)
                 # the VFM targets: the batch's precomputed maps or the frozen backbone's
                 feats = model.extract_features(b).unflatten(0, (1, V))  # [1, V, C, h, w]
                 # as in training: targets at or beyond model.depth_max (sky) have no value
@@ -365,7 +372,7 @@ def text_prototypes(queries: list[str], prototypes, prompts, model_name: str | N
     return torch.stack(rows)
 
 
-def query_maps(model, batch, gaussians, prototypes, query_idx: list[int], cfg,
+def query_maps(batch, gaussians, prototypes, query_idx: list[int], cfg,
                temperature: float = QUERY_TEMPERATURE):
     """Per-prompt activation of one frame, in the images and in bird's-eye view.
 
@@ -383,7 +390,6 @@ def query_maps(model, batch, gaussians, prototypes, query_idx: list[int], cfg,
     * bird's-eye: :func:`voxel_query_activations`, max over z.
 
     Args:
-        model: the GaussTR model (its ``render`` splats into the batch's cameras).
         batch: a one-frame :class:`Batch` on the model's device.
         gaussians: its :class:`Gaussians` (``B = 1``).
         prototypes: ``[K, C]`` the whole vocabulary, queried prompts included.
@@ -393,59 +399,13 @@ def query_maps(model, batch, gaussians, prototypes, query_idx: list[int], cfg,
         ``(image maps [Q, V, H, W], bird's-eye maps [Q, X, Y])`` in [0, 1], on the CPU.
     """
     probs = gaussian_query_probabilities(gaussians, prototypes, query_idx, temperature)
-    img = model.render(batch, gaussians, features=probs).features[0]  # [V, Q, H, W]
+    from ..render import render_gaussians
+
+    img = render_gaussians(batch, gaussians, cfg.model.render, features=probs).features[0]
+    # img: [V, Q, H, W]
     p = _voxel_mean(gaussians, probs, cfg)
     bev = p.amax(dim=2).permute(2, 0, 1)  # [Q, X, Y]
     return img.permute(1, 0, 2, 3).clamp(0, 1).cpu(), bev.clamp(0, 1).cpu()
-
-
-def gaussian_query_probabilities(gaussians, prototypes, query_idx: list[int],
-                                 temperature: float = QUERY_TEMPERATURE):
-    """Each Gaussian's probability of the queried prompts: ``softmax(temperature x cos(f_G,
-    T_k))`` over all ``K`` prototypes, the ``Q`` queried columns.
-
-    Args:
-        gaussians: ``[B, M, ...]`` (``features [B, M, C]``); prototypes: ``[K, C]``;
-        query_idx: the ``Q`` queried rows of ``prototypes``.
-    Returns:
-        ``[B, M, Q]`` in [0, 1] (float32).
-    """
-    import torch.nn.functional as F
-
-    protos = prototypes.to(gaussians.features.device).float()
-    cos = F.normalize(gaussians.features.float(), dim=-1) @ F.normalize(protos, dim=-1).T
-    return torch.softmax(temperature * cos, dim=-1)[..., list(query_idx)]
-
-
-def voxel_query_activations(gaussians, prototypes, query_idx: list[int], cfg,
-                            temperature: float = QUERY_TEMPERATURE):
-    """The voxel grid of :func:`query_maps`: per voxel, the density-weighted mean of its
-    Gaussians' :func:`gaussian_query_probabilities`, 0 in free voxels (density ``<=
-    cfg.vocab.density_threshold``).
-
-    Args:
-        gaussians: one frame's :class:`Gaussians` (``B = 1``, ego frame, metres).
-        prototypes: ``[K, C]``; query_idx: the ``Q`` queried rows; cfg: the run's config.
-    Returns:
-        ``[X, Y, Z, Q]`` probabilities in [0, 1] (``[200, 200, 16, Q]`` on the Occ3D grid).
-    """
-    probs = gaussian_query_probabilities(gaussians, prototypes, query_idx, temperature)
-    return _voxel_mean(gaussians, probs, cfg)
-
-
-def _voxel_mean(gaussians, probs, cfg):
-    """``probs [1, M, Q]`` of one frame's Gaussians -> their density-weighted mean per voxel
-    ``[X, Y, Z, Q]``, 0 in free voxels (:func:`voxel_query_activations`)."""
-    from ..voxelize import voxelize
-
-    vc = cfg.vocab
-    # one voxelisation gives both the density and the density-weighted mean probabilities
-    density, act = voxelize(gaussians.means, gaussians.covariances, gaussians.opacities, probs,
-                            vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
-                            memory_cap_mb=vc.memory_cap_mb, filter=vc.filter_gaussians,
-                            filter_opacity=vc.filter_opacity, filter_scale=vc.filter_scale)
-    occupied = (density[0] > vc.density_threshold).to(act.dtype)
-    return (act[0] * occupied[..., None]).clamp(0, 1)
 
 
 def _index_extras(cfg, dim: int, prompts: list[str]):
@@ -501,6 +461,7 @@ def query_batch(model, batch, queries: Sequence[str], out_dir: str | Path, cfg, 
     Raises:
         GausstrError: a query is not one of ``prompts``.
     """
+    from ..inference import Inference
     from ..seeding import seed_everything
     from . import draw
 
@@ -516,8 +477,8 @@ def query_batch(model, batch, queries: Sequence[str], out_dir: str | Path, cfg, 
     b = batch.to(dev)
     seed_everything(cfg.seed)  # the same Gaussians as `gausstr viz` draws
     with torch.no_grad():
-        g = model.query_gaussians(b)
-        img_maps, bev_maps = query_maps(model, b, g, torch.as_tensor(prototypes), q_idx, cfg,
+        g = Inference(cfg).gaussians(model, b, query=True)
+        img_maps, bev_maps = query_maps(b, g, torch.as_tensor(prototypes), q_idx, cfg,
                                         temperature=temperature)
     out = Path(out_dir)
     vr = tuple(cfg.vocab.vol_range)

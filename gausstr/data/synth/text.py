@@ -8,7 +8,7 @@ of its words and character trigrams (so "street sign" is near "sign"); its model
 
 Embeddings of the real model are cached on disk (``$GAUSSTR_CACHE`` or
 ``~/.cache/gausstr/text_embeddings.npz``, keyed by prompt, model and weight file size/mtime), so
-only the first run pays the ~10 s model load.
+only the first run pays for loading the model.
 """
 
 from __future__ import annotations

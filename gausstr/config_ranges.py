@@ -1,0 +1,212 @@
+"""The allowed value of every config key (:func:`validate_config`), checked when a config
+loads: ranges per key (``_RULES``) and the rules across keys (``model.render.far >
+model.render.near``, a voxel volume that :func:`volume_problem` accepts). The one place each
+rule lives; :mod:`gausstr.config` and the occupancy decision (:mod:`gausstr.vocab`) ask it."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from .classes import OCC3D_RANGE
+from .errors import ConfigError
+
+__all__ = ["validate_config", "validate_section", "volume_problem"]
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _int(lo: int):
+    """An integer >= ``lo``."""
+    desc = {1: "positive (an integer >= 1)", 0: "0 or more (an integer)"}.get(lo,
+                                                                            f"an integer >= {lo}")
+    return (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= lo), desc
+
+
+def _num(lo: float | None = None, hi: float | None = None, lo_open: bool = False,
+         hi_open: bool = False):
+    """A finite number in the interval ``lo .. hi`` (open ends where asked)."""
+    def ok(v):
+        if not _is_num(v) or not math.isfinite(v):
+            return False
+        if lo is not None and (v <= lo if lo_open else v < lo):
+            return False
+        return not (hi is not None and (v >= hi if hi_open else v > hi))
+    if lo is not None and hi is not None:
+        desc = (f"a number in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}")
+    elif lo is not None:
+        desc = f"a finite number {'>' if lo_open else '>='} {lo:g}"
+    else:
+        desc = "a finite number"
+    return ok, desc
+
+
+def _choice(*options: str):
+    return (lambda v: v in options), "one of " + ", ".join(options)
+
+
+def _int_list(n: int | None, lo: int, what: str):
+    def ok(v):
+        return (isinstance(v, list) and (n is None or len(v) == n)
+                and all(isinstance(x, int) and not isinstance(x, bool) and x >= lo for x in v))
+    return ok, what
+
+
+# key -> (check, description of the allowed values); every key whose value has a range
+_RULES: dict[str, tuple] = {
+    "model.feature_source": _choice("precomputed", "dinov2"),
+    "model.feature_dim": _int(1),
+    "model.patch_size": _int(1),
+    "model.vit.embed_dim": _int(1),
+    "model.vit.depth": _int(1),
+    "model.vit.num_heads": _int(1),
+    "model.vit.mlp_ratio": _num(0, lo_open=True),
+    "model.vit.patch_size": _int(1),
+    "model.vit.num_registers": _int(0),
+    "model.vit.pretrained_size": _int(1),
+    "model.vit.interpolate_offset": _num(),
+    "model.embed_dim": _int(1),
+    "model.neck_channels": _int(1),
+    "model.num_layers": _int(1),
+    "model.num_queries": _int(1),
+    "inference.draws": _int(1),
+    "inference.depth_refine": _num(0),
+    "inference.scale": _num(0, lo_open=True),
+    "inference.query_scale": ((lambda v: v is None or _num(0, lo_open=True)[0](v)),
+                          "null (the occupancy's inference.scale) or a finite number > 0"),
+    "inference.depth_sample": _choice("bilinear", "nearest"),
+    "model.num_heads": _int(1),
+    "model.quirks.self_attn_heads": _int(0),
+    "model.num_levels": _int(1),
+    "model.num_points": _int(1),
+    "model.ffn_dim": _int(1),
+    "model.dropout": _num(0, 1, hi_open=True),
+    "model.depth_max": _num(0, lo_open=True),
+    "model.scale_range": _num(0),
+    "model.scale_factor": _num(0, lo_open=True),
+    "model.quirks.scale_focal": _choice("original", "augmented"),
+    "train.extensions.depth_render": _choice("accumulated", "expected"),
+    "train.extensions.alpha_loss_weight": _num(0),
+    "model.pca_dim": _int(0),
+    "model.feat_loss_weight": _num(0),
+    "model.depth_loss_weight": _num(0),
+    "model.l1_loss_weight": _num(0),
+    "model.seg_classes": _int(0),
+    "model.seg_loss_weight": _num(0),
+    "model.render.backend": _choice("auto", "torch", "gsplat"),
+    "model.render.near": _num(0, lo_open=True),
+    "model.render.far": _num(0, lo_open=True),
+    "model.render.tile_size": _int(1),
+    "model.render.chunk_tiles": _int(0),
+    "model.render.chunk_channels": _int(0),
+    "vocab.voxel_size": _num(0, lo_open=True),
+    "vocab.density_threshold": _num(0),
+    "vocab.denoise_threshold": _num(0),
+    "vocab.denoise_temperature": _num(0, lo_open=True),
+    "vocab.filter_opacity": _num(0, 1),
+    "vocab.filter_scale": _num(0),
+    "vocab.memory_cap_mb": _int(1),
+    "data.image_size": _int_list(2, 1, "two positive integers [H, W] (pixels)"),
+    "data.resize": _num(0, lo_open=True),
+    "data.extensions.adjacent": _int_list(None, -(2**31), "a list of integer frame offsets, e.g. [-1, 1]"),
+    "data.batch_size": _int(1),
+    "data.num_workers": _int(0),
+    "train.epochs": _int(1),
+    "train.max_iters": _int(0),
+    "train.lr": _num(0, lo_open=True),
+    "train.weight_decay": _num(0),
+    "train.warmup_iters": _int(0),
+    "train.warmup_ratio": _num(0, 1),
+    "train.lr_steps": _int_list(None, 0, "a list of epochs (integers >= 0), e.g. [16]"),
+    "train.grad_clip": _num(),
+    "train.accumulate": _int(1),
+    "train.forward_batch": _int(0),
+    "train.log_interval": _int(0),
+    "train.checkpoint_interval": _int(0),
+    "train.keep_checkpoints": _int(0),
+    "train.extensions.lifted_loss_weight": _num(0),
+    "train.extensions.lifted_feat_weight": _num(0),
+    "train.extensions.lifted_free_weight": _num(0),
+    "train.extensions.lifted_stride": _int(1),
+    "train.extensions.lifted_free_offsets": ((lambda v: isinstance(v, list) and all(
+        _is_num(x) and math.isfinite(x) and x > 0 for x in v)),
+        "a list of distances in metres (> 0), e.g. [1.0, 2.0]"),
+    "train.extensions.temporal_weight": _num(0),
+    "eval.mask": _choice("camera", "lidar", "both", "none"),
+    "eval.batch_size": _int(1),
+    "train.extensions.aux_layers": _choice("all", "last"),
+}
+
+
+def _get(cfg, key: str) -> Any:
+    node: Any = cfg
+    for part in key.split("."):
+        node = getattr(node, part)
+    return node
+
+
+def _bad(key: str, value: Any, allowed: str) -> ConfigError:
+    return ConfigError(f"config key {key}={value!r}: must be {allowed}; fix it in the config "
+                       f"file or with --set {key}=...")
+
+
+def volume_problem(vol_range: Any, voxel_size: Any, where: str = "vocab") -> str | None:
+    """What is wrong with a voxel volume, or None: ``vol_range`` must be 6 finite numbers
+    ``[x_min, y_min, z_min, x_max, y_max, z_max]`` (metres) with each min below its max, and
+    ``voxel_size`` (metres) a finite number > 0 that divides every extent into a whole number
+    of voxels. The one place this rule is checked (the config and the occupancy decision both
+    ask it); ``where`` names the section in the message."""
+    vr = list(vol_range) if isinstance(vol_range, (list, tuple)) else vol_range
+    if (not isinstance(vr, list) or len(vr) != 6
+            or not all(_is_num(x) and math.isfinite(x) for x in vr)):
+        return (f"key {where}.vol_range={vol_range!r}: must be 6 finite numbers [x_min, y_min, "
+                f"z_min, x_max, y_max, z_max] (metres; Occ3D: {list(OCC3D_RANGE)})")
+    for a in range(3):
+        if not vr[a + 3] > vr[a]:
+            return (f"key {where}.vol_range={vr}: must be a range with {'xyz'[a]}_min < "
+                    f"{'xyz'[a]}_max ({vr[a]:g} is not below {vr[a + 3]:g})")
+    if not (_is_num(voxel_size) and math.isfinite(voxel_size) and voxel_size > 0):
+        return (f"key {where}.voxel_size={voxel_size!r}: must be a finite number of metres > 0 "
+                "(Occ3D: 0.4)")
+    for a in range(3):
+        extent = vr[a + 3] - vr[a]
+        n = extent / voxel_size
+        if abs(n - round(n)) > 1e-6 * max(1.0, n):
+            return (f"key {where}.voxel_size={voxel_size!r}: must divide the extent of "
+                    f"{where}.vol_range on {'xyz'[a]} ({extent:g} m gives {n:.3f} voxels); "
+                    "choose a voxel size that gives a whole number of voxels (Occ3D: 0.4 m)")
+    return None
+
+
+def validate_section(section: Any, name: str) -> None:
+    """Check the keys of one section (``name`` ``"model"``: a :class:`ModelConfig`) against
+    the same rules as :func:`validate_config`; raises :class:`ConfigError` naming the key."""
+    for key, (ok, allowed) in _RULES.items():
+        if key.startswith(name + "."):
+            value = _get(section, key[len(name) + 1:])
+            if not ok(value):
+                raise _bad(key, value, allowed)
+
+
+def validate_config(cfg):
+    """Check every value of ``cfg`` (a :class:`gausstr.config.Config`) against its allowed
+    range; returns ``cfg``.
+
+    Raises:
+        ConfigError: naming the first key out of range and the values it allows.
+    """
+    for key, (ok, allowed) in _RULES.items():
+        value = _get(cfg, key)
+        if not ok(value):
+            raise _bad(key, value, allowed)
+    r = cfg.model.render
+    if not r.far > r.near:
+        raise _bad("model.render.far", r.far, f"> model.render.near ({r.near:g} m)")
+    problem = volume_problem(cfg.vocab.vol_range, cfg.vocab.voxel_size)
+    if problem:
+        raise ConfigError(f"config {problem}; fix it in the config file or with --set")
+    return cfg
+
+

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ...classes import OCC3D_COLORS
+from .roads import Arc, Seg, _locate, _pieces_frame
 from .text import ALL_PROMPTS
 
 __all__ = ["Seg", "Arc", "Scene", "generate_scene", "GROUND_INSTANCES", "FIRST_BOX_INSTANCE",
@@ -41,82 +42,6 @@ FIRST_BOX_INSTANCE = 5
 BARRIER, BICYCLE, BUS, CAR, CONSTRUCTION, MOTORCYCLE, PEDESTRIAN, CONE, TRAILER, TRUCK = range(
     1, 11)
 MANMADE, VEGETATION = 15, 16
-
-
-# ------------------------------------------------------------------------------------------
-# road pieces
-
-
-@dataclass
-class Seg:
-    """Straight road piece from ``p0`` to ``p1`` (global xy, m)."""
-
-    p0: tuple
-    p1: tuple
-    hw: float  # half width of the driveable surface (m)
-    sw: float  # sidewalk width on each side (m)
-
-    @property
-    def length(self) -> float:
-        return float(math.hypot(self.p1[0] - self.p0[0], self.p1[1] - self.p0[1]))
-
-    def frame(self, s):
-        """Point ``[..., 2]`` and heading (rad) at arc length ``s`` (m)."""
-        s = np.asarray(s, dtype=np.float64)
-        d = (np.asarray(self.p1) - np.asarray(self.p0)) / self.length
-        p = np.asarray(self.p0) + s[..., None] * d
-        return p, np.full(s.shape, math.atan2(d[1], d[0]))
-
-    def distance(self, pts: np.ndarray) -> np.ndarray:
-        """Distance ``[N]`` of points ``[N, 2]`` to the centreline (m)."""
-        a = np.asarray(self.p0)
-        ab = np.asarray(self.p1) - a
-        t = np.clip(((pts - a) @ ab) / (ab @ ab), 0.0, 1.0)
-        return np.linalg.norm(pts - (a + t[:, None] * ab), axis=1)
-
-
-@dataclass
-class Arc:
-    """Circular road piece: centre, radius, start angle and signed sweep (rad, + = left turn)."""
-
-    centre: tuple
-    radius: float
-    a0: float
-    sweep: float
-    hw: float
-    sw: float
-
-    @property
-    def length(self) -> float:
-        return abs(self.sweep) * self.radius
-
-    def frame(self, s):
-        s = np.asarray(s, dtype=np.float64)
-        sgn = 1.0 if self.sweep >= 0 else -1.0
-        a = self.a0 + sgn * s / self.radius
-        p = np.asarray(self.centre) + self.radius * np.stack([np.cos(a), np.sin(a)], -1)
-        return p, a + sgn * math.pi / 2
-
-    def distance(self, pts: np.ndarray) -> np.ndarray:
-        rel = pts - np.asarray(self.centre)
-        r = np.linalg.norm(rel, axis=1)
-        ang = np.arctan2(rel[:, 1], rel[:, 0])
-        lo, hi = sorted((self.a0, self.a0 + self.sweep))
-        inside = np.mod(ang - lo, 2 * math.pi) <= (hi - lo)
-        ends = [self.frame(0.0)[0], self.frame(self.length)[0]]
-        dend = np.minimum(*[np.linalg.norm(pts - e, axis=1) for e in ends])
-        return np.where(inside, np.abs(r - self.radius), dend)
-
-
-def _pieces_frame(pieces, s):
-    """Point and heading at arc length ``s`` along a chain of pieces (clamped to its ends)."""
-    s = float(s)
-    for i, pc in enumerate(pieces):
-        if s <= pc.length or i == len(pieces) - 1:
-            p, h = pc.frame(min(max(s, 0.0), pc.length))
-            return p, float(h)
-        s -= pc.length
-    raise AssertionError
 
 
 # ------------------------------------------------------------------------------------------
@@ -697,12 +622,3 @@ def _place_traffic(builder: _Builder, piece, s: float) -> None:
             offset = side * (piece.hw - 0.6)
             _place_along(builder, piece, s + k * (2.6 if obj_class == BARRIER else 1.5), offset,
                          _small, obj_class)
-
-
-def _locate(pieces, s):
-    """(piece, local arc length) of arc length ``s`` along a chain of pieces."""
-    for i, pc in enumerate(pieces):
-        if s <= pc.length or i == len(pieces) - 1:
-            return pc, min(max(s, 0.0), pc.length)
-        s -= pc.length
-    raise AssertionError

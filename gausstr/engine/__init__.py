@@ -2,7 +2,8 @@
 
 Plain functions (for scripts and ``gausstr demo``):
 
-- ``train(cfg, out_dir=None, resume=False, device=None) -> Path`` of the final ``model.pt``;
+- ``train(cfg, out_dir=None, resume=False, device=None, *, model=None, criterion=None, ...)
+  -> Path`` of the final ``model.pt``;
 - ``evaluate(cfg=None, checkpoint=None, *, baseline=None, pred_dir=None, gt_root=None,
   index=None, split=None, save_pred=None, mask=None, out=None, device=None) -> dict``;
 - ``predict(checkpoint, index, split="val", out="predictions", device=None) -> Path``;
@@ -11,8 +12,11 @@ Plain functions (for scripts and ``gausstr demo``):
 
 CLI handlers: ``cli_train``, ``cli_eval``, ``cli_predict``.
 
-Modules: ``train`` (the training run, as named steps: resume point, optimiser, one training
-step, logging, saving state), ``evaluate`` (a checkpoint, baseline or saved predictions over a
+Modules: ``train`` (the training run and its optimizer steps; the losses are the criterion's,
+:class:`gausstr.model.criterion.Criterion`), ``plan`` (steps, epochs, the frames' order),
+``resume`` (where a run continues), ``optimiser`` (AdamW, schedule, clipping), ``health``
+(skipped and collapsed steps), ``run_log`` (log.jsonl, TensorBoard, progress),
+``run_checkpoints`` (the run directory's checkpoints), ``evaluate`` (a checkpoint, baseline or saved predictions over a
 split), ``train_state`` (the resumable training checkpoints). Processes and devices:
 ``gausstr.distributed``; seeds: ``gausstr.seeding``; data loaders: ``gausstr.data``.
 """

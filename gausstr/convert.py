@@ -370,7 +370,7 @@ def from_official(path_or_state_dict, preset=None, input_size=None, patch_size=N
                                "gausstr_talk2dino): the checkpoint does not say its config")
         from .config import _apply_override
 
-        stored = config_from_dict(stored)  # validates
+        stored = config_from_dict(stored, info["where"])  # validates
         data = config_to_dict(stored)
         for item in overrides:
             _apply_override(data, item)

@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from .config import Config, InferenceConfig, VocabConfig
+from .config_ranges import validate_section
 from .data.batch import Batch
 from .errors import GausstrError
 from .model.gaussians import Gaussians
@@ -68,6 +69,7 @@ class Inference:
             cfg = cfg.inference
         self.cfg = InferenceConfig() if cfg is None else cfg
         self.vocab = VocabConfig() if vocab is None else vocab
+        validate_section(self.cfg, "inference")  # each key's range, as a loaded config's
 
     @torch.no_grad()
     def gaussians(self, model, batch: Batch, ref_points: Tensor | None = None,
@@ -88,7 +90,7 @@ class Inference:
             ref_points: ``[B, V, Q, 2]`` fixed reference points (one draw), or None.
         """
         options = head_options(self.cfg, self.cfg.query_scale if query else None)
-        draws = max(1, int(self.cfg.draws)) if ref_points is None else 1
+        draws = self.cfg.draws if ref_points is None else 1
         feats = model.extract_features(batch)
         if draws == 1:
             return model.gaussians(batch, ref_points, last_only=True, options=options,

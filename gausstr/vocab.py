@@ -384,8 +384,8 @@ def _prompt_keep(probs: Tensor, threshold: float, temperature: float) -> Tensor:
     flat = probs.reshape(B, -1, K)
     keep = torch.empty(B, K, dtype=torch.bool, device=probs.device)
     # the softmax of an all-zero voxel (empty space) is exactly the uniform softmax(0): when
-    # most voxels are empty the max over voxels needs the others only (same values, ~20x less
-    # work); when most are not (judged on every 61st voxel), filtering them out is a copy of
+    # most voxels are empty the max over voxels needs the others only (same values, a fraction
+    # of the work); when most are not (judged on every 61st voxel), filtering them out is a copy of
     # nearly the whole grid for nothing, and the softmax runs on every voxel, the empty ones
     # giving exactly that uniform row
     uniform = torch.softmax(torch.zeros(K, dtype=probs.dtype, device=probs.device), -1)

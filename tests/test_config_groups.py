@@ -208,3 +208,17 @@ def test_checkpoint_config_round_trips_in_the_new_layout(tmp_path):
     assert "inference" in d and "extensions" in d["train"] and "quirks" in d["model"]
     assert "test_draws" not in d["model"] and "lifted_loss_weight" not in d["train"]
     assert gausstr.config.config_from_dict(d) == cfg
+
+
+def test_network_and_inference_check_their_sections_like_a_loaded_config():
+    """Built from dataclasses directly (no YAML), the same rules apply: one message, the key."""
+    from gausstr.config import ModelConfig
+    from gausstr.inference import Inference
+    from gausstr.model import GaussTR
+
+    with pytest.raises(ConfigError, match=r"inference\.draws=0"):
+        Inference(InferenceConfig(draws=0))
+    with pytest.raises(ConfigError, match=r"inference\.depth_sample='cubic'"):
+        Inference(InferenceConfig(depth_sample="cubic"))
+    with pytest.raises(ConfigError, match=r"model\.num_queries=0"):
+        GaussTR(ModelConfig(num_queries=0))

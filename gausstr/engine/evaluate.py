@@ -119,7 +119,7 @@ def checkpoint_config(path: str | os.PathLike, quiet: bool = False,
     if not isinstance(raw, dict):
         raw = read_checkpoint(path)["config"]
     try:
-        stored = config_from_dict(raw)
+        stored = config_from_dict(raw, f"checkpoint {path}")
     except GausstrError as e:
         raise GausstrError(f"checkpoint {path}: its config does not load: {e}") from None
     return _resolve_stored_paths(stored, path, quiet, skip)

@@ -98,7 +98,7 @@ def _changed_on_resume(saved: Config, cfg: Config) -> list[str]:
 
 def _check_resume_compat(cfg: Config, state: dict, path: Path, plan: Plan) -> None:
     try:
-        saved = config_from_dict(state["config"])
+        saved = config_from_dict(state["config"], f"checkpoint {path}")
     except GausstrError as e:
         raise GausstrError(f"checkpoint {path} holds an unreadable config ({e})") from None
     diff = model_config_diff(saved, cfg)

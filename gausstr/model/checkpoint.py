@@ -178,7 +178,7 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu", cfg: Config | N
 
     obj = read_checkpoint(path, map_location)
     try:
-        stored = config_from_dict(obj["config"])
+        stored = config_from_dict(obj["config"], f"checkpoint {path}")
     except GausstrError as e:
         raise GausstrError(f"checkpoint {path}: its config does not load: {e}") from None
     use = cfg if cfg is not None else stored

@@ -77,8 +77,10 @@ def finish_run(run_dir: Path, step: int, model, cfg: Config, di: D.DistInfo,
 
 def remove_stale_run_files(run_dir: Path) -> None:
     """Rank 0, on start: delete what killed writes of this run left (``.step_N.pt.tmpPID``,
-    ``.model.pt.tmpPID``, ``.log.jsonl.tmpPID``, ``config.yaml.tmp``; see
-    :func:`gausstr.atomic.remove_stale_temp_files`)."""
+    ``.model.pt.tmpPID``, ``.log.jsonl.tmpPID``, ``config.yaml.tmp``, ``.train.lock.tmpPID``;
+    see :func:`gausstr.atomic.remove_stale_temp_files`). Call it only while holding the run
+    directory's lock (:mod:`.run_lock`): no other run writes there then, so the pid-less
+    ``config.yaml.tmp`` is stale too, and a live writer's ``.tmpPID`` is kept all the same."""
     gone = (remove_stale_temp_files(run_dir, extra=("config.yaml.tmp",))
             + remove_stale_temp_files(run_dir / "checkpoints"))
     if gone:

@@ -11,8 +11,9 @@ global batch gives the same result whether one process or K processes split it (
 The parts of a run, each in its module: the plan of steps and the frame sampler
 (:mod:`.plan`), the resume point (:mod:`.resume`), the optimiser and lr schedule
 (:mod:`.optimiser`), the guards against non-finite and collapsed runs (:mod:`.health`), the
-logs (:mod:`.run_log`) and the checkpoints written (:mod:`.run_checkpoints`); this module runs
-the steps (:func:`train`) and does the forward and backward passes of each.
+logs (:mod:`.run_log`), the checkpoints written (:mod:`.run_checkpoints`) and the run
+directory's single owner (:mod:`.run_lock`); this module runs the steps (:func:`train`) and
+does the forward and backward passes of each.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ from .run_checkpoints import (  # noqa: F401
     remove_stale_run_files,
     save_state,
 )
+from .run_lock import owned_run_dir
 from .run_log import RunLog
 
 __all__ = ["train", "cli_train", "lr_factor", "EpochSampler", "final_checkpoint_path"]
@@ -72,6 +74,12 @@ def train(cfg: Config, out_dir: str | os.PathLike | None = None, resume: bool = 
     a launch that changes one is refused. Under ``torchrun`` each process trains its share
     with DDP; rank 0 writes the files.
 
+    One run at a time per run directory: rank 0 holds ``out/train.lock`` (:mod:`.run_lock`)
+    for the whole run; a second run into it stops with :class:`GausstrError` naming the owner's
+    pid before it writes anything, a lock left by a process that no longer runs is taken over.
+    A run directory that cannot be written (a file, read-only, a full disk) ends in one
+    :class:`GausstrError` naming it.
+
     Guards (see :func:`.health.check_gradients`, :class:`.health.Health`): a step whose loss
     or gradients are not finite is skipped (no optimizer update), ``MAX_BAD_STEPS`` of them in
     a row stop the run with :class:`GausstrError`; a gradient norm of 0 or an unchanged loss for
@@ -96,39 +104,41 @@ def train(cfg: Config, out_dir: str | os.PathLike | None = None, resume: bool = 
         if restart and not resume:
             raise GausstrError("--restart only applies with --resume (it starts a run directory "
                                "whose checkpoints cannot be read again from step 0)")
-        if dataset is None:
-            dataset = open_dataset(cfg, cfg.data.train_split, train=True)
-        collate_fn = collate_fn or collate
-        plan = plan_run(cfg, len(dataset), di.world_size)
-        state, state_path = resume_point(out, resume, restart, cfg, plan, di.is_main)
-        if di.is_main:
-            remove_stale_run_files(out)
+        # rank 0 owns `out` from here on, before anything reads or writes there
+        with owned_run_dir(out, di):
+            if dataset is None:
+                dataset = open_dataset(cfg, cfg.data.train_split, train=True)
+            collate_fn = collate_fn or collate
+            plan = plan_run(cfg, len(dataset), di.world_size)
+            state, state_path = resume_point(out, resume, restart, cfg, plan, di.is_main)
+            if di.is_main:
+                remove_stale_run_files(out)  # the owner's: no live writer's temporaries there
 
-        seed_everything(cfg.seed)
-        if model is None:
-            from ..model import build_model
+            seed_everything(cfg.seed)
+            if model is None:
+                from ..model import build_model
 
-            model = build_model(cfg)
-        if criterion is None:
-            from ..model.criterion import Criterion
+                model = build_model(cfg)
+            if criterion is None:
+                from ..model.criterion import Criterion
 
-            criterion = Criterion(cfg)
-        model.to(dev)
-        opt = Optimiser.build(model, tc, plan.steps_per_epoch, dev)
-        start = restore(state, state_path, model, opt) if state is not None else 0
-        health = Health.from_state(state)
-        net = _distributed(model, dev) if di.distributed else model
+                criterion = Criterion(cfg)
+            model.to(dev)
+            opt = Optimiser.build(model, tc, plan.steps_per_epoch, dev)
+            start = restore(state, state_path, model, opt) if state is not None else 0
+            health = Health.from_state(state)
+            net = _distributed(model, dev) if di.distributed else model
 
-        log = RunLog(out, cfg, start, plan.total, state_path, di.is_main, progress)
-        model.train()
-        try:
-            step = _run_steps(net, criterion, model, opt, health, log, dataset, collate_fn, cfg,
-                              plan, dev, di, out, start)
-            for line in health.summary(step):
-                log.warn(line)
-        finally:
-            log.close()
-        return finish_run(out, step, model, cfg, di, final_checkpoint)
+            log = RunLog(out, cfg, start, plan.total, state_path, di.is_main, progress)
+            model.train()
+            try:
+                step = _run_steps(net, criterion, model, opt, health, log, dataset, collate_fn,
+                                  cfg, plan, dev, di, out, start)
+                for line in health.summary(step):
+                    log.warn(line)
+            finally:
+                log.close()
+            return finish_run(out, step, model, cfg, di, final_checkpoint)
 
 
 def _distributed(model, dev: torch.device):

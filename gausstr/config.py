@@ -7,7 +7,10 @@ parsed as YAML (``model.num_queries=200``, ``train.lr_steps=[16]``, ``data.root=
 :func:`with_overrides` applies the same to a loaded config. :func:`model_config_diff` names the
 architecture keys in which two configs differ (is a checkpoint the network a config describes?).
 
-Every key is checked: an unknown key, a value of the wrong type or a missing file raises
+Files and ``--set`` values are read by a bounded YAML reader (:mod:`gausstr.yaml_bounded`:
+:func:`load_yaml_file`, :func:`load_yaml_text`, :func:`yaml_value`): an alias bomb, values nested more than 64 deep, a
+key given twice, a binary / non-UTF-8 / huge file or a directory is one :class:`ConfigError`
+naming the file and line. Every key is checked: an unknown key, a value of the wrong type or a missing file raises
 :class:`gausstr.errors.ConfigError` naming the key or the path; then :func:`validate_config`
 checks every value against its allowed range (``train.lr > 0``, ``data.image_size`` two positive
 integers, a ``vocab.voxel_size`` that divides ``vocab.vol_range``, ...; the rules live in
@@ -37,11 +40,13 @@ from .config_moves import _NOTED, MOVED_KEYS, migrate_dict, moved_key  # noqa: F
 from .config_ranges import (  # noqa: F401 (re-exported)
     _RULES,
     _get,
+    short,
     validate_config,
     validate_section,
     volume_problem,
 )
 from .errors import ConfigError
+from .yaml_bounded import load_yaml_file, load_yaml_text, yaml_value  # noqa: F401 (re-exported)
 
 __all__ = [
     "Config", "ModelConfig", "RenderConfig", "VocabConfig", "DataConfig", "TrainConfig",
@@ -50,6 +55,7 @@ __all__ = [
     "migrate_dict", "volume_problem", "load_config", "with_overrides", "model_config_diff",
     "config_from_dict",
     "config_to_dict", "save_config", "preset_names", "validate_config", "PRESET_DIR",
+    "load_yaml_file", "load_yaml_text", "yaml_value",
 ]
 
 PRESET_DIR = Path(__file__).resolve().parent / "configs"
@@ -292,6 +298,9 @@ def preset_names() -> list[str]:
 def _resolve(name_or_path: str | Path) -> Path:
     p = Path(name_or_path)
     if p.suffix in (".yaml", ".yml") or p.exists():
+        if p.is_dir():
+            raise ConfigError(f"config {p} is a directory, not a YAML file (give a YAML path or "
+                              f"one of the presets: {', '.join(preset_names())})")
         if not p.is_file():
             raise ConfigError(f"config file not found: {p} (give a YAML path or one of the "
                               f"presets: {', '.join(preset_names())})")
@@ -303,22 +312,34 @@ def _resolve(name_or_path: str | Path) -> Path:
     return preset
 
 
-def _read_yaml(path: Path, seen: tuple = ()) -> dict:
+def _read_yaml(path: Path, seen: tuple = (), via: Path | None = None) -> dict:
     if path.resolve() in seen:
         raise ConfigError(f"config {path}: 'base' chain loops back to itself")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"config {path} is not valid YAML: {e}") from None
+        data = load_yaml_file(path, "config")
+    except ConfigError as e:
+        if via is None:
+            raise
+        raise ConfigError(f"{e} (it is the base of config {via})") from None
+    data = {} if data is None else data
     if not isinstance(data, dict):
         raise ConfigError(f"config {path} must be a mapping of sections, got {type(data).__name__}")
     base = data.pop("base", None)
     data = migrate_dict(data, str(path))  # each file's old keys moved before the merge
     if base is None:
         return data
-    local = path.parent / str(base)
-    base_path = local if local.is_file() else _resolve(base)
-    merged = _read_yaml(base_path, seen + (path.resolve(),))
+    if not isinstance(base, str) or not base.strip():
+        raise ConfigError(f"config {path}: 'base' must be one preset name or YAML path (a "
+                          f"string), got {short(base)}")
+    local = path.parent / base
+    if local.is_dir():
+        raise ConfigError(f"config {path}: base '{short(base)[1:-1]}' is a directory ({local}), "
+                          "not a YAML file; name the file")
+    try:
+        base_path = local if local.is_file() else _resolve(base)
+    except ConfigError as e:
+        raise ConfigError(f"config {path}: base: {e}") from None
+    merged = _read_yaml(base_path, seen + (path.resolve(),), path)
     return _deep_merge(merged, data)
 
 
@@ -345,16 +366,16 @@ def _check_type(value: Any, tp: Any, key: str) -> Any:
                 return _check_type(value, a, key)
             except ConfigError:
                 pass
-        raise ConfigError(f"config key '{key}': expected {tp}, got {value!r}")
+        raise ConfigError(f"config key '{key}': expected {tp}, got {short(value)}")
     if tp is Any:
         return value
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"config key '{key}': expected true/false, got {value!r}")
+            raise ConfigError(f"config key '{key}': expected true/false, got {short(value)}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"config key '{key}': expected an integer, got {value!r}")
+            raise ConfigError(f"config key '{key}': expected an integer, got {short(value)}")
         return value
     if tp is float:
         if isinstance(value, str):  # PyYAML reads "5e-4" (no dot) as a string
@@ -363,31 +384,33 @@ def _check_type(value: Any, tp: Any, key: str) -> Any:
             except ValueError:
                 pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"config key '{key}': expected a number, got {value!r}")
+            raise ConfigError(f"config key '{key}': expected a number, got {short(value)}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"config key '{key}': expected a string, got {value!r}")
+            raise ConfigError(f"config key '{key}': expected a string, got {short(value)}")
         return value
     if tp is list or origin is list:
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"config key '{key}': expected a list, got {value!r}")
+            raise ConfigError(f"config key '{key}': expected a list, got {short(value)}")
         return list(value)
     if tp is dict or origin is dict:
         if not isinstance(value, dict):
-            raise ConfigError(f"config key '{key}': expected a mapping, got {value!r}")
+            raise ConfigError(f"config key '{key}': expected a mapping, got {short(value)}")
         return dict(value)
     return value
 
 
 def _build(cls: type, data: dict, prefix: str) -> Any:
     if not isinstance(data, dict):
-        raise ConfigError(f"config key '{prefix.rstrip('.')}': expected a mapping, got {data!r}")
+        raise ConfigError(f"config key '{prefix.rstrip('.')}': expected a mapping, got "
+                          f"{short(data)}")
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     for k in data:
         if k not in names:
-            raise ConfigError(f"unknown config key '{prefix}{k}' (known keys of "
+            name = (k if len(k) <= 40 else k[:37] + "...") if isinstance(k, str) else short(k, 40)
+            raise ConfigError(f"unknown config key '{prefix}{name}' (known keys of "
                               f"'{prefix.rstrip('.') or 'config'}': {', '.join(sorted(names))})")
     kwargs = {}
     for f in dataclasses.fields(cls):
@@ -444,14 +467,10 @@ def extension_values(cfg: Config) -> dict[str, Any]:
 def _parse_override(item: str) -> tuple[str, Any]:
     """``"a.b=value"`` -> ``("a.b", value parsed as YAML)``."""
     if "=" not in item:
-        raise ConfigError(f"override '{item}' must look like section.key=value")
+        raise ConfigError(f"override {short(item)} must look like section.key=value")
     key, raw = item.split("=", 1)
     key = moved_key(key.strip())
-    try:
-        value = yaml.safe_load(raw) if raw.strip() != "" else ""
-    except yaml.YAMLError:
-        value = raw
-    return key.strip(), value
+    return key.strip(), yaml_value(raw, f"override {short(key.strip(), 80)}")
 
 
 def _key_fields(key: str, item: str) -> list[tuple[str, Any]]:
@@ -459,7 +478,7 @@ def _key_fields(key: str, item: str) -> list[tuple[str, Any]]:
     last one a value, the others sections); a :class:`ConfigError` naming the key otherwise."""
     parts = key.split(".")
     if not all(parts):
-        raise ConfigError(f"override '{item}': bad key '{key}'")
+        raise ConfigError(f"override {short(item)}: bad key {short(key, 80)}")
     fields = []
     cls: Any = Config
     for i, p in enumerate(parts):
@@ -538,7 +557,7 @@ def model_config_diff(a: Config, b: Config) -> list[str]:
         if k.split(".")[0] in _MODEL_KEYS_FREE or k in _MODEL_KEYS_FREE:
             continue
         if fa.get(k) != fb.get(k):
-            diffs.append(f"model.{k}: {fa.get(k)!r} vs {fb.get(k)!r}")
+            diffs.append(f"model.{k}: {short(fa.get(k))} vs {short(fb.get(k))}")
     return diffs
 
 

@@ -75,8 +75,10 @@ def migrate_dict(data: dict, where: str = "config") -> dict:
             node[part] = child
             node = child
         if leaf in node and node[leaf] != value:
-            raise ConfigError(f"{where}: config key {old}={value!r} (the old name of {new}) "
-                              f"and {new}={node[leaf]!r} disagree; keep only {new}")
+            from .quoting import short
+
+            raise ConfigError(f"{where}: config key {old}={short(value)} (the old name of {new}) "
+                              f"and {new}={short(node[leaf])} disagree; keep only {new}")
         node[leaf] = value
         moved.append(old)
     if moved:

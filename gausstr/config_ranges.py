@@ -1,28 +1,44 @@
 """The allowed value of every config key (:func:`validate_config`), checked when a config
 loads: ranges per key (``_RULES``) and the rules across keys (``model.render.far >
-model.render.near``, a voxel volume that :func:`volume_problem` accepts). The one place each
-rule lives; :mod:`gausstr.config` and the occupancy decision (:mod:`gausstr.vocab`) ask it."""
+model.render.near``, a voxel volume that :func:`volume_problem` accepts, prompt groups that
+:mod:`gausstr.prompt_groups` parses, no tensor past what torch can index: :func:`gausstr.budget.
+config_overflow`). The one place each rule lives; :mod:`gausstr.config` and the occupancy
+decision (:mod:`gausstr.vocab`) ask it. A rule's check returns True (allowed), False (not:
+the rule's description says what is) or a string (not: the string says why).
+
+Integer keys have an upper bound too: :data:`INT_MAX` (``2**63 - 1``, the largest count or seed
+torch holds in its 64-bit integers; :mod:`gausstr.budget`'s) unless a tighter one is clear.
+Values quoted in messages go through :func:`short` (:mod:`gausstr.quoting`: a few hundred
+characters at most, whatever the value's size)."""
 
 from __future__ import annotations
 
 import math
 from typing import Any
 
+from .budget import INT_MAX
 from .classes import OCC3D_RANGE
 from .errors import ConfigError
+from .quoting import short
 
-__all__ = ["validate_config", "validate_section", "volume_problem"]
+__all__ = ["validate_config", "validate_section", "volume_problem", "short", "INT_MAX"]
 
 
 def _is_num(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
-def _int(lo: int):
-    """An integer >= ``lo``."""
+def _int(lo: int, hi: int = INT_MAX, why: str = "torch's 64-bit integers hold no more"):
+    """An integer in ``lo .. hi`` (``why``: the reason of the upper bound, said when it is
+    passed)."""
     desc = {1: "positive (an integer >= 1)", 0: "0 or more (an integer)"}.get(lo,
                                                                             f"an integer >= {lo}")
-    return (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= lo), desc
+
+    def ok(v):
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            return False
+        return True if v <= hi else f"must be at most {hi} ({why})"
+    return ok, desc
 
 
 def _num(lo: float | None = None, hi: float | None = None, lo_open: bool = False,
@@ -47,15 +63,28 @@ def _choice(*options: str):
     return (lambda v: v in options), "one of " + ", ".join(options)
 
 
-def _int_list(n: int | None, lo: int, what: str):
+def _int_list(n: int | None, lo: int, what: str, hi: int = INT_MAX):
     def ok(v):
         return (isinstance(v, list) and (n is None or len(v) == n)
-                and all(isinstance(x, int) and not isinstance(x, bool) and x >= lo for x in v))
+                and all(isinstance(x, int) and not isinstance(x, bool) and lo <= x <= hi
+                        for x in v))
     return ok, what
+
+
+def _groups(v):
+    """``vocab.groups``: what :meth:`gausstr.prompt_groups.Vocabulary.from_config` reads (its
+    own parser, :func:`gausstr.prompt_groups.groups_problem`; a YAML path is read when used)."""
+    if not v:
+        return True  # the authors' 16 groups (nothing to parse, torch not imported)
+    from .prompt_groups import groups_problem
+
+    problem = groups_problem(v)
+    return True if problem is None else problem
 
 
 # key -> (check, description of the allowed values); every key whose value has a range
 _RULES: dict[str, tuple] = {
+    "seed": _int(0, INT_MAX, "torch.manual_seed takes a 64-bit seed"),
     "model.feature_source": _choice("precomputed", "dinov2"),
     "model.feature_dim": _int(1),
     "model.patch_size": _int(1),
@@ -108,18 +137,23 @@ _RULES: dict[str, tuple] = {
     "vocab.filter_opacity": _num(0, 1),
     "vocab.filter_scale": _num(0),
     "vocab.memory_cap_mb": _int(1),
+    "vocab.groups": (_groups, "[] (the authors' 16 groups), a list of {label: <Occ3D label>, "
+                     "prompts: [...]} mappings or 'prompt|prompt=label' strings, or one YAML "
+                     "path"),
     "data.image_size": _int_list(2, 1, "two positive integers [H, W] (pixels)"),
     "data.resize": _num(0, lo_open=True),
-    "data.extensions.adjacent": _int_list(None, -(2**31), "a list of integer frame offsets, e.g. [-1, 1]"),
+    "data.extensions.adjacent": _int_list(None, -(2**31), "a list of integer frame offsets, "
+                                          "e.g. [-1, 1]", 2**31),
     "data.batch_size": _int(1),
-    "data.num_workers": _int(0),
+    "data.num_workers": _int(0, 1024, "worker processes; one or two per CPU core is plenty"),
     "train.epochs": _int(1),
     "train.max_iters": _int(0),
     "train.lr": _num(0, lo_open=True),
     "train.weight_decay": _num(0),
     "train.warmup_iters": _int(0),
     "train.warmup_ratio": _num(0, 1),
-    "train.lr_steps": _int_list(None, 0, "a list of epochs (integers >= 0), e.g. [16]"),
+    "train.lr_steps": _int_list(None, 0, "a list of epochs (integers >= 0), e.g. [16]",
+                                2**62),
     "train.grad_clip": _num(),
     "train.accumulate": _int(1),
     "train.forward_batch": _int(0),
@@ -148,8 +182,19 @@ def _get(cfg, key: str) -> Any:
 
 
 def _bad(key: str, value: Any, allowed: str) -> ConfigError:
-    return ConfigError(f"config key {key}={value!r}: must be {allowed}; fix it in the config "
-                       f"file or with --set {key}=...")
+    return ConfigError(f"config key {key}={short(value)}: must be {allowed}; fix it in the "
+                       f"config file or with --set {key}=...")
+
+
+def _check(key: str, value: Any, ok, allowed: str) -> None:
+    """Raise :func:`_bad` unless ``ok(value)`` is True (a string result: the reason)."""
+    result = ok(value)
+    if result is True:
+        return
+    if isinstance(result, str) and result:
+        raise ConfigError(f"config key {key}={short(value)}: {result}; fix it in the config "
+                          f"file or with --set {key}=...")
+    raise _bad(key, value, allowed)
 
 
 def volume_problem(vol_range: Any, voxel_size: Any, where: str = "vocab") -> str | None:
@@ -161,22 +206,32 @@ def volume_problem(vol_range: Any, voxel_size: Any, where: str = "vocab") -> str
     vr = list(vol_range) if isinstance(vol_range, (list, tuple)) else vol_range
     if (not isinstance(vr, list) or len(vr) != 6
             or not all(_is_num(x) and math.isfinite(x) for x in vr)):
-        return (f"key {where}.vol_range={vol_range!r}: must be 6 finite numbers [x_min, y_min, "
+        return (f"key {where}.vol_range={short(vol_range)}: must be 6 finite numbers [x_min, y_min, "
                 f"z_min, x_max, y_max, z_max] (metres; Occ3D: {list(OCC3D_RANGE)})")
     for a in range(3):
         if not vr[a + 3] > vr[a]:
             return (f"key {where}.vol_range={vr}: must be a range with {'xyz'[a]}_min < "
                     f"{'xyz'[a]}_max ({vr[a]:g} is not below {vr[a + 3]:g})")
     if not (_is_num(voxel_size) and math.isfinite(voxel_size) and voxel_size > 0):
-        return (f"key {where}.voxel_size={voxel_size!r}: must be a finite number of metres > 0 "
-                "(Occ3D: 0.4)")
+        return (f"key {where}.voxel_size={short(voxel_size)}: must be a finite number of metres "
+                "> 0 (Occ3D: 0.4)")
+    total = 1
     for a in range(3):
         extent = vr[a + 3] - vr[a]
-        n = extent / voxel_size
+        n = extent / voxel_size if math.isfinite(extent) else math.inf
+        if not n < INT_MAX:  # inf / huge: no whole number of voxels a tensor could hold
+            return (f"key {where}.voxel_size={voxel_size!r}: gives {n:.3g} voxels on "
+                    f"{'xyz'[a]} over {where}.vol_range, more than a tensor holds; raise "
+                    f"{where}.voxel_size or shrink {where}.vol_range (Occ3D: 0.4 m)")
+        total *= max(1, round(n))
         if abs(n - round(n)) > 1e-6 * max(1.0, n):
             return (f"key {where}.voxel_size={voxel_size!r}: must divide the extent of "
                     f"{where}.vol_range on {'xyz'[a]} ({extent:g} m gives {n:.3f} voxels); "
                     "choose a voxel size that gives a whole number of voxels (Occ3D: 0.4 m)")
+    if total > INT_MAX:
+        return (f"key {where}.voxel_size={voxel_size!r}: the grid over {where}.vol_range has "
+                f"{total:.3g} voxels, more than a tensor holds (2**63 - 1); raise "
+                f"{where}.voxel_size or shrink {where}.vol_range (Occ3D: 0.4 m)")
     return None
 
 
@@ -185,9 +240,7 @@ def validate_section(section: Any, name: str) -> None:
     the same rules as :func:`validate_config`; raises :class:`ConfigError` naming the key."""
     for key, (ok, allowed) in _RULES.items():
         if key.startswith(name + "."):
-            value = _get(section, key[len(name) + 1:])
-            if not ok(value):
-                raise _bad(key, value, allowed)
+            _check(key, _get(section, key[len(name) + 1:]), ok, allowed)
 
 
 def validate_config(cfg):
@@ -198,15 +251,16 @@ def validate_config(cfg):
         ConfigError: naming the first key out of range and the values it allows.
     """
     for key, (ok, allowed) in _RULES.items():
-        value = _get(cfg, key)
-        if not ok(value):
-            raise _bad(key, value, allowed)
+        _check(key, _get(cfg, key), ok, allowed)
     r = cfg.model.render
     if not r.far > r.near:
         raise _bad("model.render.far", r.far, f"> model.render.near ({r.near:g} m)")
     problem = volume_problem(cfg.vocab.vol_range, cfg.vocab.voxel_size)
     if problem:
         raise ConfigError(f"config {problem}; fix it in the config file or with --set")
+    from .budget import config_overflow  # the sizes no machine holds (not this machine's memory)
+
+    config_overflow(cfg)
     return cfg
 
 

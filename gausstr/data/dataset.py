@@ -30,15 +30,23 @@ centres at +0.5).
   otherwise they are interpolated bilinearly (border values outside);
 * ``cam2img`` is padded to 4x4; it stays the intrinsics of the *original* image;
 * NaN and -inf depth pixels are masked on load: they become 0 (no depth, like pixels outside
-  the image; +inf is sky); a depth map without any valid value is reported with a warning
-  naming the file and camera.
+  the image; +inf is sky); a depth map without any valid value -- none finite, or none in
+  ``(0, model.depth_max)`` (all 0, or all sky such as 1e30 everywhere) -- and an all-zero
+  feature map are reported with a warning naming the file and camera in training, and are an
+  error in evaluation (which would score them).
 
-Every file is checked as it is read, and a :class:`GausstrError` names it: ``.npy`` / ``.npz``
-files are loaded with ``allow_pickle=False`` (a corrupt, truncated or pickled file is refused),
-depth maps must be ``[H, W]`` (or ``[1, H, W]``) z-depth >= 0 (negative values are refused),
-feature maps finite ``[C, h, w]`` (a NaN / inf feature is refused) with a grid that covers the network
-input, labels ``[200, 200, 16]`` integers in ``0..17``, and ``data.image_size`` must fit inside
-the resized image (the crop never leaves it).
+Every file is read through :mod:`gausstr.data.files` and checked as it is read, and a
+:class:`GausstrError` names it: a path that is no regular file is named as what it is (missing,
+a directory, a FIFO or device such as ``/dev/zero``, a symlink loop, a broken symlink) without
+opening it; ``.npy`` / ``.npz`` files are loaded with ``allow_pickle=False`` (a corrupt,
+truncated or pickled file is refused), depth maps must be floating-point (integer / bool /
+complex depth is refused: uint16 millimetres, KITTI's 1/256 m... have no agreed unit) ``[H, W]``
+(or ``[1, H, W]``) z-depth >= 0 (negative values are refused), feature maps real floating-point,
+finite (within float32) ``[C, h, w]`` with a grid that covers the network input, labels
+``[200, 200, 16]`` integers in ``0..17``, images 8-bit or 16-bit (16-bit: ``value / 65535``, one
+``note:`` per process; 32-bit integer / float images are refused), the cameras' ``cam2img`` /
+``cam2ego`` within float32, the timestamps numbers (``data.extensions.adjacent`` orders frames
+by them), and ``data.image_size`` must fit inside the resized image (the crop never leaves it).
 
 Item dict keys: ``images [V, 3, H, W]`` float32 in [0, 1], ``depth [V, H, W]`` float32 (m),
 ``features [V, C, h, w]`` float32 or None, ``seg [V, H, W]`` int64 or None, ``cam2img``,
@@ -48,8 +56,6 @@ Item dict keys: ``images [V, 3, H, W]`` float32 in [0, 1], ``depth [V, H, W]`` f
 
 from __future__ import annotations
 
-import zipfile
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -58,7 +64,27 @@ import torch
 from ..classes import NUM_CLASSES, OCC3D_SHAPE
 from ..errors import GausstrError
 from .batch import Batch
+from .files import (
+    READ_ERRORS,
+    check_file,
+    file_problem,
+    load_array,
+    open_regular,
+    read_image,
+    something_there,
+    to_rgb,
+    why_unreadable,
+)
 from .index import load_index, read_index_meta, resolve
+from .view_maps import (
+    _check_depth_range,
+    _map_scale,
+    _mask_non_finite,
+    _nearest,
+    _plane,
+    _read_feature_grids,
+    _resample_features,
+)
 
 __all__ = ["OccDataset", "collate", "augmentation_matrix"]
 
@@ -90,154 +116,9 @@ def augmentation_matrix(orig_size: tuple[int, int], resize: float, out_size: tup
     return A, (newW, newH), (x0, y0)
 
 
-def _nearest(arr: np.ndarray, A: np.ndarray, out_size: tuple[int, int]) -> np.ndarray:
-    """Resample ``arr [H0, W0]`` through the pixel map ``A`` with nearest neighbour (0 outside)."""
-    H, W = out_size
-    M = A[:2, :2]
-    t = A[:2, 3]
-    v, u = np.meshgrid(np.arange(H) + 0.5, np.arange(W) + 0.5, indexing="ij")
-    src = np.linalg.solve(M, np.stack([u.ravel() - t[0], v.ravel() - t[1]]))
-    ui, vi = np.floor(src[0] + 1e-9).astype(np.int64), np.floor(src[1] + 1e-9).astype(np.int64)
-    ok = (ui >= 0) & (ui < arr.shape[1]) & (vi >= 0) & (vi < arr.shape[0])
-    out = np.zeros(H * W, dtype=arr.dtype)
-    out[ok] = arr[vi[ok], ui[ok]]
-    return out.reshape(H, W)
-
-
-def _mask_non_finite(depth: np.ndarray, what: str, path: Path, cam,
-                     strict: bool = False) -> np.ndarray:
-    """``depth [H0, W0]`` (metres) with its NaN and -inf pixels set to 0, i.e. masked: no depth
-    there (+inf stays: sky). Warns, naming the file and camera, when no pixel is valid.
-    Masked here, where the maps enter, because the depth also places the Gaussians (a NaN
-    depth gives NaN Gaussians and NaN gradients, whatever the loss masks). ``strict``
-    (evaluation, which would score Gaussians placed at masked depths): such pixels are an
-    error naming the file instead."""
-    ok = ~(np.isnan(depth) | np.isneginf(depth))
-    if ok.all():
-        return depth
-    if strict:
-        raise GausstrError(f"{what} map {path} (camera {cam.get('name', '?')}) holds "
-                           f"{int((~ok).sum())} NaN / -inf pixels; recompute it (evaluation "
-                           "does not mask them)")
-    if not (ok & np.isfinite(depth)).any():
-        import warnings
-
-        warnings.warn(f"{what} map {path} (camera {cam.get('name', '?')}) has no finite value "
-                      f"(NaN/inf everywhere); the view gets no {what} supervision: recompute it",
-                      stacklevel=3)
-    return np.where(ok, depth, np.zeros((), depth.dtype))
-
-
-def _resample_features(feat: np.ndarray, A: np.ndarray, out_grid: tuple[int, int], patch: int,
-                       stride: tuple[float, float], origin: tuple[float, float],
-                       path=None) -> np.ndarray:
-    """Stored features ``[C, h0, w0]`` -> ``[C, h, w]`` of the augmented image's patch grid.
-
-    Raises GausstrError (naming ``path``) when an output cell's centre falls more than half a
-    stored cell outside the stored grid: the grid does not cover what the network sees."""
-    h, w = out_grid
-    C, h0, w0 = feat.shape
-    v, u = np.meshgrid((np.arange(h) + 0.5) * patch, (np.arange(w) + 0.5) * patch, indexing="ij")
-    src = np.linalg.solve(A[:2, :2], np.stack([u.ravel() - A[0, 3], v.ravel() - A[1, 3]]))
-    gx = (src[0] - origin[0]) / stride[0] - 0.5
-    gy = (src[1] - origin[1]) / stride[1] - 0.5
-    if gx.size and (gx.min() < -1 - 1e-6 or gy.min() < -1 - 1e-6 or gx.max() > w0 + 1e-6
-                    or gy.max() > h0 + 1e-6):
-        raise GausstrError(
-            f"feature map {path} is a {h0}x{w0} grid (cells of {stride[0]:g}x{stride[1]:g} px "
-            f"from ({origin[0]:g}, {origin[1]:g}) in the original image) that does not cover "
-            f"the network input (data.image_size, data.resize), which needs its cells up to "
-            f"column {gx.max() + 0.5:.1f}, row {gy.max() + 0.5:.1f}; is it this image's feature "
-            "map, and are the camera's feature_stride / feature_origin right?")
-    rx, ry = np.round(gx), np.round(gy)
-    exact = (np.abs(gx - rx).max() < 1e-6 and np.abs(gy - ry).max() < 1e-6 and rx.min() >= 0
-             and ry.min() >= 0 and rx.max() < w0 and ry.max() < h0)
-    if exact:
-        return feat[:, ry.astype(np.int64), rx.astype(np.int64)].reshape(C, h, w)
-    grid = torch.tensor(np.stack([(2 * gx + 1) / w0 - 1, (2 * gy + 1) / h0 - 1], -1),
-                        dtype=torch.float32).reshape(1, h, w, 2)
-    out = torch.nn.functional.grid_sample(torch.as_tensor(feat, dtype=torch.float32)[None], grid,
-                                          mode="bilinear", padding_mode="border",
-                                          align_corners=False)
-    return out[0].numpy()
-
-
-def _read_feature_grids(feature_dir: str) -> dict:
-    """``{"H0xW0": {"grid", "feature_stride", "feature_origin"}}`` from the ``features.json``
-    that ``gausstr prepare features`` writes next to its maps (``{}`` when there is none)."""
-    if not feature_dir:
-        return {}
-    p = Path(feature_dir) / "features.json"
-    if not p.is_file():
-        return {}
-    import json
-
-    try:
-        grids = json.loads(p.read_text()).get("grids") or {}
-    except (json.JSONDecodeError, AttributeError):
-        raise GausstrError(f"{p} is not valid JSON; re-run gausstr prepare features") from None
-    return grids if isinstance(grids, dict) else {}
-
-
-def _map_scale(shape, orig_size: tuple[int, int], path, kind: str) -> np.ndarray:
-    """4x4 map from the pixels of a stored per-pixel map ``[h, w]`` to original image pixels.
-
-    A map is taken to span the whole original image ``(H0, W0)``: at the original resolution
-    (identity) or at any scaled size of the same aspect ratio, e.g. the reference's Metric3D
-    maps written at the test-time input size (900x1600 * 0.56 = 504x896)."""
-    h, w = int(shape[0]), int(shape[1])
-    H0, W0 = orig_size
-    S = np.eye(4)
-    if (h, w) == (H0, W0):
-        return S
-    if len(shape) != 2 or abs((W0 / w) / (H0 / h) - 1) > 0.01:
-        raise GausstrError(f"{kind} map {path} is {'x'.join(map(str, shape))} but its image is "
-                           f"{H0}x{W0} (a map must cover the whole image, at its resolution or "
-                           f"scaled with the same aspect ratio)")
-    S[0, 0], S[1, 1] = W0 / w, H0 / h
-    return S
-
-
-_READ_ERRORS = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error)
-
-
-def _why(e: Exception) -> str:
-    """A short reason for a failed ``np.load``."""
-    text = str(e)
-    if "Object arrays" in text:
-        return ("it holds Python objects (a pickled object array), not plain numbers; refused: "
-                "unpickling can run code")
-    if "pickle" in text:
-        return "it is no .npy / .npz file (no numpy header)"
-    first = text.splitlines()[0][:120] if text else "unreadable"
-    return f"corrupt or truncated ({type(e).__name__}: {first})"
-
-
-def _load_array(path: Path, kind: str, fix: str) -> np.ndarray:
-    """A numeric ``.npy`` array (``allow_pickle=False``); GausstrError naming ``path`` (and
-    the ``fix``) when the file is corrupt, truncated, pickled or holds no numbers."""
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except _READ_ERRORS as e:
-        raise GausstrError(f"{kind} file {path} cannot be read: {_why(e)}; {fix}") from None
-    if not isinstance(arr, np.ndarray):  # an .npz archive
-        arr.close()
-        raise GausstrError(f"{kind} file {path} is an .npz archive, expected one .npy array; "
-                           f"{fix}")
-    if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
-        raise GausstrError(f"{kind} file {path} holds {arr.dtype} values, expected numbers; "
-                           f"{fix}")
-    return arr
-
-
-def _plane(arr: np.ndarray, path: Path, kind: str, unit: str) -> np.ndarray:
-    """A per-pixel map ``[H, W]`` (``[1, H, W]`` squeezed); GausstrError otherwise."""
-    if arr.ndim == 3 and arr.shape[0] == 1:
-        arr = arr[0]
-    if arr.ndim != 2 or arr.size == 0:
-        raise GausstrError(f"{kind} map {path} has shape {list(arr.shape)}, expected [H, W] "
-                           f"({unit} per pixel of the image; [1, H, W] is accepted too)")
-    return arr
+_READ_ERRORS = READ_ERRORS
+_why = why_unreadable
+_load_array = load_array
 
 
 def _load_labels(path: Path) -> dict:
@@ -246,15 +127,18 @@ def _load_labels(path: Path) -> dict:
     array of shape ``OCC3D_SHAPE``, the semantics integers in ``0..NUM_CLASSES - 1``."""
     fix = "write it again (or fix data.occ_root / the index's occ_path)"
     try:
-        z = np.load(path, allow_pickle=False)
-        if isinstance(z, np.ndarray):
-            raise GausstrError(f"Occ3D labels {path} is one .npy array, expected an .npz archive "
-                               f"with 'semantics' (and 'mask_camera', 'mask_lidar'); {fix}")
-        with z:
-            if "semantics" not in z.files:
-                raise GausstrError(f"Occ3D labels {path} have no 'semantics' array (it has: "
-                                   f"{', '.join(z.files) or 'nothing'}); {fix}")
-            arrays = {k: z[k] for k in ("semantics", "mask_camera", "mask_lidar") if k in z.files}
+        with open_regular(path, "Occ3D labels", fix) as f:
+            z = np.load(f, allow_pickle=False)
+            if isinstance(z, np.ndarray):
+                raise GausstrError(f"Occ3D labels {path} is one .npy array, expected an .npz "
+                                   f"archive with 'semantics' (and 'mask_camera', "
+                                   f"'mask_lidar'); {fix}")
+            with z:
+                if "semantics" not in z.files:
+                    raise GausstrError(f"Occ3D labels {path} have no 'semantics' array (it "
+                                       f"has: {', '.join(z.files) or 'nothing'}); {fix}")
+                arrays = {k: z[k] for k in ("semantics", "mask_camera", "mask_lidar")
+                          if k in z.files}
     except _READ_ERRORS as e:
         raise GausstrError(f"Occ3D labels {path} cannot be read: {_why(e)}; {fix}") from None
     for key, a in arrays.items():
@@ -410,21 +294,13 @@ class OccDataset(torch.utils.data.Dataset):
     def _open_image(self, cam, root: Path, ipath: Path):
         """``(PIL image or None, (H0, W0))``: the image opened when images are loaded or the
         index gives no ``image_size`` (pixels), checked against that size."""
-        from PIL import Image
-
         size = _pair(cam, "image_size", self.index_dir, positive=True, integer=True)
         if not (self.load_images or size is None):
             return None, size
-        if not ipath.is_file():
-            where = (f"data.dataroot={self.dataroot}" if self.dataroot
-                     else f"the index's dataroot {root}")
-            raise _missing("image", ipath, f"image paths are relative to {where}; "
-                                           f"{self._hint}")
-        try:
-            img = Image.open(ipath)
-        except OSError as e:
-            raise GausstrError(f"image file {ipath} is not a readable image ({e}); "
-                               f"{self._hint}") from None
+        where = (f"data.dataroot={self.dataroot}" if self.dataroot
+                 else f"the index's dataroot {root}")
+        check_file(ipath, "image", f"image paths are relative to {where}; {self._hint}")
+        img = read_image(ipath, "image", self._hint)
         W0, H0 = img.size
         if size is not None and size != (H0, W0):
             raise GausstrError(f"image file {ipath} is {H0}x{W0} but the index gives camera "
@@ -452,11 +328,7 @@ class OccDataset(torch.utils.data.Dataset):
 
         H, W = self.out_size
         x0, y0 = corner
-        try:
-            im = img.convert("RGB")
-        except OSError as e:
-            raise GausstrError(f"image file {ipath} is corrupt or truncated ({e}); "
-                               f"{self._hint}") from None
+        im = to_rgb(img, ipath, self._hint)
         if new_size != img.size:
             im = im.resize(new_size, Image.BILINEAR)
         im = im.crop((x0, y0, x0 + W, y0 + H))
@@ -469,19 +341,29 @@ class OccDataset(torch.utils.data.Dataset):
         """The camera's depth map (m), checked, resampled through ``A [4, 4]`` to ``[H, W]``
         (``orig_size``: the image's ``(H0, W0)``)."""
         dpath = self._depth_path(cam, root)
-        if not dpath.is_file():
-            raise _missing("depth", dpath,
-                           f"(the depth map of image {ipath.name}); {self._hint}")
+        check_file(dpath, "depth", f"(the depth map of image {ipath.name}); {self._hint}")
         hint = f"it is the depth map of image {ipath.name}: write it again or {self._hint}"
-        depth = _plane(_load_array(dpath, "depth", hint), dpath, "depth", "z-depth in metres")
+        depth = _plane(load_array(dpath, "depth", hint), dpath, "depth", "z-depth in metres")
+        if not np.issubdtype(depth.dtype, np.floating):
+            # integer depth has no agreed unit (millimetres? KITTI's 1/256 m?): never guessed
+            raise GausstrError(
+                f"depth map {dpath} holds {depth.dtype} values; depth must be floating-point "
+                "z-depth in metres (float16 / float32 / float64): convert it, e.g. "
+                "np.save(path, (d / 1000).astype(np.float32)) for millimetres (integer depth "
+                "has no agreed unit, so it is not guessed); " + hint)
+        neg = np.isfinite(depth) & (depth < 0)  # in the file's precision (-1e300 too)
+        if neg.any():
+            raise GausstrError(f"depth map {dpath} has negative values (min "
+                               f"{float(depth[neg].min()):g}, {int(neg.sum())} pixels); depth "
+                               f"must be z-depth in metres >= 0 (0 = no value); {hint}")
+        with np.errstate(over="ignore"):  # beyond float32: +inf (sky)
+            depth = depth.astype(np.float32)
+        some_finite = bool(np.isfinite(depth).any())  # else _mask_non_finite warned
         # NaN / -inf pixels are holes of the depth estimate: masked (0 = no depth); +inf is sky
-        depth = _mask_non_finite(depth.astype(np.float32), "depth", dpath, cam,
-                                 strict=not self.train)
-        low = depth.min()
-        if low < 0:
-            raise GausstrError(f"depth map {dpath} has negative values (min {float(low):g}, "
-                               f"{int((depth < 0).sum())} pixels); depth must be z-depth in "
-                               f"metres >= 0 (0 = no value); {hint}")
+        depth = _mask_non_finite(depth, "depth", dpath, cam, strict=not self.train)
+        if some_finite or not self.train:
+            _check_depth_range(depth, dpath, cam, float(self.cfg.model.depth_max),
+                               strict=not self.train)
         return _nearest(depth, A @ _map_scale(depth.shape, orig_size, dpath, "depth"),
                         self.out_size)
 
@@ -490,12 +372,15 @@ class OccDataset(torch.utils.data.Dataset):
         """The camera's precomputed features, checked, ``[C, h0, w0]`` -> ``[C, H // p, W // p]``
         float32 through ``A [4, 4]`` (``orig_size``: the image's ``(H0, W0)``)."""
         fpath = self._feature_path(cam, root)
-        if not fpath.is_file():
-            raise _missing("feature", fpath,
-                           f"(the feature map of image {ipath.name}); {self._hint}")
+        check_file(fpath, "feature", f"(the feature map of image {ipath.name}); {self._hint}")
         hint = (f"it is the feature map of image {ipath.name}: write it again or "
                 f"{self._hint}")
-        feat = _load_array(fpath, "feature", hint)
+        feat = load_array(fpath, "feature", hint)
+        if not np.issubdtype(feat.dtype, np.floating):
+            raise GausstrError(f"feature map {fpath} holds {feat.dtype} values; VFM features "
+                               "must be real floating-point numbers (float16 / float32) as the "
+                               f"backbone writes them (no scale of {feat.dtype} values is "
+                               f"known, an imaginary part would be dropped); {hint}")
         if feat.ndim != 3 or feat.size == 0:
             raise GausstrError(f"feature map {fpath} must be [C, h, w], got "
                                f"{list(feat.shape)}")
@@ -505,11 +390,23 @@ class OccDataset(torch.utils.data.Dataset):
                                f"the config's model.feature_dim is {want}; point "
                                f"data.feature_dir at features of the preset's VFM or set "
                                f"model.feature_dim={feat.shape[0]}")
-        feat = feat.astype(np.float32)
         finite = np.isfinite(feat)
         if not finite.all():
             raise GausstrError(f"feature map {fpath} has {int((~finite).sum())} non-finite "
                                f"values (NaN / inf); {hint}")
+        big = np.abs(feat) > np.finfo(np.float32).max
+        if big.any():
+            raise GausstrError(f"feature map {fpath} has {int(big.sum())} values beyond "
+                               f"float32's range (up to {float(np.abs(feat).max()):g}); {hint}")
+        feat = feat.astype(np.float32)
+        if not feat.any():
+            msg = (f"feature map {fpath} (camera {cam.get('name', '?')}) is all zeros: no VFM "
+                   "writes that, so the view has no feature target")
+            if not self.train:
+                raise GausstrError(f"{msg} (evaluation would score it); {hint}")
+            import warnings
+
+            warnings.warn(f"{msg} and gives no feature gradient: recompute it", stacklevel=3)
         stride, origin = self._feature_cells(cam, fpath, feat.shape[1:], orig_size)
         H, W = self.out_size
         return _resample_features(feat, A, (H // self.patch, W // self.patch), self.patch,
@@ -541,20 +438,19 @@ class OccDataset(torch.utils.data.Dataset):
     def _seg(self, cam, A: np.ndarray, orig_size: tuple[int, int]) -> np.ndarray:
         """The camera's segmentation (``data.seg_dir``, ``.png`` or ``.npy``), checked, int64
         ``[H, W]`` resampled through ``A [4, 4]`` (``orig_size``: the image's ``(H0, W0)``)."""
-        from PIL import Image
-
         d = self.cfg.data
         stem = self._stem(cam)
         cands = [Path(d.seg_dir) / f"{stem}.png", Path(d.seg_dir) / f"{stem}.npy"]
-        spath = next((p for p in cands if p.is_file()), None)
-        if spath is None:
-            raise _missing("segmentation", cands[0], "fix data.seg_dir or set it to ''")
+        spath = next((p for p in cands if file_problem(p) is None), None)
+        if spath is None:  # what is there (a folder, a FIFO, a symlink loop), else missing
+            there = next((p for p in cands if something_there(p)), cands[0])
+            check_file(there, "segmentation", "fix data.seg_dir or set it to ''")
         hint = "write it again or fix data.seg_dir"
         if spath.suffix == ".npy":
-            seg = _load_array(spath, "segmentation", hint)
+            seg = load_array(spath, "segmentation", hint)
         else:
             try:
-                seg = np.asarray(Image.open(spath))
+                seg = np.asarray(read_image(spath, "segmentation", hint))
             except OSError as e:
                 raise GausstrError(f"segmentation file {spath} is not a readable image "
                                    f"({e}); {hint}") from None
@@ -595,6 +491,7 @@ class OccDataset(torch.utils.data.Dataset):
                     break
                 cur = self.samples[self._by_token[nxt]]
             cur = cur if ok else s
+            self._check_float32(cur)
             toks.append(cur["token"])
             valid.append(ok)
             root = self._root(cur)
@@ -611,8 +508,17 @@ class OccDataset(torch.utils.data.Dataset):
                 deps.append(np.stack([v["depth"] for v in vv]))
                 if self.load_features:
                     fts.append(np.stack([v["features"] for v in vv]))
-            c2k.append(np.stack([g2key @ ego2global(cur, c) @ np.asarray(c["cam2ego"])
-                                 for c in cur["cams"]]))
+            rel = np.stack([g2key @ ego2global(cur, c) @ np.asarray(c["cam2ego"])
+                            for c in cur["cams"]])
+            with np.errstate(all="ignore"):
+                fits = np.isfinite(rel.astype(np.float32)).all()
+            if not fits:
+                raise GausstrError(f"sample index {_index_file(s)}: the pose of sample "
+                                   f"'{cur['token']}' "
+                                   f"relative to sample '{s['token']}' (data.extensions."
+                                   "adjacent) is not finite in float32: an ego2global of one "
+                                   "of them holds huge values; fix the index")
+            c2k.append(rel)
         return {"offsets": list(self.adjacent), "tokens": toks,
                 "valid": torch.tensor(valid),
                 "images": torch.as_tensor(np.stack(imgs)) if imgs else None,
@@ -622,8 +528,25 @@ class OccDataset(torch.utils.data.Dataset):
                 "depth": torch.as_tensor(np.stack(deps)) if deps else None,
                 "features": torch.as_tensor(np.stack(fts)) if fts else None}
 
+    def _check_float32(self, s) -> None:
+        """Every camera's ``cam2img`` / ``cam2ego`` of sample ``s`` fits float32, the precision
+        the model computes in (a finite 1e308 would become inf); GausstrError naming the index,
+        the sample and the camera otherwise."""
+        top = float(np.finfo(np.float32).max)
+        for c in s["cams"]:
+            for key in ("cam2img", "cam2ego"):
+                m = np.abs(np.asarray(c[key], dtype=np.float64))
+                if m.size and float(m.max()) > top:
+                    raise GausstrError(
+                        f"sample index {_index_file(s)} sample '{s['token']}' camera "
+                        f"'{c.get('name', '?')}': '{key}' holds {float(m.max()):g}, beyond "
+                        f"float32's range (+-{top:.3g}), in which the model computes (it "
+                        "would become inf); fix the index (intrinsics in pixels, poses in "
+                        "metres)")
+
     def __getitem__(self, i: int) -> dict:
         s = self.samples[i]
+        self._check_float32(s)
         root = self._root(s)
         views = [self._view(c, root) for c in s["cams"]]
         K = np.zeros((len(views), 4, 4))
@@ -656,7 +579,8 @@ class OccDataset(torch.utils.data.Dataset):
         if self.adjacent:
             item["meta"]["adjacent"] = self._adjacent(s, views)
         opath = self._occ_path(s)
-        if opath.is_file():
+        if something_there(opath):
+            # a regular file; anything else there (a folder, a FIFO, a loop) is named
             labels = _load_labels(opath)
             item["occ"] = torch.as_tensor(labels["semantics"])
             for key in ("mask_camera", "mask_lidar"):
@@ -667,9 +591,23 @@ class OccDataset(torch.utils.data.Dataset):
         return item
 
 
+def _index_file(s: dict) -> Path:
+    """The index file sample ``s`` was read from (``index.json`` or ``<split>.json``)."""
+    d = Path(s.get("index_dir") or ".")
+    return d / "index.json" if (d / "index.json").is_file() else d / f"{s.get('split')}.json"
+
+
 def _link_scenes(samples: list[dict]) -> None:
     """Fill missing ``prev`` / ``next`` tokens (indexes without them, e.g. ``gausstr synth``'s)
     from the order of ``timestamp`` within each ``scene_token``; links already there stay."""
+    for s in samples:
+        ts = s.get("timestamp", 0)
+        if (isinstance(ts, bool) or not isinstance(ts, (int, float))
+                or not np.isfinite(ts)):
+            raise GausstrError(
+                f"sample index {_index_file(s)}: sample '{s.get('token')}' has the "
+                f"timestamp {ts!r}, which is not a number (microseconds); "
+                "data.extensions.adjacent orders each scene's frames by it: fix the index")
     scenes: dict = {}
     for s in samples:
         scenes.setdefault(s.get("scene_token") or s.get("scene_name"), []).append(s)

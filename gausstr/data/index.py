@@ -20,7 +20,11 @@ A sample::
                "depth_gt_path", "semantic_path", "timestamp"}, ... 6 cameras]}
 
 Matrices are nested lists (metres, pixels). :func:`load_index` checks every sample as it reads
-it (see its Raises) and names the sample and camera of anything malformed. Paths are absolute or relative to the index's
+it (see its Raises) and names the sample and camera of anything malformed. A sample token (and
+a non-empty ``scene_name``) becomes a file or folder name (``<token>.npz`` predictions,
+``gts/<scene>/<token>/``), so it must be a plain file name (:func:`file_name_problem`: printable,
+no ``/`` or ``\\``, not starting with ``.``, at most :data:`MAX_NAME_BYTES` bytes); nuScenes
+tokens are 32 hex digits. Paths are absolute or relative to the index's
 *dataroot*: the top-level ``"dataroot"`` of ``index.json`` when present (absolute, or relative to
 ``DIR``; ``gausstr prepare nuscenes`` records the nuScenes root there, so ``image_path`` is e.g.
 ``samples/CAM_FRONT/<name>.jpg`` and ``occ_path`` ``gts/<scene>/<token>/labels.npz``), else ``DIR``
@@ -34,43 +38,164 @@ prototypes (``gausstr.vocab``'s format; a nuScenes index has none: use ``vocab.p
 from __future__ import annotations
 
 import json
+import math
+import os
+import stat
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import GausstrError
+from .files import file_problem, open_regular, something_there
 
-__all__ = ["load_index", "read_index_meta", "resolve", "INDEX_FORMAT"]
+__all__ = ["load_index", "read_index_meta", "resolve", "INDEX_FORMAT", "file_name_problem",
+           "MAX_NAME_BYTES"]
 
 INDEX_FORMAT = "gausstr-index"
 _MATS = ("ego2global", "lidar2ego", "lidar_ego2global")
+# a token / scene name is a file name (with ``.npz`` and the temporary ``.<name>.tmp<pid>``
+# around it, under the usual 255-byte limit of a file name)
+MAX_NAME_BYTES = 200
+
+
+def file_name_problem(name) -> str | None:
+    """Why ``name`` (a sample token, a scene name) cannot be used as a plain file name inside
+    an output folder, or None when it can: it must be a non-empty string of printable
+    characters (no control characters such as NUL or a newline), hold no ``/`` or ``\\``, not
+    start with ``.`` (``.`` / ``..`` and the hidden files gausstr skips), not start or end with
+    a space, and be at most :data:`MAX_NAME_BYTES` bytes of UTF-8."""
+    if not isinstance(name, str) or not name:
+        return "it must be a non-empty string"
+    if not name.isprintable():
+        bad = next(c for c in name if not c.isprintable())
+        return f"it holds the control / unprintable character {bad!r}"
+    if "/" in name or "\\" in name:
+        return "it holds a path separator ('/' or '\\')"
+    if name.startswith("."):
+        return "it starts with '.' (a relative path or a hidden file)"
+    if name != name.strip():
+        return "it starts or ends with a space"
+    n = len(name.encode("utf-8"))
+    if n > MAX_NAME_BYTES:
+        return f"it is {n} bytes long (at most {MAX_NAME_BYTES})"
+    return None
+
+
+def _shown(name, limit: int = 60) -> str:
+    """``name`` quoted for a one-line message: ``'name'`` when it is a printable string, else
+    its ``repr`` (control characters escaped), shortened to about ``limit`` characters."""
+    name = name if isinstance(name, str) else str(name)
+    text = f"'{name}'" if name.isprintable() else repr(name)
+    return text if len(text) <= limit else text[:limit - 4] + "...'"
+
+
+def _time_problem(holder: dict) -> str | None:
+    """Why ``holder``'s (a sample's or a camera's) ``timestamp`` / ``frame`` is unusable, or
+    None: a timestamp must be a finite int or float (microseconds; not a bool, not a string),
+    a frame an int (not a bool). Absent keys are fine. Scenes' frames are sorted by
+    ``(frame, timestamp)`` (ray origins, adjacent frames), so a string would fail to compare
+    with a number or, compared with strings, order the frames wrongly."""
+    order = "each scene's frames are ordered by (frame, timestamp)"
+    if "timestamp" in holder:
+        ts = holder["timestamp"]
+        if (isinstance(ts, bool) or not isinstance(ts, (int, float))
+                or (isinstance(ts, float) and not math.isfinite(ts))):
+            return (f"has the timestamp {_value(ts)}, which is not a number: 'timestamp' must "
+                    f"be a finite int or float (microseconds; {order})")
+    if "frame" in holder:
+        fr = holder["frame"]
+        if isinstance(fr, bool) or not isinstance(fr, int):
+            return (f"has the frame {_value(fr)}, which is not an integer: 'frame' must be an "
+                    f"int (the index of the frame in its scene; {order})")
+    return None
+
+
+def _value(v, limit: int = 60) -> str:
+    """``repr(v)`` shortened to about ``limit`` characters, for a one-line message."""
+    text = repr(v)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def _hint(index_dir: Path) -> str:
     return f"write one with `gausstr synth --out {index_dir}` (or `gausstr prepare` for nuScenes)"
 
 
-def _read_json(path: Path):
+def _dir_problem(index_dir: Path) -> str | None:
+    """None when ``index_dir`` is (or links to) a directory; else what it is, as a phrase that
+    follows the path (``"does not exist"``, ``"is a file, not a directory"``, ``"is not a
+    regular file (a FIFO (named pipe))"``, ...). Never opens the path."""
     try:
-        return json.loads(path.read_text())
+        if stat.S_ISDIR(os.stat(index_dir).st_mode):
+            return None
+    except OSError:
+        pass
+    problem = file_problem(index_dir)
+    if problem is None:
+        return "is a file, not a directory"
+    return "does not exist" if problem == "is missing" else problem
+
+
+def _check_dir(index_dir: Path) -> None:
+    problem = _dir_problem(index_dir)
+    if problem is not None:
+        raise GausstrError(f"sample index directory {index_dir} {problem}; "
+                           + ("data.index names the folder that holds index.json (or "
+                              "<split>.json)" if problem != "does not exist" else _hint(index_dir)))
+
+
+def _read_json(path: Path):
+    """The JSON document in ``path``; one :class:`GausstrError` naming the file when it is no
+    regular file (a directory, a FIFO -- never opened --, a broken symlink, ...), cannot be
+    read, is not UTF-8 text, not JSON, or nested too deeply to parse."""
+    fix = "re-create it (or fix the file)"
+    try:
+        with open_regular(path, "sample index",
+                          "it must be a regular JSON file: replace it (or re-create the "
+                          "index)") as f:
+            raw = f.read()
+    except OSError as e:
+        raise GausstrError(f"sample index {path} cannot be read ({e.strerror or e}); "
+                           "check the path and its permissions") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise GausstrError(f"sample index {path} is not UTF-8 text (byte {e.start} is "
+                           f"{raw[e.start:e.start + 1]!r}); {fix}") from None
+    try:
+        return json.loads(text)
     except json.JSONDecodeError as e:
-        raise GausstrError(f"sample index {path} is not valid JSON ({e}); "
-                           f"re-create it") from None
+        raise GausstrError(f"sample index {path} is not valid JSON ({e}); {fix}") from None
+    except RecursionError:
+        raise GausstrError(f"sample index {path} is nested too deeply to read (lists / objects "
+                           f"inside each other thousands of levels deep); {fix}") from None
+    except ValueError as e:  # e.g. an integer of more digits than Python converts
+        raise GausstrError(f"sample index {path} cannot be read as JSON "
+                           f"({str(e).splitlines()[0][:120]}); {fix}") from None
+
+
+def _splits_of(data: dict, path: Path) -> dict:
+    splits = data.get("splits", {})
+    if not isinstance(splits, dict):
+        raise GausstrError(f"sample index {path}: 'splits' is {type(splits).__name__}, not a "
+                           "mapping of split names to lists of samples; "
+                           "re-create it (or fix the file)")
+    return splits
 
 
 def read_index_meta(index_dir) -> dict:
     """Top-level fields of ``DIR/index.json`` without the samples (``{}`` when the directory
     only has per-split files). Adds ``"split_names"``."""
     index_dir = Path(index_dir)
+    _check_dir(index_dir)
     p = index_dir / "index.json"
-    if p.is_file():
+    if something_there(p):  # anything but a regular file is named by _read_json
         data = _read_json(p)
+        if not isinstance(data, dict):
+            raise GausstrError(f"{p} is not a gausstr sample index (a JSON "
+                               f"{type(data).__name__}, not an object); {_hint(index_dir)}")
         meta = {k: v for k, v in data.items() if k != "splits"}
-        meta["split_names"] = sorted(data.get("splits", {}))
+        meta["split_names"] = sorted(str(k) for k in _splits_of(data, p))
         return meta
-    if not index_dir.is_dir():
-        raise GausstrError(f"sample index directory {index_dir} does not exist; "
-                           f"{_hint(index_dir)}")
     return {"split_names": sorted(q.stem for q in index_dir.glob("*.json"))}
 
 
@@ -100,8 +225,8 @@ class _Checker:
 
     def fail(self, what: str, token=None, cam=None,
              fix: str = "fix or re-create the index") -> GausstrError:
-        at = "" if token is None else f" sample '{token}'"
-        at += "" if cam is None else f" camera '{cam}'"
+        at = "" if token is None else f" sample {_shown(token)}"
+        at += "" if cam is None else f" camera {_shown(cam)}"
         return GausstrError(f"sample index {self.where} (split '{self.split}'){at}: {what}; "
                             f"{fix}")
 
@@ -115,10 +240,27 @@ class _Checker:
         if not isinstance(tok, str) or not tok:
             raise self.fail(f"entry {i} has the token {tok!r}; a token must be a non-empty "
                             "string")
+        why = file_name_problem(tok)
+        if why is not None:
+            raise self.fail(f"entry {i} has the token {_shown(tok)}, which cannot be a file "
+                            f"name ({why}; predictions are written as <token>.npz)",
+                            fix="use plain tokens such as nuScenes' 32 hex digits (letters, "
+                                "digits, '-', '_')")
+        scene = s.get("scene_name")
+        if scene is not None and (not isinstance(scene, str)
+                                  or (scene and file_name_problem(scene) is not None)):
+            why = ("it must be a string" if not isinstance(scene, str)
+                   else file_name_problem(scene))
+            raise self.fail(f"the scene_name {_shown(scene)} cannot be a folder name ({why}; "
+                            "labels are looked up as <scene_name>/<token>/labels.npz)", tok,
+                            fix="use plain scene names such as 'scene-0061'")
         if tok in self.tokens:
             raise self.fail(f"the sample appears twice (entries {self.tokens[tok]} and {i})",
                             tok, fix="remove the duplicate")
         self.tokens[tok] = i
+        why = _time_problem(s)
+        if why is not None:
+            raise self.fail(why, tok)
         if not isinstance(s["occ_path"], str):
             raise self.fail(f"'occ_path' must be a path string, got {s['occ_path']!r}", tok)
         cams = s["cams"]
@@ -159,6 +301,9 @@ class _Checker:
             raise self.fail(f"'{key}' must be a path string"
                             f"{'' if key == 'image_path' else ' or null'}, got {c[key]!r}",
                             tok, c.get("name", v))
+        why = _time_problem(c)
+        if why is not None:
+            raise self.fail(why, tok, c.get("name", v))
 
     def add(self, s: dict) -> None:
         """Queue the converted sample ``s`` (its matrices still nested lists) for
@@ -228,14 +373,25 @@ class _Checker:
         if bad.any():
             i = int(np.argmax(bad))
             raise self.fail(f"'{key}' {arr[i].tolist()} {what}", *self._where(holders, i))
+        # finite but beyond float32, in which the model computes: a focal length of 1e308 has
+        # an infinite (so "positive") determinant here and becomes inf / NaN later
+        top = float(np.finfo(np.float32).max)
+        peak = np.abs(arr).max((1, 2))
+        big = peak > top
+        if big.any():
+            i = int(np.argmax(big))
+            raise self.fail(f"'{key}' holds {float(peak[i]):g}, beyond float32's range "
+                            f"(+-{top:.3g}), in which the model computes (it would become "
+                            "inf)", *self._where(holders, i),
+                            fix="fix the index (intrinsics in pixels, poses in metres)")
         for h, m in zip(holders, arr):
             h[key] = m
 
     def finish(self) -> None:
         """Check the split's matrices -- pinhole intrinsics (finite, f_x, f_y > 0, last row
         ``[0, 0, 1]``, invertible), rigid transforms (finite, orthonormal rotation with
-        determinant +1, last row ``[0, 0, 0, 1]``) -- and put them in place as float64
-        arrays."""
+        determinant +1, last row ``[0, 0, 0, 1]``), every value within float32's range -- and
+        put them in place as float64 arrays."""
         self._matrices(self.cams, "cam2img", "intrinsic")
         self._matrices(self.cams, "cam2ego", "rigid")
         self._matrices([c for c in self.cams if c.get("ego2global") is not None], "ego2global",
@@ -285,20 +441,22 @@ def load_index(index_dir, split: str) -> list[dict]:
             in number from the index's ``camera_names`` (or the split's first sample), a camera
             without ``image_path`` / ``cam2img`` / ``cam2ego``, an intrinsic matrix that is not
             a pinhole one (finite, positive focal lengths, last row ``[0, 0, 1]``), a pose that
-            is not rigid (finite, orthonormal rotation, last row ``[0, 0, 0, 1]``).
+            is not rigid (finite, orthonormal rotation, last row ``[0, 0, 0, 1]``), a matrix
+            value beyond float32's range, a sample's or camera's ``timestamp`` that is no
+            finite int / float or ``frame`` that is no int; ``DIR``, ``index.json`` or
+            ``<split>.json`` that is something else than a directory / regular file (a file, a
+            FIFO -- never opened --, a directory, a broken symlink, ...) is named as what it is.
     """
     index_dir = Path(index_dir)
-    if not index_dir.is_dir():
-        raise GausstrError(f"sample index directory {index_dir} does not exist; "
-                           f"{_hint(index_dir)}")
+    _check_dir(index_dir)
     main = index_dir / "index.json"
     root = index_dir.resolve()
     per_split = index_dir / f"{split}.json"
-    if main.is_file():
+    if something_there(main):  # anything but a regular file is named by _read_json
         data = _read_json(main)
         if not isinstance(data, dict) or data.get("format", INDEX_FORMAT) != INDEX_FORMAT:
             raise GausstrError(f"{main} is not a gausstr sample index; {_hint(index_dir)}")
-        splits = data.get("splits", {})
+        splits = _splits_of(data, main)
         if split not in splits:
             raise GausstrError(f"sample index {main} has no split '{split}' (it has: "
                                f"{', '.join(sorted(splits)) or 'none'}); choose one with "
@@ -308,8 +466,11 @@ def load_index(index_dir, split: str) -> list[dict]:
         if not isinstance(samples, list):
             raise GausstrError(f"sample index {main}: split '{split}' holds no list of samples")
         if data.get("dataroot"):
+            if not isinstance(data["dataroot"], str) or "\0" in data["dataroot"]:
+                raise GausstrError(f"sample index {main}: 'dataroot' must be a path string, "
+                                   f"got {_shown(data['dataroot'])}; fix or re-create the index")
             root = resolve(index_dir, data["dataroot"]).resolve()
-    elif per_split.is_file():
+    elif something_there(per_split):
         data = _read_json(per_split)
         samples = data.get("samples") if isinstance(data, dict) else data
         where = per_split

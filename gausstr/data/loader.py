@@ -22,6 +22,7 @@ from torch.utils.data import DataLoader, Dataset
 from ..errors import GausstrError
 from ..seeding import seed_everything
 from .dataset import OccDataset, collate
+from .files import file_problem
 
 __all__ = ["check_index", "open_dataset", "SeededDataset", "build_dataloader"]
 
@@ -31,6 +32,13 @@ def check_index(cfg, index: str | None = None) -> Path:
     missing, naming the config key and how to make one."""
     path = Path(index or cfg.data.index)
     if not path.is_dir():
+        problem = file_problem(path)
+        if problem is None:
+            problem = "is a file, not a directory"
+        if problem != "is missing":  # something is there: say what
+            raise GausstrError(f"dataset index '{path}' (config data.index of '{cfg.name}') "
+                               f"{problem}; data.index names the folder that holds index.json "
+                               "(or <split>.json): fix it with --set data.index=PATH")
         how = ("create a synthetic one with `gausstr synth --out " + str(path) + "`"
                if cfg.data.index.startswith("data/demo") or "synth" in str(path) else
                "prepare one with `gausstr prepare nuscenes` or `gausstr synth`")

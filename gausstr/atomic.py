@@ -4,8 +4,9 @@ moment leaves the old file or the new one under the final name, never a half-wri
 Every file gausstr writes goes through :func:`atomic_write` (or :func:`atomic_write_text` /
 :func:`atomic_torch_save`, built on it). The temporary file is ``.<final name>.tmp<pid of the
 writer>`` beside the target (:func:`temp_path`). A kill between the write and the rename leaves
-it behind; :func:`remove_stale_temp_files` deletes those whose writer is gone (a training run
-does so on start).
+it behind; :func:`remove_stale_temp_files` deletes those whose writer is gone (a training run,
+``gausstr synth`` and ``gausstr prepare`` do so on start; a temporary file of a writer that
+still runs is left alone).
 """
 
 from __future__ import annotations
@@ -13,12 +14,12 @@ from __future__ import annotations
 import contextlib
 import os
 import re
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from pathlib import Path
 from typing import IO
 
 __all__ = ["atomic_write", "atomic_write_text", "atomic_torch_save", "temp_path",
-           "remove_stale_temp_files"]
+           "remove_stale_temp_files", "writer_alive", "temp_file_writer"]
 
 # ``.<name>.tmp<pid>`` and the older ``.<stem>.tmp<pid><suffix>`` (e.g. ``.model.tmp12.pt``,
 # written through atomic_torch_save as ``..model.tmp12.pt.tmp12``)
@@ -87,7 +88,7 @@ def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
     return Path(path)
 
 
-def _writer_alive(pid: int) -> bool:
+def writer_alive(pid: int) -> bool:
     """Whether process ``pid`` (another one than this) still runs on this machine."""
     if pid <= 0 or pid == os.getpid():
         return False  # this process has not written it: left by an earlier one with our pid
@@ -100,20 +101,44 @@ def _writer_alive(pid: int) -> bool:
     return True
 
 
-def remove_stale_temp_files(folder: str | os.PathLike, extra: tuple[str, ...] = ()) -> list[Path]:
-    """Delete the temporary files of killed writes in ``folder`` (not recursive): names
-    ``.<name>.tmp<pid>`` whose process ``pid`` no longer runs (or is this process, which has
-    not written them), and the names in ``extra`` (temporary files without a pid, e.g.
-    ``config.yaml.tmp``). A file whose writer still runs is left alone; so is one whose pid a
-    new, unrelated process has taken (rare; removed on a later start). Returns the deleted
-    paths."""
+_writer_alive = writer_alive  # the older private name
+
+
+def temp_file_writer(name: str) -> tuple[str, int] | None:
+    """``(final name, pid of the writer)`` of a temporary file name ``.<name>.tmp<pid>`` (as
+    :func:`temp_path` / :func:`atomic_write` make them), None for any other name."""
+    m = _TEMP.match(name)
+    return (m.group("base"), int(m.group("pid"))) if m else None
+
+
+def remove_stale_temp_files(folder: str | os.PathLike, extra: tuple[str, ...] = (),
+                            recursive: bool = False,
+                            names: Collection[str] | None = None) -> list[Path]:
+    """Delete the temporary files of killed writes in ``folder``: names ``.<name>.tmp<pid>``
+    whose process ``pid`` no longer runs (or is this process, which has not written them),
+    and the names in ``extra`` (temporary files without a pid, e.g. ``config.yaml.tmp``). A
+    file whose writer still runs is left alone; so is one whose pid a new, unrelated process
+    has taken (rare; removed on a later start).
+
+    Args:
+        recursive: also in the sub-folders (not in hidden ones, ``.name``: another writer's
+            staging folder).
+        names: only the temporary files of these final names (e.g. the outputs of this shard
+            of a job whose other shards may run on other machines, where the pid says
+            nothing).
+    Returns:
+        the deleted paths."""
     d = Path(folder)
     if not d.is_dir():
         return []
     removed = []
     for p in sorted(d.iterdir()):
-        m = _TEMP.match(p.name)
-        stale = p.name in extra or (m is not None and not _writer_alive(int(m.group("pid"))))
+        if recursive and not p.name.startswith(".") and p.is_dir() and not p.is_symlink():
+            removed += remove_stale_temp_files(p, extra, recursive, names)
+            continue
+        w = temp_file_writer(p.name)
+        stale = p.name in extra or (w is not None and (names is None or w[0] in names)
+                                    and not writer_alive(w[1]))
         if stale and p.is_file():
             try:
                 p.unlink()

@@ -413,12 +413,15 @@ def test_reproducible(tiny, tmp_path):
     assert not bad, bad[:5]
 
 
-def test_interrupted_run_leaves_no_loadable_index(tmp_path, monkeypatch):
+def test_interrupted_run_keeps_the_old_index(tmp_path, monkeypatch):
+    """A re-synth that dies half-way leaves the complete old dataset as it was (its index and
+    files), and no temporary files once the run is over."""
     out = tmp_path / "ds"
     small = dict(scenes=1, frames=1, seed=1, image_size=(18, 32), patch=4, val_scenes=0,
                  progress=False)
     generate_dataset(out, **small)
     assert len(load_index(out, "train")) == 1
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
     calls = {"n": 0}
     real = synth_writer.render_frame
 
@@ -432,9 +435,10 @@ def test_interrupted_run_leaves_no_loadable_index(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):  # dies in frame 2 of a new run over the old one
         generate_dataset(out, **{**small, "seed": 2, "frames": 2})
     assert calls["n"] == 2
-    with pytest.raises(GausstrError):  # the old index is gone, no new one was written
-        load_index(out, "train")
-    assert not list(out.rglob("*.tmp")) and not (out / "index.json").exists()
+    assert len(load_index(out, "train")) == 1  # the old dataset still loads
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before  # the old dataset's files, byte for byte, and nothing else
+    assert not [p for p in out.rglob("*") if ".tmp" in p.name]
 
 
 def test_cli_synth(tmp_path, capsys):

@@ -5,13 +5,22 @@
   matrices are summed.
 - :func:`predict` writes ``<token>.npz`` (``semantics`` uint8 ``[200, 200, 16]``) for a split,
   with or without ground truth.
-- :func:`score_predictions` scores any method's saved ``<token>.npz`` against Occ3D labels.
+- :func:`score_predictions` (:mod:`gausstr.engine.scoring`) scores any method's saved
+  ``<token>.npz`` against Occ3D labels.
 
 With ``ray_iou=True`` (``gausstr eval --ray-iou``) each also reports SparseOcc's RayIoU
 (``gausstr.metrics.ray_iou``; origins from the sample index's lidar poses) beside mIoU.
 
 Every file is written atomically (temporary name + rename): an interrupted run leaves complete
-prediction files and no metric file.
+prediction files and no metric file. A prediction's file name is its sample token, which must be
+a plain file name (:func:`gausstr.data.index.file_name_problem`; the index loader refuses other
+tokens, :func:`save_prediction` refuses any name that would leave its folder). The output
+folders (``predict --out``, ``eval --save-pred``) are checked before anything runs (an existing
+file, a folder that cannot be made or is not writable) and a write that fails (disk full,
+read-only file system) is one :class:`GausstrError` naming the folder.
+
+Saved predictions (``eval --pred-dir``) are scored by :mod:`gausstr.engine.scoring`, their
+``.npz`` headers checked before anything is read.
 
 No plausible numbers from broken inputs: a checkpoint runs with the run's config (its ``vocab``
 grid and thresholds checked by :func:`gausstr.vocab.check_vocab_config`), weights holding NaN
@@ -22,10 +31,10 @@ with RayIoU, no ray); frames whose visibility mask selects nothing are named in 
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import sys
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -33,17 +42,31 @@ import torch
 
 from .. import distributed as D
 from ..atomic import atomic_write, atomic_write_text
-from ..classes import OCC3D_RANGE, OCC3D_SHAPE, VOXEL_SIZE
+from ..classes import OCC3D_RANGE, VOXEL_SIZE
 from ..config import Config, load_config, model_config_diff, with_overrides
 from ..data import build_dataloader, open_dataset
+from ..data.index import file_name_problem
 from ..errors import GausstrError
 from ..metrics import OccupancyMetric, format_table, write_json
 from ..seeding import derive_seed, seed_everything
 from ..vocab import Vocabulary, check_vocab_config, resolve_prototypes
+from .scoring import (  # noqa: F401 (re-exported: the scoring used to live here)
+    _NPZ_ERRORS,
+    MAX_LABEL_VOXELS,
+    _add_ray,
+    _check_counted,
+    _check_labels,
+    _check_rays,
+    _gt_by_token,
+    _load_npz,
+    _npz_header,
+    _ray_setup,
+    score_predictions,
+)
 
 __all__ = [
     "evaluate", "predict", "score_predictions", "load_model", "save_prediction", "cli_eval",
-    "cli_predict", "checkpoint_config", "absolute_paths", "PATH_KEYS",
+    "cli_predict", "checkpoint_config", "absolute_paths", "PATH_KEYS", "writable_dir_problem",
 ]
 
 
@@ -175,28 +198,82 @@ def load_model(path: str | os.PathLike, cfg: Config | None = None,
     return model, ckpt_cfg, protos, prompts
 
 
-def save_prediction(out_dir: str | os.PathLike, token: str, semantics) -> Path:
-    """Write ``<out_dir>/<token>.npz`` with ``semantics`` (uint8 ``[X, Y, Z]``) atomically."""
-    sem = semantics.cpu().numpy() if isinstance(semantics, torch.Tensor) else np.asarray(semantics)
-    path = Path(out_dir) / f"{token}.npz"
-    with atomic_write(path) as f:
-        np.savez_compressed(f, semantics=sem.astype(np.uint8))
-    return path
+def _oserror_reason(e: OSError) -> str:
+    """A short reason for a failed write, with what usually fixes it."""
+    why = {errno.ENOSPC: "no space left on the device (free some space or choose another "
+                         "folder)",
+           errno.EDQUOT: "the disk quota is exceeded (free some space or choose another "
+                         "folder)",
+           errno.EROFS: "the file system is read-only (choose a writable folder)",
+           errno.EACCES: "permission denied (choose a folder you may write)",
+           errno.EPERM: "permission denied (choose a folder you may write)",
+           errno.ENOTDIR: "a part of the path is a file, not a folder (choose another folder)",
+           errno.EEXIST: "a part of the path is a file, not a folder (choose another folder)",
+           errno.ENAMETOOLONG: "the file name is too long"}.get(e.errno)
+    return why or f"{e.strerror or type(e).__name__} (errno {e.errno})"
 
 
-def _load_npz(path: Path, keys: tuple[str, ...], what: str) -> dict:
+def writable_dir_problem(folder: str | os.PathLike) -> str | None:
+    """Why files cannot be written into ``folder`` (made when missing), or None when they
+    can: it is an existing file, a part of its path is a file, or the nearest existing folder
+    is not writable (a read-only file system, no permission). Nothing is created."""
+    folder = Path(folder)
     try:
-        with np.load(path) as z:
-            missing = [k for k in keys[:1] if k not in z.files]
-            if missing:
-                raise GausstrError(f"{what} {path} has no '{missing[0]}' array (has: "
-                                   f"{', '.join(z.files) or 'nothing'})")
-            return {k: z[k] for k in keys if k in z.files}
-    except GausstrError:
-        raise
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
-        raise GausstrError(f"{what} {path} is corrupt or truncated ({type(e).__name__}); "
-                           "write it again") from None
+        if folder.exists() and not folder.is_dir():
+            return "is an existing file, not a folder"
+        anc = folder
+        while not anc.exists() and anc.parent != anc:
+            anc = anc.parent
+        if not anc.is_dir():
+            return f"cannot be made: {anc} is a file, not a folder"
+        if not os.access(anc, os.W_OK | os.X_OK):
+            ro = False
+            try:
+                ro = bool(os.statvfs(anc).f_flag & os.ST_RDONLY)
+            except (OSError, AttributeError):
+                pass
+            what = "is on a read-only file system" if ro else "is not writable (permission)"
+            return what if anc == folder else f"cannot be made: {anc} {what}"
+    except OSError as e:
+        return f"cannot be checked: {_oserror_reason(e)}"
+    return None
+
+
+def _check_out_dir(folder, option: str, what: str = "predictions (<token>.npz each)") -> None:
+    """A :class:`GausstrError` naming ``option`` and ``folder`` when :func:`writable_dir_problem`
+    finds one (before anything runs)."""
+    why = writable_dir_problem(folder)
+    if why is not None:
+        raise GausstrError(f"{option} {folder} {why}; {what} go into a writable folder: "
+                           f"choose another {option}")
+
+
+def save_prediction(out_dir: str | os.PathLike, token: str, semantics) -> Path:
+    """Write ``<out_dir>/<token>.npz`` with ``semantics`` (uint8 ``[X, Y, Z]``) atomically.
+
+    Raises:
+        GausstrError: ``token`` is no plain file name (a path separator, ``..``, a control
+            character, ...; the file would land outside ``out_dir``), or the write fails (disk
+            full, read-only, no permission), naming the folder; nothing half-written is left.
+    """
+    folder = Path(out_dir)
+    why = file_name_problem(token)
+    path = folder / f"{token}.npz"
+    if why is None and (Path(os.path.normpath(os.path.abspath(path))).parent
+                        != Path(os.path.normpath(os.path.abspath(folder)))):
+        why = "it would leave the folder"
+    if why is not None:
+        raise GausstrError(f"prediction of sample {token!r}: the token cannot be a file name in "
+                           f"{folder} ({why}); fix the sample index's tokens")
+    sem = semantics.cpu().numpy() if isinstance(semantics, torch.Tensor) else np.asarray(semantics)
+    try:
+        with atomic_write(path) as f:
+            np.savez_compressed(f, semantics=sem.astype(np.uint8))
+    except OSError as e:
+        raise GausstrError(f"cannot write the prediction {path.name} into {folder}: "
+                           f"{_oserror_reason(e)}; the predictions written before it are "
+                           "complete files") from None
+    return path
 
 
 # ---------------------------------------------------------------------------------------------
@@ -322,38 +399,6 @@ def _run_split(cfg: Config, split: str, method, dev: torch.device, metric: Occup
     return {"frames": done, "empty": empty}
 
 
-def _check_counted(res: dict, mask: str, empty: list[str], where: str) -> None:
-    """A :class:`GausstrError` when the metric scored no voxel at all; a warning on stderr
-    naming the frames whose visibility mask selected none (they add nothing to the metric)."""
-    n = res.get("num_samples", 0)
-    if n == 0:
-        raise GausstrError(f"{where}: no frame was evaluated (the split is empty)")
-    if res.get("num_voxels", 0) == 0:
-        sel = "every voxel" if mask == "none" else f"mask_{mask}"
-        raise GausstrError(f"{where}: no voxel was scored: {sel} selects no voxel in "
-                           f"{'any of the ' if n > 1 else ''}{n} frame{'s' if n > 1 else ''}, "
-                           "so every IoU would be undefined; the ground truth's "
-                           "visibility masks are empty or broken -- check the labels.npz files"
-                           + (", or score every voxel with --mask none" if mask != "none"
-                              else ""))
-    if empty and D.info().is_main:
-        more = f" (and {len(empty) - 3} more)" if len(empty) > 3 else ""
-        print(f"warning: {len(empty)} of {n} frames had no voxel under mask_{mask}: "
-              f"{', '.join(empty[:3])}{more}; they add nothing to the metric -- check their "
-              "ground truth", file=sys.stderr)
-
-
-def _check_rays(r, where: str) -> None:
-    """A :class:`GausstrError` when RayIoU counted no ray (no origin, or no ray hit anything
-    in the ground truth): every RayIoU would be undefined."""
-    if r.num_rays == 0:
-        n = r.num_samples
-        raise GausstrError(f"{where}: RayIoU counted no ray in {n} frame{'s' if n != 1 else ''}: no ray "
-                           "origin lay inside the grid (|x|, |y| < 39 m of the lidar poses in the "
-                           "sample index) or no ray hit an occupied ground-truth voxel; check the "
-                           "index's lidar2ego / lidar_ego2global poses and the labels")
-
-
 def _model_method(model, protos, prompts, cfg, dev):
     """The model on ``dev`` predicting Occ3D labels with ``cfg.vocab`` (the run's vocabulary,
     grid and thresholds, not necessarily the checkpoint's)."""
@@ -418,6 +463,8 @@ def evaluate(cfg: Config | None = None, checkpoint: str | os.PathLike | None = N
     chosen = [x is not None for x in (checkpoint, baseline, pred_dir)]
     if sum(chosen) != 1:
         raise GausstrError("evaluate: give exactly one of --checkpoint, --baseline or --pred-dir")
+    if save_pred is not None and pred_dir is None:
+        _check_out_dir(save_pred, "--save-pred")
     if pred_dir is not None:
         c = _with_index(cfg, index) if cfg is not None else None
         res = score_predictions(pred_dir, gt_root=gt_root,
@@ -427,7 +474,7 @@ def evaluate(cfg: Config | None = None, checkpoint: str | os.PathLike | None = N
                                 mask=mask or (c.eval.mask if c is not None else "camera"),
                                 progress=progress, ray_iou=ray_iou, device=device)
         if out is not None and D.info().is_main:
-            write_json(out, res)
+            _write_metric(out, res)
         return res
 
     dev = D.resolve_device(device, cfg)
@@ -454,9 +501,18 @@ def evaluate(cfg: Config | None = None, checkpoint: str | os.PathLike | None = N
         res.update(method=name, split=split, index=str(cfg.data.index),
                    checkpoint=str(checkpoint) if checkpoint is not None else None)
         if out is not None and D.info().is_main:
-            write_json(out, res)
+            _write_metric(out, res)
         D.barrier()
         return res
+
+
+def _write_metric(out, res: dict) -> None:
+    """``write_json(out, res)``; a failed write is one :class:`GausstrError` naming ``out``."""
+    try:
+        write_json(out, res)
+    except OSError as e:
+        raise GausstrError(f"cannot write the metric to {out}: {_oserror_reason(e)}; choose "
+                           "another --out") from None
 
 
 def predict(checkpoint: str | os.PathLike, index: str | os.PathLike, split: str = "val",
@@ -464,10 +520,12 @@ def predict(checkpoint: str | os.PathLike, index: str | os.PathLike, split: str 
             cfg: Config | None = None, progress: bool = True) -> Path:
     """Write ``<out>/<token>.npz`` (``semantics`` uint8 ``[200, 200, 16]``) for every frame of
     ``split`` in the sample index ``index`` (ground truth not needed), then
-    ``<out>/predictions.json`` listing them. Returns ``out``."""
-    if Path(out).exists() and not Path(out).is_dir():
-        raise GausstrError(f"--out {out} is an existing file; predictions go into a directory "
-                           "(<token>.npz each): choose another --out")
+    ``<out>/predictions.json`` listing them. Returns ``out``.
+
+    Raises:
+        GausstrError: ``out`` is an existing file or cannot be written (checked before the
+            model runs), a write fails (disk full, read-only), naming the folder."""
+    _check_out_dir(out, "--out")
     dev = D.resolve_device(device, cfg)
     with D.session(dev):
         cfg, method = _checkpoint_method(checkpoint, cfg, index, dev)
@@ -477,124 +535,15 @@ def predict(checkpoint: str | os.PathLike, index: str | os.PathLike, split: str 
         D.barrier()
         if D.info().is_main:
             tokens = sorted(p.stem for p in out.glob("*.npz") if not p.name.startswith("."))
-            atomic_write_text(out / "predictions.json",
-                              json.dumps({"checkpoint": str(checkpoint), "index": str(index),
-                                          "split": split, "tokens": tokens}, indent=1))
+            try:
+                atomic_write_text(out / "predictions.json",
+                                  json.dumps({"checkpoint": str(checkpoint), "index": str(index),
+                                              "split": split, "tokens": tokens}, indent=1))
+            except OSError as e:
+                raise GausstrError(f"cannot write predictions.json into {out}: "
+                                   f"{_oserror_reason(e)}; the {len(tokens)} predictions there "
+                                   "are complete files") from None
         return out
-
-
-# ---------------------------------------------------------------------------------------------
-# scoring saved predictions
-
-
-def _ray_setup(index, split: str, dev: torch.device):
-    """A ``RayIoU`` casting on ``dev`` and the ray origins of every sample of ``split``."""
-    from ..data import load_index
-    from ..metrics.ray_iou import RayIoU, split_ray_origins
-
-    return RayIoU(device=dev), split_ray_origins(load_index(index, split))
-
-
-def _add_ray(res: dict, ray) -> dict:
-    r = ray.compute()
-    for k in ("ray_iou", "ray_iou@1", "ray_iou@2", "ray_iou@4"):
-        res[k] = r[k]
-    res["ray"] = r
-    return res
-
-
-def _gt_by_token(gt_root: Path) -> dict[str, Path]:
-    return {p.parent.name: p for p in gt_root.glob("*/*/labels.npz")}
-
-
-def score_predictions(pred_dir: str | os.PathLike, gt_root: str | os.PathLike | None = None,
-                      index: str | os.PathLike | None = None, split: str | None = None,
-                      mask: str = "camera", progress: bool = True, ray_iou: bool = False,
-                      device: str | None = None) -> dict:
-    """Score saved predictions ``<pred_dir>/<token>.npz`` (``semantics`` ``[200, 200, 16]``).
-
-    Ground truth: ``<gt_root>/<scene>/<token>/labels.npz`` (Occ3D layout), or the ``occ_path``
-    of each sample of ``split`` in the sample ``index`` (relative to it). With an index, every
-    frame of the split needs a prediction; with only ``gt_root``, every prediction present is
-    scored and needs its ground truth. Returns the metric dict (percent). ``ray_iou`` adds
-    RayIoU (needs ``index``: the origins come from its lidar poses; cast on ``device``)."""
-    pred_dir = Path(pred_dir)
-    if not pred_dir.is_dir():
-        raise GausstrError(f"prediction directory '{pred_dir}' not found")
-    preds = {p.stem: p for p in pred_dir.glob("*.npz") if not p.name.startswith(".")}
-    pairs: list[tuple[str, Path, Path]] = []
-    if index is not None:
-        from ..data import load_index
-
-        idx = Path(index)
-        if not idx.is_dir():
-            raise GausstrError(f"sample index '{idx}' not found")
-        samples = load_index(idx, split or "val")
-        missing = [s["token"] for s in samples if s["token"] not in preds]
-        if missing:
-            raise GausstrError(f"{len(missing)} of {len(samples)} frames of split "
-                               f"'{split or 'val'}' have no prediction in {pred_dir} (e.g. "
-                               f"{missing[0]}.npz); was the prediction run interrupted? run "
-                               "it again")
-        for s in samples:
-            gt = (Path(gt_root) / s["scene_name"] / s["token"] / "labels.npz" if gt_root
-                  else idx / s["occ_path"])
-            pairs.append((s["token"], preds[s["token"]], gt))
-    elif gt_root is not None:
-        gts = _gt_by_token(Path(gt_root))
-        if not gts:
-            raise GausstrError(f"no Occ3D labels under '{gt_root}' (expected "
-                               "<gt_root>/<scene>/<token>/labels.npz)")
-        if not preds:
-            raise GausstrError(f"no predictions (<token>.npz) in {pred_dir}")
-        for t in sorted(preds):
-            if t not in gts:
-                raise GausstrError(f"prediction {preds[t]} has no ground truth under {gt_root} "
-                                   f"(looked for */{t}/labels.npz)")
-            pairs.append((t, preds[t], gts[t]))
-    else:
-        raise GausstrError("scoring saved predictions needs --gt-root (Occ3D gts/) or "
-                           "--index (a sample index with occ paths)")
-    metric = OccupancyMetric(mask)
-    empty: list[str] = []
-    ray = origins = None
-    if ray_iou:
-        if index is None:
-            raise GausstrError("--ray-iou needs the sample index (--index): the ray origins "
-                               "come from its lidar poses")
-        from ..metrics.ray_iou import RayIoU, split_ray_origins
-
-        origins = split_ray_origins(samples)
-        ray = RayIoU(device=D.resolve_device(device, None))
-    from tqdm import tqdm
-
-    try:
-        for t, pp, gp in tqdm(pairs, desc="score", unit="frame", file=sys.stderr,
-                              disable=not progress, dynamic_ncols=True):
-            if not gp.is_file():
-                raise GausstrError(f"ground truth {gp} for {t} not found")
-            p = _load_npz(pp, ("semantics",), "prediction")["semantics"]
-            g = _load_npz(gp, ("semantics", "mask_camera", "mask_lidar"), "ground truth")
-            if p.shape != g["semantics"].shape:
-                raise GausstrError(f"prediction {pp} is {list(p.shape)}, its ground truth is "
-                                   f"{list(g['semantics'].shape)} (expected "
-                                   f"{list(OCC3D_SHAPE)})")
-            if int(metric.update(p, g["semantics"], mask_camera=g.get("mask_camera"),
-                                 mask_lidar=g.get("mask_lidar"))[0]) == 0:
-                empty.append(t)
-            if ray is not None:
-                ray.update(p, g["semantics"], origins[t])
-    except KeyboardInterrupt:
-        raise GausstrError("scoring interrupted: no metric was written; run it again") from None
-    res = metric.compute()
-    where = f"the predictions in {pred_dir}"
-    _check_counted(res, mask, empty, where)
-    if ray is not None:
-        _check_rays(ray, where)
-        _add_ray(res, ray)
-    res.update(method=f"predictions: {pred_dir}", split=split, index=str(index) if index else None,
-               gt_root=str(gt_root) if gt_root else None)
-    return res
 
 
 # ---------------------------------------------------------------------------------------------

@@ -12,8 +12,10 @@
   ``RANK`` / ``WORLD_SIZE`` environment splits each shard further (shard ``i * W + rank`` of
   ``n * W``), so any mix of machines and processes covers the list exactly once.
 * resume: an output that exists and is complete (for ``.npy``: the file size matches its
-  header) is skipped; outputs are written to a hidden ``.<name>.tmp`` file and renamed, so
-  a killed run leaves no partial output under the final name.
+  header) is skipped; outputs are written to a hidden ``.<name>.tmp<pid>`` file and renamed,
+  so a killed run leaves no partial output under the final name, and a rerun removes the
+  temporary files killed runs left of its own outputs (those of this shard: another shard
+  may be writing its own on another machine) unless their process still runs.
 * :func:`run_images`: threaded decoding ahead of the model, batching, a tqdm bar with images/s,
   decode failures named, skipped and listed in the summary, CUDA out-of-memory turned into a
   message naming a smaller ``--batch-size``.
@@ -34,7 +36,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from ..atomic import atomic_write
+from ..arguments import positive_int
+from ..atomic import atomic_write, remove_stale_temp_files
 from ..errors import GausstrError
 
 __all__ = ["ImageItem", "collect_images", "parse_shard", "effective_shard", "shard_items",
@@ -336,8 +339,27 @@ def run_images(items: Sequence[ImageItem], out_dir, ext: str,
         :class:`RunSummary`. Raises GausstrError on CUDA out-of-memory (naming a batch size).
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    writer = writer or (save_png if ext == ".png" else save_npy)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise GausstrError(f"--out {out_dir} is an existing file; outputs go into a folder "
+                           f"(<image stem>{ext} each): choose another --out")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        # what killed runs left of this shard's outputs (a live writer's are left alone)
+        remove_stale_temp_files(out_dir, names={f"{it.stem}{ext}" for it in items})
+    except OSError as e:
+        raise GausstrError(f"cannot write into --out {out_dir}: {e.strerror or e}; choose a "
+                           "writable folder") from None
+    write_one = writer or (save_png if ext == ".png" else save_npy)
+
+    def writer(path: Path, arr: np.ndarray) -> None:
+        try:
+            write_one(path, arr)
+        except OSError as e:  # disk full, read-only: nothing half-written is left (atomic)
+            raise GausstrError(f"cannot write {path.name} into {out_dir}: "
+                               f"{e.strerror or type(e).__name__} (errno {e.errno}); the "
+                               "outputs written before it are complete: free some space (or "
+                               "choose a writable --out) and run again to resume") from None
+
     summary = RunSummary(total=len(items))
     todo = []
     for it in items:
@@ -479,11 +501,11 @@ def add_common_args(p: argparse.ArgumentParser, batch_size: int = 4) -> None:
                         "dataroot)")
     p.add_argument("--out", required=True, help="output directory (one file per image stem)")
     p.add_argument("--shard", default=None, help="i/n: process every n-th image from the i-th")
-    p.add_argument("--batch-size", type=int, default=batch_size,
+    p.add_argument("--batch-size", type=positive_int, default=batch_size,
                    help=f"images per forward pass (default {batch_size})")
     p.add_argument("--device", default=None, help="cuda | cpu (default: cuda when available)")
     p.add_argument("--fp32", action="store_true", help="no fp16 autocast on CUDA")
-    p.add_argument("--workers", type=int, default=2, help="decode / write threads")
+    p.add_argument("--workers", type=positive_int, default=2, help="decode / write threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

@@ -22,9 +22,13 @@ Without a model only the inputs and the ground truth are drawn. The visibility m
 evaluation (``cfg.eval.mask``) is applied to both grids, so the pictures show the voxels the
 metric scores.
 
-:func:`query_batch` writes ``query_<prompt>.png`` per prompt (``<prompt>`` lower-cased, runs of
-other characters than letters and digits replaced by ``_``): the prompt's activation over each
-image and a bird's-eye activation map (see :func:`query_maps`). A prompt is scored against the
+:func:`query_batch` writes one ``query_<name>.png`` per prompt (:func:`query_file_name`: a
+prompt of plain words, ASCII letters and digits separated by single spaces, is its words
+lower-cased and joined by ``_``, ``query_traffic_light.png``; any other prompt -- ``traffic_light``,
+punctuation, non-ASCII text, a very long one -- gets its ASCII slug plus a short stable hash of
+the prompt, ``query_traffic_light-3f1c09ab.png``, so two prompts never share a file), each
+returned as a :class:`QueryPicture` (a path whose ``.prompt`` says which prompt it shows): the
+prompt's activation over each image and a bird's-eye activation map (see :func:`query_maps`). A prompt is scored against the
 whole vocabulary (the known prompts plus the queried ones) by a softmax over the cosine
 similarities of the Gaussians' features to the prototypes. :func:`query` finds the queried
 prompts' prototypes: a prompt outside the known prompts (the vocabulary's, plus the synthetic
@@ -40,6 +44,7 @@ every run and in both commands.
 
 from __future__ import annotations
 
+import hashlib
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -50,6 +55,7 @@ from ..classes import DEFAULT_PROMPTS
 from ..errors import GausstrError
 from ..inference import (  # noqa: F401 (the query activations, re-exported)
     QUERY_TEMPERATURE,
+    _check_prototypes,
     _voxel_mean,
     gaussian_query_probabilities,
     voxel_query_activations,
@@ -57,7 +63,7 @@ from ..inference import (  # noqa: F401 (the query activations, re-exported)
 
 __all__ = ["draw_sample", "draw_batch", "query", "query_batch", "load_sample", "resolve_sample",
            "camera_names", "text_prototypes", "gaussian_classes", "query_maps",
-           "QUERY_TEMPERATURE"]
+           "QUERY_TEMPERATURE", "query_file_name", "QueryPicture"]
 
 # a query whose largest probability (over the images and the bird's-eye grid) stays below this
 # is drawn as "not found" (every query picture uses the fixed 0-1 colour scale)
@@ -428,9 +434,40 @@ def _index_extras(cfg, dim: int, prompts: list[str]):
     return (t[keep], [names[i] for i in keep]) if keep else None
 
 
+_PLAIN_PROMPT = re.compile(r"[a-z0-9]+(?: [a-z0-9]+)*")
+_SLUG_CHARS = 60  # longest slug in a file name (longer prompts are cut and hashed)
+
+
 def _slug(prompt: str) -> str:
     s = re.sub(r"[^A-Za-z0-9]+", "_", prompt.strip()).strip("_").lower()
     return s or "prompt"
+
+
+def query_file_name(prompt: str) -> str:
+    """The picture file of ``prompt`` (``gausstr query``): ``query_<words>.png`` for a prompt
+    of plain words (ASCII letters and digits separated by single spaces; case and surrounding
+    spaces do not count: the same prompt to the vocabulary), else
+    ``query_<slug>-<8 hex digits>.png`` with a hash of the prompt, so that different prompts
+    (``traffic light`` / ``traffic_light``, any two non-ASCII prompts) never share a file and a
+    prompt always gets the same one."""
+    key = prompt.lower().strip()
+    slug = _slug(key)
+    if _PLAIN_PROMPT.fullmatch(key) and len(slug) <= _SLUG_CHARS:
+        return f"query_{slug}.png"
+    digest = hashlib.sha1(key.encode("utf-8", "surrogatepass")).hexdigest()[:8]
+    return f"query_{slug[:_SLUG_CHARS].rstrip('_') or 'prompt'}-{digest}.png"
+
+
+class QueryPicture(type(Path())):
+    """The path of a query picture, with ``prompt``: the prompt it shows."""
+
+    prompt: str = ""
+
+    @classmethod
+    def of(cls, path, prompt: str) -> QueryPicture:
+        p = cls(path)
+        p.prompt = prompt
+        return p
 
 
 def query_batch(model, batch, queries: Sequence[str], out_dir: str | Path, cfg, *,
@@ -445,8 +482,8 @@ def query_batch(model, batch, queries: Sequence[str], out_dir: str | Path, cfg, 
             model's); its ``images`` ``[1, V, 3, H, W]`` are drawn under the activation (black
             without them).
         queries: the ``Q`` prompts to draw, each one of ``prompts`` (case-insensitive).
-        out_dir: folder to write ``query_<prompt>.png`` into (created when missing; files of
-            the same names are replaced).
+        out_dir: folder to write ``query_<name>.png`` into (:func:`query_file_name`; created
+            when missing; files of the same names are replaced).
         cfg: the run's config: ``vocab`` (grid ``vol_range`` in metres, voxel size, density
             threshold) and ``seed``.
         prototypes: ``[K, C]`` text prototypes of the whole vocabulary in the model's feature
@@ -455,7 +492,8 @@ def query_batch(model, batch, queries: Sequence[str], out_dir: str | Path, cfg, 
         names: the ``V`` camera names (placement and titles; None: the nuScenes order).
         temperature: softmax temperature on the cosine similarities.
     Returns:
-        the ``Q`` written PNG paths, in the order of ``queries``; every picture's colour scale
+        the ``Q`` written PNG paths (:class:`QueryPicture`, ``.prompt`` the query), in the
+        order of ``queries``; every picture's colour scale
         is the fixed probability range 0-1, and a prompt whose largest activation (images and
         bird's-eye) stays below :data:`QUERY_FOUND` is titled "not found".
     Raises:
@@ -482,9 +520,10 @@ def query_batch(model, batch, queries: Sequence[str], out_dir: str | Path, cfg, 
                                         temperature=temperature)
     out = Path(out_dir)
     vr = tuple(cfg.vocab.vol_range)
-    return [draw.plot_activation(batch.images[0] if batch.images is not None else None, im, bev,
-                                 q, out / f"query_{_slug(q)}.png", names=names, vol_range=vr,
-                                 vmax=1.0, note=query_verdict(im, bev))
+    return [QueryPicture.of(draw.plot_activation(
+                batch.images[0] if batch.images is not None else None, im, bev, q,
+                out / query_file_name(q), names=names, vol_range=vr, vmax=1.0,
+                note=query_verdict(im, bev)), q)
             for q, im, bev in zip(queries, img_maps, bev_maps)]
 
 
@@ -510,7 +549,8 @@ def query(queries: Sequence[str] | str, out_dir: str | Path, *, checkpoint: str 
     Args:
         queries: the text prompts (one string or several); repeats differing only in case or
             surrounding spaces are drawn once.
-        out_dir: folder to write ``query_<prompt>.png`` into (created when missing).
+        out_dir: folder to write ``query_<name>.png`` into (:func:`query_file_name`; created
+            when missing).
         checkpoint: a gausstr checkpoint (``model.pt`` or a training state).
         cfg: the config for data / vocab settings (it must describe the checkpoint's network);
             None: the checkpoint's own.
@@ -524,7 +564,8 @@ def query(queries: Sequence[str] | str, out_dir: str | Path, *, checkpoint: str 
             prompts outside them).
         temperature: softmax temperature on the cosine similarities.
     Returns:
-        the written PNG paths, one per distinct query, in query order.
+        the written PNG paths, one per distinct query, in query order
+        (:class:`QueryPicture`: ``.prompt`` is the query each shows).
     Raises:
         GausstrError: a missing checkpoint / index / prototypes file, an unknown sample, an
             empty prompt, or a prompt with no prototype and no known text encoder.
@@ -551,6 +592,10 @@ def query(queries: Sequence[str] | str, out_dir: str | Path, *, checkpoint: str 
         model_name = _prototype_model(cfg.vocab.prototypes) if cfg.vocab.prototypes else \
             _prototype_model(Path(cfg.data.index) / "prototypes.pt")
         source = "the checkpoint" if ck_protos is not None else "the dataset's prototypes"
+    try:  # prototypes of another VFM: the width check evaluation makes, naming the source
+        _check_prototypes(model, protos)
+    except GausstrError as e:
+        raise GausstrError(f"{source}: {e}") from None
     if prompts is None and protos.shape[0] == len(DEFAULT_PROMPTS):
         prompts = list(DEFAULT_PROMPTS)  # a bare [21, C] tensor: the default prompts in order
     prompts = list(prompts) if prompts is not None else []

@@ -28,10 +28,16 @@ Simulations (documented, not models):
   and centred horizontally (``feature_origin`` in the index: pixel of its top-left corner), so
   the bottom-aligned crop to a multiple of the patch size that the dataset makes is exact.
 
-Atomicity: every file goes to a temporary name in its folder and is renamed into place; a
-sample's ``labels.npz`` is renamed last; ``index.json`` (and an old one is removed before
-anything is written) is renamed at the very end, so an interrupted run leaves no index a loader
-would accept.
+Atomicity: a run writes everything into a hidden staging folder ``DIR/.synth.tmp<pid>`` (each
+file to a temporary name, then renamed) while an old dataset in ``DIR`` stays as it was,
+``index.json`` included, and loadable. Only when every file is there: the old ``index.json`` is
+removed, the staged files are renamed into place, the new ``index.json`` is written atomically,
+and the files the old index listed but the new one does not (fewer scenes or frames) are
+removed (only those of an old *synthetic* index, inside ``DIR``; other files are never
+touched). An interruption while rendering leaves the old dataset intact and no staging folder
+(a killed run's staging folder and the ``.<name>.tmp<pid>`` files of killed writers are removed
+on the next start, unless their process still runs); only one killed during the final renames
+(a fraction of a second) leaves no index: a loader then refuses the folder until a rerun.
 """
 
 from __future__ import annotations
@@ -39,13 +45,21 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
+import shutil
 import sys
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
-from ...atomic import atomic_write, atomic_write_text
+from ...atomic import (
+    atomic_write,
+    atomic_write_text,
+    remove_stale_temp_files,
+    temp_file_writer,
+    writer_alive,
+)
 from ...classes import DEFAULT_PROMPTS, FREE, OCC3D_COLORS, OCC3D_RANGE, VOXEL_SIZE
 from ...errors import GausstrError
 from . import rig
@@ -329,8 +343,6 @@ def generate_dataset(out, scenes: int = 8, frames: int = 5, seed: int = 0,
 
 def _generate(out, scenes, frames, seed, image_size, patch, val_scenes, progress, text_backend,
               log) -> dict:
-    from tqdm import tqdm
-
     log = log or (lambda msg: print(msg, file=sys.stderr))
     H, W = (int(image_size[0]), int(image_size[1]))
     if scenes < 1 or frames < 1:
@@ -343,10 +355,113 @@ def _generate(out, scenes, frames, seed, image_size, patch, val_scenes, progress
     if not 0 <= nval <= scenes:
         raise GausstrError(f"--val-scenes {nval} must be between 0 and --scenes {scenes}")
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise GausstrError(f"--out {out} is an existing file; the dataset goes into a folder: "
+                           "choose another --out")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        _remove_stale_staging(out)
+        stage = out / f".synth.tmp{os.getpid()}"
+        if stage.exists():  # left by an earlier process with this pid
+            shutil.rmtree(stage)
+        stage.mkdir()
+    except OSError as e:
+        raise GausstrError(f"cannot write the dataset into {out}: {e.strerror or e}; choose a "
+                           "writable --out") from None
+    try:
+        index = _render_all(stage, scenes, frames, seed, (H, W), patch, nval, progress,
+                            text_backend, log)
+        _commit(stage, out, index)
+    except OSError as e:
+        state = ("its index.json still lists complete files" if (out / "index.json").is_file()
+                 else "it has no index.json now: run the command again")
+        raise GausstrError(f"cannot write the dataset into {out}: {e.strerror or e} (errno "
+                           f"{e.errno}); {state}; free some space or choose a writable --out"
+                           ) from None
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return index
+
+
+def _remove_stale_staging(out: Path) -> None:
+    """Remove what killed runs left in ``out``: staging folders ``.synth.tmp<pid>`` and
+    temporary files ``.<name>.tmp<pid>`` (in ``out`` and its sub-folders) whose process no
+    longer runs."""
+    for p in out.iterdir():
+        w = temp_file_writer(p.name)
+        if w is not None and w[0] == "synth" and p.is_dir() and not p.is_symlink() \
+                and not writer_alive(w[1]):
+            shutil.rmtree(p, ignore_errors=True)
+    remove_stale_temp_files(out, recursive=True)
+
+
+# the index keys of a sample's / camera's files
+_SAMPLE_FILES = ("occ_path",)
+_CAMERA_FILES = ("image_path", "depth_path", "feature_path", "depth_gt_path", "semantic_path")
+_DATASET_FILES = ("prototypes.pt", "prototypes_extra.pt", "prototypes_all.pt")
+
+
+def _listed_files(index) -> set[str]:
+    """The relative file paths a synthetic index lists (empty for anything else)."""
+    files: set[str] = set()
+    if not isinstance(index, dict) or index.get("dataset") != "gausstr-synth" \
+            or index.get("dataroot") or not isinstance(index.get("splits"), dict):
+        return files
+    for samples in index["splits"].values():
+        for s in samples if isinstance(samples, list) else []:
+            if not isinstance(s, dict):
+                continue
+            files.update(s.get(k) for k in _SAMPLE_FILES)
+            for c in s.get("cams") or []:
+                if isinstance(c, dict):
+                    files.update(c.get(k) for k in _CAMERA_FILES)
+    return {f for f in files if isinstance(f, str) and f}
+
+
+def _inside(out: Path, rel: str) -> Path | None:
+    """``out / rel`` when ``rel`` is a relative path that stays inside ``out``, else None."""
+    if "\0" in rel or Path(rel).is_absolute() or ".." in Path(rel).parts:
+        return None
+    return out / rel
+
+
+def _commit(stage: Path, out: Path, index: dict) -> None:
+    """Move the staged dataset into ``out``: the old index first removed, the files renamed
+    into place, the new index written, then the old index's files the new one lacks removed
+    (and the folders they leave empty)."""
     index_path = out / "index.json"
-    if index_path.exists():  # the old index must not outlive a partial rewrite
-        index_path.unlink()
+    old_files: set[str] = set()
+    if index_path.is_file():
+        try:
+            old_files = _listed_files(json.loads(index_path.read_text(encoding="utf-8")))
+        except (OSError, ValueError, RecursionError):
+            old_files = set()
+        index_path.unlink()  # from here until the new index: no index a loader accepts
+    new_files = set()
+    for src in sorted(q for q in stage.rglob("*") if q.is_file()):
+        rel = src.relative_to(stage)
+        dst = out / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(src, dst)
+        new_files.add(rel.as_posix())
+    atomic_write_text(index_path, json.dumps(index, indent=1))
+    for rel in sorted(old_files - new_files - set(_DATASET_FILES)):
+        p = _inside(out, rel)
+        if p is None or not p.is_file():
+            continue
+        p.unlink()
+        d = p.parent
+        while d != out and d.is_dir() and not any(d.iterdir()):
+            d.rmdir()
+            d = d.parent
+
+
+def _render_all(out: Path, scenes, frames, seed, image_size, patch, nval, progress,
+                text_backend, log) -> dict:
+    """Write every file of the dataset into ``out`` (the staging folder); returns the index."""
+    from tqdm import tqdm
+
+    H, W = image_size
     emb, model = encode_text(ALL_PROMPTS, backend=text_backend)
     log(f"gausstr synth: text embeddings from {model}"
         + ("" if "MiniLM" in model else " (deterministic fallback: install "
@@ -416,6 +531,4 @@ def _generate(out, scenes, frames, seed, image_size, patch, val_scenes, progress
         "prompts": list(ALL_PROMPTS),
         "splits": splits,
     }
-
-    atomic_write_text(index_path, json.dumps(index, indent=1))
     return index

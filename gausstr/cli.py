@@ -11,7 +11,9 @@ the ``demo`` preset, so they are checked and used the same way with or without `
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import os
 import re
 import sys
 from pathlib import Path
@@ -39,6 +41,19 @@ _DEVICE_HELP = "cpu, cuda, cuda:N or auto (default: the config's device, auto: c
 _SPLIT_HELP = "split of the sample index (default: the config's data.val_split, 'val')"
 _INDEX_HELP = "sample index directory (default: the config's data.index)"
 _SAMPLE_HELP = "sample token, or its position in the split (0: the first)"
+
+
+# argparse ``type=`` helpers (gausstr/arguments.py): a bad value ends in ``gausstr CMD: error:
+# argument --OPT: ...`` (exit 2) before anything runs
+from .arguments import (  # noqa: E402,F401 (re-exported)
+    int_at_least,
+    non_negative_int,
+    output_dir,
+    output_file,
+    positive_float,
+    positive_int,
+    sample_arg,
+)
 
 
 def _add_config(p: argparse.ArgumentParser, required: bool = False, default: str | None = None,
@@ -103,16 +118,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _demo_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", default="gausstr_demo", help="output directory (default: gausstr_demo)")
+    p.add_argument("--out", default="gausstr_demo", type=output_dir,
+                   help="output directory (default: gausstr_demo)")
     p.add_argument("--quick", action="store_true", help="tiny end-to-end run (under a minute)")
     _add_config(p, default="demo")
 
 
 def _synth_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", required=True, help="dataset directory to write")
+    p.add_argument("--out", required=True, type=output_dir, help="dataset directory to write")
     p.add_argument("--scenes", type=int, default=8, help="number of scenes (default 8)")
     p.add_argument("--frames", type=int, default=5, help="frames per scene (default 5)")
-    p.add_argument("--seed", type=int, default=0, help="random seed of the worlds (default 0)")
+    p.add_argument("--seed", type=non_negative_int, default=0,
+                   help="random seed of the worlds, an integer >= 0 (default 0)")
     p.add_argument("--image-size", type=int, nargs=2, default=[99, 176], metavar=("H", "W"),
                    help="camera image size in pixels (default 99 176)")
     p.add_argument("--patch", type=int, default=8, help="feature-map patch size (pixels)")
@@ -164,26 +181,29 @@ def _predict_arguments(p: argparse.ArgumentParser) -> None:
 
 def _query_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", "-k", required=True, help="gausstr checkpoint to run")
-    p.add_argument("--sample", required=True, help=_SAMPLE_HELP)
+    p.add_argument("--sample", required=True, type=sample_arg, help=_SAMPLE_HELP)
     p.add_argument("--prompt", action="append", required=True, help="a text prompt (repeatable)")
     p.add_argument("--index", default=None, help=_INDEX_HELP)
     p.add_argument("--split", default=None, help=_SPLIT_HELP)
-    p.add_argument("--out", default="query_out", help="output directory (default query_out)")
+    p.add_argument("--out", default="query_out", type=output_dir,
+                   help="output directory (default query_out)")
     p.add_argument("--device", default=None, help=_DEVICE_HELP)
     p.add_argument("--prototypes", default=None,
                    help="text prototypes file (.pt with 'prompts') holding the queried prompts")
-    p.add_argument("--temperature", type=float, default=None,
-                   help="softmax temperature on cosine similarities (default 50)")
+    p.add_argument("--temperature", type=positive_float, default=None,
+                   help="softmax temperature on cosine similarities, a finite number > 0 "
+                        "(default 50)")
     _add_config(p, checkpoint="required")
 
 
 def _viz_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", "-k", default=None,
                    help="gausstr checkpoint (without: only the inputs and the ground truth)")
-    p.add_argument("--sample", default="0", help=_SAMPLE_HELP + "; default 0")
+    p.add_argument("--sample", default="0", type=sample_arg, help=_SAMPLE_HELP + "; default 0")
     p.add_argument("--index", default=None, help=_INDEX_HELP)
     p.add_argument("--split", default=None, help=_SPLIT_HELP)
-    p.add_argument("--out", default="viz_out", help="output directory (default viz_out)")
+    p.add_argument("--out", default="viz_out", type=output_dir,
+                   help="output directory (default viz_out)")
     p.add_argument("--device", default=None, help=_DEVICE_HELP)
     _add_config(p, checkpoint="optional")
 
@@ -212,12 +232,13 @@ def _convert_arguments(p: argparse.ArgumentParser) -> None:
                    help="an official (mmengine) checkpoint to convert to gausstr")
     g.add_argument("--to-official", metavar="CKPT", default=None,
                    help="a gausstr checkpoint to export in the official layout")
-    p.add_argument("--out", required=True, help="output checkpoint path")
+    p.add_argument("--out", required=True, type=output_file("model.pt"),
+                   help="output checkpoint path")
     p.add_argument("--preset", default=None,
                    help="with --official: gausstr_featup | gausstr_talk2dino (or a YAML path)")
-    p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"), default=None,
+    p.add_argument("--input-size", type=positive_int, nargs=2, metavar=("H", "W"), default=None,
                    help="network input size in pixels (default: the preset's)")
-    p.add_argument("--patch-size", type=int, default=None,
+    p.add_argument("--patch-size", type=positive_int, default=None,
                    help="pixels per feature cell (default: the preset's / the backbone's)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a preset key the shapes cannot tell (repeatable)")
@@ -238,16 +259,13 @@ def _normalise_overrides(items: list[str]) -> list[str]:
     """``vocab.groups=FILE.yaml`` (a bare path) as the one-element list the key holds."""
     import json
 
-    import yaml
+    from .config import yaml_value
 
     out = []
     for item in items:
         key, _, raw = item.partition("=")
         if key.strip() == "vocab.groups":
-            try:
-                value = yaml.safe_load(raw)
-            except yaml.YAMLError:
-                value = raw
+            value = yaml_value(raw, "override vocab.groups")
             if isinstance(value, str) and value.strip():
                 item = f"vocab.groups={json.dumps([value.strip()])}"
         out.append(item)
@@ -285,10 +303,77 @@ def _run_config(args):
     return cfg
 
 
+# the OSErrors that are about the place a command reads or writes, not about gausstr's code:
+# errno -> (what is wrong, the fix)
+_OUT_FIX = "give --out a folder you can write to"
+_PATH_ERRNOS = {
+    errno.ENOSPC: ("no space is left on the disk", "free some space or " + _OUT_FIX
+                   + " on another disk"),
+    errno.EDQUOT: ("the disk quota is exceeded", "free some space or " + _OUT_FIX
+                   + " on another disk"),
+    errno.EACCES: ("permission denied", _OUT_FIX + " (or fix the permissions)"),
+    errno.EPERM: ("operation not permitted", _OUT_FIX + " (or fix the permissions)"),
+    errno.EROFS: ("the file system is read-only", _OUT_FIX + " on a writable disk"),
+    errno.EEXIST: ("a file of that name is in the way", "remove it or give another path"),
+    errno.ENOTDIR: ("a file stands where a folder is needed", "remove it or give another path"),
+    errno.EISDIR: ("a folder stands where a file is needed", "remove it or give another path"),
+}
+
+
+def path_error_message(e: OSError, args=None) -> str | None:
+    """One line for an ``OSError`` about a file or folder (disk full, no permission,
+    read-only file system, a file where a folder should be, or the reverse): the path, its
+    folder, what is wrong and the fix. None for any other OSError (a bug: it keeps its
+    traceback). A temporary name of :func:`gausstr.atomic.atomic_write` is reported as the
+    file it was to become."""
+    from . import atomic
+
+    if e.errno not in _PATH_ERRNOS:
+        return None
+    cause, fix = _PATH_ERRNOS[e.errno]
+    if e.filename is None:
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+            return None  # no path to name: not recognisably the user's folder
+        out = getattr(args, "out", None)
+        where = f"the folder {out}" if out else "the output folder"
+        return f"cannot write to {where}: {cause}; {fix}"
+    path = Path(os.fsdecode(e.filename))
+    final = getattr(atomic, "temp_file_writer", lambda name: None)(path.name)
+    if final is not None:
+        path = path.with_name(final[0])
+    folder = path if path.is_dir() else path.parent
+    return f"cannot use {path}: {cause} (folder {folder}); {fix}"
+
+
 def _handler(command: str):
     """The handler ``fn(args) -> int`` of ``command``, its module imported now."""
     mod_name, fn_name = COMMANDS[command][0].split(":")
     return getattr(importlib.import_module(mod_name), fn_name)
+
+
+def _check_memory(args) -> None:
+    """Refuse a job whose largest tensors would not fit this machine's (or the GPU's) memory
+    before it starts (:func:`gausstr.budget.check_memory`: the message names the key to
+    lower); the config is the run's, else the checkpoint's own, else the demo preset's."""
+    from . import budget
+
+    if args.command not in budget.JOBS:
+        return
+    cfg = args.cfg
+    if cfg is None:
+        if getattr(args, "checkpoint", None):
+            from .engine.evaluate import checkpoint_config
+
+            cfg = checkpoint_config(args.checkpoint, quiet=True)
+        elif args.command == "demo":
+            from .config import load_config
+
+            cfg = load_config(DEFAULT_PRESET)
+        else:
+            return
+    prompts = getattr(args, "prompt", None) if args.command == "query" else None
+    budget.check_memory(cfg, args.command, device=getattr(args, "device", None) or cfg.device,
+                        grid_prompts=len(prompts) if prompts else None)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -299,7 +384,10 @@ def main(argv: list[str] | None = None) -> int:
 
     apply_env_defaults()
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help (0) or a usage error (2, argparse printed the line)
+        return e.code if isinstance(e.code, int) else 2
     if args.version:
         from . import __version__
 
@@ -310,11 +398,18 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         args.cfg = _run_config(args)
+        _check_memory(args)
         fn = _handler(args.command)
         rc = fn(args)
         return int(rc or 0)
     except GausstrError as e:
         print(f"gausstr {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        msg = path_error_message(e, args)
+        if msg is None:
+            raise  # not about a path the user chose: a bug, keep its traceback
+        print(f"gausstr {args.command}: error: {msg}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"gausstr {args.command}: interrupted", file=sys.stderr)

@@ -42,7 +42,13 @@ from .atomic import atomic_torch_save
 from .classes import DEFAULT_PROMPTS
 from .config import Config, config_from_dict, config_to_dict, extension_values, load_config
 from .errors import GausstrError
-from .safe_pickle import Opaque, checkpoint_policy, load_error_reason, pickle_module
+from .safe_pickle import (
+    Opaque,
+    checkpoint_policy,
+    load_error_reason,
+    pickle_module,
+    torch_file_problem,
+)
 
 __all__ = ["Opaque", "read_official", "infer_model_config", "official_to_ours", "ours_to_official",
            "from_official", "convert_official", "to_official", "cli_convert", "OFFICIAL_FORMAT"]
@@ -86,6 +92,9 @@ def read_official(source, unknown: str = "placeholder") -> tuple[OrderedDict, di
                                "file" + (f" (it holds {', '.join(inside)})" if inside else ""))
         if not path.is_file():
             raise GausstrError(f"official checkpoint not found: {path}")
+        problem = torch_file_problem(path)
+        if problem:
+            raise GausstrError(f"cannot read official checkpoint {path}: {problem}")
         try:
             obj = torch.load(path, map_location="cpu", weights_only=False,
                              pickle_module=_make_pickle_module(unknown, seen,

@@ -43,7 +43,7 @@ from typing import Any, Mapping
 from .errors import GausstrError
 
 __all__ = ["Opaque", "Policy", "restricted_unpickler", "pickle_module", "checkpoint_policy",
-           "info_policy", "load_info_pickle", "load_error_reason"]
+           "info_policy", "load_info_pickle", "load_error_reason", "torch_file_problem"]
 
 
 class Opaque:
@@ -406,19 +406,78 @@ _GLOBAL_RX = (re.compile(r"GLOBAL ([\w.]+) was not an allowed global"),
               re.compile(r"Unsupported global: GLOBAL ([\w.]+)"))
 
 
+def _opcode_name(code: int) -> str:
+    import pickletools
+
+    return next((op.name for op in pickletools.opcodes if op.code == chr(code)), "?")
+
+
+# errors the unpickler itself raises on bytes that are not a well-formed pickle
+_MALFORMED = (IndexError, KeyError, pickle.UnpicklingError, UnicodeDecodeError, OverflowError)
+
+
 def load_error_reason(e: BaseException) -> str:
-    """One line saying why ``torch.load`` failed. For a ``weights_only`` refusal, torch's
-    (long, multi-line) message is reduced to the offending global's full name, e.g. ``it holds
-    'posix.system', which weights-only loading refuses (a pickled Python object, not tensors /
-    numbers / strings / containers)``; otherwise the first non-empty line of the error."""
+    """One line saying why ``torch.load`` failed, never torch's advice to retry with
+    ``weights_only=False``. For a ``weights_only`` refusal, torch's (long, multi-line) message
+    is reduced to the offending global's full name, e.g. ``it holds 'posix.system', which
+    weights-only loading refuses (a pickled Python object, not tensors / numbers / strings /
+    containers)``, or to the refused pickle instruction; a malformed pickle says so (``pop from
+    empty list`` alone means nothing to a user); a C format left unfilled by torch (``expected
+    %ld got %ld``) is cut off; otherwise the first non-empty line of the error."""
     text = str(e)
     for rx in _GLOBAL_RX:
         m = rx.search(text)
         if m:
             return (f"it holds '{m.group(1)}', which weights-only loading refuses (a pickled "
                     "Python object, not tensors / numbers / strings / containers)")
-    m = re.search(r"WeightsUnpickler error: *(.+)", text)
+    m = re.search(r"WeightsUnpickler error:\s*(\S[^\n]*)", text)
     if m:
-        return f"weights-only loading refuses it: {m.group(1).strip()[:300]}"
-    return _first_line(e)
+        why = m.group(1).strip()
+        op = re.fullmatch(r"Unsupported operand (\d+)", why)
+        if op:
+            why = (f"pickle instruction {_opcode_name(int(op.group(1)))} (opcode "
+                   f"{op.group(1)}) is not allowed")
+        return (f"weights-only loading refuses it: {why[:300]} (the file holds more than "
+                "tensors / numbers / strings / containers, or is malformed)")
+    if "Weights only load failed" in text:  # torch's advice without a reason we can read
+        return ("weights-only loading refuses it (the file holds more than tensors / numbers "
+                "/ strings / containers, or is malformed)")
+    line = _first_line(e)
+    fmt = re.search(r"%l?[dus]", line)
+    if fmt:  # torch left a printf format unfilled: the numbers glued after it mean nothing
+        line = re.sub(r"[\s:,]*(expected|got)?[\s:,]*$", "", line[:fmt.start()]) or \
+            type(e).__name__
+        return (f"{line}: a tensor's size does not match the data stored for it (the file is "
+                "truncated or corrupt)")
+    if isinstance(e, _MALFORMED):
+        return (f"its pickled data is malformed or truncated ({type(e).__name__}: {line}); "
+                "not a checkpoint gausstr or torch.save wrote, or a damaged copy")
+    return line
+
+
+# a legacy (non-zip) torch file begins with torch's magic number, pickled (protocol 2: LONG1;
+# protocols 0 / 1: a text LONG)
+_LEGACY_MAGIC = (b"\x80", b"L119547037146038801333356")
+
+
+def torch_file_problem(path: str | os.PathLike) -> str | None:
+    """Why the file ``path`` cannot be a ``torch.save`` file, judged from its first bytes: an
+    empty file, a text file, or anything that is neither a torch zip archive nor a legacy
+    torch pickle. None when it may be one (``torch.load`` then decides). Without this, the
+    pickle machine's own error on such bytes (``pop from empty list``, ``109``) is all a user
+    reads."""
+    with open(path, "rb") as f:
+        head = f.read(64)
+    if not head:
+        return "the file is empty (0 bytes); not a PyTorch checkpoint"
+    if head.startswith(b"PK\x03\x04") or head.startswith(_LEGACY_MAGIC):
+        return None
+    text = head.decode("utf-8", "ignore")  # (64 bytes may end inside a character)
+    printable = len(text) >= len(head) // 2 and all(c.isprintable() or c in "\t\r\n"
+                                                    for c in text)
+    first = text.strip().splitlines()[0][:40] if text.strip() else ""
+    begins = (f"it is text beginning {first!r}" if printable and first
+              else f"it begins with the bytes {head[:8]!r}")
+    return ("not a PyTorch checkpoint: neither a torch zip archive nor a legacy torch file "
+            f"({begins})")
 

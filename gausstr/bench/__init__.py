@@ -26,12 +26,17 @@ __all__ = ["cli_bench", "available", "machine_info", "timed", "peak_rss_mb", "ad
 
 
 def add_arguments(p) -> None:
-    """The options of ``gausstr bench`` (``what`` and everything after it)."""
+    """The options of ``gausstr bench`` (``what`` and everything after it). Counts are checked
+    as they are parsed (``--threads`` / ``--reps`` >= 1, ``--compete`` >= 0, ``--out`` a file);
+    an option the chosen benchmark does not read is refused by :func:`check_options`."""
+    from ..arguments import non_negative_int, output_file, positive_int  # (no torch import)
+
     p.add_argument("what", metavar="BENCH", help="which benchmark: render | voxelize | model | "
                    "synth | ray_iou | prepare")
     p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
     p.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke test")
-    p.add_argument("--out", default=None, help="also write the JSON here")
+    p.add_argument("--out", default=None, type=output_file("bench.json"),
+                   help="also write the JSON here")
     p.add_argument("--preset", action="append", default=[], metavar="NAME",
                    help="model: time predict per stage, its FLOPs and the floor FLOPs / matmul "
                         "rate for a paper preset (gausstr_featup, gausstr_talk2dino: with "
@@ -40,16 +45,66 @@ def add_arguments(p) -> None:
                    help="model --preset: also the training step, time and peak memory per stage")
     p.add_argument("--no-vit", action="store_true",
                    help="model --preset gausstr_talk2dino: only the variant without the ViT")
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--threads", type=positive_int, default=None,
                    help="model: torch threads of the measured processes (default: torch's)")
-    p.add_argument("--reps", type=int, default=None,
+    p.add_argument("--reps", type=positive_int, default=None,
                    help="model: timed repetitions (default 3, --quick 1)")
-    p.add_argument("--compete", type=int, default=0, metavar="N",
+    p.add_argument("--compete", type=non_negative_int, default=0, metavar="N",
                    help="model: the demo training step idle and beside N busy processes "
                         "(started and stopped here), and the ratio")
     p.add_argument("--switches", action="store_true",
                    help="model: the demo training step with each beyond-the-paper loss: "
                         "neither, the 3D loss, temporal rendering, both")
+
+
+# options read by one benchmark only: option -> (dest, value when not given, the benchmarks
+# that read it). ``--device``, ``--quick`` and ``--out`` are every benchmark's.
+OWN_OPTIONS = {
+    "--preset": ("preset", [], ("model",)),
+    "--train": ("train", False, ("model",)),
+    "--no-vit": ("no_vit", False, ("model",)),
+    "--threads": ("threads", None, ("model",)),
+    "--reps": ("reps", None, ("model",)),
+    "--compete": ("compete", 0, ("model",)),
+    "--switches": ("switches", False, ("model",)),
+}
+
+
+CPU_ONLY = ("synth",)  # benchmarks that never use a GPU
+
+
+def _given(args, flag: str) -> bool:
+    dest, unset, _ = OWN_OPTIONS[flag]
+    return getattr(args, dest, unset) not in (unset, None)
+
+
+def check_options(args) -> None:
+    """Refuse an option the benchmark ``args.what`` would ignore (a :class:`GausstrError`
+    naming the flag and the benchmark that reads it): a number measured without the asked-for
+    setting must not look like one measured with it."""
+    if args.what in CPU_ONLY and str(getattr(args, "device", None) or "cpu") != "cpu":
+        raise GausstrError(f"--device {args.device}: `bench {args.what}` runs on the CPU only "
+                           "(drop --device)")
+    for flag, (_, _, owners) in OWN_OPTIONS.items():
+        if args.what not in owners and _given(args, flag):
+            raise GausstrError(f"{flag} is an option of `bench {' / '.join(owners)}`; "
+                               f"`bench {args.what}` has no such mode (drop {flag})")
+    if args.what != "model":
+        return
+    if not _given(args, "--preset"):
+        for flag in ("--train", "--no-vit"):
+            if _given(args, flag):
+                raise GausstrError(f"{flag} goes with --preset (it changes what a preset "
+                                   "measures); add e.g. --preset gausstr_talk2dino or drop "
+                                   f"{flag}")
+    elif _given(args, "--no-vit") and "gausstr_talk2dino" not in args.preset:
+        raise GausstrError("--no-vit goes with --preset gausstr_talk2dino (the only preset "
+                           "with a ViT); add it or drop --no-vit")
+    only_compete = (_given(args, "--compete") and not _given(args, "--preset")
+                    and not _given(args, "--switches"))
+    if only_compete and _given(args, "--reps"):
+        raise GausstrError("--reps does not apply to --compete (it runs 3 rounds, --quick 1); "
+                           "drop --reps or add --switches / --preset")
 
 
 def available() -> list[str]:
@@ -90,11 +145,12 @@ def timed(result: dict, key: str, device: str = "cpu"):
 
 
 def cli_bench(args) -> int:
-    import torch
-
     names = available()
     if args.what not in names:
         raise GausstrError(f"unknown benchmark '{args.what}' (available: {', '.join(names)})")
+    check_options(args)
+    import torch
+
     mod = importlib.import_module(f"{__name__}.{args.what}")
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     if device.startswith("cuda") and not torch.cuda.is_available():

@@ -12,9 +12,16 @@ from . import add_arguments, cli_bench  # noqa: E402
 
 
 def main(argv=None) -> int:
+    from ..errors import GausstrError
+
     p = argparse.ArgumentParser(prog="python -m gausstr.bench")
     add_arguments(p)
-    return cli_bench(p.parse_args(argv))
+    args = p.parse_args(argv)
+    try:
+        return cli_bench(args)
+    except GausstrError as e:  # one line, as `gausstr bench` prints it
+        print(f"{p.prog}: error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -44,10 +44,15 @@ def run(args) -> dict:
     out: dict = {"load_average": [round(x, 2) for x in os.getloadavg()],
                  "threads": threads}
     if not presets and not compete and not switches:
-        cases = [step_case("demo", "cpu", reps)]
-        if device.startswith("cuda"):
-            for name in ("gausstr_talk2dino", "gausstr_featup"):
-                cases.append(step_case(name, device, reps))
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)  # --threads holds here too (in this process)
+        try:
+            cases = [step_case("demo", "cpu", reps)]
+            if device.startswith("cuda"):
+                for name in ("gausstr_talk2dino", "gausstr_featup"):
+                    cases.append(step_case(name, device, reps))
+        finally:
+            torch.set_num_threads(before)
         out.update({"cases": cases, "note": _NOTE})
     variants = []
     for p in presets:

@@ -16,9 +16,11 @@ Modules: ``train`` (the training run and its optimizer steps; the losses are the
 :class:`gausstr.model.criterion.Criterion`), ``plan`` (steps, epochs, the frames' order),
 ``resume`` (where a run continues), ``optimiser`` (AdamW, schedule, clipping), ``health``
 (skipped and collapsed steps), ``run_log`` (log.jsonl, TensorBoard, progress),
-``run_checkpoints`` (the run directory's checkpoints), ``evaluate`` (a checkpoint, baseline or saved predictions over a
-split), ``train_state`` (the resumable training checkpoints). Processes and devices:
-``gausstr.distributed``; seeds: ``gausstr.seeding``; data loaders: ``gausstr.data``.
+``run_checkpoints`` (the run directory's checkpoints), ``run_lock`` (one owner per run
+directory: the lock file, write failures in one line), ``evaluate`` (a checkpoint, baseline or
+saved predictions over a split), ``scoring`` (saved predictions against the labels, their
+files checked first), ``train_state`` (the resumable training checkpoints). Processes and
+devices: ``gausstr.distributed``; seeds: ``gausstr.seeding``; data loaders: ``gausstr.data``.
 """
 
 from .evaluate import (

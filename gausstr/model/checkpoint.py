@@ -29,7 +29,7 @@ from torch import Tensor
 from ..atomic import atomic_torch_save
 from ..config import Config, config_from_dict, config_to_dict
 from ..errors import GausstrError
-from ..safe_pickle import load_error_reason
+from ..safe_pickle import load_error_reason, torch_file_problem
 from .weights import check_state_dict
 
 __all__ = ["FORMAT", "save_checkpoint", "load_checkpoint", "load_weights", "read_checkpoint",
@@ -131,6 +131,9 @@ def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
     """The checkpoint's dict (model or training-state format, normalised to the model format's
     keys). A missing, corrupt or foreign file (or a directory) raises :class:`GausstrError`."""
     path = checkpoint_file(path)
+    problem = torch_file_problem(path)  # an empty, text or foreign file: say so first
+    if problem:
+        raise GausstrError(f"cannot read checkpoint {path}: {problem}")
     try:
         obj = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - truncated / corrupt / not a torch file

@@ -40,4 +40,7 @@ def cli_prepare(args) -> int:
         raise GausstrError(f"gausstr prepare needs one of: {listing}"
                            if what is None else f"unknown prepare step '{what}' ({listing})")
     mod = importlib.import_module(f"{__name__}.{STEPS[what][0]}")
-    return int(mod.main(list(args.rest)) or 0)
+    try:
+        return int(mod.main(list(args.rest)) or 0)
+    except SystemExit as e:  # the step's own parser: --help (0) or a usage error (2), printed
+        return e.code if isinstance(e.code, int) else 2

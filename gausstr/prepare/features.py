@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..arguments import positive_int
 from ..atomic import atomic_write_text
 from ..errors import GausstrError
 from . import plain_help
@@ -102,14 +103,14 @@ def _grid_meta(A: np.ndarray, out_size, grid) -> dict:
 
 
 def _parse_kv(items) -> dict:
-    import yaml
+    from ..config import yaml_value
 
     out = {}
     for s in items or []:
         if "=" not in s:
             raise GausstrError(f"--model-arg '{s}' must be key=value")
         k, v = s.split("=", 1)
-        out[k] = yaml.safe_load(v)
+        out[k] = yaml_value(v, f"--model-arg {k}")
     return out
 
 
@@ -132,7 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="input normalisation of hub models (default imagenet)")
     p.add_argument("--model-arg", action="append", default=[],
                    help="key=value keyword for the hub entry / factory (repeatable)")
-    p.add_argument("--feature-stride", type=int, default=None,
+    p.add_argument("--feature-stride", type=positive_int, default=None,
                    help="average-pool the model's output to the (H/S) x (W/S) grid of the "
                         "input (default: keep it; aliases such as featup_maskclip: the "
                         "preset's model.patch_size)")

@@ -45,12 +45,12 @@ def read_prompts(path: str | None) -> list[str]:
         from ..classes import DEFAULT_PROMPTS
 
         return list(DEFAULT_PROMPTS)
-    import yaml
+    from ..config import load_yaml_file
 
     p = Path(path)
     if not p.is_file():
         raise GausstrError(f"--prompts file {p} not found")
-    data = yaml.safe_load(p.read_text())
+    data = load_yaml_file(p, "--prompts file")
     if isinstance(data, dict) and "prompts" in data and "groups" not in data:
         data = data["prompts"]
     if isinstance(data, list) and all(isinstance(s, str) for s in data) and \

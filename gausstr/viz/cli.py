@@ -6,7 +6,9 @@ sample of a split (``--sample`` is its token or its position in the split); with
 checkpoint only the inputs and the ground truth.
 
 ``gausstr query --checkpoint K --sample S --prompt "traffic light" [--prompt ...]
-[--prototypes FILE] [--temperature T]`` writes ``query_<prompt>.png`` per prompt.
+[--prototypes FILE] [--temperature T]`` writes ``query_<name>.png`` per prompt (a plain
+slug of the prompt, plus a short hash where slugs would collide or the prompt is not plain
+ASCII; the listing names the prompt of each hashed file).
 
 Both print the written paths, one a line. ``--config`` (``args.cfg``) supplies the data / vocab
 / eval settings; without it the checkpoint's own (``viz`` without a checkpoint: the ``demo``
@@ -14,6 +16,8 @@ preset).
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 from .pictures import QUERY_TEMPERATURE, draw_sample, query
 
@@ -31,9 +35,32 @@ def cli_viz(args) -> int:
 
 def cli_query(args) -> int:
     """``gausstr query``: one activation picture per ``--prompt`` into ``--out``."""
+    if args.prototypes:
+        _check_prototypes_file(args.prototypes, args.checkpoint)
+    temperature = QUERY_TEMPERATURE if args.temperature is None else args.temperature
     for path in query(args.prompt, args.out, checkpoint=args.checkpoint, cfg=args.cfg,
                       sample=args.sample, index=args.index, split=args.split,
                       device=args.device, prototypes=args.prototypes,
-                      temperature=args.temperature or QUERY_TEMPERATURE):
-        print(path)
+                      temperature=temperature):
+        # a name with a hash (prompts whose plain names would collide) says its prompt
+        print(f"{path}  (prompt {path.prompt!r})" if "-" in Path(path).name else path)
     return 0
+
+
+def _check_prototypes_file(path, checkpoint) -> None:
+    """``--prototypes`` read and its width checked against the checkpoint's network before
+    the model is built (the check evaluation makes: :func:`gausstr.inference._check_prototypes`),
+    so a file made for another VFM is named instead of failing inside a matrix product."""
+    from types import SimpleNamespace
+
+    from ..engine.evaluate import checkpoint_config
+    from ..errors import GausstrError
+    from ..inference import _check_prototypes
+    from ..vocab import load_prototypes
+
+    protos, _ = load_prototypes(path)
+    network = checkpoint_config(checkpoint, quiet=True).model
+    try:
+        _check_prototypes(SimpleNamespace(cfg=network), protos)
+    except GausstrError as e:
+        raise GausstrError(f"--prototypes {path}: {e}") from None

@@ -18,10 +18,19 @@ from .writer import default_val_scenes, generate_dataset
 
 __all__ = ["cli_synth", "generate_dataset", "default_val_scenes"]
 
+_BYTES_PER_PIXEL = 64  # working memory of the frame renderer per camera pixel (an upper bound)
+
 
 def cli_synth(args) -> int:
     """``gausstr synth --out DIR --scenes N --frames M --seed S --image-size H W --patch P
     [--val-scenes K]``."""
+    from ...budget import check_bytes
+
+    H, W = args.image_size
+    # the renderer's per-pixel arrays of one frame's six cameras (rays, hits, depth, labels,
+    # colours, in float64): refuse a size that cannot fit before writing anything
+    check_bytes(6 * H * W * _BYTES_PER_PIXEL, "synth", f"the 6 camera images of {H} x {W} pixels",
+                "lower --image-size")
     t0 = time.perf_counter()
     index = generate_dataset(args.out, scenes=args.scenes, frames=args.frames, seed=args.seed,
                              image_size=tuple(args.image_size), patch=args.patch,

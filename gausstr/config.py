@@ -260,7 +260,10 @@ class TrainConfig:
     # frames per forward pass: 1 gives per-frame losses (the reference ran 1 frame per GPU) and
     # makes results independent of how the global batch is split over processes; 0: whole batch
     forward_batch: int = 1
-    amp: bool = True  # mixed precision on CUDA (ignored on CPU)
+    # mixed precision: true = on CUDA (bfloat16 where supported, else float16 with the loss
+    # scaler; off on CPU) | false | "bfloat16" | "float16" (on any device, CPU included;
+    # float16 with the loss scaler)
+    amp: bool | str = True
     log_interval: int = 10
     checkpoint_interval: int = 500  # iterations
     keep_checkpoints: int = 2

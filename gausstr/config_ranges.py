@@ -155,6 +155,8 @@ _RULES: dict[str, tuple] = {
     "train.lr_steps": _int_list(None, 0, "a list of epochs (integers >= 0), e.g. [16]",
                                 2**62),
     "train.grad_clip": _num(),
+    "train.amp": ((lambda v: isinstance(v, bool) or v in ("bfloat16", "float16")),
+                  "true (CUDA only), false, bfloat16 or float16"),
     "train.accumulate": _int(1),
     "train.forward_batch": _int(0),
     "train.log_interval": _int(0),

@@ -104,13 +104,16 @@ def step_case(name: str, device: str, reps: int, overrides=()) -> dict:
     model = build_model(cfg).to(device).train()
     criterion = Criterion(cfg)
     batch = synthetic_batch(cfg, device=device)
-    amp = device.startswith("cuda") and cfg.train.amp
+    from ..engine.optimiser import amp_dtype
+
+    dtype = amp_dtype(torch.device(device), cfg.train.amp)  # as training would run
+    amp = dtype is not None
     res = {"config": name, "image_size": list(batch.image_size), "views": batch.num_views,
            "gaussians_per_frame": batch.num_views * cfg.model.num_queries,
-           "trainable_params": count_parameters(model), "amp": amp}
+           "trainable_params": count_parameters(model), "amp": str(dtype) if amp else False}
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
-    with torch.autocast(device_type=torch.device(device).type, dtype=torch.float16, enabled=amp):
+    with torch.autocast(device_type=torch.device(device).type, dtype=dtype, enabled=amp):
         _step(model, criterion, batch, device, True)  # warm-up
         for key, bw in (("forward", False), ("forward_backward", True)):
             ts, rs = zip(*[_step(model, criterion, batch, device, bw) for _ in range(reps)])

@@ -9,7 +9,9 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["lr_factor", "Optimiser", "clip_gradients", "optimiser_step"]
+from ..errors import GausstrError
+
+__all__ = ["lr_factor", "Optimiser", "clip_gradients", "optimiser_step", "amp_dtype"]
 
 
 def lr_factor(step: int, tcfg, steps_per_epoch: int) -> float:
@@ -23,10 +25,27 @@ def lr_factor(step: int, tcfg, steps_per_epoch: int) -> float:
     return f * 0.1 ** sum(1 for m in tcfg.lr_steps if epoch >= int(m))
 
 
-def _amp_dtype(device: torch.device, enabled: bool):
-    if not enabled or device.type != "cuda":
+def amp_dtype(device: torch.device, amp: bool | str) -> torch.dtype | None:
+    """The autocast dtype of ``train.amp`` on ``device`` (None: full precision): ``True`` on
+    CUDA bfloat16 where the GPU supports it, else float16, and off on other devices;
+    ``"bfloat16"`` / ``"float16"`` on any device (the CPU included: the same code path)."""
+    if amp is False:
+        return None
+    if amp in ("bfloat16", "float16"):
+        return getattr(torch, amp)
+    if device.type != "cuda":
         return None
     return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+
+
+def _loss_scaler(device: torch.device, dtype: torch.dtype | None) -> torch.amp.GradScaler:
+    """The float16 loss scaler on ``device`` (disabled for other dtypes)."""
+    try:
+        return torch.amp.GradScaler(device.type, enabled=dtype == torch.float16)
+    except Exception as e:  # noqa: BLE001 - a torch without a loss scaler for this device
+        raise GausstrError(f"train.amp=float16 on {device.type}: this torch has no float16 "
+                           f"loss scaler there ({e}); use train.amp=bfloat16 (no scaler "
+                           "needed) or false") from None
 
 
 @dataclass
@@ -46,9 +65,8 @@ class Optimiser:
         params = [p for p in model.parameters() if p.requires_grad]
         opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, tc, steps_per_epoch))
-        amp_dtype = _amp_dtype(dev, tc.amp)
-        scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
-        return cls(params, opt, sched, scaler, amp_dtype, tc.grad_clip)
+        dtype = amp_dtype(dev, tc.amp)
+        return cls(params, opt, sched, _loss_scaler(dev, dtype), dtype, tc.grad_clip)
 
     def state_dict(self) -> dict:
         return {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),

@@ -11,7 +11,6 @@ case works on a copy of the session's tiny synthetic dataset (``tests.test_synth
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +22,6 @@ from gausstr.cli import main
 from gausstr.config import config_from_dict, config_to_dict, load_config, with_overrides
 from gausstr.data import OccDataset, load_index
 from gausstr.errors import ConfigError, GausstrError
-from tests.test_synth import make_tiny
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
@@ -34,17 +32,6 @@ SMALL = ["model.num_queries=8", "model.num_layers=1", "model.embed_dim=32",
          "train.warmup_iters=1"]
 
 
-@pytest.fixture(scope="session")
-def tiny(tmp_path_factory):
-    return make_tiny(tmp_path_factory.getbasetemp())
-
-
-@pytest.fixture
-def data(tiny, tmp_path):
-    """A private copy of the tiny dataset (the cases corrupt it)."""
-    d = tmp_path / "data"
-    shutil.copytree(tiny, d)
-    return d
 
 
 def _cfg(root, *over):

@@ -12,14 +12,8 @@ from gausstr.data import Batch, OccDataset, build_dataloader, collate, load_inde
 from gausstr.data.dataset import augmentation_matrix
 from gausstr.errors import GausstrError
 from gausstr.geometry import project, unproject
-from tests.test_synth import make_tiny
 
 pytestmark = pytest.mark.usefixtures("single_thread")
-
-
-@pytest.fixture(scope="session")
-def tiny(tmp_path_factory):
-    return make_tiny(tmp_path_factory.getbasetemp())
 
 
 def _cfg(root, *over):

@@ -7,7 +7,7 @@ full, and files that are not checkpoints (issue 29).
 
 Table-driven: each case is ``(argv, words the error line must hold)``, run in-process through
 :func:`gausstr.cli.main`. Benchmarks never run here (a stand-in module fails the case if one
-starts); the data is the tiny plane world of test_engine and an untrained checkpoint."""
+starts); the data is the tiny plane small_world of test_engine and an untrained checkpoint."""
 
 from __future__ import annotations
 
@@ -24,31 +24,10 @@ import torch
 
 import gausstr.bench
 from gausstr.cli import main
-from gausstr.config import load_config
-from tests.test_cli_failures import _save_ckpt
-from tests.test_engine import tiny_overrides, write_plane_world
+
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    root = tmp_path_factory.mktemp("rel_world")
-    return write_plane_world(root, scenes=(("scene-a", 1), ("scene-v", 1)), val=("scene-v",))
-
-
-@pytest.fixture(scope="module")
-def ckpt(world, tmp_path_factory):
-    cfg = load_config("demo", tiny_overrides(world))
-    return _save_ckpt(tmp_path_factory.mktemp("rel_ckpt") / "model.pt", cfg, world)
 
 
 @pytest.fixture(autouse=True)
@@ -107,7 +86,7 @@ def _make_files(tmp: Path) -> None:
     _torch_zip_with_pickle(tmp / "bad_pickle.pth", b"\x80\x02\x8a\x01\x01\x81.")
 
 
-QUERY = ["query", "-k", "{ckpt}", "--index", "{world}", "--prompt", "road", "--out", "{tmp}/q"]
+QUERY = ["query", "-k", "{small_ckpt}", "--index", "{small_world}", "--prompt", "road", "--out", "{tmp}/q"]
 
 CASES = [
     # (id, argv, words the error line must hold)
@@ -147,7 +126,7 @@ CASES = [
     ("query temperature inf", QUERY + ["--sample", "0", "--temperature", "inf"],
      ["--temperature", "finite number > 0"]),
     ("query sample -1", QUERY + ["--sample", "-1"], ["--sample", "-1", "count from 0"]),
-    ("viz sample -1", ["viz", "-k", "{ckpt}", "--index", "{world}", "--out", "{tmp}/v",
+    ("viz sample -1", ["viz", "-k", "{small_ckpt}", "--index", "{small_world}", "--out", "{tmp}/v",
                        "--sample", "-1"], ["--sample", "-1", "count from 0"]),
     ("query prototypes of another width", QUERY + ["--sample", "0", "--prototypes",
                                                    "{tmp}/narrow.pt"],
@@ -163,16 +142,16 @@ CASES = [
     ("convert a huge legacy storage", ["convert", "--official", "{tmp}/huge.pth", "--out",
                                        "{tmp}/o.pt"], ["huge.pth", "truncated or corrupt"]),
     ("eval a refused pickle instruction", ["eval", "-k", "{tmp}/opcode.pt", "--index",
-                                           "{world}"],
+                                           "{small_world}"],
      ["opcode.pt", "weights-only loading refuses it: pickle instruction LIST"]),
 ]
 
 
 @pytest.mark.parametrize("case,argv,words", CASES, ids=[c[0] for c in CASES])
-def test_mistakes_end_in_one_line(case, argv, words, ckpt, world, tmp_path, capsys):
+def test_mistakes_end_in_one_line(case, argv, words, small_ckpt, small_world, tmp_path, capsys):
     _make_files(tmp_path)
     before = sorted(p.name for p in tmp_path.iterdir())
-    msg = _error_line(capsys, _fill(argv, ckpt=ckpt, world=world, tmp=tmp_path))
+    msg = _error_line(capsys, _fill(argv, small_ckpt=small_ckpt, small_world=small_world, tmp=tmp_path))
     for w in words:
         assert w in msg, (case, msg)
     for bad in ("%ld", "weights_only=False"):
@@ -191,7 +170,7 @@ def _failing_replace(code: int, name_the_file: bool):
 
 WRITE_CASES = [
     # (id, argv, errno, the error names the file, words)
-    ("viz into a read-only folder", ["viz", "-k", "{ckpt}", "--index", "{world}", "--out",
+    ("viz into a read-only folder", ["viz", "-k", "{small_ckpt}", "--index", "{small_world}", "--out",
                                      "{tmp}/v"], errno.EROFS, True,
      ["{tmp}/v", "read-only", "--out"]),
     ("query into a folder without permission", QUERY + ["--sample", "0"], errno.EACCES, True,
@@ -205,10 +184,10 @@ WRITE_CASES = [
 
 @pytest.mark.parametrize("case,argv,code,named,words", WRITE_CASES,
                          ids=[c[0] for c in WRITE_CASES])
-def test_unwritable_output_folders_end_in_one_line(case, argv, code, named, words, ckpt, world,
+def test_unwritable_output_folders_end_in_one_line(case, argv, code, named, words, small_ckpt, small_world,
                                                    tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(os, "replace", _failing_replace(code, named))
-    msg = _error_line(capsys, _fill(argv, ckpt=ckpt, world=world, tmp=tmp_path))
+    msg = _error_line(capsys, _fill(argv, small_ckpt=small_ckpt, small_world=small_world, tmp=tmp_path))
     for w in _fill(words, tmp=tmp_path):
         assert w in msg, (case, msg)
     left = [p for p in tmp_path.rglob("*") if p.is_file()]

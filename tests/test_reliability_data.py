@@ -20,7 +20,6 @@ from __future__ import annotations
 import importlib
 import json
 import os
-import shutil
 import signal
 import warnings
 from pathlib import Path
@@ -33,23 +32,10 @@ from gausstr.cli import main
 from gausstr.config import load_config
 from gausstr.data import OccDataset, check_index
 from gausstr.errors import GausstrError
-from tests.test_synth import make_tiny
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
 DATA = ["model.patch_size=5", "data.image_size=[40, 80]", "data.resize=1.0"]
-
-
-@pytest.fixture(scope="session")
-def tiny(tmp_path_factory):
-    return make_tiny(tmp_path_factory.getbasetemp())
-
-
-@pytest.fixture
-def data(tiny, tmp_path):
-    d = tmp_path / "data"
-    shutil.copytree(tiny, d)
-    return d
 
 
 @pytest.fixture(autouse=True)

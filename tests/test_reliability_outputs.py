@@ -23,53 +23,19 @@ import torch
 
 from gausstr.cli import main
 from gausstr.errors import GausstrError
-from tests.test_engine import tiny_overrides, write_plane_world
+from tests.test_cli_failures import _error_line
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    root = tmp_path_factory.mktemp("rel_world")
-    return write_plane_world(root, scenes=(("scene-a", 1), ("scene-v", 1)), val=("scene-v",))
+def world(small_world):
+    return small_world
 
 
 @pytest.fixture(scope="module")
-def ckpt(world, tmp_path_factory):
-    from gausstr.config import load_config
-    from gausstr.model.checkpoint import save_checkpoint
-    from gausstr.model.gausstr import build_model
-    from gausstr.vocab import load_prototypes
-
-    cfg = load_config("demo", tiny_overrides(world))
-    torch.manual_seed(0)
-    model = build_model(cfg)
-    protos, prompts = load_prototypes(Path(world) / "prototypes.pt")
-    path = tmp_path_factory.mktemp("rel_ckpt") / "model.pt"
-    save_checkpoint(path, model, cfg, prototypes=protos, prompts=prompts)
-    return path
-
-
-def _run(capsys, args):
-    rc = main([str(a) for a in args])
-    cap = capsys.readouterr()
-    return rc, cap.out, cap.err
-
-
-def _error_line(capsys, args) -> str:
-    rc, _, err = _run(capsys, args)
-    lines = [x for x in err.splitlines() if ": error: " in x]
-    assert rc == 2 and len(lines) == 1, (rc, err[-2000:])
-    assert "Traceback" not in err
-    return lines[0]
+def ckpt(small_ckpt):
+    return small_ckpt
 
 
 def _files(root: Path, skip: Path | None = None) -> set[str]:

@@ -38,11 +38,6 @@ def make_tiny(base: Path) -> Path:
     return out
 
 
-@pytest.fixture(scope="session")
-def tiny(tmp_path_factory) -> Path:
-    return make_tiny(tmp_path_factory.getbasetemp())
-
-
 pytestmark = pytest.mark.usefixtures("single_thread")
 
 

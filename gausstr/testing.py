@@ -113,7 +113,7 @@ def synthetic_batch(cfg: Config, batch_size: int = 1, num_views: int = 6, image_
     mix = torch.randn(9, C, generator=g, dtype=torch.float64)
     # the patch average of a linear map of the code is the linear map of the code's patch
     # average: pool the 9 code channels, then mix them up to C at the feature map's size (the
-    # full-resolution C-wide map would be 12.5 GB for FeatUp's 6 x 432 x 768 x 512 in float64)
+    # full-resolution C-wide map of FeatUp's 6 x 432 x 768 x 512 in float64 would not fit)
     code_px = code.reshape(batch_size * num_views, H, W, 9).permute(0, 3, 1, 2)
     pooled = torch.nn.functional.avg_pool2d(code_px, p).permute(0, 2, 3, 1)  # [BV, h, w, 9]
     feats = (pooled @ mix).float().permute(0, 3, 1, 2).reshape(batch_size, num_views, C,

@@ -95,11 +95,15 @@ def lift_pixels(depth: Tensor, cam2img: Tensor, cam2ego: Tensor, img_aug_mat: Te
     uvd = torch.stack([j.double() + 0.5, i.double() + 0.5, d.reshape(-1)[pix].double() * scale],
                       -1)
     pts = torch.empty(pix.numel(), 3, dtype=torch.float64, device=dev)
-    for view in range(V):  # per view: one 4x4 inverse each, no [N, 4, 4] broadcast
-        m = v == view
-        if m.any():
+    # per view: one 4x4 inverse each, no [N, 4, 4] broadcast; ``pix`` is ascending, so each
+    # view's pixels are one contiguous run of rows (a slice, not a boolean-mask gather)
+    start = 0
+    for view, n in enumerate(torch.bincount(v, minlength=V).tolist()):
+        if n:
+            rows = slice(start, start + n)
             A = None if img_aug_mat is None else img_aug_mat[view].double()
-            pts[m] = unproject(uvd[m], cam2img[view].double(), cam2ego[view].double(), A)
+            pts[rows] = unproject(uvd[rows], cam2img[view].double(), cam2ego[view].double(), A)
+        start += n
     flat, inside = _voxel_ids(pts, vol_range, voxel_size, shape)
     return LiftedPixels(pix[inside], flat[inside], pts[inside])
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from ..errors import GausstrError
 from ..lifting import PseudoOccupancy, merge_pseudo_occupancy, pseudo_occupancy
@@ -94,17 +95,22 @@ def lifted_terms(density: Tensor, features: Tensor | None, target: PseudoOccupan
     """
     d = density.reshape(-1)
     zero = d.sum() * 0
-    occ = torch.exp(-d[target.occupied]).mean() if target.occupied.numel() else zero  # 1 - p
+    d_occ = d[target.occupied] if target.occupied.numel() else None
+    occ = torch.exp(-d_occ).mean() if d_occ is not None else zero  # 1 - p
     free = (1 - torch.exp(-d[target.free])).mean() if target.free.numel() else zero
     feat = zero
-    if features is not None and target.features is not None and target.occupied.numel():
-        fv = features.reshape(-1, features.shape[-1])[target.occupied]
-        ft = target.features.to(fv.dtype)
+    if features is not None and target.features is not None and d_occ is not None:
+        ft = target.features.to(features.dtype)
         if basis is not None:
-            ft = ft @ basis.to(fv.dtype)
-        has = d[target.occupied].detach() > 1e-6
+            ft = ft @ basis.to(features.dtype)
+        has = d_occ.detach() > 1e-6
         if has.any():
-            cos = F.cosine_similarity(fv[has], ft[has], dim=-1, eps=1e-8)
+            # the voxels' rows gathered once, at the occupied ids that have density (the same
+            # rows as gathering the occupied ones, then those with density; one index backward
+            # instead of two)
+            fv = _GatherRows.apply(features.reshape(-1, features.shape[-1]),
+                                   target.occupied[has])
+            cos = F.cosine_similarity(fv, ft[has], dim=-1, eps=1e-8)
             feat = (1 - cos).mean()
     return occ + free_weight * free, feat
 
@@ -132,11 +138,44 @@ def lifted_losses(cfg, gaussians: Gaussians, targets: list[PseudoOccupancy],
                               vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
                               memory_cap_mb=vc.memory_cap_mb, workers=1)
     occ, feat = [], []
-    for b, tgt in enumerate(targets):
-        o, f = lifted_terms(density[b], None if vfeat is None else vfeat[b], tgt, basis,
-                            tc.lifted_free_weight)
+    # the frames' grids as views (unbind; squeeze for one frame): indexing ``density[b]``
+    # would give each frame's backward a zero-filled gradient of the whole batch's grid
+    dens = _frames(density)
+    vfs = [None] * len(targets) if vfeat is None else _frames(vfeat)
+    for tgt, d_b, f_b in zip(targets, dens, vfs, strict=True):
+        o, f = lifted_terms(d_b, f_b, tgt, basis, tc.lifted_free_weight)
         occ.append(o)
         feat.append(f)
     w = tc.lifted_loss_weight
     return {f"lift_occ_{layer}": w * torch.stack(occ).mean(),
             f"lift_feat_{layer}": w * w_feat * torch.stack(feat).mean()}
+
+
+def _frames(x: Tensor) -> tuple[Tensor, ...]:
+    """``x [B, ...]`` as ``B`` tensors ``x[b]`` whose backward writes no zero-filled ``[B, ...]``
+    gradient per frame (one frame: a squeezed view; several: ``unbind``, whose backward stacks
+    the frames' gradients)."""
+    return (x.squeeze(0),) if x.shape[0] == 1 else x.unbind(0)
+
+
+class _GatherRows(torch.autograd.Function):
+    """``x[ids]`` for ``x [N, C]`` and int64 ``ids``, with the backward of ``x[ids]``
+    (``index_put_`` accumulating into zeros) on a zero grid from the voxelizer's
+    :func:`~gausstr.voxelize._cpu._zeros`: the voxel grid's gradient is large, and a fresh
+    ``torch.zeros`` of it costs a page fault per 4 KiB, which numpy's huge pages avoid."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, ids: Tensor) -> Tensor:
+        ctx.save_for_backward(ids)
+        ctx.shape = x.shape
+        return x[ids]
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g: Tensor):
+        from ..voxelize._cpu import _zeros
+
+        (ids,) = ctx.saved_tensors
+        out = _zeros(tuple(ctx.shape), g)
+        out.index_put_((ids,), g, accumulate=True)
+        return out, None

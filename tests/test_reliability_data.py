@@ -140,7 +140,7 @@ REFUSED = [
     ("depth_path", _replace(lambda p: os.symlink(p.parent / "gone.npy", p)), (),
      "is a broken symlink"),
     (_seg, _replace(os.mkfifo), ("SEG",), "segmentation file"),
-    (_timestamp, None, ("data.adjacent=[-1, 1]",), "timestamp 'soon', which is not a number"),
+    (_timestamp, None, ("data.extensions.adjacent=[-1, 1]",), "timestamp 'soon', which is not a number"),
     (_set_cam("cam2img", [[1e308, 0, 40], [0, 1e308, 22], [0, 0, 1]]), None, (),
      "'cam2img' holds 1e+308, beyond float32's range"),
 ]

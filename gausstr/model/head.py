@@ -92,7 +92,7 @@ class GaussianHead(nn.Module):
         scale_focal: ``"original"``: ``f_x`` of ``cam2img`` (the authors' code: the original,
             un-augmented intrinsics, so a Gaussian's metric size does not depend on the input
             resize); ``"augmented"``: ``f_x`` of the augmented intrinsics.
-        feature_lift: beyond the paper (``model.feature_lift``; False in the paper presets): a
+        feature_lift: beyond the paper (``model.extensions.feature_lift``; False in the paper presets): a
             Gaussian's feature is the frame's VFM feature map bilinearly sampled at its final 2D
             point plus ``lift_gate * feature_head(hidden)``, a residual whose learnable scalar
             gate starts at 0 (so training starts from the lifted per-pixel features). False:

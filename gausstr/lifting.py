@@ -15,6 +15,7 @@ with its z-depth (:func:`gausstr.geometry.unproject`); a point falls into voxel
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -26,7 +27,7 @@ from .errors import GausstrError
 from .geometry import unproject
 
 __all__ = ["LiftedPixels", "lift_pixels", "PseudoOccupancy", "pseudo_occupancy",
-           "merge_pseudo_occupancy", "pixel_features"]
+           "merge_pseudo_occupancy", "pixel_features", "group_pixel_features"]
 
 
 @dataclass
@@ -117,6 +118,63 @@ def pixel_features(features: Tensor, image_size) -> Tensor:
     return up.permute(0, 2, 3, 1)
 
 
+def _bilinear_taps(n_out: int, n_in: int, device) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(i0, i1, w0, w1)``, each ``[n_out]``: the two source cells and their weights of every
+    output cell of a 1-D bilinear resize ``n_in -> n_out`` (``align_corners=False``, as
+    ``F.interpolate``: source ``(o + 0.5) * n_in / n_out - 0.5``, clamped at 0)."""
+    src = ((torch.arange(n_out, device=device, dtype=torch.float64) + 0.5) * (n_in / n_out)
+           - 0.5).clamp_min(0)
+    i0 = src.floor().long().clamp_max(n_in - 1)
+    i1 = (i0 + 1).clamp_max(n_in - 1)
+    w1 = src - i0
+    return i0, i1, 1 - w1, w1
+
+
+def group_pixel_features(features: Tensor, image_size, pixel: Tensor, group: Tensor,
+                         groups: int) -> Tensor:
+    """Sum of :func:`pixel_features` over groups of pixels, without the per-pixel maps.
+
+    Args:
+        features: ``[V, C, h, w]`` patch features.
+        image_size: ``(H, W)`` pixels.
+        pixel: ``[N]`` int64 flat pixel ids ``(v * H + i) * W + j``.
+        group: ``[N]`` int64 group of each pixel, in ``[0, groups)``.
+    Returns:
+        ``[groups, C]`` float32: ``out[k] = sum over pixels p of group k of pf[p]`` with ``pf``
+        the bilinearly upsampled features. Each pixel's feature is its four source cells
+        weighted; the weights of a group are summed per cell first (float64) and the sums
+        make one sparse ``[groups, V * h * w]`` matrix times the cells' features (its rows are
+        sorted and well formed by construction), so no ``[V, H, W, C]`` map is built.
+    """
+    V, C, h, w = features.shape
+    H, W = image_size
+    dev = features.device
+    y0, y1, wy0, wy1 = _bilinear_taps(H, h, dev)
+    x0, x1, wx0, wx1 = _bilinear_taps(W, w, dev)
+    v, i, j = pixel // (H * W), (pixel // W) % H, pixel % W
+    rows, cols, vals = [], [], []
+    for yy, wy in ((y0, wy0), (y1, wy1)):
+        for xx, wx in ((x0, wx0), (x1, wx1)):
+            rows.append(group)
+            cols.append((v * h + yy[i]) * w + xx[j])
+            vals.append(wy[i] * wx[j])
+    n_cells = V * h * w
+    # (group, cell) pairs summed in float64 through one key sort
+    key = torch.cat(rows) * n_cells + torch.cat(cols)
+    key, inv = torch.unique(key, return_inverse=True)
+    wsum = torch.zeros(key.numel(), dtype=torch.float64, device=dev).index_add_(
+        0, inv, torch.cat(vals))
+    grp, cell = key // n_cells, key % n_cells
+    crow = torch.zeros(groups + 1, dtype=torch.int64, device=dev)
+    crow[1:] = torch.bincount(grp, minlength=groups).cumsum(0)
+    cells = features.float().permute(0, 2, 3, 1).reshape(n_cells, C)
+    with warnings.catch_warnings():  # torch's "sparse CSR is beta" notice
+        warnings.simplefilter("ignore", UserWarning)
+        mat = torch.sparse_csr_tensor(crow, cell, wsum.float(), (groups, n_cells),
+                                      check_invariants=False)
+        return mat @ cells
+
+
 @dataclass
 class PseudoOccupancy:
     """What one frame's inputs say about the grid (no ground truth).
@@ -171,9 +229,7 @@ def pseudo_occupancy(depth: Tensor, cam2img: Tensor, cam2ego: Tensor, img_aug_ma
     occ, inv, counts = torch.unique(lp.voxel, return_inverse=True, return_counts=True)
     feats = None
     if features is not None:
-        pf = pixel_features(features, (H, W)).reshape(-1, features.shape[1])[lp.pixel]
-        feats = torch.zeros(occ.numel(), pf.shape[1], dtype=torch.float32, device=pf.device)
-        feats.index_add_(0, inv, pf)
+        feats = group_pixel_features(features, (H, W), lp.pixel, inv, occ.numel())
         feats = feats / counts[:, None].float()
     # free space: samples along each ray in front of its surface; sky rays up to depth_max
     d = depth.float()

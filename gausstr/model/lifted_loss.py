@@ -1,7 +1,8 @@
 """Beyond the paper: a 3D loss through the voxelizer (``train.extensions.lifted_loss_weight > 0``).
 
-During training each layer's Gaussians are voxelised (:func:`gausstr.voxelize.voxelize`, exact
-and differentiable) and aligned with the *lifted pseudo-occupancy* of the frame's own inputs
+During training each layer's Gaussians are voxelised at the target's voxels
+(:func:`gausstr.voxelize.sparse.voxelize_at`: the exact voxelizer's values there, differentiable)
+and aligned with the *lifted pseudo-occupancy* of the frame's own inputs
 (:func:`gausstr.lifting.pseudo_occupancy`: every pixel's depth estimate lifted into the grid,
 the same lifting as the ``unproject`` baseline; optionally accumulated over the
 ``data.extensions.adjacent`` frames with their known poses). No ground truth is used.
@@ -25,13 +26,12 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from torch.autograd.function import once_differentiable
 
 from ..errors import GausstrError
 from ..lifting import PseudoOccupancy, merge_pseudo_occupancy, pseudo_occupancy
 from .gaussians import Gaussians
 
-__all__ = ["lifted_targets", "lifted_losses", "lifted_terms", "applies_to_layer"]
+__all__ = ["lifted_targets", "lifted_losses", "lifted_terms", "lifted_terms_at", "applies_to_layer"]
 
 
 def applies_to_layer(cfg, layer: int) -> bool:
@@ -82,7 +82,8 @@ def lifted_targets(cfg, batch) -> list[PseudoOccupancy]:
 
 def lifted_terms(density: Tensor, features: Tensor | None, target: PseudoOccupancy,
                  basis: Tensor | None = None, free_weight: float = 1.0) -> tuple[Tensor, Tensor]:
-    """The density and feature terms of one frame (see the module docstring).
+    """The density and feature terms of one frame (see the module docstring) from its whole
+    grid.
 
     Args:
         density: ``[X, Y, Z]`` voxelised density of the Gaussians.
@@ -94,23 +95,33 @@ def lifted_terms(density: Tensor, features: Tensor | None, target: PseudoOccupan
         ``(density term, feature term)`` scalars (the feature term is 0 without features).
     """
     d = density.reshape(-1)
-    zero = d.sum() * 0
-    d_occ = d[target.occupied] if target.occupied.numel() else None
-    occ = torch.exp(-d_occ).mean() if d_occ is not None else zero  # 1 - p
-    free = (1 - torch.exp(-d[target.free])).mean() if target.free.numel() else zero
+    f_occ = None if features is None else features.reshape(-1, features.shape[-1])[
+        target.occupied]
+    return lifted_terms_at(d[target.occupied], d[target.free], f_occ, target, basis,
+                           free_weight)
+
+
+def lifted_terms_at(d_occ: Tensor, d_free: Tensor, f_occ: Tensor | None,
+                    target: PseudoOccupancy, basis: Tensor | None = None,
+                    free_weight: float = 1.0) -> tuple[Tensor, Tensor]:
+    """:func:`lifted_terms` from the grid's values at the target's voxels only.
+
+    Args:
+        d_occ: ``[K]`` density at ``target.occupied``; d_free: ``[F]`` at ``target.free``.
+        f_occ: ``[K, q]`` the voxelised features at ``target.occupied``, or None.
+        target, basis, free_weight: as :func:`lifted_terms`.
+    """
+    zero = d_occ.sum() * 0 + d_free.sum() * 0
+    occ = torch.exp(-d_occ).mean() if d_occ.numel() else zero  # 1 - p
+    free = (1 - torch.exp(-d_free)).mean() if d_free.numel() else zero
     feat = zero
-    if features is not None and target.features is not None and d_occ is not None:
-        ft = target.features.to(features.dtype)
+    if f_occ is not None and target.features is not None and d_occ.numel():
+        ft = target.features.to(f_occ.dtype)
         if basis is not None:
-            ft = ft @ basis.to(features.dtype)
+            ft = ft @ basis.to(f_occ.dtype)
         has = d_occ.detach() > 1e-6
         if has.any():
-            # the voxels' rows gathered once, at the occupied ids that have density (the same
-            # rows as gathering the occupied ones, then those with density; one index backward
-            # instead of two)
-            fv = _GatherRows.apply(features.reshape(-1, features.shape[-1]),
-                                   target.occupied[has])
-            cos = F.cosine_similarity(fv, ft[has], dim=-1, eps=1e-8)
+            cos = F.cosine_similarity(f_occ[has], ft[has], dim=-1, eps=1e-8)
             feat = (1 - cos).mean()
     return occ + free_weight * free, feat
 
@@ -126,56 +137,26 @@ def lifted_losses(cfg, gaussians: Gaussians, targets: list[PseudoOccupancy],
             None for ``gaussians.features``.
         basis: ``[C, q]`` the same projection for the targets' ``[K, C]`` features, or None.
     """
-    from ..voxelize import voxelize
+    from ..voxelize.sparse import voxelize_at
 
     tc, vc = cfg.train.extensions, cfg.vocab
     feats = gaussians.features if features is None else features
     w_feat = tc.lifted_feat_weight
-    # one voxelizer worker in forward and backward: with several, its backward adds per-worker
-    # partial gradients split by thread scheduling (machine load): runs would not repeat exactly
-    density, vfeat = voxelize(gaussians.means, gaussians.covariances, gaussians.opacities,
-                              feats.float() if w_feat > 0 else None,
-                              vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size,
-                              memory_cap_mb=vc.memory_cap_mb, workers=1)
+    grid = dict(vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size)
+    if len(targets) != gaussians.means.shape[0]:
+        raise GausstrError(f"lifted_losses: {len(targets)} targets for a batch of "
+                           f"{gaussians.means.shape[0]} frames")
     occ, feat = [], []
-    # the frames' grids as views (unbind; squeeze for one frame): indexing ``density[b]``
-    # would give each frame's backward a zero-filled gradient of the whole batch's grid
-    dens = _frames(density)
-    vfs = [None] * len(targets) if vfeat is None else _frames(vfeat)
-    for tgt, d_b, f_b in zip(targets, dens, vfs, strict=True):
-        o, f = lifted_terms(d_b, f_b, tgt, basis, tc.lifted_free_weight)
+    # the terms read the grid at the target's voxels only: the voxelizer's values there
+    # (voxelize_at), not the whole grid
+    for b, tgt in enumerate(targets):
+        g = (gaussians.means[b], gaussians.covariances[b], gaussians.opacities[b])
+        d_occ, f_occ = voxelize_at(*g, feats[b].float() if w_feat > 0 else None,
+                                   tgt.occupied, **grid)
+        d_free, _ = voxelize_at(*g, None, tgt.free, **grid)
+        o, f = lifted_terms_at(d_occ, d_free, f_occ, tgt, basis, tc.lifted_free_weight)
         occ.append(o)
         feat.append(f)
     w = tc.lifted_loss_weight
     return {f"lift_occ_{layer}": w * torch.stack(occ).mean(),
             f"lift_feat_{layer}": w * w_feat * torch.stack(feat).mean()}
-
-
-def _frames(x: Tensor) -> tuple[Tensor, ...]:
-    """``x [B, ...]`` as ``B`` tensors ``x[b]`` whose backward writes no zero-filled ``[B, ...]``
-    gradient per frame (one frame: a squeezed view; several: ``unbind``, whose backward stacks
-    the frames' gradients)."""
-    return (x.squeeze(0),) if x.shape[0] == 1 else x.unbind(0)
-
-
-class _GatherRows(torch.autograd.Function):
-    """``x[ids]`` for ``x [N, C]`` and int64 ``ids``, with the backward of ``x[ids]``
-    (``index_put_`` accumulating into zeros) on a zero grid from the voxelizer's
-    :func:`~gausstr.voxelize._cpu._zeros`: the voxel grid's gradient is large, and a fresh
-    ``torch.zeros`` of it costs a page fault per 4 KiB, which numpy's huge pages avoid."""
-
-    @staticmethod
-    def forward(ctx, x: Tensor, ids: Tensor) -> Tensor:
-        ctx.save_for_backward(ids)
-        ctx.shape = x.shape
-        return x[ids]
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, g: Tensor):
-        from ..voxelize._cpu import _zeros
-
-        (ids,) = ctx.saved_tensors
-        out = _zeros(tuple(ctx.shape), g)
-        out.index_put_((ids,), g, accumulate=True)
-        return out, None

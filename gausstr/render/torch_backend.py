@@ -217,6 +217,7 @@ def _pack_params(m2d, con, opa, rad, z):
 
 
 _PENALTY = 1e4  # added to sigma outside a Gaussian's box: exp(-1e4) == 0 in float32 / 64
+_EXP_FLOOR = -80.0  # exp(-80) ~ 1.8e-35, far below ALPHA_MIN = 1/255: a skipped pair still
 
 
 class _Chunk:
@@ -283,7 +284,10 @@ def _step(sc: _Scene, ch: _Chunk, params: Tensor, k0: int, kc: int):
     coef = torch.cat([torch.stack([-0.5 * ca, -cb, -0.5 * cc, ca * mx + cb * my,
                                    cb * mx + cc * my, -const], dim=1),
                       out.reshape(ch.T, -1, kc).to(params.dtype).mul_(-_PENALTY)], dim=1)
-    raw = torch.matmul(ch.basis, coef).exp_()  # [P, 6 + 2 ts] @ [T, ., kc] -> [T, P, kc]
+    # [P, 6 + 2 ts] @ [T, ., kc] -> [T, P, kc]; the exponent floored at _EXP_FLOOR first:
+    # anything below it ends under 1/255 and is skipped either way, and torch's CPU exp takes
+    # a slow path for arguments below about -87 (the box penalties, far pixels)
+    raw = torch.matmul(ch.basis, coef).clamp_(min=_EXP_FLOOR).exp_()
     # alpha < 1/255 (compared in the working dtype) is skipped; alpha <= 0.999
     a = torch.nn.functional.threshold(raw, _below(ALPHA_MIN, raw.dtype), 0.0).clamp_(max=ALPHA_MAX)
     return gidx, g, mx, my, raw, a

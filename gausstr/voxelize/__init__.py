@@ -167,6 +167,31 @@ def filter_gaussians(means: Tensor, covariances: Tensor, opacities: Tensor,
     return (opacities.detach() > min_opacity) & inside & (6.0 * diag_min > min_scale)
 
 
+def inverse_cholesky(cov: Tensor, idx: Tensor, N: int) -> Tensor:
+    """``W [M, 3, 3]`` float64 lower triangular with ``Sigma^-1 = W^T W`` of symmetric
+    covariances ``cov [M, 3, 3]`` (float64, metres^2; differentiable). A singular but
+    positive semi-definite one (a flat or zero Gaussian) is floored at a ``SINGULAR_FLOOR``
+    variance so that its density is defined; an indefinite one raises :class:`GausstrError`
+    naming it (``idx [M]``: the Gaussians' flat ``b * N + n`` ids)."""
+    M, dev = cov.shape[0], cov.device
+    chol, info = torch.linalg.cholesky_ex(cov)
+    if M and bool((info != 0).any()):
+        failed = info != 0
+        ev_min = torch.linalg.eigvalsh(cov[failed]).amin(-1)
+        scale = cov[failed].diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp(min=1.0)
+        if bool((ev_min < -1e-9 * scale).any()):
+            k = int(failed.nonzero()[(ev_min < -1e-9 * scale).nonzero()[0, 0], 0])
+            bad = int(idx[k])
+            raise GausstrError(f"voxelize: covariance of Gaussian {bad % N} in frame {bad // N} "
+                               f"is not positive definite (nor a singular semi-definite one, which would be "
+                               f"floored): {cov[k].tolist()}")
+        eye3 = torch.eye(3, dtype=cov.dtype, device=dev)
+        cov = torch.where(failed[:, None, None], cov + SINGULAR_FLOOR * eye3, cov)
+        chol, info = torch.linalg.cholesky_ex(cov)
+    eye = torch.eye(3, dtype=torch.float64, device=dev).expand(M, 3, 3)
+    return torch.linalg.solve_triangular(chol, eye, upper=False)
+
+
 # ------------------------------------------------------------------------------ public API
 
 
@@ -275,24 +300,7 @@ def _voxelize(means, covariances, opacities, features, vol_range, voxel_size, me
     i_lo, i_hi = i_lo.reshape(-1, 3)[idx], i_hi.reshape(-1, 3)[idx]
     dims = i_hi - i_lo + 1
     bidx = idx // N
-    chol, info = torch.linalg.cholesky_ex(cov)
-    if M and bool((info != 0).any()):
-        # singular but positive semi-definite (a flat or zero Gaussian): floored at a
-        # SINGULAR_FLOOR (m^2) variance so its density is defined; an indefinite one is an error
-        failed = info != 0
-        ev_min = torch.linalg.eigvalsh(cov[failed]).amin(-1)
-        scale = cov[failed].diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp(min=1.0)
-        if bool((ev_min < -1e-9 * scale).any()):
-            k = int(failed.nonzero()[(ev_min < -1e-9 * scale).nonzero()[0, 0], 0])
-            bad = int(idx[k])
-            raise GausstrError(f"voxelize: covariance of Gaussian {bad % N} in frame {bad // N} "
-                               f"is not positive definite (nor a singular semi-definite one, which would be "
-                               f"floored): {cov[k].tolist()}")
-        eye3 = torch.eye(3, dtype=cov.dtype, device=dev)
-        cov = torch.where(failed[:, None, None], cov + SINGULAR_FLOOR * eye3, cov)
-        chol, info = torch.linalg.cholesky_ex(cov)
-    eye = torch.eye(3, dtype=torch.float64, device=dev).expand(M, 3, 3)
-    W = torch.linalg.solve_triangular(chol, eye, upper=False)  # Sigma^-1 = W^T W
+    W = inverse_cholesky(cov, idx, N)  # Sigma^-1 = W^T W
     lo = torch.tensor([float(v) for v in vol_range[:3]], dtype=torch.float64, device=dev)
     first_centre = lo + (i_lo.to(torch.float64) + 0.5) * float(voxel_size)
     c = first_centre - mu.to(torch.float64)

@@ -76,34 +76,55 @@ def lift_pixels(depth: Tensor, cam2img: Tensor, cam2ego: Tensor, img_aug_mat: Te
     Returns:
         :class:`LiftedPixels` of the kept pixels that land inside the grid.
     """
-    V, H, W = depth.shape
-    dev = depth.device
-    d = depth.float()
-    ok = (d > 0) & (d < depth_max)
-    if keep is not None:
-        ok = ok & keep.to(dev, torch.bool)
+    return _lift_layers([(depth, keep, scale)], cam2img, cam2ego, img_aug_mat,
+                        vol_range=vol_range, voxel_size=voxel_size, shape=shape,
+                        depth_max=depth_max, stride=stride)
+
+
+def _lift_layers(layers, cam2img: Tensor, cam2ego: Tensor, img_aug_mat: Tensor | None, *,
+                 vol_range, voxel_size: float, shape, depth_max: float, stride: int
+                 ) -> LiftedPixels:
+    """:func:`lift_pixels` of several depth layers of the same ``V`` cameras at once:
+    ``layers = [(depth [V, H, W], keep [V, H, W] | None, scale), ...]``; the result lists
+    layer by layer (pixel ids index each layer's ``[V, H, W]``). One unprojection per view
+    for all layers (the points are those of one :func:`lift_pixels` per layer)."""
+    V, H, W = layers[0][0].shape
+    dev = layers[0][0].device
+    sub = None
     if stride > 1:
         sub = torch.zeros(H, W, dtype=torch.bool, device=dev)
         sub[stride // 2::stride, stride // 2::stride] = True
-        ok = ok & sub
-    pix = ok.reshape(-1).nonzero().squeeze(1)
+    pixs, zs = [], []
+    for depth, keep, scale in layers:
+        d = depth.float()
+        ok = (d > 0) & (d < depth_max)
+        if keep is not None:
+            ok = ok & keep.to(dev, torch.bool)
+        if sub is not None:
+            ok = ok & sub
+        pix = ok.reshape(-1).nonzero().squeeze(1)
+        pixs.append(pix)
+        zs.append(d.reshape(-1)[pix].double() * scale)
+    pix, z = torch.cat(pixs), torch.cat(zs)
     if pix.numel() == 0:
         e = torch.zeros(0, dtype=torch.int64, device=dev)
         return LiftedPixels(e, e, torch.zeros(0, 3, dtype=torch.float64, device=dev))
     v = pix // (H * W)
     i = (pix // W) % H
     j = pix % W
-    uvd = torch.stack([j.double() + 0.5, i.double() + 0.5, d.reshape(-1)[pix].double() * scale],
-                      -1)
+    uvd = torch.stack([j.double() + 0.5, i.double() + 0.5, z], -1)
     pts = torch.empty(pix.numel(), 3, dtype=torch.float64, device=dev)
-    # per view: one 4x4 inverse each, no [N, 4, 4] broadcast; ``pix`` is ascending, so each
-    # view's pixels are one contiguous run of rows (a slice, not a boolean-mask gather)
+    # per view: one 4x4 inverse each, no [N, 4, 4] broadcast; the rows of a view (over all
+    # layers) gathered once when there are several layers (one layer's pixel ids ascend, so
+    # each view is one contiguous run of rows: a slice)
+    order = None if len(layers) == 1 else torch.sort(v, stable=True).indices
     start = 0
     for view, n in enumerate(torch.bincount(v, minlength=V).tolist()):
         if n:
-            rows = slice(start, start + n)
+            rows = slice(start, start + n) if order is None else order[start:start + n]
             A = None if img_aug_mat is None else img_aug_mat[view].double()
-            pts[rows] = unproject(uvd[rows], cam2img[view].double(), cam2ego[view].double(), A)
+            pts[rows] = unproject(uvd[rows], cam2img[view].double(), cam2ego[view].double(),
+                                  A)
         start += n
     flat, inside = _voxel_ids(pts, vol_range, voxel_size, shape)
     return LiftedPixels(pix[inside], flat[inside], pts[inside])
@@ -235,17 +256,14 @@ def pseudo_occupancy(depth: Tensor, cam2img: Tensor, cam2ego: Tensor, img_aug_ma
     d = depth.float()
     sky = d >= depth_max
     d_free = torch.where(sky, torch.full_like(d, depth_max * 0.999), d)
-    free = []
-    for f in free_fractions:
-        keep = (d_free * (1 - f) >= free_margin)
-        free.append(lift_pixels(d_free, cam2img, cam2ego, img_aug_mat, keep, scale=f,
-                                stride=free_stride, **kw).voxel)
+    layers = [(d_free, d_free * (1 - f) >= free_margin, f) for f in free_fractions]
     for off in free_offsets:
         if not off > 0:
             raise GausstrError(f"free_offsets must be > 0 metres, got {off}")
         near = d - float(off)
-        free.append(lift_pixels(near, cam2img, cam2ego, img_aug_mat, ~sky & (near > 0),
-                                stride=free_stride, **kw).voxel)
+        layers.append((near, ~sky & (near > 0), 1.0))
+    free = ([_lift_layers(layers, cam2img, cam2ego, img_aug_mat, stride=free_stride,
+                          **kw).voxel] if layers else [])
     free = torch.unique(torch.cat(free)) if free else occ.new_zeros(0)
     free = free[~torch.isin(free, occ)]
     return PseudoOccupancy(occ, counts.float(), feats, free, tuple(shape))

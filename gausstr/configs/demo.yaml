@@ -25,6 +25,7 @@ model:
   scale_factor: 1.0
   render:
     backend: torch  # the pure-PyTorch renderer (no gsplat on a CPU)
+    tile_size: 8  # small renders, few Gaussians per tile: 8 x 8 tiles waste less work than 16 x 16
   extensions:
     # each Gaussian's feature is the VFM feature map sampled at its 2D point plus a gated
     # residual of feature_head (the paper: feature_head alone)

@@ -9,8 +9,8 @@ at those voxels -- the same 3-sigma boxes (:func:`gausstr.voxelize.gaussian_boxe
 (autograd gives the gradients), so its cost grows with the chosen voxels' pairs, not the grid's.
 
 Pairs are found per grid column ``(x, y)``: each Gaussian meets the columns of its box, and in
-each column the chosen voxels inside its z-range are one run of the column's sorted voxels
-(prefix counts over z), so nothing is enumerated per box voxel.
+each column the chosen voxels inside its z-range are one run of the sorted voxel ids (two
+binary searches), so nothing is enumerated per box voxel and nothing is grid-sized.
 """
 
 from __future__ import annotations
@@ -101,16 +101,7 @@ def _pairs(voxels: Tensor, i_lo: Tensor, i_hi: Tensor, shape) -> tuple[Tensor, T
     e = torch.zeros(0, dtype=torch.int64, device=dev)
     if voxels.numel() == 0 or i_lo.shape[0] == 0:
         return e, e
-    order = torch.argsort(voxels)  # by column, then z
-    sv = voxels[order]
-    col, z = sv // Z, sv % Z
-    # cum[c, k]: chosen voxels of column c with z < k (prefix counts), start[c]: column c's
-    # first position in the sorted list
-    per = torch.zeros(X * Y, Z + 1, dtype=torch.int64, device=dev)
-    per.view(-1).index_add_(0, col * (Z + 1) + z + 1, torch.ones_like(col))
-    cum = per.cumsum(1)
-    start = torch.zeros(X * Y, dtype=torch.int64, device=dev)
-    start[1:] = cum[:-1, Z].cumsum(0)
+    sv, order = torch.sort(voxels)  # by column, then z
     nx = i_hi[:, 0] - i_lo[:, 0] + 1
     ny = i_hi[:, 1] - i_lo[:, 1] + 1
     ncol = nx * ny  # [G] columns of each box
@@ -128,13 +119,13 @@ def _pairs(voxels: Tensor, i_lo: Tensor, i_hi: Tensor, shape) -> tuple[Tensor, T
                                                       - ncol[g0:g1])[gc - g0]
         cx = i_lo[gc, 0] + r // ny[gc]
         cy = i_lo[gc, 1] + r % ny[gc]
-        c = cx * Y + cy
-        a = cum[c, i_lo[gc, 2]]  # chosen voxels below the box's z-range
-        n = cum[c, i_hi[gc, 2] + 1] - a
+        first = (cx * Y + cy) * Z  # the column's first voxel id
+        # the chosen voxels of the column inside the box's z-range: sorted positions [a, b)
+        a = torch.searchsorted(sv, first + i_lo[gc, 2])
+        n = torch.searchsorted(sv, first + i_hi[gc, 2] + 1) - a
         keep = n > 0
-        gc, c, a, n = gc[keep], c[keep], a[keep], n[keep]
+        gc, pos0, n = gc[keep], a[keep], n[keep]
         if gc.numel():
-            pos0 = start[c] + a
             gp = torch.repeat_interleave(gc, n)
             k = torch.arange(gp.numel(), device=dev) - torch.repeat_interleave(
                 torch.cumsum(n, 0) - n, n)

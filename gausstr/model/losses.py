@@ -79,6 +79,22 @@ def _cosine_terms(r: Tensor, t: Tensor, eps: float) -> Tensor:
     return 1 - F.cosine_similarity(r.float(), t.float(), dim=1, eps=eps)
 
 
+def _cosine_grad(r: Tensor, t: Tensor, eps: float, scale) -> Tensor:
+    """``d/dr sum_p scale * (1 - cos(r_p, t_p))`` for ``r, t [P, C]`` (``scale``: a scalar
+    tensor), analytically, with ``F.cosine_similarity``'s definition ``cos = r.t / (n_r n_t)``,
+    ``n = max(|x|, eps)`` per vector: ``-scale (t - (r.t / n_r^2) r) / (n_r n_t)`` where
+    ``|r| > eps``, else ``-scale t / (n_r n_t)`` (the clamped norm is constant)."""
+    r32, t32 = r.float(), t.float()
+    n_r = r32.norm(dim=1, keepdim=True)
+    n_t = t32.norm(dim=1, keepdim=True).clamp_min_(eps)
+    live = n_r > eps
+    n_r = n_r.clamp_min_(eps)
+    inv = (n_r * n_t).reciprocal_()  # 1 / (n_r n_t)
+    k = torch.where(live, (r32 * t32).sum(1, keepdim=True) / (n_r * n_r), 0.0)
+    g = torch.addcmul(t32, r32, k, value=-1.0).mul_(inv)
+    return g.mul_(-scale).to(r.dtype)
+
+
 def _ce_terms(head, x: Tensor, labels: Tensor, ignore_index: int) -> Tensor:
     """Masked cross-entropy per row of ``head(x)`` (:func:`seg_loss`'s per-pixel term)."""
     valid = labels != ignore_index
@@ -118,23 +134,23 @@ class _PixelLosses(torch.autograd.Function):
         cf = (weight * g_feat / (N * H * W)) if g_feat is not None else None
         cs = (g_seg / ctx.count) if (g_seg is not None and head is not None) else None
         for xc, tc, lc, (n, i) in _chunks(rendered, target, labels, chunk):
-            xc = xc.detach().requires_grad_(want_x)
-            with torch.enable_grad():
-                terms = []
-                if cf is not None:
-                    terms.append((cf * _cosine_terms(xc, tc, eps)).sum())
-                if cs is not None:
-                    terms.append((cs * _ce_terms(head, xc, lc, ignore_index)).sum())
-                if not terms:
-                    break
-                inputs = ([xc] if want_x else []) + live
-                gs = torch.autograd.grad(sum(terms), inputs, allow_unused=True)
+            if cf is None and cs is None:
+                break
+            gx = _cosine_grad(xc, tc, eps, cf) if (cf is not None and want_x) else None
+            if cs is not None:
+                xg = xc.detach().requires_grad_(want_x)
+                with torch.enable_grad():
+                    inputs = ([xg] if want_x else []) + live
+                    gs = torch.autograd.grad((cs * _ce_terms(head, xg, lc, ignore_index)).sum(),
+                                             inputs, allow_unused=True)
+                if want_x:
+                    gx = gs[0] if gx is None else gx.add_(gs[0])
+                    gs = gs[1:]
+                for acc, gp in zip(pgrads, gs):
+                    if gp is not None:
+                        acc += gp
             if want_x:
-                grad[n].view(-1, C)[i:i + xc.shape[0]] = gs[0]
-                gs = gs[1:]
-            for acc, gp in zip(pgrads, gs):
-                if gp is not None:
-                    acc += gp
+                grad[n].view(-1, C)[i:i + xc.shape[0]] = gx
         if want_x and cf is None and cs is None:
             grad.zero_()
         it = iter(pgrads)

@@ -611,3 +611,25 @@ def test_switch_bench_neighbours_are_the_key_frame_moved_and_feed_temporal_rende
     losses = criterion(model(batch), batch)
     assert {"lift_occ_0", "tfeat_0", "tdepth_0"} <= set(losses)
     assert all(torch.isfinite(v) for v in losses.values())
+
+
+def test_closed_form_cosine_gradient_equals_autograd_float64():
+    """The pixel losses' backward takes the cosine term's gradient in closed form: against
+    autograd of ``F.cosine_similarity`` (its per-vector eps clamps), zero and tiny vectors
+    included."""
+    import torch.nn.functional as F
+
+    from gausstr.model.losses import _cosine_grad
+
+    g = torch.Generator().manual_seed(3)
+    r = torch.randn(400, 7, generator=g, dtype=torch.float64)
+    t = torch.randn(400, 7, generator=g, dtype=torch.float64)
+    r[0], r[1], t[2], t[3] = 0.0, 3e-9, 0.0, 2e-9  # |r| or |t| under eps = 1e-8
+    r[4] = 2e-8 * t[4] / t[4].norm()  # just above eps, parallel to t
+    r.requires_grad_(True)
+    scale = torch.tensor(0.37, dtype=torch.float64)
+    (ref,) = torch.autograd.grad((scale * (1 - F.cosine_similarity(r, t, dim=1, eps=1e-8))).sum(),
+                                 [r])
+    got = _cosine_grad(r.detach(), t, 1e-8, scale)
+    assert got.dtype == torch.float64
+    torch.testing.assert_close(got, ref, rtol=1e-9, atol=1e-9 * float(ref.abs().max()))

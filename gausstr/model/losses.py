@@ -81,16 +81,17 @@ def _cosine_terms(r: Tensor, t: Tensor, eps: float) -> Tensor:
 
 def _cosine_grad(r: Tensor, t: Tensor, eps: float, scale) -> Tensor:
     """``d/dr sum_p scale * (1 - cos(r_p, t_p))`` for ``r, t [P, C]`` (``scale``: a scalar
-    tensor), analytically, with ``F.cosine_similarity``'s definition ``cos = r.t / (n_r n_t)``,
-    ``n = max(|x|, eps)`` per vector: ``-scale (t - (r.t / n_r^2) r) / (n_r n_t)`` where
-    ``|r| > eps``, else ``-scale t / (n_r n_t)`` (the clamped norm is constant)."""
-    r32, t32 = r.float(), t.float()
+    tensor) in closed form, as autograd differentiates ``F.cosine_similarity``: there
+    ``cos = (r / c_r) . (t / c_t)`` with ``c = max(|x|, eps)``, the clamp applied without
+    gradient, so the norm's own gradient ``r / |r|`` still flows where it is clamped:
+    ``-scale (t - (r.t / (c_r |r|)) r) / (c_r c_t)`` (the second term 0 where ``r = 0``)."""
+    dt = torch.promote_types(r.dtype, torch.float32)  # float32 at least, as the values
+    r32, t32 = r.to(dt), t.to(dt)
     n_r = r32.norm(dim=1, keepdim=True)
-    n_t = t32.norm(dim=1, keepdim=True).clamp_min_(eps)
-    live = n_r > eps
-    n_r = n_r.clamp_min_(eps)
-    inv = (n_r * n_t).reciprocal_()  # 1 / (n_r n_t)
-    k = torch.where(live, (r32 * t32).sum(1, keepdim=True) / (n_r * n_r), 0.0)
+    c_t = t32.norm(dim=1, keepdim=True).clamp_min_(eps)
+    c_r = n_r.clamp_min(eps)
+    inv = (c_r * c_t).reciprocal_()  # 1 / (c_r c_t)
+    k = torch.where(n_r > 0, (r32 * t32).sum(1, keepdim=True) / (c_r * n_r), 0.0)
     g = torch.addcmul(t32, r32, k, value=-1.0).mul_(inv)
     return g.mul_(-scale).to(r.dtype)
 

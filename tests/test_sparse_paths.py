@@ -162,3 +162,27 @@ def test_render_exponent_floor_changes_nothing(monkeypatch):
     assert float(floored[2].detach().max()) > 0.5
     for a, b in zip(floored, plain):
         assert torch.equal(a, b)
+
+
+def test_voxelize_at_gradients_repeat_bit_for_bit():
+    """Training must repeat for a seed and thread count: the gathers' backward adds in a fixed
+    order (advanced indexing's ``index_put_`` accumulation on CPU does not: with 2 threads its
+    mean and opacity gradients changed from call to call)."""
+    torch.set_num_threads(2)
+    m, c, o, f = make_gaussians(600, 8, seed=1)
+    ids = _ids_full(9, 30000)
+    runs = []
+    for _ in range(6):
+        ts = [t[0].clone().requires_grad_(True) for t in (m, c, o, f)]
+        d, fv = voxelize_at(*ts, ids)
+        w = torch.linspace(0, 1, d.numel())
+        runs.append(torch.autograd.grad((d * w).sum() + fv.square().sum(), ts))
+    assert float(runs[0][0].abs().max()) > 0
+    for r in runs[1:]:
+        for a, b in zip(runs[0], r):
+            assert torch.equal(a, b)
+
+
+def _ids_full(seed, k):
+    """``k`` distinct voxel ids of the Occ3D grid."""
+    return torch.randperm(200 * 200 * 16, generator=torch.Generator().manual_seed(seed))[:k]

@@ -70,26 +70,33 @@ def voxelize_at(means: Tensor, covariances: Tensor, opacities: Tensor,
     # the Gaussians that meet a chosen voxel: their set-up only
     used, pair_g = torch.unique(pair_g, return_inverse=True)
     g = idx[used]
-    cov = covariances[g].to(torch.float64)
+    cov = _take(covariances, g).to(torch.float64)
     W = inverse_cholesky(0.5 * (cov + cov.transpose(-1, -2)), g, N).to(dt)  # [G, 3, 3]
     lo = torch.tensor([float(v) for v in vol_range[:3]], dtype=torch.float64, device=dev)
     # offsets from each Gaussian's first box voxel centre (float32 keeps its precision far
     # from the origin), then the voxel's whole-voxel steps from it
     first = (lo + (i_lo[g].to(torch.float64) + 0.5) * float(voxel_size))
-    c = (first - means[g].to(torch.float64)).to(dt)  # [G, 3]
+    c = (first - _take(means, g).to(torch.float64)).to(dt)  # [G, 3]
     v = voxels[pair_v]
     ijk = torch.stack([v // (Y * Z), (v // Z) % Y, v % Z], 1)
     step = ((ijk - i_lo[g][pair_g]).to(dt) * float(voxel_size))  # [P, 3]
-    d = c[pair_g] + step  # voxel centre - mean [P, 3] (metres)
-    q = (W[pair_g] @ d[:, :, None])[:, :, 0]  # [P, 3]
-    w = opacities[g].to(dt)[pair_g] * torch.exp(-0.5 * (q * q).sum(-1))  # [P]
+    d = _take(c, pair_g) + step  # voxel centre - mean [P, 3] (metres)
+    q = (_take(W, pair_g) @ d[:, :, None])[:, :, 0]  # [P, 3]
+    w = _take(_take(opacities, g).to(dt), pair_g) * torch.exp(-0.5 * (q * q).sum(-1))  # [P]
     density = density.index_add(0, pair_v, w)
     if features is None:
         return density, None
-    num = fout.index_add(0, pair_v, w[:, None] * features[g].to(dt)[pair_g])
+    num = fout.index_add(0, pair_v, w[:, None] * _take(_take(features, g).to(dt), pair_g))
     ok = density >= eps
     fout = torch.where(ok[:, None], num / density.clamp_min(eps)[:, None], 0.0)
     return density, fout
+
+
+def _take(x: Tensor, idx: Tensor) -> Tensor:
+    """``x[idx]`` along dim 0 by ``index_select``, whose backward (``index_add_``) adds in a
+    fixed order; advanced indexing's backward (``index_put_`` accumulating) adds in an order
+    that depends on thread scheduling on CPU, so gradients would not repeat bit for bit."""
+    return x.index_select(0, idx)
 
 
 def _pairs(voxels: Tensor, i_lo: Tensor, i_hi: Tensor, shape) -> tuple[Tensor, Tensor]:

@@ -169,10 +169,10 @@ def test_voxelize_at_gradients_repeat_bit_for_bit():
     order (advanced indexing's ``index_put_`` accumulation on CPU does not: with 2 threads its
     mean and opacity gradients changed from call to call)."""
     torch.set_num_threads(2)
-    m, c, o, f = make_gaussians(600, 8, seed=1)
-    ids = _ids_full(9, 30000)
+    m, c, o, f = make_gaussians(1200, 32, seed=1)
+    ids = _ids_full(9, 38000)
     runs = []
-    for _ in range(6):
+    for _ in range(12):
         ts = [t[0].clone().requires_grad_(True) for t in (m, c, o, f)]
         d, fv = voxelize_at(*ts, ids)
         w = torch.linspace(0, 1, d.numel())

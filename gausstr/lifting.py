@@ -189,7 +189,9 @@ def group_pixel_features(features: Tensor, image_size, pixel: Tensor, group: Ten
     crow = torch.zeros(groups + 1, dtype=torch.int64, device=dev)
     crow[1:] = torch.bincount(grp, minlength=groups).cumsum(0)
     cells = features.float().permute(0, 2, 3, 1).reshape(n_cells, C)
-    with warnings.catch_warnings():  # torch's "sparse CSR is beta" notice
+    # float32 under autocast too (no sparse bfloat16 / float16 product on CPU); without
+    # torch's "sparse CSR is beta" notice
+    with warnings.catch_warnings(), torch.autocast(dev.type, enabled=False):
         warnings.simplefilter("ignore", UserWarning)
         mat = torch.sparse_csr_tensor(crow, cell, wsum.float(), (groups, n_cells),
                                       check_invariants=False)

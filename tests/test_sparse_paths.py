@@ -80,6 +80,9 @@ def test_voxelize_at_chunked_pairs_and_edge_cases(monkeypatch):
     assert not d1.any() and not f1.any()
     d2, f2 = voxelize_at(m, c, o, None, ids, VOL, VS)
     assert f2 is None and torch.equal(d2, whole[0])
+    # a repeated id gets the same values at each of its positions
+    d3, f3 = voxelize_at(m, c, o, f, torch.cat([ids, ids[:40]]), VOL, VS)
+    assert torch.equal(d3[-40:], whole[0][:40]) and torch.equal(f3[-40:], whole[1][:40])
     with pytest.raises(GausstrError, match="voxel ids must be in"):
         voxelize_at(m, c, o, f, torch.tensor([2400]), VOL, VS)
     with pytest.raises(GausstrError, match="means must be"):

@@ -41,7 +41,8 @@ def voxelize_at(means: Tensor, covariances: Tensor, opacities: Tensor,
         opacities: ``[N]``.
         features: ``[N, C]`` or None.
         voxels: ``[K]`` int64 flat voxel ids ``(x * Y + y) * Z + z`` of the grid
-            ``grid_shape(vol_range, voxel_size)``, each at most once.
+            ``grid_shape(vol_range, voxel_size)`` (any order; a repeated id gets the same
+            values at each of its positions).
         vol_range, voxel_size, eps: as :func:`gausstr.voxelize.voxelize`.
     Returns:
         ``density [K]`` and ``features [K, C]`` (None without features), in the dtype of
@@ -103,7 +104,7 @@ def _pairs(voxels: Tensor, i_lo: Tensor, i_hi: Tensor, shape) -> tuple[Tensor, T
     """``(pair_v [P], pair_g [P])`` int64: every (chosen voxel, Gaussian) pair with the voxel
     inside the Gaussian's box ``i_lo..i_hi [G, 3]`` (inclusive voxel indices); ``pair_v``
     indexes ``voxels``."""
-    X, Y, Z = shape
+    _, Y, Z = shape
     dev = voxels.device
     e = torch.zeros(0, dtype=torch.int64, device=dev)
     if voxels.numel() == 0 or i_lo.shape[0] == 0:

@@ -65,6 +65,23 @@ def test_voxelize_at_equals_the_grid_and_the_loop_float64():
         torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-9)
 
 
+
+def test_voxelize_at_gradients_pass_gradcheck_float64():
+    # its hand-written backward (sparse products) against finite differences, features and
+    # no features, with repeated voxel ids and one Gaussian's box partly outside the chosen set
+    m, c, o, f = _gaussians(n=6, C=3, seed=5)
+    ids = torch.cat([_ids(3, 300), _ids(3, 5)])
+    for feats in (f, None):
+        args = (m, c, o) + ((feats,) if feats is not None else ())
+
+        def fn(*a):
+            d, fo = voxelize_at(a[0], 0.5 * (a[1] + a[1].transpose(-1, -2)), a[2],
+                                a[3] if len(a) > 3 else None, ids, VOL, VS)
+            return d if fo is None else (d, fo)
+
+        assert torch.autograd.gradcheck(fn, args, eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
 def test_voxelize_at_chunked_pairs_and_edge_cases(monkeypatch):
     m, c, o, f = (t.detach() for t in _gaussians(seed=3))
     ids = _ids(4, 1500)

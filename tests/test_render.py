@@ -134,12 +134,17 @@ def test_matches_reference_covars_path_batched():
         torch.testing.assert_close(a, b, rtol=0, atol=1e-10)
 
 
-def test_chunking_and_tile_size_do_not_change_results():
+def test_chunking_and_tile_size_do_not_change_results(monkeypatch):
+    from gausstr.render import torch_backend as TB
+
     scene = make_scene(B=1, V=2, N=100, H=20, W=30, seed=4, C=5)
     names = ("means", "opacities", "features", "scales")
     base, grads = None, None
     for kw in ({}, {"tile_size": 4, "chunk_tiles": 5, "chunk_gaussians": 3, "chunk_channels": 2},
-               {"tile_size": 64, "chunk_gaussians": 5}, {"tile_size": 7, "chunk_tiles": 1}):
+               {"tile_size": 64, "chunk_gaussians": 5}, {"tile_size": 7, "chunk_tiles": 1},
+               {"band": 1e9}, {"band": 1.01, "tile_size": 4}):
+        # band: how much shorter than a chunk's longest list its other tiles' lists may be
+        monkeypatch.setattr(TB, "_BAND", kw.pop("band", 1.5))
         x = _leaves(scene, names)
         out = _call(scene, backend="torch", **kw, **x)
         wts = _loss_weights(out, 5)

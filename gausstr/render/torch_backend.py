@@ -49,6 +49,7 @@ _PAIR_BUDGET = 1 << 22  # of one [tiles, pixels, gaussians] step
 _CHAN_BUDGET = 1 << 23  # of one [tiles, pixels, channels] block
 _DEFAULT_DEPTH = 256  # Gaussians of a tile's list per step
 _LN255 = math.log(255.0)
+_BAND = 1.5  # a chunk's tiles have lists longer than 1 / _BAND of its longest
 
 
 def bin_gaussians(means2d: Tensor, radii: Tensor, depths: Tensor, image_size: tuple[int, int],
@@ -188,8 +189,8 @@ def _plan_chunks(tile_count: Tensor, tile_size: int, n_channels: int, chunk_tile
             nt = max(1, _PAIR_BUDGET // (P * kc))
             if n_channels > 0:
                 nt = min(nt, max(1, _CHAN_BUDGET // (P * n_channels)))
-            # keep the padding small: stop where the lists get 4x shorter than the longest
-            j = bisect.bisect_left(neg, -(c_list[i] // 4), lo=i)
+            # keep the padding small: stop where the lists get _BAND x shorter than the longest
+            j = bisect.bisect_left(neg, -int(c_list[i] / _BAND), lo=i)
             nt = max(1, min(nt, j - i))
         chunks.append((tiles[i:i + nt].to(tile_count.device), kc, c_list[i]))
         i += nt

@@ -18,6 +18,7 @@ the temperature times the cosine similarities, for a Gaussian's or a pixel's fea
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 
@@ -49,14 +50,14 @@ def prompt_boxes(scene_name: str, ego2global, prompt: str, frames: int):
     seed and the scene index are read from ``scene_name`` (``scene-<seed>-<index>``), so the
     boxes do not depend on the seed a model was trained with; ``frames``: the dataset's frames
     per scene (the scene is regenerated with it)."""
-    from .data.synth.world import PROMPT_INDEX, generate_scene
+    from .data.synth.world import PROMPT_INDEX
 
     m = re.fullmatch(r"scene-(\d+)-(\d+)", scene_name)
     if m is None:
         raise GausstrError(f"'{scene_name}' is not a synthetic scene name (scene-<seed>-<index>)")
     if prompt not in PROMPT_INDEX:
         raise GausstrError(f"'{prompt}' is not a prompt of the synthetic world")
-    scene = generate_scene(int(m.group(1)), int(m.group(2)), frames)
+    scene = _scene(int(m.group(1)), int(m.group(2)), frames)
     sel = scene.prompt == PROMPT_INDEX[prompt]
     E = np.asarray(ego2global, dtype=np.float64)
     Ei = np.linalg.inv(E)
@@ -64,6 +65,15 @@ def prompt_boxes(scene_name: str, ego2global, prompt: str, frames: int):
     yaw = scene.yaw[sel] - math.atan2(E[1, 0], E[0, 0])
     t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float64)  # noqa: E731
     return t(c), t(scene.half[sel]), t(yaw)
+
+
+@functools.lru_cache(maxsize=16)
+def _scene(seed: int, index: int, frames: int):
+    """The synthetic scene ``index`` of ``seed`` (regenerated once: every frame and prompt of a
+    scene reads the same one; nothing changes it)."""
+    from .data.synth.world import generate_scene
+
+    return generate_scene(seed, index, frames)
 
 
 def _centres(flat: Tensor, vol_range, voxel_size: float, shape) -> Tensor:

@@ -51,7 +51,7 @@ from .yaml_bounded import load_yaml_file, load_yaml_text, yaml_value  # noqa: F4
 __all__ = [
     "Config", "ModelConfig", "RenderConfig", "VocabConfig", "DataConfig", "TrainConfig",
     "EvalConfig", "InferenceConfig", "QuirksConfig", "ModelExtensions", "TrainExtensions",
-    "DataExtensions", "ExtensionGroup", "extension_keys", "extension_values", "MOVED_KEYS",
+    "DataExtensions", "LabelSupervision", "ExtensionGroup", "extension_keys", "extension_values", "MOVED_KEYS",
     "migrate_dict", "volume_problem", "load_config", "with_overrides", "model_config_diff",
     "config_from_dict",
     "config_to_dict", "save_config", "preset_names", "validate_config", "PRESET_DIR",
@@ -245,6 +245,24 @@ class TrainExtensions(ExtensionGroup):
 
 
 @dataclass
+class LabelSupervision(ExtensionGroup):
+    """Occ3D labels in training (``train.labels``; gausstr.model.label_loss), off by default:
+    the paper is label-free. Either weight > 0 turns it on: each decoder layer's voxelised
+    class probabilities (the inference's voxelizer and vocabulary) against the labels of the
+    chosen training scenes; the self-supervised terms stay on every frame."""
+
+    ce_weight: float = 0.0  # cross-entropy of each voxel's label; 0 with lovasz_weight 0: off
+    lovasz_weight: float = 0.0  # Lovasz-softmax (the classes present in the frame)
+    mask: str = "camera"  # the voxels scored: camera | lidar | both | none (the whole grid)
+    # the cross-entropy's class weights: none | frequency (1 / ln(1.02 + the class's share of
+    # the labelled voxels of the labelled training frames), mean 1 over the classes seen)
+    class_weighting: str = "none"
+    fraction: float = 1.0  # share of the training scenes whose labels are used (semi-supervised)
+    scenes: list = field(default_factory=list)  # the labelled scenes by name ([]: by fraction)
+    subset_seed: int = 0  # seeds which scenes `fraction` picks
+
+
+@dataclass
 class TrainConfig:
     """Optimisation (``gausstr.engine``)."""
 
@@ -268,6 +286,7 @@ class TrainConfig:
     checkpoint_interval: int = 500  # iterations
     keep_checkpoints: int = 2
     extensions: TrainExtensions = field(default_factory=TrainExtensions)
+    labels: LabelSupervision = field(default_factory=LabelSupervision)
 
 
 @dataclass

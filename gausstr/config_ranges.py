@@ -173,6 +173,14 @@ _RULES: dict[str, tuple] = {
     "eval.mask": _choice("camera", "lidar", "both", "none"),
     "eval.batch_size": _int(1),
     "train.extensions.aux_layers": _choice("all", "last"),
+    "train.labels.ce_weight": _num(0),
+    "train.labels.lovasz_weight": _num(0),
+    "train.labels.mask": _choice("camera", "lidar", "both", "none"),
+    "train.labels.class_weighting": _choice("none", "frequency"),
+    "train.labels.fraction": _num(0, 1, lo_open=True),
+    "train.labels.scenes": ((lambda v: isinstance(v, list) and all(
+        isinstance(x, str) and x for x in v)), "a list of scene names, e.g. [scene-0061]"),
+    "train.labels.subset_seed": _int(0),
 }
 
 

@@ -39,9 +39,10 @@ def _get(cfg, key):
 
 def test_extension_keys_are_the_extension_groups_fields():
     keys = extension_keys()
-    # every field of the four groups, nothing else (written out here independently)
+    # every field of the five groups, nothing else (written out here independently)
     groups = {"model.extensions": gausstr.config.ModelExtensions,
               "train.extensions": gausstr.config.TrainExtensions,
+              "train.labels": gausstr.config.LabelSupervision,
               "data.extensions": gausstr.config.DataExtensions,
               "inference": InferenceConfig}
     want = {f"{p}.{f.name}" for p, cls in groups.items() for f in dataclasses.fields(cls)}

@@ -193,10 +193,14 @@ class OccDataset(torch.utils.data.Dataset):
         require_occ: raise when a sample's ``labels.npz`` is missing (default: ``not train``;
             otherwise a missing file gives ``occ = None``).
         load_images: read the RGB images (default True).
+        labels: whose Occ3D labels are read: True (every sample's), False (none: ``occ`` and
+            the masks are None and no label file is touched), or a collection of scene names
+            (those scenes' samples only; semi-supervised training). Default: ``not train``
+            (label-free training never reads a label).
     """
 
     def __init__(self, cfg, split: str, train: bool = False, require_occ: bool | None = None,
-                 load_images: bool = True):
+                 load_images: bool = True, labels=None):
         self.cfg = cfg
         d = cfg.data
         self.index_dir = Path(d.index)
@@ -208,6 +212,10 @@ class OccDataset(torch.utils.data.Dataset):
         self.split = split
         self.train = bool(train)
         self.require_occ = (not train) if require_occ is None else bool(require_occ)
+        labels = (not train) if labels is None else labels
+        self.label_scenes = (None if isinstance(labels, bool) else
+                             frozenset(str(x) for x in labels))  # None: all or nothing
+        self.labels = bool(labels) if isinstance(labels, bool) else True
         self.load_images = load_images
         self.dataroot = Path(d.dataroot) if d.dataroot else None  # overrides the index's root
         self._by_token = {s["token"]: i for i, s in enumerate(self.samples)}
@@ -544,6 +552,18 @@ class OccDataset(torch.utils.data.Dataset):
                         "would become inf); fix the index (intrinsics in pixels, poses in "
                         "metres)")
 
+    def scene_names(self) -> list[str]:
+        """The scenes of this split, sorted."""
+        return sorted({s["scene_name"] for s in self.samples})
+
+    def read_labels(self, i: int) -> dict:
+        """Sample ``i``'s Occ3D labels alone (``{"semantics", "mask_camera", "mask_lidar"}``
+        arrays), whatever ``labels`` says; a missing file is a :class:`GausstrError`."""
+        opath = self._occ_path(self.samples[i])
+        if not something_there(opath):
+            raise _missing("Occ3D labels", opath, "fix data.occ_root or the index's occ_path")
+        return _load_labels(opath)
+
     def __getitem__(self, i: int) -> dict:
         s = self.samples[i]
         self._check_float32(s)
@@ -578,6 +598,9 @@ class OccDataset(torch.utils.data.Dataset):
         }
         if self.adjacent:
             item["meta"]["adjacent"] = self._adjacent(s, views)
+        if not self.labels or (self.label_scenes is not None
+                               and s["scene_name"] not in self.label_scenes):
+            return item  # no label read (label-free training, an unlabelled scene)
         opath = self._occ_path(s)
         if something_there(opath):
             # a regular file; anything else there (a folder, a FIFO, a loop) is named
@@ -620,7 +643,9 @@ def _link_scenes(samples: list[dict]) -> None:
 
 def collate(items: list[dict]) -> Batch:
     """Stack item dicts of :class:`OccDataset` into a :class:`Batch` (a field is None when any
-    item lacks it)."""
+    item lacks it). Labels are the exception: when only some items carry ``occ`` (a mixed
+    batch of semi-supervised training), the others get the ignore label 255 and all-False
+    masks, so each frame keeps its own."""
     if not items:
         raise ValueError("collate() needs at least one item")
 
@@ -629,6 +654,16 @@ def collate(items: list[dict]) -> Batch:
         if any(v is None for v in vals):
             return None
         return torch.stack(vals)
+
+    occ = [it.get("occ") for it in items]
+    if any(o is not None for o in occ) and any(o is None for o in occ):
+        like = next(o for o in occ if o is not None)
+        items = [dict(it) for it in items]
+        for it in items:
+            if it.get("occ") is None:
+                it["occ"] = torch.full_like(like, 255)
+                for key in ("mask_camera", "mask_lidar"):
+                    it[key] = torch.zeros(like.shape, dtype=torch.bool)
 
     return Batch(cam2img=stack("cam2img"), cam2ego=stack("cam2ego"),
                  img_aug_mat=stack("img_aug_mat"), depth=stack("depth"),

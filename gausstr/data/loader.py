@@ -47,13 +47,15 @@ def check_index(cfg, index: str | None = None) -> Path:
     return path
 
 
-def open_dataset(cfg, split: str, train: bool, require_occ: bool | None = None) -> OccDataset:
+def open_dataset(cfg, split: str, train: bool, require_occ: bool | None = None,
+                 labels=None) -> OccDataset:
     """The :class:`OccDataset` of ``split`` of ``cfg.data.index`` (checked with
     :func:`check_index`) as a run needs it: images are loaded only when the model's backbone
-    runs on them (``model.feature_source: dinov2``)."""
+    runs on them (``model.feature_source: dinov2``); ``labels``: as :class:`OccDataset`'s
+    (default: none in training, all otherwise)."""
     check_index(cfg)
     return OccDataset(cfg, split, train=train, require_occ=require_occ,
-                      load_images=cfg.model.feature_source == "dinov2")
+                      load_images=cfg.model.feature_source == "dinov2", labels=labels)
 
 
 class SeededDataset(Dataset):

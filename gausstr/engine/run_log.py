@@ -46,6 +46,16 @@ class RunLog:
         self.t_last, self.steps_since = time.perf_counter(), 0
         self.name, self.total, self.start, self.t0 = cfg.name, total, start, self.t_last
 
+    def note(self, message: str, record: dict) -> None:
+        """A fact of the run's set-up: on the console, and as a ``log.jsonl`` record
+        (``{"step": 0, "note": message, **record}``; a resumed run writes it again)."""
+        if self.jsonl is None:
+            return
+        from tqdm import tqdm
+
+        tqdm.write(f"gausstr train: {message}", file=sys.stderr)
+        self.jsonl.write({"step": 0, "note": message, **record})
+
     def warn(self, message: str) -> None:
         """A warning of the run on the console (rank 0's stderr, above the progress bar)."""
         if self.jsonl is None:

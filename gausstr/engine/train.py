@@ -106,8 +106,9 @@ def train(cfg: Config, out_dir: str | os.PathLike | None = None, resume: bool = 
                                "whose checkpoints cannot be read again from step 0)")
         # rank 0 owns `out` from here on, before anything reads or writes there
         with owned_run_dir(out, di):
+            labels = None  # (labelled scenes, of how many) with train.labels on
             if dataset is None:
-                dataset = open_dataset(cfg, cfg.data.train_split, train=True)
+                cfg, dataset, labels = _training_data(cfg)
             collate_fn = collate_fn or collate
             plan = plan_run(cfg, len(dataset), di.world_size)
             state, state_path = resume_point(out, resume, restart, cfg, plan, di.is_main)
@@ -122,7 +123,7 @@ def train(cfg: Config, out_dir: str | os.PathLike | None = None, resume: bool = 
             if criterion is None:
                 from ..model.criterion import Criterion
 
-                criterion = Criterion(cfg)
+                criterion = Criterion(cfg, class_weights=_class_weights(cfg, dataset, labels))
             model.to(dev)
             opt = Optimiser.build(model, tc, plan.steps_per_epoch, dev)
             start = restore(state, state_path, model, opt) if state is not None else 0
@@ -130,6 +131,12 @@ def train(cfg: Config, out_dir: str | os.PathLike | None = None, resume: bool = 
             net = _distributed(model, dev) if di.distributed else model
 
             log = RunLog(out, cfg, start, plan.total, state_path, di.is_main, progress)
+            if labels is not None:
+                lc = cfg.train.labels
+                log.note(f"labels of {len(labels[0])} of {labels[1]} training scenes "
+                         f"(train.labels.scenes: {', '.join(labels[0])})",
+                         {"labelled_scenes": labels[0], "training_scenes": labels[1],
+                          "fraction": lc.fraction, "subset_seed": lc.subset_seed})
             model.train()
             try:
                 step = _run_steps(net, criterion, model, opt, health, log, dataset, collate_fn,
@@ -139,6 +146,37 @@ def train(cfg: Config, out_dir: str | os.PathLike | None = None, resume: bool = 
             finally:
                 log.close()
             return finish_run(out, step, model, cfg, di, final_checkpoint)
+
+
+def _training_data(cfg: Config):
+    """``(cfg, dataset, labels)``: the training split, which reads Occ3D labels only with
+    ``train.labels`` on and then only the labelled scenes' (:func:`.label_subset.label_scenes`,
+    written into the returned config's ``train.labels.scenes`` so the run records them);
+    ``labels``: ``(labelled scene names, number of training scenes)`` or None."""
+    lc = cfg.train.labels
+    if not (lc.ce_weight > 0 or lc.lovasz_weight > 0):
+        return cfg, open_dataset(cfg, cfg.data.train_split, train=True), None
+    from ..config import with_overrides
+    from .label_subset import label_scenes
+
+    dataset = open_dataset(cfg, cfg.data.train_split, train=True, labels=False)
+    all_scenes = dataset.scene_names()
+    scenes = label_scenes(cfg, all_scenes)
+    cfg = with_overrides(cfg, ("train.labels.scenes", scenes))
+    dataset = open_dataset(cfg, cfg.data.train_split, train=True, labels=scenes)
+    return cfg, dataset, (scenes, len(all_scenes))
+
+
+def _class_weights(cfg: Config, dataset, labels) -> torch.Tensor | None:
+    """The label cross-entropy's class weights (``train.labels.class_weighting``), or None."""
+    if labels is None or cfg.train.labels.class_weighting == "none":
+        return None
+    from ..model.label_loss import NUM_LABELS
+    from .label_subset import class_weights
+
+    chosen = set(labels[0])
+    idx = [i for i, s in enumerate(dataset.samples) if s["scene_name"] in chosen]
+    return class_weights(dataset, idx, NUM_LABELS, cfg.train.labels.mask)
 
 
 def _distributed(model, dev: torch.device):

@@ -11,7 +11,9 @@ is their sum), for every decoder layer ``i = 0 .. num_layers - 1``:
 * the extension terms (``train.extensions``, all off by default; docs/extensions.md), each
   under its own name: ``alpha_i`` (with ``depth_render: expected``), ``lift_occ_i`` /
   ``lift_feat_i`` (the 3D loss through the voxelizer, :mod:`gausstr.model.lifted_loss`) and
-  ``tfeat_i`` / ``tdepth_i`` (temporal rendering, :mod:`gausstr.model.temporal`).
+  ``tfeat_i`` / ``tdepth_i`` (temporal rendering, :mod:`gausstr.model.temporal`);
+* the label terms (``train.labels``, off by default): ``label_ce_i`` / ``label_lovasz_i``
+  (:mod:`gausstr.model.label_loss`) on the frames that carry Occ3D labels.
 
 The criterion reads the training config; the network never does.
 """
@@ -25,6 +27,7 @@ from ..config import Config
 from ..data.batch import Batch
 from ..errors import GausstrError
 from ..render import no_autocast, render_gaussians
+from . import label_loss as LB
 from . import lifted_loss as LL
 from . import losses as L
 from .gaussians import Gaussians
@@ -37,10 +40,41 @@ __all__ = ["Criterion"]
 class Criterion:
     """GaussTR's losses (module docstring) for the config ``cfg`` (a whole :class:`Config`:
     ``model`` for the paper's weights and rendering, ``train.extensions`` for the extension
-    terms, ``vocab`` for the 3D loss's grid)."""
+    terms, ``train.labels`` for the label terms, ``vocab`` for the 3D loss's grid and the
+    label terms' vocabulary).
 
-    def __init__(self, cfg: Config):
+    ``prototypes``: ``(prototypes [K', C], their prompts or None)`` for the label terms (None:
+    the run's own, :func:`gausstr.vocab.resolve_prototypes`); ``class_weights``: ``[18]`` the
+    label cross-entropy's class weights (None: all 1)."""
+
+    def __init__(self, cfg: Config, prototypes: tuple | None = None,
+                 class_weights: Tensor | None = None):
         self.cfg = cfg
+        self.class_weights = class_weights
+        self._prototypes = prototypes
+        self._vocab = None  # (prototypes [K, C], prompt labels [K]) once resolved
+
+    @property
+    def supervised(self) -> bool:
+        """Whether the label terms are on (``train.labels`` weights)."""
+        lc = self.cfg.train.labels
+        return lc.ce_weight > 0 or lc.lovasz_weight > 0
+
+    def vocabulary(self) -> tuple[Tensor, Tensor]:
+        """``(prototypes [K, C], prompt labels [K])`` of ``vocab``'s prompts (the label terms')."""
+        if self._vocab is None:
+            from ..vocab import Vocabulary, resolve_prototypes
+
+            protos, prompts = (self._prototypes if self._prototypes is not None
+                               else resolve_prototypes(self.cfg)[:2])
+            if protos is None:
+                raise GausstrError("train.labels needs text prototypes: set vocab.prototypes "
+                                   "(gausstr prepare text) or put prototypes.pt in the dataset")
+            vocab = Vocabulary.from_config(self.cfg.vocab)
+            protos = vocab.select(torch.as_tensor(protos, dtype=torch.float32), prompts)
+            lut = torch.tensor(vocab.group_labels, dtype=torch.int64)[vocab.prompt_group]
+            self._vocab = (protos, lut)
+        return self._vocab
 
     def render(self, batch: Batch, gaussians: Gaussians, features: Tensor | None = None):
         """:func:`gausstr.render.render_gaussians` with ``model.render``'s settings."""
@@ -55,6 +89,14 @@ class Criterion:
                                "(batch.seg; set data.seg_dir) or set model.seg_classes=0")
         losses = {}
         lifted = LL.lifted_targets(self.cfg, batch) if ext.lifted_loss_weight > 0 else None
+        labelled = None
+        if self.supervised:
+            protos, lut = self.vocabulary()
+            protos, lut = protos.to(feats.device), lut.to(feats.device)
+            reachable = torch.zeros(LB.NUM_LABELS, dtype=torch.bool, device=feats.device)
+            reachable[lut] = True
+            reachable[LB.FREE] = True  # free needs no group: empty space gives it
+            labelled = LB.label_targets(self.cfg, batch, reachable)
         H, W = batch.image_size
         with no_autocast(feats.device):
             depth = batch.depth.flatten(0, 1).float()
@@ -84,6 +126,9 @@ class Criterion:
                 aux = LL.applies_to_layer(self.cfg, i)
                 if lifted is not None and aux:
                     losses.update(LL.lifted_losses(self.cfg, g, lifted, proj, basis, i))
+                if labelled is not None:
+                    losses.update(LB.label_losses(self.cfg, g, labelled, protos, lut, i,
+                                                  self.class_weights))
                 if ext.temporal_weight > 0 and aux:
                     losses.update(temporal_losses(self.render, m, ext.temporal_weight, batch, g,
                                                   proj, basis, i))

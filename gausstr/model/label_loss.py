@@ -1,0 +1,188 @@
+"""Label supervision (beyond the paper, off by default): each decoder layer's voxelised class
+probabilities against Occ3D labels (``train.labels``).
+
+Per frame and layer, at the voxels under the label mask (``train.labels.mask``):
+
+1. each Gaussian's prompt probabilities ``softmax(f . T^T)`` over the vocabulary's ``K``
+   prompts (the inference's, :func:`gausstr.vocab.prompt_probabilities`), summed per Occ3D
+   label of their prompt's group: ``[N, 18]`` (a group labelled 17, e.g. "sky", adds to free);
+2. the voxelizer at those voxels (:func:`gausstr.voxelize.sparse.voxelize_at`, the inference's
+   boxes and grid): density ``D`` and the density-weighted mean class distribution ``q``;
+3. occupancy ``o = 1 - 2^(-D / vocab.density_threshold)``: one half exactly at the density
+   the inference's decision thresholds, so that the loss and the decision agree on free space;
+4. per voxel ``P(free) = (1 - o) + o q_17`` and ``P(c) = o q_c`` for ``c < 17`` (they sum to 1);
+5. ``label_ce_i = ce_weight x`` the class-weighted mean of ``-log P(label)`` and
+   ``label_lovasz_i = lovasz_weight x`` the Lovasz-softmax of ``P`` (Berman et al., CVPR 2018)
+   over the classes present in the frame's scored labels.
+
+Voxels whose label no vocabulary group gives (e.g. 0 "others" with the default groups) and the
+ignore label 255 (a frame of a mixed batch without labels) are left out. The Lovasz term reads
+every scored voxel without sorting those with no Gaussian nearby and a free label: their
+errors are all 0, so they only add to the free class's ground-truth count (exactly the same
+value as sorting them too).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ..classes import FREE
+from ..errors import GausstrError
+
+__all__ = ["LabelTargets", "label_targets", "class_distribution", "voxel_class_probabilities",
+           "cross_entropy", "lovasz_softmax", "label_losses", "NUM_LABELS", "IGNORE"]
+
+NUM_LABELS = FREE + 1  # Occ3D labels 0..17 (17: free)
+IGNORE = 255  # the label of a voxel left out (a frame without labels in a mixed batch)
+
+
+class LabelTargets:
+    """One frame's scored voxels: ``voxels [K]`` flat ids ``(x * Y + y) * Z + z`` and their
+    ``labels [K]`` int64 in ``0..17``."""
+
+    def __init__(self, voxels: Tensor, labels: Tensor):
+        self.voxels, self.labels = voxels, labels
+
+
+def label_targets(cfg, batch, reachable: Tensor) -> list[LabelTargets | None]:
+    """The scored voxels of each frame of ``batch`` (None for a frame without labels).
+
+    Args:
+        cfg: the run's config (``train.labels.mask``).
+        batch: a :class:`gausstr.data.Batch` with ``occ [B, X, Y, Z]`` uint8 (or None) and the
+            masks the setting names.
+        reachable: ``[18]`` bool, the labels the vocabulary can give.
+    """
+    B = batch.batch_size
+    if batch.occ is None:
+        return [None] * B
+    mode = cfg.train.labels.mask
+    masks = {"camera": ("mask_camera",), "lidar": ("mask_lidar",),
+             "both": ("mask_camera", "mask_lidar"), "none": ()}[mode]
+    out = []
+    for b in range(B):
+        occ = batch.occ[b].reshape(-1).long()
+        keep = occ != IGNORE
+        for name in masks:
+            m = getattr(batch, name)
+            if m is None:
+                raise GausstrError(f"train.labels.mask={mode} needs {name} in the labels; "
+                                   f"set train.labels.mask=none or write the masks")
+            keep = keep & m[b].reshape(-1).bool()
+        keep = keep & reachable.to(occ.device)[occ.clamp(max=NUM_LABELS - 1)] & (occ < NUM_LABELS)
+        ids = keep.nonzero().squeeze(1)
+        out.append(LabelTargets(ids, occ[ids]) if ids.numel() else None)
+    return out
+
+
+def class_distribution(features: Tensor, prototypes: Tensor, prompt_labels: Tensor) -> Tensor:
+    """Each Gaussian's probability of each Occ3D label: its prompt probabilities
+    ``softmax(f . T^T)`` summed per prompt's label.
+
+    Args:
+        features: ``[N, C]`` Gaussian features (VFM space); prototypes: ``[K, C]``.
+        prompt_labels: ``[K]`` int64, the Occ3D label (0..17) of each prompt's group.
+    Returns:
+        ``[N, 18]`` float32, rows summing to 1.
+    """
+    from ..vocab import prompt_probabilities
+
+    probs = prompt_probabilities(features, prototypes)  # [N, K]
+    onehot = torch.zeros(prompt_labels.numel(), NUM_LABELS, dtype=probs.dtype,
+                         device=probs.device)
+    onehot[torch.arange(prompt_labels.numel(), device=probs.device),
+           prompt_labels.to(probs.device)] = 1.0
+    return probs @ onehot
+
+
+def voxel_class_probabilities(density: Tensor, q: Tensor, density_threshold: float) -> Tensor:
+    """``P [K, 18]`` per voxel (module docstring, steps 3-4) from its density ``[K]`` and mean
+    class distribution ``q [K, 18]``."""
+    if not density_threshold > 0:
+        raise GausstrError(f"label supervision needs vocab.density_threshold > 0, got "
+                           f"{density_threshold}")
+    o = 1 - torch.exp2(-density / density_threshold)  # [K]
+    P = o[:, None] * q
+    free = torch.zeros_like(P)
+    free[:, FREE] = 1 - o
+    return P + free
+
+
+def cross_entropy(P: Tensor, labels: Tensor, weights: Tensor | None = None) -> Tensor:
+    """The (class-weighted) mean of ``-log P[v, labels[v]]`` over voxels: ``P [K, L]``,
+    ``labels [K]`` int64, ``weights [L]`` or None (all 1)."""
+    p = P.gather(1, labels[:, None])[:, 0].clamp_min(1e-12)
+    w = None if weights is None else weights.to(P)[labels]
+    if w is None:
+        return -torch.log(p).mean()
+    return -(w * torch.log(p)).sum() / w.sum().clamp_min(1e-12)
+
+
+def lovasz_softmax(P: Tensor, labels: Tensor, extra_free: int = 0) -> Tensor:
+    """Lovasz-softmax loss: the mean over the classes present of the Lovasz extension of the
+    Jaccard loss of the errors ``|[labels == c] - P[:, c]|``.
+
+    Args:
+        P: ``[K, L]`` class probabilities; labels: ``[K]`` int64 in ``0..L-1``.
+        extra_free: voxels left out of ``P`` whose errors are all 0 and whose label is free
+            (17): they count in the free class's ground truth (and make it present).
+    """
+    L = P.shape[1]
+    present = torch.bincount(labels, minlength=L) > 0
+    if extra_free:
+        present[FREE] = True
+    losses = []
+    for c in present.nonzero().squeeze(1).tolist():
+        fg = (labels == c).to(P.dtype)
+        err = (fg - P[:, c]).abs()
+        err_sorted, perm = torch.sort(err, descending=True)
+        fg_sorted = fg[perm]
+        gts = fg.sum() + (extra_free if c == FREE else 0)
+        inter = gts - fg_sorted.cumsum(0)
+        union = gts + (1 - fg_sorted).cumsum(0)
+        jac = 1 - inter / union
+        grad = torch.cat([jac[:1], jac[1:] - jac[:-1]])
+        losses.append((err_sorted * grad).sum())
+    if not losses:
+        return P.sum() * 0
+    return torch.stack(losses).mean()
+
+
+def label_losses(cfg, gaussians, targets: list, prototypes: Tensor, prompt_labels: Tensor,
+                 layer: int, class_weights: Tensor | None = None) -> dict[str, Tensor]:
+    """``{"label_ce_<layer>", "label_lovasz_<layer>"}`` of one layer's Gaussians (the mean over
+    the frames that have labels; 0 when none has).
+
+    Args:
+        gaussians: ``[B, N, ...]`` (ego frame, metres; features in the VFM space).
+        targets: :func:`label_targets` of the batch.
+        prototypes: ``[K, C]`` the vocabulary's prompts' text prototypes, in order.
+        prompt_labels: ``[K]`` the Occ3D label of each prompt.
+        class_weights: ``[18]`` the cross-entropy's class weights, or None.
+    """
+    from ..voxelize.sparse import voxelize_at
+
+    lc, vc = cfg.train.labels, cfg.vocab
+    grid = dict(vol_range=tuple(vc.vol_range), voxel_size=vc.voxel_size)
+    ce, lov = [], []
+    for b, tgt in enumerate(targets):
+        if tgt is None:
+            continue
+        g = gaussians
+        q_g = class_distribution(g.features[b], prototypes, prompt_labels)
+        d, q = voxelize_at(g.means[b], g.covariances[b], g.opacities[b], q_g, tgt.voxels,
+                           **grid)
+        P = voxel_class_probabilities(d, q, vc.density_threshold)
+        if lc.ce_weight > 0:
+            ce.append(cross_entropy(P, tgt.labels, class_weights))
+        if lc.lovasz_weight > 0:
+            # voxels with no Gaussian (density 0: P(free) = 1 exactly) labelled free have all
+            # errors 0: counted, not sorted
+            idle = (d == 0) & (tgt.labels == FREE)
+            act = (~idle).nonzero().squeeze(1)
+            lov.append(lovasz_softmax(P[act], tgt.labels[act], int(idle.sum())))
+    zero = gaussians.means.sum() * 0
+    return {f"label_ce_{layer}": lc.ce_weight * (torch.stack(ce).mean() if ce else zero),
+            f"label_lovasz_{layer}": lc.lovasz_weight * (torch.stack(lov).mean() if lov
+                                                         else zero)}

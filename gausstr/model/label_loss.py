@@ -16,10 +16,10 @@ Per frame and layer, at the voxels under the label mask (``train.labels.mask``):
    over the classes present in the frame's scored labels.
 
 Voxels whose label no vocabulary group gives (e.g. 0 "others" with the default groups) and the
-ignore label 255 (a frame of a mixed batch without labels) are left out. The Lovasz term reads
-every scored voxel without sorting those with no Gaussian nearby and a free label: their
-errors are all 0, so they only add to the free class's ground-truth count (exactly the same
-value as sorting them too).
+ignore label 255 (a frame of a mixed batch without labels) are left out. The scored voxels
+with no Gaussian nearby and a free label (``P(free) = 1`` exactly: cross-entropy 0, every
+Lovasz error 0) are counted, not evaluated: they add to the cross-entropy's denominator and
+to the free class's ground-truth count, which gives exactly the same values.
 """
 
 from __future__ import annotations
@@ -109,19 +109,28 @@ def voxel_class_probabilities(density: Tensor, q: Tensor, density_threshold: flo
     return P + free
 
 
-def cross_entropy(P: Tensor, labels: Tensor, weights: Tensor | None = None) -> Tensor:
+def cross_entropy(P: Tensor, labels: Tensor, weights: Tensor | None = None,
+                  total=None) -> Tensor:
     """The (class-weighted) mean of ``-log P[v, labels[v]]`` over voxels: ``P [K, L]``,
-    ``labels [K]`` int64, ``weights [L]`` or None (all 1)."""
+    ``labels [K]`` int64, ``weights [L]`` or None (all 1). ``total``: the sum of the weights
+    to divide by (default: over these voxels; more when voxels of loss 0 were left out)."""
     p = P.gather(1, labels[:, None])[:, 0].clamp_min(1e-12)
     w = None if weights is None else weights.to(P)[labels]
-    if w is None:
-        return -torch.log(p).mean()
-    return -(w * torch.log(p)).sum() / w.sum().clamp_min(1e-12)
+    if total is None:
+        total = float(labels.numel()) if w is None else w.sum()
+    nll = -torch.log(p) if w is None else -(w * torch.log(p))
+    return nll.sum() / (torch.as_tensor(total, dtype=P.dtype).clamp_min(1e-12)
+                        if labels.numel() else 1.0)
 
 
 def lovasz_softmax(P: Tensor, labels: Tensor, extra_free: int = 0) -> Tensor:
     """Lovasz-softmax loss: the mean over the classes present of the Lovasz extension of the
     Jaccard loss of the errors ``|[labels == c] - P[:, c]|``.
+
+    The extension is linear in the errors for a fixed order, so the order and the Jaccard
+    increments are found without gradient (one sort of all the classes' errors) and the loss is
+    their dot product with the errors: the same value and gradient as differentiating through
+    the sort.
 
     Args:
         P: ``[K, L]`` class probabilities; labels: ``[K]`` int64 in ``0..L-1``.
@@ -132,21 +141,32 @@ def lovasz_softmax(P: Tensor, labels: Tensor, extra_free: int = 0) -> Tensor:
     present = torch.bincount(labels, minlength=L) > 0
     if extra_free:
         present[FREE] = True
-    losses = []
-    for c in present.nonzero().squeeze(1).tolist():
-        fg = (labels == c).to(P.dtype)
-        err = (fg - P[:, c]).abs()
-        err_sorted, perm = torch.sort(err, descending=True)
-        fg_sorted = fg[perm]
-        gts = fg.sum() + (extra_free if c == FREE else 0)
-        inter = gts - fg_sorted.cumsum(0)
-        union = gts + (1 - fg_sorted).cumsum(0)
-        jac = 1 - inter / union
-        grad = torch.cat([jac[:1], jac[1:] - jac[:-1]])
-        losses.append((err_sorted * grad).sum())
-    if not losses:
+    cls = present.nonzero().squeeze(1)
+    if cls.numel() == 0:
         return P.sum() * 0
-    return torch.stack(losses).mean()
+    fg = (cls[:, None] == labels[None]).to(P.dtype)  # [C', K] (a class per row)
+    err = (fg - P.t().index_select(0, cls)).abs()
+    with torch.no_grad():
+        extra = (cls == FREE).to(P.dtype)[:, None] * float(extra_free)
+        perm = _descending_order(err.detach())
+        fg_sorted = fg.gather(1, perm)
+        gts = fg.sum(1, keepdim=True) + extra
+        inter = gts - fg_sorted.cumsum(1)
+        union = gts + (1 - fg_sorted).cumsum(1)
+        jac = 1 - inter / union
+        jac[:, 1:] -= jac[:, :-1].clone()  # the Jaccard increment at each rank
+        weight = torch.empty_like(err).scatter_(1, perm, jac)
+    return (err * weight).sum(1).mean()
+
+
+def _descending_order(x: Tensor) -> Tensor:
+    """``[R, K]`` int64: each row's indices by decreasing value (ties in any order). On CPU
+    by numpy's introsort, many times faster than torch's sort of values and indices there."""
+    if x.device.type == "cpu":
+        import numpy as np
+
+        return torch.from_numpy(np.argsort(np.negative(x.numpy()), axis=1, kind="quicksort"))
+    return torch.sort(x, dim=1, descending=True).indices
 
 
 def label_losses(cfg, gaussians, targets: list, prototypes: Tensor, prompt_labels: Tensor,
@@ -173,15 +193,20 @@ def label_losses(cfg, gaussians, targets: list, prototypes: Tensor, prompt_label
         q_g = class_distribution(g.features[b], prototypes, prompt_labels)
         d, q = voxelize_at(g.means[b], g.covariances[b], g.opacities[b], q_g, tgt.voxels,
                            **grid)
-        P = voxel_class_probabilities(d, q, vc.density_threshold)
+        # the voxels with no Gaussian (density 0: P(free) = 1 exactly) labelled free add
+        # nothing to either term but the count of free voxels: left out of both
+        idle = (d.detach() == 0) & (tgt.labels == FREE)
+        act = (~idle).nonzero().squeeze(1)
+        y = tgt.labels.index_select(0, act)
+        P = voxel_class_probabilities(d.index_select(0, act), q.index_select(0, act),
+                                      vc.density_threshold)
         if lc.ce_weight > 0:
-            ce.append(cross_entropy(P, tgt.labels, class_weights))
+            # the mean over every scored voxel (the left-out ones at -log 1 = 0)
+            total = (float(tgt.labels.numel()) if class_weights is None else
+                     class_weights.to(P)[tgt.labels].sum())
+            ce.append(cross_entropy(P, y, class_weights, total))
         if lc.lovasz_weight > 0:
-            # voxels with no Gaussian (density 0: P(free) = 1 exactly) labelled free have all
-            # errors 0: counted, not sorted
-            idle = (d == 0) & (tgt.labels == FREE)
-            act = (~idle).nonzero().squeeze(1)
-            lov.append(lovasz_softmax(P[act], tgt.labels[act], int(idle.sum())))
+            lov.append(lovasz_softmax(P, y, int(idle.sum())))
     zero = gaussians.means.sum() * 0
     return {f"label_ce_{layer}": lc.ce_weight * (torch.stack(ce).mean() if ce else zero),
             f"label_lovasz_{layer}": lc.lovasz_weight * (torch.stack(lov).mean() if lov

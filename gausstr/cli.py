@@ -121,6 +121,10 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="gausstr_demo", type=output_dir,
                    help="output directory (default: gausstr_demo)")
     p.add_argument("--quick", action="store_true", help="tiny end-to-end run (under a minute)")
+    p.add_argument("--labels", default="none", metavar="all|FRACTION|none",
+                   help="also train with Occ3D labels on all or FRACTION (e.g. 0.25) of the "
+                        "training scenes and report it beside the self-supervised model "
+                        "(default: none)")
     _add_config(p, default="demo")
 
 

@@ -24,7 +24,8 @@ from .atomic import atomic_write_text
 from .config import Config, load_config, save_config, with_overrides
 from .errors import GausstrError
 
-__all__ = ["run_demo", "cli_demo", "DEMO_DATA", "QUICK_DATA"]
+__all__ = ["run_demo", "cli_demo", "parse_labels", "labelled_config", "DEMO_DATA",
+           "QUICK_DATA"]
 
 # The synthetic dataset the demo trains on (and the smaller one of --quick).
 DEMO_DATA = dict(scenes=10, frames=5, val_scenes=2)
@@ -59,8 +60,45 @@ def _data_matches(data_dir: Path, spec: dict, image_size, patch: int, seed: int)
         return False
 
 
-def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False) -> dict:
-    """Run the demo into ``out``; returns the metric results ``{method: metric dict}``."""
+def parse_labels(value: str) -> float | None:
+    """``--labels``: ``none`` -> None (self-supervised only), ``all`` -> 1.0, a number in
+    ``(0, 1]`` -> that share of the training scenes (``0.25``, ``25%``)."""
+    v = str(value).strip().lower()
+    if v == "none":
+        return None
+    if v == "all":
+        return 1.0
+    try:
+        f = float(v[:-1]) / 100 if v.endswith("%") else float(v)
+    except ValueError:
+        f = float("nan")
+    if not 0 < f <= 1:
+        raise GausstrError(f"--labels {value}: give all, none or the share of the training "
+                           "scenes to label, a number in (0, 1] (e.g. 0.25 or 25%)")
+    return f
+
+
+def labelled_config(cfg: Config, fraction: float) -> Config:
+    """The demo's config with label supervision on ``fraction`` of the training scenes (the
+    cross-entropy and the Lovasz term, weight 1 each; docs/extensions.md)."""
+    return with_overrides(cfg, ("train.labels.ce_weight", 1.0),
+                          ("train.labels.lovasz_weight", 1.0),
+                          ("train.labels.fraction", float(fraction)))
+
+
+def labels_tag(fraction: float) -> tuple[str, str]:
+    """``(method name, run-directory suffix)`` of the labelled demo model."""
+    if fraction >= 1.0:
+        return "GaussTR (demo, labels: all)", "all"
+    pct = f"{100 * fraction:g}"
+    return f"GaussTR (demo, labels: {pct} % of scenes)", f"{pct}pct"
+
+
+def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False,
+             labels: float | None = None) -> dict:
+    """Run the demo into ``out``; returns the metric results ``{method: metric dict}``.
+    ``labels``: also train the model with Occ3D labels on this share of the training scenes
+    (``OUT/run_labels_<share>``) and report it beside the self-supervised one."""
     from .metrics import format_table
 
     t_start = time.perf_counter()
@@ -76,14 +114,20 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
     t0 = time.perf_counter()
     ckpt = _train(cfg, out)
     timings["train_s"] = time.perf_counter() - t0
+    labelled = None  # (method name, checkpoint)
+    if labels is not None:
+        name, tag = labels_tag(labels)
+        t0 = time.perf_counter()
+        labelled = (name, _train(labelled_config(cfg, labels), out, out / f"run_labels_{tag}"))
+        timings["train_labels_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    results = _evaluate(cfg, out, ckpt)
+    results = _evaluate(cfg, out, ckpt, labelled)
     timings["eval_s"] = time.perf_counter() - t0
     table = format_table(list(results.items()), title="Occ3D metric on the synthetic val scenes "
                          "(camera mask)")
     print(table)
     t0 = time.perf_counter()
-    hits = _query_hits(cfg, out, ckpt)
+    hits = _query_hits(cfg, out, ckpt, labelled)
     timings["query_hits_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     pics, qdir, query_frames = _pictures(cfg, out, ckpt)
@@ -93,8 +137,11 @@ def run_demo(cfg: Config, out: str | Path = "gausstr_demo", quick: bool = False)
     # report ------------------------------------------------------------------------------
     model_r = results["GaussTR (demo)"]
     verdict = compare_sentence(model_r, results["baseline: unproject"], results["baseline: free"])
+    if labelled is not None:
+        verdict += " " + labelled_sentence(labelled[0], results[labelled[0]], model_r,
+                                           results["baseline: unproject"])
     lines = _report_lines(out, spec, image_size, cfg, ckpt, table, verdict, hits, query_frames,
-                          data_dir, timings)
+                          data_dir, timings, labelled)
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
     print(f"\nDemo finished in {timings['total_s']:.0f} s. {verdict}\nReport: "
           f"{out / 'report.md'}; pictures: {pics}, {qdir}.")
@@ -123,36 +170,45 @@ def _make_data(cfg: Config, out: Path, spec: dict) -> tuple[Path, tuple[int, int
     return data_dir, image_size
 
 
-def _train(cfg: Config, out: Path) -> Path:
-    """Step 2: train (or resume) into ``out/run``; returns the final checkpoint."""
+def _train(cfg: Config, out: Path, run: Path | None = None) -> Path:
+    """Step 2: train (or resume) into ``run`` (default ``out/run``); returns the final
+    checkpoint."""
     from .engine import train
 
-    _log(f"2/4 training the '{cfg.name}' preset (self-supervised) -> {out / 'run'}")
-    if not (out / "run" / "model.pt").is_file():
+    run = out / "run" if run is None else run
+    lc = cfg.train.labels
+    how = ("self-supervised" if not (lc.ce_weight > 0 or lc.lovasz_weight > 0) else
+           "with labels on all training scenes" if lc.fraction >= 1 and not lc.scenes else
+           f"with labels on {100 * lc.fraction:g} % of the training scenes")
+    _log(f"2/4 training the '{cfg.name}' preset ({how}) -> {run}")
+    if not (run / "model.pt").is_file():
         est = estimate_training(cfg)
         _log(f"    {est['steps']} steps; one step takes {est['step_s']:.2f} s on this machine "
              f"now: training ~{est['train_s'] / 60:.1f} min (a busy machine is slower)")
-    return train(cfg, out / "run", resume=True, device="cpu")
+    return train(cfg, run, resume=True, device="cpu")
 
 
-def _evaluate(cfg: Config, out: Path, ckpt: Path) -> dict:
-    """Step 3: the model and both baselines on the held-out scenes (one JSON each in
-    ``out/metrics``); returns ``{method: metric dict}``."""
+def _evaluate(cfg: Config, out: Path, ckpt: Path, labelled: tuple | None = None) -> dict:
+    """Step 3: the model (and the ``labelled = (name, checkpoint)`` one) and both baselines
+    on the held-out scenes (one JSON each in ``out/metrics``); returns ``{method: metric
+    dict}``."""
     from .engine import evaluate
 
     _log("3/4 evaluating on the held-out scenes, next to the input-only baselines")
+    runs = [("baseline: free", "free", dict(baseline="free")),
+            ("baseline: unproject", "unproject", dict(baseline="unproject")),
+            ("GaussTR (demo)", "demo", dict(checkpoint=ckpt))]
+    if labelled is not None:
+        runs.append((labelled[0], f"demo_{labelled[1].parent.name}",
+                     dict(checkpoint=labelled[1])))
     results = {}
-    for name, kw in (("baseline: free", dict(baseline="free")),
-                     ("baseline: unproject", dict(baseline="unproject")),
-                     ("GaussTR (demo)", dict(checkpoint=ckpt))):
-        r = evaluate(cfg, device="cpu", out=out / "metrics" / f"{name.split()[-1].strip('()')}.json",
-                     **kw)
-        results[name] = r
+    for name, stem, kw in runs:
+        results[name] = evaluate(cfg, device="cpu", out=out / "metrics" / f"{stem}.json", **kw)
     return results
 
 
-def _query_hits(cfg: Config, out: Path, ckpt: Path) -> dict:
-    """The query hit rates of the unproject baseline and the model (``out/metrics/
+def _query_hits(cfg: Config, out: Path, ckpt: Path, labelled: tuple | None = None) -> dict:
+    """The query hit rates of the unproject baseline and the model(s) (``out/metrics/
     query_hits.json``); ``{}`` when they cannot be computed (a bonus)."""
     hits = {}
     try:
@@ -161,6 +217,8 @@ def _query_hits(cfg: Config, out: Path, ckpt: Path) -> dict:
         # frames per scene from the data's own index (a reused data dir may predate this run)
         hits["baseline: unproject"] = query_hit_rates(cfg, QUERY_PROMPTS, None)
         hits["GaussTR (demo)"] = query_hit_rates(cfg, QUERY_PROMPTS, ckpt)
+        if labelled is not None:
+            hits[labelled[0]] = query_hit_rates(cfg, QUERY_PROMPTS, labelled[1])
         atomic_write_text(out / "metrics" / "query_hits.json", json.dumps(hits, indent=1))
     except GausstrError as e:  # a bonus, like the pictures' query
         _log(f"query hit rates skipped: {e}")
@@ -199,20 +257,24 @@ def _pictures(cfg: Config, out: Path, ckpt: Path) -> tuple[Path, Path, dict]:
 
 def _report_lines(out: Path, spec: dict, image_size, cfg: Config, ckpt: Path, table: str,
                   verdict: str, hits: dict, query_frames: dict, data_dir: Path,
-                  timings: dict) -> list[str]:
+                  timings: dict, labelled: tuple | None = None) -> list[str]:
     """The lines of ``out/report.md`` (its last three: what to run next)."""
     pngs = sorted(str(p.relative_to(out)) for p in out.rglob("*.png") if "data" not in p.parts)
     return [
         "# gausstr demo report", "",
         f"Synthetic world: {spec['scenes']} scenes x {spec['frames']} frames "
         f"({spec['val_scenes']} held-out scenes), images {image_size[0]}x{image_size[1]}.",
-        f"Model: preset '{cfg.name}', trained without 3D labels; checkpoint `{ckpt}`.", "",
+        f"Model: preset '{cfg.name}', trained without 3D labels; checkpoint `{ckpt}`.",
+        *([f"{labelled[0]}: the same preset trained with Occ3D labels "
+           f"(train.labels; the scenes in `{labelled[1].parent / 'config.yaml'}`); "
+           f"checkpoint `{labelled[1]}`."] if labelled else []), "",
         "```", table, "```", "",
         verdict, "",
         *hit_lines(hits, query_frames),
         "## Files", "",
         f"- data: `{data_dir}` (index.json, images, depth, features, gts)",
         f"- training run: `{out / 'run'}` (log.jsonl, checkpoints)",
+        *([f"- labelled training run: `{labelled[1].parent}`"] if labelled else []),
         f"- metrics: `{out / 'metrics'}` (one JSON per method)",
         *[f"- picture: `{p}`" for p in pngs], "",
         "## Timings (s)", "",
@@ -253,6 +315,21 @@ def compare_sentence(model_r: dict, unproject_r: dict, free_r: dict) -> str:
             f"Small classes (IoU %): {small}.{where}")
 
 
+def labelled_sentence(name: str, lab_r: dict, self_r: dict, unproject_r: dict) -> str:
+    """The labelled model against the self-supervised one and ``unproject``, in words (IoU,
+    mIoU15 and the small classes)."""
+    pc, spc = lab_r.get("per_class") or {}, self_r.get("per_class") or {}
+    upc = unproject_r.get("per_class") or {}
+    small = ", ".join(f"{c} {pc.get(c) or 0:.2f} (self-supervised {spc.get(c) or 0:.2f}, "
+                      f"unproject {upc.get(c) or 0:.2f})" for c in SMALL_CLASSES)
+    return (f"{name} has IoU {lab_r['iou']:.2f} and mIoU15 {lab_r['miou_15']:.2f}: "
+            f"{_points(lab_r['iou'], self_r['iou'])} (IoU) and "
+            f"{_points(lab_r['miou_15'], self_r['miou_15'])} (mIoU15) the self-supervised "
+            f"model, {_points(lab_r['iou'], unproject_r['iou'])} (IoU) and "
+            f"{_points(lab_r['miou_15'], unproject_r['miou_15'])} (mIoU15) `unproject`. "
+            f"Small classes (IoU %): {small}.")
+
+
 def hit_lines(hits: dict, frames: dict | None = None) -> list[str]:
     """Markdown lines of the query hit rates (:func:`gausstr.query_hits.query_hit_rates`) and,
     with ``frames`` (``{prompt: val position | None}``, :func:`gausstr.query_hits.prompt_frames`),
@@ -291,7 +368,10 @@ def estimate_training(cfg: Config) -> dict:
     from .model import build_model
     from .model.criterion import Criterion
 
-    ds = open_dataset(cfg, cfg.data.train_split, train=True)
+    lc = cfg.train.labels
+    supervised = lc.ce_weight > 0 or lc.lovasz_weight > 0
+    # a labelled frame when the run reads labels (the label terms' time counted)
+    ds = open_dataset(cfg, cfg.data.train_split, train=True, labels=supervised)
     tc = cfg.train
     per_epoch = max(1, len(ds) // max(1, cfg.data.batch_size * tc.accumulate))
     steps = per_epoch * tc.epochs
@@ -313,9 +393,9 @@ def estimate_training(cfg: Config) -> dict:
 
 
 def cli_demo(args) -> int:
-    """``gausstr demo [--out DIR] [--quick]``."""
+    """``gausstr demo [--out DIR] [--quick] [--labels all|FRACTION|none]``."""
     cfg = args.cfg if args.cfg is not None else load_config("demo")
     if args.quick:
         cfg = load_config(args.config or "demo", list(args.overrides) + QUICK_OVERRIDES)
-    run_demo(cfg, args.out, quick=args.quick)
+    run_demo(cfg, args.out, quick=args.quick, labels=parse_labels(args.labels))
     return 0

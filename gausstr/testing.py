@@ -60,7 +60,7 @@ def nuscenes_rig(batch_size: int = 1, num_views: int = 6, height: float = 1.5,
 
 def synthetic_batch(cfg: Config, batch_size: int = 1, num_views: int = 6, image_size=None,
                     seed: int = 0, images: bool | None = None, seg: bool | None = None,
-                    device: str = "cpu", pitch_deg: float = 0.0) -> Batch:
+                    device: str = "cpu", pitch_deg: float = 0.0, labels: bool = False) -> Batch:
     """A frame for ``cfg.model``: the :func:`nuscenes_rig` over a flat ground plane, on
     ``device``, deterministic given ``seed``.
 
@@ -81,6 +81,10 @@ def synthetic_batch(cfg: Config, batch_size: int = 1, num_views: int = 6, image_
       a label in ``1 .. max(1, seg_classes - 1)`` (at most 8 distinct) per ground cell, 0
       (ignored) for the sky;
     - ``tokens`` ``synthetic-<seed>-<b>``, empty ``meta`` dicts.
+
+    - with ``labels``: ``occ [B, 200, 200, 16]`` uint8 Occ3D labels of the plane (z layer 2,
+      ``[-0.2, 0.2)`` m: driveable surface 11; free 17 elsewhere), ``mask_camera`` the layers
+      2..7 (the plane and the 2.4 m above it), ``mask_lidar`` everything.
 
     ``pitch_deg`` tilts the cameras down (degrees; 25: no sky).
     """
@@ -126,8 +130,16 @@ def synthetic_batch(cfg: Config, batch_size: int = 1, num_views: int = 6, image_
         cls = (code[..., :3] > 0).long() @ torch.tensor([1, 2, 4]) + 1  # 1..8 on the ground
         cls = torch.where(ground, cls, torch.zeros_like(cls))  # sky: ignored
         segs = cls.clamp(max=max(1, m.seg_classes - 1)).reshape(batch_size, num_views, H, W)
+    occ = cam = lidar = None
+    if labels:
+        occ = torch.full((batch_size, 200, 200, 16), 17, dtype=torch.uint8)
+        occ[..., 2] = 11
+        cam = torch.zeros(occ.shape, dtype=torch.bool)
+        cam[..., 2:8] = True
+        lidar = torch.ones(occ.shape, dtype=torch.bool)
     b = Batch(cam2img=cam2img, cam2ego=cam2ego, img_aug_mat=A, depth=depth,
               features=None if m.feature_source == "dinov2" else feats, images=imgs, seg=segs,
+              occ=occ, mask_camera=cam, mask_lidar=lidar,
               tokens=[f"synthetic-{seed}-{i}" for i in range(batch_size)],
               meta=[{} for _ in range(batch_size)])
     return b.to(device)

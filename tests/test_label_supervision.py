@@ -253,3 +253,25 @@ def test_fraction_picks_the_scenes_the_run_records(world, tmp_path):
     _train(world, out, ["train.labels.ce_weight=1", "train.labels.fraction=0.5"])
     want = LS.label_scenes(_cfg(fraction=0.5), ["scene-a", "scene-b"])
     assert load_config(str(out / "config.yaml")).train.labels.scenes == want
+
+
+def test_synthetic_batch_labels_the_plane():
+    from gausstr.testing import synthetic_batch
+
+    b = synthetic_batch(load_config("demo"), labels=True)
+    assert b.occ.shape == (1, 200, 200, 16) and set(b.occ.unique().tolist()) == {11, 17}
+    assert bool((b.occ[..., 2] == 11).all()) and bool(b.mask_camera[..., 2:8].all())
+    assert not bool(b.mask_camera[..., :2].any()) and bool(b.mask_lidar.all())
+    assert synthetic_batch(load_config("demo")).occ is None
+
+
+def test_demo_labels_values():
+    from gausstr.demo import labels_tag, parse_labels
+
+    assert parse_labels("none") is None and parse_labels("all") == 1.0
+    assert parse_labels("0.25") == 0.25 and parse_labels("10%") == 0.1
+    assert labels_tag(1.0)[1] == "all" and labels_tag(0.25) == (
+        "GaussTR (demo, labels: 25 % of scenes)", "25pct")
+    for bad in ("0", "1.5", "-0.1", "nan", "x"):
+        with pytest.raises(GausstrError, match="--labels"):
+            parse_labels(bad)

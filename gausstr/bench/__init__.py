@@ -43,6 +43,9 @@ def add_arguments(p) -> None:
                         "and without the ViT; repeatable)")
     p.add_argument("--train", action="store_true",
                    help="model --preset: also the training step, time and peak memory per stage")
+    p.add_argument("--labels", action="store_true",
+                   help="model --preset --train: the training step with the label terms on "
+                        "(train.labels, against synthetic plane labels)")
     p.add_argument("--no-vit", action="store_true",
                    help="model --preset gausstr_talk2dino: only the variant without the ViT")
     p.add_argument("--threads", type=positive_int, default=None,
@@ -63,6 +66,7 @@ OWN_OPTIONS = {
     "--preset": ("preset", [], ("model",)),
     "--train": ("train", False, ("model",)),
     "--no-vit": ("no_vit", False, ("model",)),
+    "--labels": ("labels", False, ("model",)),
     "--threads": ("threads", None, ("model",)),
     "--reps": ("reps", None, ("model",)),
     "--compete": ("compete", 0, ("model",)),
@@ -92,11 +96,14 @@ def check_options(args) -> None:
     if args.what != "model":
         return
     if not _given(args, "--preset"):
-        for flag in ("--train", "--no-vit"):
+        for flag in ("--train", "--no-vit", "--labels"):
             if _given(args, flag):
                 raise GausstrError(f"{flag} goes with --preset (it changes what a preset "
                                    "measures); add e.g. --preset gausstr_talk2dino or drop "
                                    f"{flag}")
+    elif _given(args, "--labels") and not _given(args, "--train"):
+        raise GausstrError("--labels goes with --train (it changes the training step); add "
+                           "--train or drop --labels")
     elif _given(args, "--no-vit") and "gausstr_talk2dino" not in args.preset:
         raise GausstrError("--no-vit goes with --preset gausstr_talk2dino (the only preset "
                            "with a ViT); add it or drop --no-vit")

@@ -22,15 +22,20 @@ VARIANTS = {
 }
 
 
-def _preset_model(variant: str, device: str, train: bool):
+# what `--labels` adds to a preset's training step: the label terms, weight 1 each
+LABEL_OVERRIDES = ["train.labels.ce_weight=1", "train.labels.lovasz_weight=1"]
+
+
+def _preset_model(variant: str, device: str, train: bool, labels: bool = False):
     from ..model import build_model
     from ..vocab import Vocabulary
 
     name, overrides = VARIANTS[variant]
-    cfg = load_config(name, overrides + ["model.vit.checkpoint="])
+    cfg = load_config(name, overrides + ["model.vit.checkpoint="]
+                      + (LABEL_OVERRIDES if labels else []))
     torch.manual_seed(0)
     model = build_model(cfg).to(device).train(train)
-    batch = synthetic_batch(cfg, device=device)
+    batch = synthetic_batch(cfg, device=device, labels=labels)
     g = torch.Generator().manual_seed(1)
     ref = torch.rand(batch.batch_size, batch.num_views, cfg.model.num_queries, 2, generator=g)
     protos = torch.randn(len(Vocabulary.from_config(cfg.vocab).prompts), cfg.model.feature_dim,
@@ -116,15 +121,17 @@ def predict_case(variant: str, device: str = "cpu", reps: int = 3) -> dict:
     return res
 
 
-def train_case(variant: str, device: str = "cpu", reps: int = 1) -> dict:
+def train_case(variant: str, device: str = "cpu", reps: int = 1, labels: bool = False) -> dict:
     """One training step (forward + backward of the summed losses) of the preset at its own
     resolution: time and peak resident memory per stage (``losses``: the losses after the
     renders; ``backward``: the whole backward pass). ``reps`` steps; the fastest is reported,
-    the peaks are the maxima over all steps."""
+    the peaks are the maxima over all steps. ``labels``: with the label terms on
+    (``LABEL_OVERRIDES``) against the synthetic frame's plane labels
+    (:func:`gausstr.testing.synthetic_batch`), random text prototypes."""
     from ..model.criterion import Criterion
 
-    cfg, model, batch, ref, _ = _preset_model(variant, device, train=True)
-    criterion = Criterion(cfg)
+    cfg, model, batch, ref, protos = _preset_model(variant, device, train=True, labels=labels)
+    criterion = Criterion(cfg, prototypes=(protos, None))
     steps = []
     peaks: dict[str, float] = {}
     base = rss_mb()
@@ -144,6 +151,7 @@ def train_case(variant: str, device: str = "cpu", reps: int = 1) -> dict:
     total, stages = min(steps, key=lambda x: x[0])
     res = _describe(cfg, batch)
     res.update({"threads": torch.get_num_threads(), "seg_classes": cfg.model.seg_classes,
+                "labels": labels,
                 "step_s": round(total, 3), "step_s_all": [round(t, 3) for t, _ in steps],
                 "stages": {k: {"s": v, "peak_rss_mb": round(peaks.get(k, 0.0), 1)}
                            for k, v in stages.items()},

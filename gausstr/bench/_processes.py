@@ -37,12 +37,13 @@ def run_python(code: str, timeout: float = 3600, threads: int | None = None,
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def child_case(fn: str, variant: str, device: str, reps: int, threads: int) -> dict:
-    """``gausstr.bench.model.<fn>(variant, device, reps)`` in a fresh interpreter with
+def child_case(fn: str, variant: str, device: str, reps: int, threads: int, **kw) -> dict:
+    """``gausstr.bench.model.<fn>(variant, device, reps, **kw)`` in a fresh interpreter with
     ``threads`` torch threads: its result dict."""
+    extra = "".join(f", {k}={v!r}" for k, v in kw.items())
     code = ("import json, torch; from gausstr.bench import model as m; "
             f"torch.set_num_threads({threads}); "
-            f"print(json.dumps(m.{fn}({variant!r}, {device!r}, {reps})))")
+            f"print(json.dumps(m.{fn}({variant!r}, {device!r}, {reps}{extra})))")
     return run_python(code, timeout=3600, threads=threads)
 
 

@@ -69,7 +69,9 @@ def run(args) -> dict:
     if variants:
         out["predict"] = [child_case("predict_case", v, device, reps, threads) for v in variants]
         if getattr(args, "train", False):
-            out["train"] = [child_case("train_case", v, device, 1, threads) for v in variants]
+            kw = {"labels": True} if getattr(args, "labels", False) else {}
+            out["train"] = [child_case("train_case", v, device, 1, threads, **kw)
+                            for v in variants]
         out["startup"] = {v: startup_case(v) for v in dict.fromkeys(variants)}
     if compete:
         rounds = 1 if quick else 3

@@ -373,10 +373,11 @@ def test_dataset_batch_feeds_the_featup_model(nus):
     cfg = _cfg(nus, "gausstr_featup", "data.image_size=[48,96]", "model.num_queries=8",
                "model.embed_dim=32", "model.ffn_dim=64", "model.pca_dim=16",
                "data.extensions.adjacent=[-1,1]")
-    ds = OccDataset(cfg, "train", train=True)
+    ds = OccDataset(cfg, "train", train=True, labels=True)  # (training reads none by default)
     item = ds[1]
     batch = collate([item])
     assert batch.occ.shape == (1, 200, 200, 16) and batch.mask_camera.dtype == torch.bool
+    assert OccDataset(cfg, "train", train=True)[1]["occ"] is None
     assert batch.tokens == ["scene-0061_s1"]
     # adjacent frames: camera poses relative to the key frame's ego, computed here
     adj = batch.meta[0]["adjacent"]
@@ -480,7 +481,8 @@ def test_dataloader_with_a_worker(nus):
 
     cfg = _cfg(nus, "gausstr_featup", "data.image_size=[48,96]", "data.num_workers=1",
                "data.extensions.adjacent=[-1]")
-    batch = next(iter(build_dataloader(cfg, "val", train=True, batch_size=2)))
+    batch = next(iter(build_dataloader(cfg, "val", train=True, batch_size=2,
+                                          labels=True)))
     assert batch.images.shape == (2, 6, 3, 48, 96) and batch.features.shape[2] == 512
     assert sorted(batch.tokens) == ["scene-0103_s0", "scene-0103_s1"]
     assert batch.seg.dtype == torch.int64 and batch.occ.dtype == torch.uint8

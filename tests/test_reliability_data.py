@@ -161,12 +161,14 @@ def test_hostile_file_is_refused_by_name(data, which, spoil, over, words):
 
 
 def test_directory_in_place_of_labels_is_named_in_training(data):
-    """Training does not need labels, but a folder where labels.npz should be is named."""
+    """Training with labels (train.labels) names a folder where labels.npz should be;
+    label-free training never looks there."""
     path = _file("occ_path")(data)
     _replace(os.mkdir)(path)
     with pytest.raises(GausstrError, match="is a directory, not a file") as err:
-        _load(data, train=True)
+        OccDataset(_cfg(data), "val", train=True, labels=True)[0]
     assert str(path) in str(err.value)
+    assert _load(data, train=True)["occ"] is None
 
 
 @pytest.mark.parametrize("key,spoil,words", [

@@ -188,6 +188,9 @@ def test_mixed_batch_keeps_each_frames_labels():
     assert t[0].voxels.numel() == occ.numel() and t[1] is None
     with pytest.raises(GausstrError, match="mask_lidar"):
         LB.label_targets(_cfg(ce_weight=1.0, mask="lidar"), b, torch.ones(18, dtype=torch.bool))
+    small = load_config("demo", [f"vocab.vol_range={VOL}"])
+    with pytest.raises(GausstrError, match=r"\(10, 10, 6\) of vocab.vol_range"):
+        LB.label_targets(small, b, torch.ones(18, dtype=torch.bool))
 
 
 # ------------------------------------------------------------------ training reads labels only then

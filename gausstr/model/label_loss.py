@@ -57,6 +57,12 @@ def label_targets(cfg, batch, reachable: Tensor) -> list[LabelTargets | None]:
     B = batch.batch_size
     if batch.occ is None:
         return [None] * B
+    from ..voxelize import grid_shape
+
+    shape = grid_shape(tuple(cfg.vocab.vol_range), cfg.vocab.voxel_size)
+    if tuple(batch.occ.shape[1:]) != shape:
+        raise GausstrError(f"the labels' grid {tuple(batch.occ.shape[1:])} is not the grid "
+                           f"{shape} of vocab.vol_range / vocab.voxel_size; make them agree")
     mode = cfg.train.labels.mask
     masks = {"camera": ("mask_camera",), "lidar": ("mask_lidar",),
              "both": ("mask_camera", "mask_lidar"), "none": ()}[mode]

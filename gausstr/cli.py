@@ -197,6 +197,9 @@ def _query_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--temperature", type=positive_float, default=None,
                    help="softmax temperature on cosine similarities, a finite number > 0 "
                         "(default 50)")
+    p.add_argument("--html", action="store_true",
+                   help="also write query_viewer.html: the activations in 3D (a slider per "
+                        "prompt) with the Gaussians, offline in one file (needs plotly)")
     _add_config(p, checkpoint="required")
 
 
@@ -209,6 +212,9 @@ def _viz_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="viz_out", type=output_dir,
                    help="output directory (default viz_out)")
     p.add_argument("--device", default=None, help=_DEVICE_HELP)
+    p.add_argument("--html", action="store_true",
+                   help="also write viewer.html: the frame in 3D, to turn around in a browser "
+                        "(offline, one file; needs plotly: pip install 'gausstr[viewer]')")
     _add_config(p, checkpoint="optional")
 
 

@@ -6,7 +6,8 @@
 3. evaluate it on the held-out scenes next to two input-only baselines (``free``: everything
    empty; ``unproject``: every pixel's depth estimate and nearest-prompt class lifted straight
    into the grid);
-4. draw the pictures (inputs, renders, bird's-eye and 3D occupancy, Gaussians) and an
+4. draw the pictures (inputs, renders, bird's-eye and 3D occupancy, Gaussians), the
+   interactive 3D viewer of the same frame (``OUT/viewer.html``, with plotly installed) and an
    open-vocabulary query for categories Occ3D lacks ("traffic light");
 5. write ``OUT/report.md`` (metric table, where the files are) and print what to run next.
 
@@ -232,9 +233,14 @@ def _pictures(cfg: Config, out: Path, ckpt: Path) -> tuple[Path, Path, dict]:
     from .viz import draw_sample, query
 
     pics = out / "pictures"
+    html = _has_plotly()
     for path in draw_sample(pics, checkpoint=ckpt, cfg=cfg, sample=0, split=cfg.data.val_split,
-                            device="cpu"):
+                            device="cpu", html=html):
+        if Path(path).suffix == ".html":  # the viewer goes to DIR/viewer.html
+            path = Path(path).replace(out / "viewer.html")
         print(path)
+    if not html:
+        _log("viewer.html skipped: the 3D viewer needs plotly (pip install 'gausstr[viewer]')")
     qdir = out / "query"
     try:
         from .query_hits import prompt_frames
@@ -253,6 +259,12 @@ def _pictures(cfg: Config, out: Path, ckpt: Path) -> tuple[Path, Path, dict]:
         query_frames = {}
         _log(f"query skipped: {e}")
     return pics, qdir, query_frames
+
+
+def _has_plotly() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("plotly") is not None
 
 
 def _report_lines(out: Path, spec: dict, image_size, cfg: Config, ckpt: Path, table: str,
@@ -276,6 +288,8 @@ def _report_lines(out: Path, spec: dict, image_size, cfg: Config, ckpt: Path, ta
         f"- training run: `{out / 'run'}` (log.jsonl, checkpoints)",
         *([f"- labelled training run: `{labelled[1].parent}`"] if labelled else []),
         f"- metrics: `{out / 'metrics'}` (one JSON per method)",
+        *([f"- 3D viewer of the pictured frame (open it in a browser, offline): "
+           f"[viewer.html]({out / 'viewer.html'})"] if (out / "viewer.html").is_file() else []),
         *[f"- picture: `{p}`" for p in pngs], "",
         "## Timings (s)", "",
         *[f"- {k}: {v:.1f}" for k, v in timings.items()], "",

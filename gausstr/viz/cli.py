@@ -1,9 +1,10 @@
 """``gausstr viz`` and ``gausstr query``: argparse adapters of :func:`gausstr.viz.draw_sample`
 and :func:`gausstr.viz.query` (what they write: :mod:`gausstr.viz.pictures`).
 
-``gausstr viz [--checkpoint K] [--sample S] [--index I] [--split S] [--out DIR]`` draws one
-sample of a split (``--sample`` is its token or its position in the split); without a
-checkpoint only the inputs and the ground truth.
+``gausstr viz [--checkpoint K] [--sample S] [--index I] [--split S] [--out DIR] [--html]``
+draws one sample of a split (``--sample`` is its token or its position in the split); without
+a checkpoint only the inputs and the ground truth; ``--html`` also writes ``viewer.html``, the
+interactive 3D viewer (:mod:`gausstr.viz.viewer`).
 
 ``gausstr query --checkpoint K --sample S --prompt "traffic light" [--prompt ...]
 [--prototypes FILE] [--temperature T]`` writes ``query_<name>.png`` per prompt (a plain
@@ -28,7 +29,7 @@ def cli_viz(args) -> int:
     """``gausstr viz``: the pictures of one sample into ``--out`` (paths printed)."""
     for path in draw_sample(args.out, checkpoint=args.checkpoint, cfg=args.cfg,
                             sample=args.sample, index=args.index, split=args.split,
-                            device=args.device):
+                            device=args.device, html=getattr(args, "html", False)):
         print(path)
     return 0
 
@@ -41,7 +42,7 @@ def cli_query(args) -> int:
     for path in query(args.prompt, args.out, checkpoint=args.checkpoint, cfg=args.cfg,
                       sample=args.sample, index=args.index, split=args.split,
                       device=args.device, prototypes=args.prototypes,
-                      temperature=temperature):
+                      temperature=temperature, html=getattr(args, "html", False)):
         # a name with a hash (prompts whose plain names would collide) says its prompt
         print(f"{path}  (prompt {path.prompt!r})" if "-" in Path(path).name else path)
     return 0

@@ -191,7 +191,7 @@ def _mask(batch, mode: str):
 
 def draw_batch(batch, out_dir: str | Path, cfg, *, model=None, prototypes=None,
                prompts: Sequence[str] | None = None, names: Sequence[str] | None = None,
-               token: str | None = None) -> list[Path]:
+               token: str | None = None, html: bool = False) -> list[Path]:
     """The pictures of one frame (module docstring: which files) into ``out_dir``.
 
     Args:
@@ -212,9 +212,11 @@ def draw_batch(batch, out_dir: str | Path, cfg, *, model=None, prototypes=None,
         names: the ``V`` camera names (placement in the 2 x 3 layout and titles; None: the
             nuScenes order), e.g. :func:`camera_names` of the sample's index entry.
         token: the sample token, for the titles.
+        html: also write ``viewer.html``, the interactive 3D viewer of the same frame
+            (:func:`gausstr.viz.viewer.write_viewer`; needs plotly).
     Returns:
         the written PNG paths, in the order images, renders, gaussians, bev, voxels_3d (those
-        drawn).
+        drawn), then ``viewer.html`` with ``html``.
     Raises:
         GausstrError: the batch has neither images nor ground truth and there is no model;
             a model without prototypes; prototypes that miss a prompt of the vocabulary.
@@ -229,7 +231,7 @@ def draw_batch(batch, out_dir: str | Path, cfg, *, model=None, prototypes=None,
                                         title=f"sample {token}" if token else None))
     mask = _mask(batch, cfg.eval.mask)
     gt = batch.occ[0] if batch.occ is not None else None
-    pred = None
+    pred = density = gauss = None
     if model is not None:
         from ..inference import Inference
         from ..render import render_gaussians
@@ -248,6 +250,7 @@ def draw_batch(batch, out_dir: str | Path, cfg, *, model=None, prototypes=None,
             prediction = Inference(cfg).predict(model, b, protos, vocab)
             g = prediction.gaussians
             pred = prediction.semantics[0].cpu()
+            density = prediction.density[0].cpu()
             if batch.depth is not None:
                 r = render_gaussians(b, g, cfg.model.render)
                 # the VFM targets: the batch's precomputed maps or the frozen backbone's
@@ -259,6 +262,8 @@ def draw_batch(batch, out_dir: str | Path, cfg, *, model=None, prototypes=None,
                                                  feats[0], out / "renders.png",
                                                  names=names, depth_max=dmax))
         labels = gaussian_classes(g.features[0], protos, vocab)
+        gauss = {"means": g.means[0], "scales": g.scales[0], "opacities": g.opacities[0],
+                 "labels": labels}
         written.append(draw.plot_gaussians(
             g.means[0], labels, out / "gaussians.png", opacities=g.opacities[0],
             vol_range=cfg.vocab.vol_range,
@@ -276,12 +281,31 @@ def draw_batch(batch, out_dir: str | Path, cfg, *, model=None, prototypes=None,
     if not written:
         raise GausstrError(f"sample {token} has neither images nor ground truth to draw; give "
                            "a checkpoint (--checkpoint) to draw predictions")
+    if html:
+        from .viewer import write_viewer
+
+        written.append(write_viewer(
+            out / "viewer.html", prediction=pred, ground_truth=gt, mask=mask, density=density,
+            gaussians=gauss, cam2ego=batch.cam2ego[0], cam2img=_augmented_intrinsics(batch),
+            image_size=batch.image_size if batch.depth is not None or batch.images is not None
+            else None, vol_range=vr, voxel_size=cfg.vocab.voxel_size,
+            title=f"gausstr: sample {token}" if token else "gausstr"))
     return written
+
+
+def _augmented_intrinsics(batch):
+    """``[V, 3, 3]`` intrinsics of the network-input image (the augmentation applied to
+    ``cam2img``), for the viewer's frusta."""
+    A = batch.img_aug_mat[0].double()  # pixel (u, v) -> (A[:2, :2] (u, v) + A[:2, 3])
+    M = torch.zeros(A.shape[0], 3, 3, dtype=torch.float64)
+    M[:, :2, :2], M[:, :2, 2], M[:, 2, 2] = A[:, :2, :2], A[:, :2, 3], 1.0
+    return M @ batch.cam2img[0].double()[:, :3, :3]
 
 
 def draw_sample(out_dir: str | Path, *, checkpoint: str | Path | None = None, cfg=None,
                 sample: str | int = 0, index: str | Path | None = None,
-                split: str | None = None, device: str | None = None) -> list[Path]:
+                split: str | None = None, device: str | None = None,
+                html: bool = False) -> list[Path]:
     """The pictures of one sample of a split (``gausstr viz``): loads it (and the checkpoint)
     and calls :func:`draw_batch`.
 
@@ -319,7 +343,8 @@ def draw_sample(out_dir: str | Path, *, checkpoint: str | Path | None = None, cf
     if model is not None:
         protos, prompts = _select_prototypes(cfg, ck_protos, ck_prompts)
     return draw_batch(batch, out_dir, cfg, model=model, prototypes=protos, prompts=prompts,
-                      names=camera_names(entry, batch.num_views), token=str(entry["token"]))
+                      names=camera_names(entry, batch.num_views), token=str(entry["token"]),
+                      html=html)
 
 
 # --------------------------------------------------------------------------------- query
@@ -379,7 +404,7 @@ def text_prototypes(queries: list[str], prototypes, prompts, model_name: str | N
 
 
 def query_maps(batch, gaussians, prototypes, query_idx: list[int], cfg,
-               temperature: float = QUERY_TEMPERATURE):
+               temperature: float = QUERY_TEMPERATURE, voxels: bool = False):
     """Per-prompt activation of one frame, in the images and in bird's-eye view.
 
     Each Gaussian's probability of prompt ``k`` is its softmax over the whole vocabulary of
@@ -401,8 +426,10 @@ def query_maps(batch, gaussians, prototypes, query_idx: list[int], cfg,
         prototypes: ``[K, C]`` the whole vocabulary, queried prompts included.
         query_idx: rows of ``prototypes`` that are the ``Q`` queried prompts.
         cfg: the run's config (``vocab`` section: grid, density threshold).
+        voxels: also return the voxel grid the bird's-eye maps are the max of.
     Returns:
-        ``(image maps [Q, V, H, W], bird's-eye maps [Q, X, Y])`` in [0, 1], on the CPU.
+        ``(image maps [Q, V, H, W], bird's-eye maps [Q, X, Y])`` in [0, 1], on the CPU
+        (with ``voxels``, then ``[X, Y, Z, Q]``).
     """
     probs = gaussian_query_probabilities(gaussians, prototypes, query_idx, temperature)
     from ..render import render_gaussians
@@ -411,7 +438,8 @@ def query_maps(batch, gaussians, prototypes, query_idx: list[int], cfg,
     # img: [V, Q, H, W]
     p = _voxel_mean(gaussians, probs, cfg)
     bev = p.amax(dim=2).permute(2, 0, 1)  # [Q, X, Y]
-    return img.permute(1, 0, 2, 3).clamp(0, 1).cpu(), bev.clamp(0, 1).cpu()
+    out = img.permute(1, 0, 2, 3).clamp(0, 1).cpu(), bev.clamp(0, 1).cpu()
+    return (*out, p.clamp(0, 1).cpu()) if voxels else out
 
 
 def _index_extras(cfg, dim: int, prompts: list[str]):
@@ -472,7 +500,7 @@ class QueryPicture(type(Path())):
 
 def query_batch(model, batch, queries: Sequence[str], out_dir: str | Path, cfg, *,
                 prototypes, prompts: Sequence[str], names: Sequence[str] | None = None,
-                temperature: float = QUERY_TEMPERATURE) -> list[Path]:
+                temperature: float = QUERY_TEMPERATURE, html: bool = False) -> list[Path]:
     """One activation picture per queried prompt of one frame (:func:`query_maps`, drawn by
     :func:`gausstr.viz.plot_activation`) into ``out_dir``.
 
@@ -516,15 +544,33 @@ def query_batch(model, batch, queries: Sequence[str], out_dir: str | Path, cfg, 
     seed_everything(cfg.seed)  # the same Gaussians as `gausstr viz` draws
     with torch.no_grad():
         g = Inference(cfg).gaussians(model, b, query=True)
-        img_maps, bev_maps = query_maps(b, g, torch.as_tensor(prototypes), q_idx, cfg,
-                                        temperature=temperature)
+        img_maps, bev_maps, grid = query_maps(b, g, torch.as_tensor(prototypes), q_idx, cfg,
+                                              temperature=temperature, voxels=True)
     out = Path(out_dir)
     vr = tuple(cfg.vocab.vol_range)
-    return [QueryPicture.of(draw.plot_activation(
-                batch.images[0] if batch.images is not None else None, im, bev, q,
-                out / query_file_name(q), names=names, vol_range=vr, vmax=1.0,
-                note=query_verdict(im, bev)), q)
-            for q, im, bev in zip(queries, img_maps, bev_maps)]
+    written = [QueryPicture.of(draw.plot_activation(
+                   batch.images[0] if batch.images is not None else None, im, bev, q,
+                   out / query_file_name(q), names=names, vol_range=vr, vmax=1.0,
+                   note=query_verdict(im, bev)), q)
+               for q, im, bev in zip(queries, img_maps, bev_maps)]
+    if html:
+        from ..vocab import Vocabulary
+        from .viewer import write_viewer
+
+        vocab = Vocabulary.from_config(cfg.vocab)
+        labels = gaussian_classes(g.features[0], vocab.select(
+            torch.as_tensor(prototypes, dtype=torch.float32),
+            [p for p in prompts]).to(g.features.device), vocab)
+        written.append(write_viewer(
+            out / "query_viewer.html", ground_truth=batch.occ[0] if batch.occ is not None
+            else None, mask=_mask(batch, cfg.eval.mask),
+            gaussians={"means": g.means[0], "scales": g.scales[0],
+                       "opacities": g.opacities[0], "labels": labels},
+            cam2ego=batch.cam2ego[0], cam2img=_augmented_intrinsics(batch),
+            image_size=batch.image_size, queries={q: grid[..., k] for k, q in enumerate(queries)},
+            vol_range=vr, voxel_size=cfg.vocab.voxel_size,
+            title="gausstr query: " + ", ".join(queries)))
+    return written
 
 
 def query_verdict(img_map, bev_map, threshold: float | None = None) -> str:
@@ -541,7 +587,7 @@ def query(queries: Sequence[str] | str, out_dir: str | Path, *, checkpoint: str 
           cfg=None, sample: str | int = 0, index: str | Path | None = None,
           split: str | None = None, device: str | None = None,
           prototypes: str | Path | None = None,
-          temperature: float = QUERY_TEMPERATURE) -> list[Path]:
+          temperature: float = QUERY_TEMPERATURE, html: bool = False) -> list[Path]:
     """Where in one sample are the ``queries`` (``gausstr query``): loads the checkpoint and the
     sample, finds the queries' text prototypes (module docstring) and calls
     :func:`query_batch`.
@@ -621,4 +667,4 @@ def query(queries: Sequence[str] | str, out_dir: str | Path, *, checkpoint: str 
     batch, entry = load_sample(cfg, split, sample)
     return query_batch(model, batch, queries, out_dir, cfg, prototypes=all_protos,
                        prompts=all_prompts, names=camera_names(entry, batch.num_views),
-                       temperature=temperature)
+                       temperature=temperature, html=html)

@@ -215,6 +215,9 @@ def _viz_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--html", action="store_true",
                    help="also write viewer.html: the frame in 3D, to turn around in a browser "
                         "(offline, one file; needs plotly: pip install 'gausstr[viewer]')")
+    p.add_argument("--rerun", default=None, metavar="FILE.rrd", type=output_file("viz.rrd"),
+                   help="also write the same layers and the images as a rerun recording "
+                        "(needs rerun-sdk: pip install 'gausstr[rerun]')")
     _add_config(p, checkpoint="optional")
 
 

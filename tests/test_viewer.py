@@ -115,3 +115,27 @@ def test_viewer_makes_no_network_request(tmp_path):
     m = re.fullmatch(r"RES:(.*);GL:(\d+);PLOT:(\d+)", title.group(1))
     assert m and m.group(1) == "[]", title.group(1)  # no request at all
     assert int(m.group(2)) > 0 and int(m.group(3)) == 1  # the scene is up
+
+
+def test_rerun_export_logs_every_layer(tmp_path):
+    rr = pytest.importorskip("rerun")  # the rerun extra (not in dev: a 190 MB wheel)
+    from gausstr.viz.rerun_export import write_rerun
+
+    s = _scene()
+    s.pop("density")
+    s["gaussians"]["quats"] = torch.tensor([[1.0, 0, 0, 0]]).repeat(50, 1)
+    out = write_rerun(tmp_path / "v.rrd", images=torch.rand(6, 3, 90, 160),
+                      camera_names=[f"CAM_{v}" for v in range(6)], **s)
+    assert out.stat().st_size > 10_000 and not list(tmp_path.glob(".*tmp"))
+    cli = shutil.which("rerun")
+    if cli is None:
+        return
+    assert subprocess.run([cli, "rrd", "verify", str(out)], capture_output=True,
+                          timeout=120).returncode == 0
+    text = subprocess.run([cli, "rrd", "print", str(out)], capture_output=True, text=True,
+                          timeout=120).stdout
+    for ent in ("world/prediction/car", "world/ground_truth/vegetation",
+                "world/prediction/outside_mask", "world/gaussians", "world/ego",
+                "world/cameras/CAM_3/image", "world/query/tree"):
+        assert f"/{ent}" in text, ent
+    assert rr.__version__

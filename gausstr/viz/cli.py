@@ -4,7 +4,8 @@ and :func:`gausstr.viz.query` (what they write: :mod:`gausstr.viz.pictures`).
 ``gausstr viz [--checkpoint K] [--sample S] [--index I] [--split S] [--out DIR] [--html]``
 draws one sample of a split (``--sample`` is its token or its position in the split); without
 a checkpoint only the inputs and the ground truth; ``--html`` also writes ``viewer.html``, the
-interactive 3D viewer (:mod:`gausstr.viz.viewer`).
+interactive 3D viewer (:mod:`gausstr.viz.viewer`), ``--rerun FILE.rrd`` the same layers as a
+rerun recording (:mod:`gausstr.viz.rerun_export`).
 
 ``gausstr query --checkpoint K --sample S --prompt "traffic light" [--prompt ...]
 [--prototypes FILE] [--temperature T]`` writes ``query_<name>.png`` per prompt (a plain
@@ -29,7 +30,8 @@ def cli_viz(args) -> int:
     """``gausstr viz``: the pictures of one sample into ``--out`` (paths printed)."""
     for path in draw_sample(args.out, checkpoint=args.checkpoint, cfg=args.cfg,
                             sample=args.sample, index=args.index, split=args.split,
-                            device=args.device, html=getattr(args, "html", False)):
+                            device=args.device, html=getattr(args, "html", False),
+                            rerun=getattr(args, "rerun", None)):
         print(path)
     return 0
 

@@ -191,7 +191,8 @@ def _mask(batch, mode: str):
 
 def draw_batch(batch, out_dir: str | Path, cfg, *, model=None, prototypes=None,
                prompts: Sequence[str] | None = None, names: Sequence[str] | None = None,
-               token: str | None = None, html: bool = False) -> list[Path]:
+               token: str | None = None, html: bool = False,
+               rerun: str | Path | None = None) -> list[Path]:
     """The pictures of one frame (module docstring: which files) into ``out_dir``.
 
     Args:
@@ -214,9 +215,11 @@ def draw_batch(batch, out_dir: str | Path, cfg, *, model=None, prototypes=None,
         token: the sample token, for the titles.
         html: also write ``viewer.html``, the interactive 3D viewer of the same frame
             (:func:`gausstr.viz.viewer.write_viewer`; needs plotly).
+        rerun: also write the same layers and the images to this rerun file (``.rrd``,
+            :func:`gausstr.viz.rerun_export.write_rerun`; needs rerun-sdk).
     Returns:
         the written PNG paths, in the order images, renders, gaussians, bev, voxels_3d (those
-        drawn), then ``viewer.html`` with ``html``.
+        drawn), then ``viewer.html`` with ``html``, then the ``rerun`` file.
     Raises:
         GausstrError: the batch has neither images nor ground truth and there is no model;
             a model without prototypes; prototypes that miss a prompt of the vocabulary.
@@ -290,6 +293,17 @@ def draw_batch(batch, out_dir: str | Path, cfg, *, model=None, prototypes=None,
             image_size=batch.image_size if batch.depth is not None or batch.images is not None
             else None, vol_range=vr, voxel_size=cfg.vocab.voxel_size,
             title=f"gausstr: sample {token}" if token else "gausstr"))
+    if rerun:
+        from .rerun_export import write_rerun
+
+        if gauss is not None:
+            gauss = dict(gauss, quats=g.quats[0])
+        written.append(write_rerun(
+            rerun, prediction=pred, ground_truth=gt, mask=mask, gaussians=gauss,
+            cam2ego=batch.cam2ego[0], cam2img=_augmented_intrinsics(batch),
+            image_size=batch.image_size if batch.depth is not None or batch.images is not None
+            else None, images=batch.images[0] if batch.images is not None else None,
+            camera_names=names, vol_range=vr, voxel_size=cfg.vocab.voxel_size))
     return written
 
 
@@ -305,7 +319,7 @@ def _augmented_intrinsics(batch):
 def draw_sample(out_dir: str | Path, *, checkpoint: str | Path | None = None, cfg=None,
                 sample: str | int = 0, index: str | Path | None = None,
                 split: str | None = None, device: str | None = None,
-                html: bool = False) -> list[Path]:
+                html: bool = False, rerun: str | Path | None = None) -> list[Path]:
     """The pictures of one sample of a split (``gausstr viz``): loads it (and the checkpoint)
     and calls :func:`draw_batch`.
 
@@ -344,7 +358,7 @@ def draw_sample(out_dir: str | Path, *, checkpoint: str | Path | None = None, cf
         protos, prompts = _select_prototypes(cfg, ck_protos, ck_prompts)
     return draw_batch(batch, out_dir, cfg, model=model, prototypes=protos, prompts=prompts,
                       names=camera_names(entry, batch.num_views), token=str(entry["token"]),
-                      html=html)
+                      html=html, rerun=rerun)
 
 
 # --------------------------------------------------------------------------------- query

@@ -11,7 +11,7 @@ prediction, the ground truth and both):
   outside it (not scored) are one grey "outside the mask" trace, as the faded / grey of the
   PNG pictures;
 - the Gaussians: a point at each mean, sized by its largest scale, coloured by its class
-  (the nearest prompt group), hover showing its opacity;
+  (the nearest prompt group) with its opacity as the point's alpha, hover showing both;
 - the ego car (a box at the origin) and each camera's frustum (lines to ``frustum_depth``);
 - open-vocabulary query activations, one per prompt (a slider picks the prompt): the voxels
   whose activation is above ``query_threshold``, coloured by it.
@@ -105,11 +105,13 @@ def _gaussian_traces(go, means, scales, opacities, labels) -> list:
     traces = []
     for c in np.unique(lab).tolist():
         k = lab == c
+        r, g, b = OCC3D_COLORS[c] if c != FREE else (190, 190, 190)
+        # each point's alpha is its Gaussian's opacity (at least 0.15 to stay visible)
+        rgba = [f"rgba({r},{g},{b},{a:.2f})" for a in np.clip(o[k], 0.15, 1.0)]
         traces.append(go.Scatter3d(
             x=m[k, 0], y=m[k, 1], z=m[k, 2], mode="markers", legendgroup="gaussians",
             name=f"Gaussians: {OCC3D_CLASSES[c]}", visible="legendonly",
-            marker=dict(size=size[k].astype(np.float32), color=_rgb(c) if c != FREE else _GREY,
-                        opacity=0.6, line=dict(width=0)),
+            marker=dict(size=size[k].astype(np.float32), color=rgba, line=dict(width=0)),
             customdata=np.stack([o[k], s[k]], 1).astype(np.float32),
             hovertemplate=(f"Gaussian, {OCC3D_CLASSES[c]}<br>x %{{x}} m, y %{{y}} m, z %{{z}} m"
                            "<br>opacity %{customdata[0]:.3f}, largest scale %{customdata[1]:.2f} m"

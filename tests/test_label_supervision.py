@@ -72,16 +72,15 @@ def test_lovasz_counts_left_out_free_voxels_exactly():
                                            torch.cat([y, torch.full((25,), FREE)]).numpy())) < 1e-12
 
 
-def test_voxel_class_probabilities_sum_to_one_and_halve_at_the_threshold():
+def test_voxel_class_probabilities_sum_to_one():
     q = torch.softmax(torch.randn(4, 18, dtype=torch.float64), -1)
     d = torch.tensor([0.0, 0.04, 1.0, 10.0], dtype=torch.float64)
-    P = LB.voxel_class_probabilities(d, q, 0.04)
+    P = LB.voxel_class_probabilities(d, q)
     torch.testing.assert_close(P.sum(-1), torch.ones(4, dtype=torch.float64))
-    o = 1 - 2.0 ** (-d / 0.04)  # independently: 0, 1/2, 1 - 2^-25, ~1
-    torch.testing.assert_close(P[:, :FREE].sum(-1), o * q[:, :FREE].sum(-1))
-    assert float(P[0, FREE]) == 1.0 and abs(float(o[1]) - 0.5) < 1e-15
-    with pytest.raises(GausstrError, match="density_threshold"):
-        LB.voxel_class_probabilities(d, q, 0.0)
+    o = 1 - np.exp(-d.numpy())  # independently: 0, 0.0392, 0.632, 0.99995
+    torch.testing.assert_close(P[:, :FREE].sum(-1), torch.tensor(o) * q[:, :FREE].sum(-1))
+    torch.testing.assert_close(P[:, FREE], torch.tensor(1 - o) + torch.tensor(o) * q[:, FREE])
+    assert float(P[0, FREE]) == 1.0
 
 
 # ------------------------------------------------------------------ the gradient on one Gaussian

@@ -8,8 +8,13 @@ Per frame and layer, at the voxels under the label mask (``train.labels.mask``):
    label of their prompt's group: ``[N, 18]`` (a group labelled 17, e.g. "sky", adds to free);
 2. the voxelizer at those voxels (:func:`gausstr.voxelize.sparse.voxelize_at`, the inference's
    boxes and grid): density ``D`` and the density-weighted mean class distribution ``q``;
-3. occupancy ``o = 1 - 2^(-D / vocab.density_threshold)``: one half exactly at the density
-   the inference's decision thresholds, so that the loss and the decision agree on free space;
+3. occupancy ``o = 1 - exp(-D)``, as the 3D loss's (:mod:`gausstr.model.lifted_loss`) and
+   the probabilistic superposition of Gaussians in GaussianFormer-2: a free voxel's loss
+   ``-log(1 - o) = D`` grows with the density spilled into it at slope 1. (A first version
+   calibrated ``o`` to one half at the inference's threshold ``vocab.density_threshold``,
+   ``1 - 2^(-D / 0.04)``: slope 17, and the free voxels beside every surface eroded the
+   geometry -- on the labelled train frames themselves, 46.01 / 22.24 against the
+   self-supervised model's 56.99 / 28.89; docs/ablations.md);
 4. per voxel ``P(free) = (1 - o) + o q_17`` and ``P(c) = o q_c`` for ``c < 17`` (they sum to 1);
 5. ``label_ce_i = ce_weight x`` the class-weighted mean of ``-log P(label)`` and
    ``label_lovasz_i = lovasz_weight x`` the Lovasz-softmax of ``P`` (Berman et al., CVPR 2018)
@@ -102,13 +107,10 @@ def class_distribution(features: Tensor, prototypes: Tensor, prompt_labels: Tens
     return probs @ onehot
 
 
-def voxel_class_probabilities(density: Tensor, q: Tensor, density_threshold: float) -> Tensor:
+def voxel_class_probabilities(density: Tensor, q: Tensor) -> Tensor:
     """``P [K, 18]`` per voxel (module docstring, steps 3-4) from its density ``[K]`` and mean
     class distribution ``q [K, 18]``."""
-    if not density_threshold > 0:
-        raise GausstrError(f"label supervision needs vocab.density_threshold > 0, got "
-                           f"{density_threshold}")
-    o = 1 - torch.exp2(-density / density_threshold)  # [K]
+    o = -torch.expm1(-density)  # [K] 1 - exp(-D)
     P = o[:, None] * q
     free = torch.zeros_like(P)
     free[:, FREE] = 1 - o
@@ -204,8 +206,7 @@ def label_losses(cfg, gaussians, targets: list, prototypes: Tensor, prompt_label
         idle = (d.detach() == 0) & (tgt.labels == FREE)
         act = (~idle).nonzero().squeeze(1)
         y = tgt.labels.index_select(0, act)
-        P = voxel_class_probabilities(d.index_select(0, act), q.index_select(0, act),
-                                      vc.density_threshold)
+        P = voxel_class_probabilities(d.index_select(0, act), q.index_select(0, act))
         if lc.ce_weight > 0:
             # the mean over every scored voxel (the left-out ones at -log 1 = 0)
             total = (float(tgt.labels.numel()) if class_weights is None else

@@ -42,8 +42,9 @@ def class_weights(dataset, indices, num_labels: int, mask: str = "camera") -> to
     each label among the scored voxels -- under ``mask``, as ``train.labels.mask`` -- of the
     samples ``indices`` of ``dataset``, read with :meth:`gausstr.data.OccDataset.read_labels`),
     scaled to mean 1 over the labels seen; 0 for labels never seen."""
-    names = {"camera": ("mask_camera",), "lidar": ("mask_lidar",),
-             "both": ("mask_camera", "mask_lidar"), "none": ()}[mask]
+    from ..metrics.occupancy import MASK_FIELDS
+
+    names = MASK_FIELDS[mask]
     counts = np.zeros(num_labels, np.int64)
     for i in indices:
         lab = dataset.read_labels(i)

@@ -36,6 +36,9 @@ __all__ = [
 ]
 
 MASK_MODES = ("camera", "lidar", "both", "none")
+# the Occ3D label fields each mode ANDs together ("none": no mask, every voxel)
+MASK_FIELDS = {"camera": ("mask_camera",), "lidar": ("mask_lidar",),
+               "both": ("mask_camera", "mask_lidar"), "none": ()}
 SEMANTIC_CLASSES = list(range(FREE))  # 0..16
 PEER_CLASSES = [c for c in SEMANTIC_CLASSES if c not in (OTHERS, OTHER_FLAT)]  # 15 classes
 

@@ -69,8 +69,9 @@ def label_targets(cfg, batch, reachable: Tensor) -> list[LabelTargets | None]:
         raise GausstrError(f"the labels' grid {tuple(batch.occ.shape[1:])} is not the grid "
                            f"{shape} of vocab.vol_range / vocab.voxel_size; make them agree")
     mode = cfg.train.labels.mask
-    masks = {"camera": ("mask_camera",), "lidar": ("mask_lidar",),
-             "both": ("mask_camera", "mask_lidar"), "none": ()}[mode]
+    from ..metrics.occupancy import MASK_FIELDS
+
+    masks = MASK_FIELDS[mode]
     out = []
     for b in range(B):
         occ = batch.occ[b].reshape(-1).long()

@@ -289,7 +289,7 @@ def draw_batch(batch, out_dir: str | Path, cfg, *, model=None, prototypes=None,
 
         written.append(write_viewer(
             out / "viewer.html", prediction=pred, ground_truth=gt, mask=mask, density=density,
-            gaussians=gauss, cam2ego=batch.cam2ego[0], cam2img=_augmented_intrinsics(batch),
+            gaussians=gauss, cam2ego=batch.cam2ego[0], cam2img=_input_intrinsics(batch),
             image_size=batch.image_size if batch.depth is not None or batch.images is not None
             else None, vol_range=vr, voxel_size=cfg.vocab.voxel_size,
             title=f"gausstr: sample {token}" if token else "gausstr"))
@@ -300,20 +300,18 @@ def draw_batch(batch, out_dir: str | Path, cfg, *, model=None, prototypes=None,
             gauss = dict(gauss, quats=g.quats[0])
         written.append(write_rerun(
             rerun, prediction=pred, ground_truth=gt, mask=mask, gaussians=gauss,
-            cam2ego=batch.cam2ego[0], cam2img=_augmented_intrinsics(batch),
+            cam2ego=batch.cam2ego[0], cam2img=_input_intrinsics(batch),
             image_size=batch.image_size if batch.depth is not None or batch.images is not None
             else None, images=batch.images[0] if batch.images is not None else None,
             camera_names=names, vol_range=vr, voxel_size=cfg.vocab.voxel_size))
     return written
 
 
-def _augmented_intrinsics(batch):
-    """``[V, 3, 3]`` intrinsics of the network-input image (the augmentation applied to
-    ``cam2img``), for the viewer's frusta."""
-    A = batch.img_aug_mat[0].double()  # pixel (u, v) -> (A[:2, :2] (u, v) + A[:2, 3])
-    M = torch.zeros(A.shape[0], 3, 3, dtype=torch.float64)
-    M[:, :2, :2], M[:, :2, 2], M[:, 2, 2] = A[:, :2, :2], A[:, :2, 3], 1.0
-    return M @ batch.cam2img[0].double()[:, :3, :3]
+def _input_intrinsics(batch):
+    """``[V, 3, 3]`` intrinsics of the network-input image (the viewer's frusta)."""
+    from ..geometry import augmented_intrinsics
+
+    return augmented_intrinsics(batch.cam2img[0].double(), batch.img_aug_mat[0].double())
 
 
 def draw_sample(out_dir: str | Path, *, checkpoint: str | Path | None = None, cfg=None,
@@ -580,7 +578,7 @@ def query_batch(model, batch, queries: Sequence[str], out_dir: str | Path, cfg, 
             else None, mask=_mask(batch, cfg.eval.mask),
             gaussians={"means": g.means[0], "scales": g.scales[0],
                        "opacities": g.opacities[0], "labels": labels},
-            cam2ego=batch.cam2ego[0], cam2img=_augmented_intrinsics(batch),
+            cam2ego=batch.cam2ego[0], cam2img=_input_intrinsics(batch),
             image_size=batch.image_size, queries={q: grid[..., k] for k, q in enumerate(queries)},
             vol_range=vr, voxel_size=cfg.vocab.voxel_size,
             title="gausstr query: " + ", ".join(queries)))

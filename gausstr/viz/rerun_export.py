@@ -55,66 +55,70 @@ def write_rerun(path, *, prediction=None, ground_truth=None, mask=None,
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
-    rec = rr.RecordingStream("gausstr")
-    rec.save(str(tmp))
-    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    half = [voxel_size / 2] * 3
-    m = None if mask is None else _np(mask, "mask", 3).astype(bool)
-    for name, grid in (("prediction", prediction), ("ground_truth", ground_truth)):
-        if grid is None:
-            continue
-        sem = _np(grid, name, 3).astype(np.int64)
-        occ = sem < FREE
-        inside = occ if m is None else occ & m
-        for c in np.unique(sem[inside]).tolist():
-            xyz = _centres(np.argwhere(inside & (sem == c)), vol_range, voxel_size)
-            rec.log(f"world/{name}/{OCC3D_CLASSES[c]}",
-                    rr.Boxes3D(centers=xyz, half_sizes=np.tile(half, (len(xyz), 1)),
-                               colors=np.tile(OCC3D_COLORS[c], (len(xyz), 1)).astype(np.uint8),
-                               fill_mode="solid"), static=True)
-        if m is not None and (occ & ~m).any():
-            xyz = _centres(np.argwhere(occ & ~m), vol_range, voxel_size)
-            rec.log(f"world/{name}/outside_mask",
-                    rr.Points3D(xyz, radii=voxel_size / 4, colors=[190, 190, 190]), static=True)
-    if gaussians:
-        means = _np(gaussians["means"], "gaussian means", 2).astype(np.float32)
-        scales = _np(gaussians["scales"], "gaussian scales", 2).astype(np.float32)
-        op = np.clip(_np(gaussians["opacities"], "gaussian opacities", 1), 0, 1)
-        lab = _np(gaussians["labels"], "gaussian labels", 1).astype(np.int64)
-        rgba = np.concatenate([np.asarray(OCC3D_COLORS, np.uint8)[lab],
-                               (255 * op).astype(np.uint8)[:, None]], 1)
-        kw = {}
-        if gaussians.get("quats") is not None:
-            q = _np(gaussians["quats"], "gaussian quats", 2).astype(np.float32)
-            kw["quaternions"] = np.concatenate([q[:, 1:], q[:, :1]], 1)  # rerun: x, y, z, w
-        rec.log("world/gaussians", rr.Ellipsoids3D(centers=means, half_sizes=scales,
-                                                   colors=rgba, **kw), static=True)
-    rec.log("world/ego", rr.Boxes3D(centers=[[0.0, 0.0, 0.8]], half_sizes=[[2.25, 1.0, 0.8]],
-                                    colors=[[60, 60, 60]], labels=["ego"]), static=True)
-    if cam2ego is not None and cam2img is not None and image_size is not None:
-        T = _np(cam2ego, "cam2ego", 3).astype(np.float64)
-        K = _np(cam2img, "cam2img", 3).astype(np.float64)[:, :3, :3]
-        imgs = None if images is None else _np(images, "images", 4)
-        for v in range(T.shape[0]):
-            name = camera_names[v] if camera_names else f"cam{v}"
-            ent = f"world/cameras/{name}"
-            rec.log(ent, rr.Transform3D(translation=T[v, :3, 3], mat3x3=T[v, :3, :3]),
-                    static=True)
-            rec.log(ent, rr.Pinhole(image_from_camera=K[v],
-                                    resolution=[int(image_size[1]), int(image_size[0])]),
-                    static=True)
-            if imgs is not None:
-                rgb = (np.clip(imgs[v].transpose(1, 2, 0), 0, 1) * 255).astype(np.uint8)
-                rec.log(f"{ent}/image", rr.Image(rgb), static=True)
-    for q, act in (queries or {}).items():
-        a = _np(act, f"query activation '{q}'", 3)
-        idx = np.argwhere(a > query_threshold)
-        val = a[tuple(idx.T)]
-        col = np.stack([255 * val, 120 * val, 255 * (1 - val)], 1).astype(np.uint8)
-        rec.log(f"world/query/{q.replace('/', '_')}",
-                rr.Points3D(_centres(idx, vol_range, voxel_size), radii=voxel_size / 2.5,
-                            colors=col), static=True)
-    rec.flush()
-    rec.disconnect()
-    tmp.replace(path)
+    try:
+        rec = rr.RecordingStream("gausstr")
+        rec.save(str(tmp))
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        half = [voxel_size / 2] * 3
+        m = None if mask is None else _np(mask, "mask", 3).astype(bool)
+        for name, grid in (("prediction", prediction), ("ground_truth", ground_truth)):
+            if grid is None:
+                continue
+            sem = _np(grid, name, 3).astype(np.int64)
+            occ = sem < FREE
+            inside = occ if m is None else occ & m
+            for c in np.unique(sem[inside]).tolist():
+                xyz = _centres(np.argwhere(inside & (sem == c)), vol_range, voxel_size)
+                rec.log(f"world/{name}/{OCC3D_CLASSES[c]}",
+                        rr.Boxes3D(centers=xyz, half_sizes=np.tile(half, (len(xyz), 1)),
+                                   colors=np.tile(OCC3D_COLORS[c], (len(xyz), 1)).astype(np.uint8),
+                                   fill_mode="solid"), static=True)
+            if m is not None and (occ & ~m).any():
+                xyz = _centres(np.argwhere(occ & ~m), vol_range, voxel_size)
+                rec.log(f"world/{name}/outside_mask",
+                        rr.Points3D(xyz, radii=voxel_size / 4, colors=[190, 190, 190]), static=True)
+        if gaussians:
+            means = _np(gaussians["means"], "gaussian means", 2).astype(np.float32)
+            scales = _np(gaussians["scales"], "gaussian scales", 2).astype(np.float32)
+            op = np.clip(_np(gaussians["opacities"], "gaussian opacities", 1), 0, 1)
+            lab = _np(gaussians["labels"], "gaussian labels", 1).astype(np.int64)
+            rgba = np.concatenate([np.asarray(OCC3D_COLORS, np.uint8)[lab],
+                                   (255 * op).astype(np.uint8)[:, None]], 1)
+            kw = {}
+            if gaussians.get("quats") is not None:
+                q = _np(gaussians["quats"], "gaussian quats", 2).astype(np.float32)
+                kw["quaternions"] = np.concatenate([q[:, 1:], q[:, :1]], 1)  # rerun: x, y, z, w
+            rec.log("world/gaussians", rr.Ellipsoids3D(centers=means, half_sizes=scales,
+                                                       colors=rgba, **kw), static=True)
+        rec.log("world/ego", rr.Boxes3D(centers=[[0.0, 0.0, 0.8]], half_sizes=[[2.25, 1.0, 0.8]],
+                                        colors=[[60, 60, 60]], labels=["ego"]), static=True)
+        if cam2ego is not None and cam2img is not None and image_size is not None:
+            T = _np(cam2ego, "cam2ego", 3).astype(np.float64)
+            K = _np(cam2img, "cam2img", 3).astype(np.float64)[:, :3, :3]
+            imgs = None if images is None else _np(images, "images", 4)
+            for v in range(T.shape[0]):
+                name = camera_names[v] if camera_names else f"cam{v}"
+                ent = f"world/cameras/{name}"
+                rec.log(ent, rr.Transform3D(translation=T[v, :3, 3], mat3x3=T[v, :3, :3]),
+                        static=True)
+                rec.log(ent, rr.Pinhole(image_from_camera=K[v],
+                                        resolution=[int(image_size[1]), int(image_size[0])]),
+                        static=True)
+                if imgs is not None:
+                    rgb = (np.clip(imgs[v].transpose(1, 2, 0), 0, 1) * 255).astype(np.uint8)
+                    rec.log(f"{ent}/image", rr.Image(rgb), static=True)
+        for q, act in (queries or {}).items():
+            a = _np(act, f"query activation '{q}'", 3)
+            idx = np.argwhere(a > query_threshold)
+            val = a[tuple(idx.T)]
+            col = np.stack([255 * val, 120 * val, 255 * (1 - val)], 1).astype(np.uint8)
+            rec.log(f"world/query/{q.replace('/', '_')}",
+                    rr.Points3D(_centres(idx, vol_range, voxel_size), radii=voxel_size / 2.5,
+                                colors=col), static=True)
+        rec.flush()
+        rec.disconnect()
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # nothing half-written is left
+        raise
     return path

@@ -89,8 +89,13 @@ def hit_rate(activation: Tensor, boxes, vol_range, voxel_size: float, top: int =
     activation ``<= 1e-6`` are misses."""
     shape = tuple(activation.shape)
     a = activation.reshape(-1).double().cpu()
-    # stable top-k: sort by (-activation, id)
-    order = torch.argsort(-a, stable=True)[:top]
+    # stable top-k, sorted by (-activation, id): only the voxels at or above the top-th value
+    # (ties included) are sorted
+    if a.numel() > top:
+        cand = (a >= torch.topk(a, top).values[-1]).nonzero().squeeze(1)
+        order = cand[torch.argsort(-a[cand], stable=True)[:top]]
+    else:
+        order = torch.argsort(-a, stable=True)[:top]
     ok = a[order] > 1e-6
     if not ok.any() or boxes[0].numel() == 0:
         return 0.0

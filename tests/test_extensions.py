@@ -339,6 +339,29 @@ def test_box_distance_and_hit_rate():
     assert rate == 0.25  # 1 hit of the top 4; the 2 voxels at activation 0 are misses
 
 
+def test_hit_rate_top_voxels_break_ties_by_id():
+    """The top voxels are those of a full stable sort by (-activation, id), ties at the
+    cut included: checked against that sort on coarse (tie-heavy) activations."""
+    from gausstr.query_hits import _centres, box_distance, hit_rate
+
+    vr, vs, top = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), 0.4, 100
+    g = torch.Generator().manual_seed(0)
+    # one box near the lowest voxel ids (x = 0, small y), which win the ties
+    boxes = (torch.tensor([[-39.8, -37.0, 1.0], [0.0, 0.0, 1.0]], dtype=torch.float64),
+             torch.tensor([[0.3, 1.5, 3.0], [20.0, 8.0, 2.0]], dtype=torch.float64),
+             torch.tensor([0.0, 0.3], dtype=torch.float64))
+    rates = []
+    for levels in (3, 7, 1000):
+        act = torch.randint(0, levels, (200, 200, 16), generator=g).float() / levels
+        a = act.reshape(-1).double()
+        order = torch.argsort(-a, stable=True)[:top]  # the reference: sort everything
+        ok = order[a[order] > 1e-6]
+        d = box_distance(_centres(ok, vr, vs, (200, 200, 16)), *boxes).min(1).values
+        rates.append(hit_rate(act, boxes, vr, vs, top))
+        assert rates[-1] == float((d <= 1.0).sum()) / top
+    assert 0 < rates[0] < 1 and 0 < rates[1] < 1  # the tie-heavy cases are not trivial
+
+
 def test_query_hit_rates_run_without_autograd(monkeypatch):
     # 32 draws of Gaussians kept in an autograd graph took the demo's peak RSS to 4 GB
     import gausstr.vocab

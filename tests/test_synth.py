@@ -408,6 +408,25 @@ def test_reproducible(tiny, tmp_path):
     assert not bad, bad[:5]
 
 
+def test_worker_processes_write_the_same_dataset(tiny, tmp_path):
+    """Frames rendered on two worker processes give the same files and index, byte for byte,
+    as all of them in this process (each frame depends on (seed, scene, frame) only)."""
+    two = tmp_path / "two"
+    generate_dataset(two, progress=False, workers=2, **TINY)
+    files = lambda root: {p.relative_to(root): p.read_bytes()  # noqa: E731
+                          for p in root.rglob("*") if p.is_file()}
+    a, b = files(tiny), files(two)
+    assert len(a) > 100 and a.keys() == b.keys()
+    assert [k for k in a if a[k] != b[k]] == []
+
+
+@pytest.mark.parametrize("workers", [0, -1, 1.5, True])
+def test_bad_worker_count_writes_nothing(tmp_path, workers):
+    with pytest.raises(GausstrError, match="workers must be an int >= 1"):
+        generate_dataset(tmp_path / "ds", progress=False, workers=workers, **TINY)
+    assert not (tmp_path / "ds").exists()
+
+
 def test_interrupted_run_keeps_the_old_index(tmp_path, monkeypatch):
     """A re-synth that dies half-way leaves the complete old dataset as it was (its index and
     files), and no temporary files once the run is over."""

@@ -294,6 +294,17 @@ def ray_voxel_sequences(origins: np.ndarray, dirs: np.ndarray, shape=OCC3D_SHAPE
     return out
 
 
+def _mark_seen(seen: np.ndarray, occ: np.ndarray, lin: np.ndarray) -> None:
+    """Set ``seen`` (``[n_vox + 1]`` bool, the last the sentinel) at the voxels rays ``lin``
+    (``[r, K]`` sequences, :func:`ray_voxel_sequences`) pass up to and including their first
+    occupied one (``occ [n_vox + 1]``, the sentinel False); a ray without one: all of it.
+    In numpy: its gathers and scatters are several times torch's advanced indexing here."""
+    hit = occ[lin]
+    # the first occupied voxel's column (argmax: the first maximum), else the last
+    first = np.where(hit.any(1), hit.argmax(1), lin.shape[1] - 1)
+    seen[lin[np.arange(lin.shape[1])[None] <= first[:, None]]] = True
+
+
 def visibility(occupied: np.ndarray, origins: np.ndarray, dirs: np.ndarray,
                cache: bool = True) -> np.ndarray:
     """Voxels seen by rays (Occ3D ``mask_camera`` / ``mask_lidar``).
@@ -330,14 +341,9 @@ def visibility(occupied: np.ndarray, origins: np.ndarray, dirs: np.ndarray,
             if len(_SEQ_CACHE) >= 4:
                 _SEQ_CACHE.pop(next(iter(_SEQ_CACHE)))
             _SEQ_CACHE[key] = seqs
-    occ_t = torch.zeros(n_vox + 1, dtype=torch.bool)
-    occ_t[:n_vox] = torch.as_tensor(np.ascontiguousarray(occupied).reshape(-1))
-    seen = torch.zeros(n_vox + 1, dtype=torch.bool)
+    occ = np.zeros(n_vox + 1, dtype=bool)
+    occ[:n_vox] = np.asarray(occupied).reshape(-1)
+    seen = np.zeros(n_vox + 1, dtype=bool)
     for lin in seqs:
-        hit = occ_t[lin]
-        K = lin.shape[1]
-        # the first occupied voxel of each ray (argmax: the first maximum), else all of it
-        first = torch.where(hit.any(1), hit.to(torch.uint8).argmax(1), K - 1)[:, None]
-        pos = torch.arange(K, dtype=torch.int32)[None]
-        seen[torch.where(pos <= first, lin, n_vox).view(-1)] = True  # the rest: the sentinel
-    return seen[:n_vox].reshape(shape).numpy()
+        _mark_seen(seen, occ, lin.numpy())
+    return seen[:n_vox].reshape(shape)

@@ -48,6 +48,7 @@ import math
 import os
 import shutil
 import sys
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
@@ -314,7 +315,8 @@ def _save_prototypes(path: Path, emb: np.ndarray, prompts: list[str], model: str
 
 def generate_dataset(out, scenes: int = 8, frames: int = 5, seed: int = 0,
                      image_size=(99, 176), patch: int = 8, val_scenes: int | None = None,
-                     progress: bool = True, text_backend: str = "auto", log=None) -> dict:
+                     progress: bool = True, text_backend: str = "auto", log=None,
+                     workers: int | None = None) -> dict:
     """Write a synthetic dataset (layout in the module docstring) and return its index dict.
 
     Args:
@@ -328,6 +330,9 @@ def generate_dataset(out, scenes: int = 8, frames: int = 5, seed: int = 0,
         progress: tqdm bar over frames (stderr).
         text_backend: ``auto`` | ``real`` | ``fallback`` (see :func:`text.encode_text`).
         log: callable for one-line messages (default: print to stderr).
+        workers: processes rendering the frames (None: one per CPU this process may use, at
+            most one per 4 frames, and only with 4 CPUs or more; 1: all in this process). The
+            files are the same either way.
     """
     import torch
 
@@ -336,13 +341,13 @@ def generate_dataset(out, scenes: int = 8, frames: int = 5, seed: int = 0,
     torch.set_num_threads(1)
     try:
         return _generate(out, scenes, frames, seed, image_size, patch, val_scenes, progress,
-                         text_backend, log)
+                         text_backend, log, workers)
     finally:
         torch.set_num_threads(threads)
 
 
 def _generate(out, scenes, frames, seed, image_size, patch, val_scenes, progress, text_backend,
-              log) -> dict:
+              log, workers=None) -> dict:
     log = log or (lambda msg: print(msg, file=sys.stderr))
     H, W = (int(image_size[0]), int(image_size[1]))
     if scenes < 1 or frames < 1:
@@ -351,6 +356,7 @@ def _generate(out, scenes, frames, seed, image_size, patch, val_scenes, progress
         raise GausstrError(f"--patch {patch}: the patch must be a positive number of pixels")
     if H < patch or W < patch:
         raise GausstrError(f"--image-size {H} {W} must be at least --patch {patch} pixels")
+    _frame_workers(scenes * frames, workers)  # a bad count fails before anything is written
     nval = default_val_scenes(scenes) if val_scenes is None else int(val_scenes)
     if not 0 <= nval <= scenes:
         raise GausstrError(f"--val-scenes {nval} must be between 0 and --scenes {scenes}")
@@ -370,7 +376,7 @@ def _generate(out, scenes, frames, seed, image_size, patch, val_scenes, progress
                            "writable --out") from None
     try:
         index = _render_all(stage, scenes, frames, seed, (H, W), patch, nval, progress,
-                            text_backend, log)
+                            text_backend, log, workers)
         _commit(stage, out, index)
     except OSError as e:
         state = ("its index.json still lists complete files" if (out / "index.json").is_file()
@@ -456,9 +462,102 @@ def _commit(stage: Path, out: Path, index: dict) -> None:
             d = d.parent
 
 
+_FRAMES_PER_WORKER = 4  # fewer frames than this per extra process: render in this one
+_MIN_CPUS = 4  # with fewer CPUs the default renders in this process
+
+
+def _frame_workers(n_frames: int, workers: int | None) -> int:
+    """Processes that render ``n_frames`` frames: ``workers`` when given, else one per CPU
+    this process may use, at most one per ``_FRAMES_PER_WORKER`` frames, and 1 with fewer
+    than ``_MIN_CPUS`` CPUs: each process pays its own start (~2 s) and ray set-up (the
+    fixed rig's voxel sequences, ~5 s), which on two CPUs cost what the second one saves."""
+    if workers is not None:
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise GausstrError(f"workers must be an int >= 1 (processes), got {workers!r}")
+        return min(workers, n_frames)
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    if cpus < _MIN_CPUS:
+        return 1
+    return max(1, min(cpus, n_frames // _FRAMES_PER_WORKER))
+
+
+def _worker_init() -> None:
+    import torch
+
+    torch.set_num_threads(1)  # as in the parent (see generate_dataset)
+
+
+@lru_cache(maxsize=2)
+def _scene_instances(seed: int, si: int, frames: int, dim: int) -> tuple[Scene, np.ndarray]:
+    """Scene ``si`` of ``seed`` and its instances' feature offsets ``[I, dim]`` (norm
+    ``INSTANCE_NORM``), made once per process for all of its frames."""
+    scene = generate_scene(seed, si, frames)
+    irng = np.random.default_rng([seed, si, 99])
+    iv = irng.standard_normal((scene.num_instances, dim))
+    iv *= INSTANCE_NORM / np.linalg.norm(iv, axis=1, keepdims=True)
+    return scene, iv
+
+
+@dataclass(frozen=True)
+class _FrameJob:
+    """``job((si, fi))``: render frame ``fi`` of scene ``si``, write its files into ``out``
+    (the staging folder) and return its sample entry of the index (picklable: it runs in
+    worker processes)."""
+
+    out: Path
+    seed: int
+    frames: int
+    image_size: tuple
+    patch: int
+    emb: np.ndarray
+
+    def __call__(self, task: tuple[int, int]) -> dict:
+        si, fi = task
+        out, seed, (H, W), patch = self.out, self.seed, self.image_size, self.patch
+        h, w, u0, v0 = feature_grid((H, W), patch)
+        scene, iv = _scene_instances(seed, si, self.frames, self.emb.shape[1])
+        scene_token = _token("gausstr-synth-scene", seed, si)
+        fr = render_frame(scene, fi, (H, W), patch, self.emb, iv, seed, si)
+        ts = 1533151600000000 + si * 100_000_000 + fi * 500_000
+        token = _token("gausstr-synth-sample", seed, si, fi)
+        cams = []
+        for v, name in enumerate(rig.CAMERA_NAMES):
+            c = fr["cams"][v]
+            stem = f"{scene.name}__{name}__{ts}"
+            rel = {"image_path": f"samples/{name}/{stem}.png",
+                   "depth_path": f"depth/{stem}.npy",
+                   "feature_path": f"features/{stem}.npy",
+                   "depth_gt_path": f"depth_gt/{stem}.npy",
+                   "semantic_path": f"semantic/{stem}.png"}
+            _save_png(out / rel["image_path"], c["rgb"])
+            _save_npy(out / rel["depth_path"], c["depth_est"])
+            _save_npy(out / rel["feature_path"], c["features"])
+            _save_npy(out / rel["depth_gt_path"], c["depth"].astype(np.float32))
+            _save_png(out / rel["semantic_path"], c["semantic"])
+            cams.append({"name": name, **rel, "timestamp": ts,
+                         "image_size": [H, W],
+                         "cam2img": _mat(fr["cam2img"][v]), "cam2ego": _mat(fr["cam2ego"][v]),
+                         "ego2global": _mat(fr["ego2global"]),
+                         "feature_stride": [patch, patch], "feature_origin": [u0, v0]})
+        occ_rel = f"gts/{scene.name}/{token}/labels.npz"
+        with atomic_write(out / occ_rel) as f:
+            np.savez_compressed(f, semantics=fr["semantics"],
+                                mask_lidar=fr["mask_lidar"].astype(np.uint8),
+                                mask_camera=fr["mask_camera"].astype(np.uint8))
+        return {"token": token, "scene_token": scene_token, "scene_name": scene.name,
+                "timestamp": ts, "frame": fi, "occ_path": occ_rel,
+                "ego2global": _mat(fr["ego2global"]), "lidar2ego": _mat(rig.LIDAR2EGO),
+                "lidar_ego2global": _mat(fr["ego2global"]), "cams": cams}
+
+
 def _render_all(out: Path, scenes, frames, seed, image_size, patch, nval, progress,
-                text_backend, log) -> dict:
-    """Write every file of the dataset into ``out`` (the staging folder); returns the index."""
+                text_backend, log, workers: int | None = None) -> dict:
+    """Write every file of the dataset into ``out`` (the staging folder); returns the index.
+    The frames are rendered on ``workers`` processes (:func:`_frame_workers`); each frame is
+    a deterministic function of ``(seed, scene, frame)``, so the files do not depend on it."""
     from tqdm import tqdm
 
     H, W = image_size
@@ -471,51 +570,35 @@ def _render_all(out: Path, scenes, frames, seed, image_size, patch, nval, progre
     _save_prototypes(out / "prototypes_extra.pt", emb[nd:], EXTRA_PROMPTS, model)
     _save_prototypes(out / "prototypes_all.pt", emb, ALL_PROMPTS, model)
     h, w, u0, v0 = feature_grid((H, W), patch)
-    splits: dict[str, list] = {"train": [], "val": []}
-    bar = tqdm(total=scenes * frames, desc="gausstr synth", unit="frame", disable=not progress,
+    tasks = [(si, fi) for si in range(scenes) for fi in range(frames)]
+    job = _FrameJob(out=out, seed=seed, frames=frames, image_size=(H, W), patch=patch, emb=emb)
+    bar = tqdm(total=len(tasks), desc="gausstr synth", unit="frame", disable=not progress,
                file=sys.stderr)
-    for si in range(scenes):
-        scene = generate_scene(seed, si, frames)
-        irng = np.random.default_rng([seed, si, 99])
-        iv = irng.standard_normal((scene.num_instances, emb.shape[1]))
-        iv *= INSTANCE_NORM / np.linalg.norm(iv, axis=1, keepdims=True)
-        scene_token = _token("gausstr-synth-scene", seed, si)
-        split = "val" if si >= scenes - nval else "train"
-        for fi in range(frames):
-            fr = render_frame(scene, fi, (H, W), patch, emb, iv, seed, si)
-            ts = 1533151600000000 + si * 100_000_000 + fi * 500_000
-            token = _token("gausstr-synth-sample", seed, si, fi)
-            cams = []
-            for v, name in enumerate(rig.CAMERA_NAMES):
-                c = fr["cams"][v]
-                stem = f"{scene.name}__{name}__{ts}"
-                rel = {"image_path": f"samples/{name}/{stem}.png",
-                       "depth_path": f"depth/{stem}.npy",
-                       "feature_path": f"features/{stem}.npy",
-                       "depth_gt_path": f"depth_gt/{stem}.npy",
-                       "semantic_path": f"semantic/{stem}.png"}
-                _save_png(out / rel["image_path"], c["rgb"])
-                _save_npy(out / rel["depth_path"], c["depth_est"])
-                _save_npy(out / rel["feature_path"], c["features"])
-                _save_npy(out / rel["depth_gt_path"], c["depth"].astype(np.float32))
-                _save_png(out / rel["semantic_path"], c["semantic"])
-                cams.append({"name": name, **rel, "timestamp": ts,
-                             "image_size": [H, W],
-                             "cam2img": _mat(fr["cam2img"][v]), "cam2ego": _mat(fr["cam2ego"][v]),
-                             "ego2global": _mat(fr["ego2global"]),
-                             "feature_stride": [patch, patch], "feature_origin": [u0, v0]})
-            occ_rel = f"gts/{scene.name}/{token}/labels.npz"
-
-            with atomic_write(out / occ_rel) as f:
-                np.savez_compressed(f, semantics=fr["semantics"],
-                                    mask_lidar=fr["mask_lidar"].astype(np.uint8),
-                                    mask_camera=fr["mask_camera"].astype(np.uint8))
-            splits[split].append({
-                "token": token, "scene_token": scene_token, "scene_name": scene.name,
-                "timestamp": ts, "frame": fi, "occ_path": occ_rel,
-                "ego2global": _mat(fr["ego2global"]), "lidar2ego": _mat(rig.LIDAR2EGO),
-                "lidar_ego2global": _mat(fr["ego2global"]), "cams": cams})
+    n_workers = _frame_workers(len(tasks), workers)
+    entries = {}
+    if n_workers <= 1:
+        for task in tasks:
+            entries[task] = job(task)
             bar.update(1)
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        # spawn, not fork: a forked child of a process whose OpenMP threads have run can hang
+        with ProcessPoolExecutor(n_workers, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_worker_init) as pool:
+            futures = {pool.submit(job, task): task for task in tasks}
+            try:
+                for fut in as_completed(futures):
+                    entries[futures[fut]] = fut.result()
+                    bar.update(1)
+            except BaseException:  # a frame failed or the user interrupted: start no other
+                for fut in futures:
+                    fut.cancel()
+                raise
+    splits: dict[str, list] = {"train": [], "val": []}
+    for si, fi in tasks:
+        splits["val" if si >= scenes - nval else "train"].append(entries[si, fi])
     bar.close()
     index = {
         "format": "gausstr-index", "version": INDEX_VERSION, "dataset": "gausstr-synth",

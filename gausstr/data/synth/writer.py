@@ -517,7 +517,7 @@ class _FrameJob:
     def __call__(self, task: tuple[int, int]) -> dict:
         si, fi = task
         out, seed, (H, W), patch = self.out, self.seed, self.image_size, self.patch
-        h, w, u0, v0 = feature_grid((H, W), patch)
+        _, _, u0, v0 = feature_grid((H, W), patch)
         scene, iv = _scene_instances(seed, si, self.frames, self.emb.shape[1])
         scene_token = _token("gausstr-synth-scene", seed, si)
         fr = render_frame(scene, fi, (H, W), patch, self.emb, iv, seed, si)

@@ -469,8 +469,9 @@ _MIN_CPUS = 4  # with fewer CPUs the default renders in this process
 def _frame_workers(n_frames: int, workers: int | None) -> int:
     """Processes that render ``n_frames`` frames: ``workers`` when given, else one per CPU
     this process may use, at most one per ``_FRAMES_PER_WORKER`` frames, and 1 with fewer
-    than ``_MIN_CPUS`` CPUs: each process pays its own start (~2 s) and ray set-up (the
-    fixed rig's voxel sequences, ~5 s), which on two CPUs cost what the second one saves."""
+    than ``_MIN_CPUS`` CPUs: each process pays its own start and ray set-up (the fixed rig's
+    voxel sequences), which on two CPUs cost what the second one saves (docs/performance.md,
+    "The demo's data and hit rates")."""
     if workers is not None:
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise GausstrError(f"workers must be an int >= 1 (processes), got {workers!r}")

@@ -420,6 +420,16 @@ def test_worker_processes_write_the_same_dataset(tiny, tmp_path):
     assert [k for k in a if a[k] != b[k]] == []
 
 
+def test_default_worker_count(monkeypatch):
+    """One process per CPU, at most one per 4 frames, and none extra below 4 CPUs."""
+    for cpus, frames, want in ((2, 50, 1), (3, 50, 1), (8, 50, 8), (8, 10, 2), (16, 3, 1)):
+        monkeypatch.setattr(synth_writer.os, "sched_getaffinity", lambda pid, n=cpus: set(range(n)),
+                            raising=False)
+        assert synth_writer._frame_workers(frames, None) == want, (cpus, frames)
+    assert synth_writer._frame_workers(50, 3) == 3
+    assert synth_writer._frame_workers(2, 5) == 2  # never more processes than frames
+
+
 @pytest.mark.parametrize("workers", [0, -1, 1.5, True])
 def test_bad_worker_count_writes_nothing(tmp_path, workers):
     with pytest.raises(GausstrError, match="workers must be an int >= 1"):

@@ -420,6 +420,25 @@ def test_worker_processes_write_the_same_dataset(tiny, tmp_path):
     assert [k for k in a if a[k] != b[k]] == []
 
 
+class _DyingJob(synth_writer._FrameJob):
+    """A frame job whose worker process dies (as one killed for memory would)."""
+
+    def __call__(self, task):
+        import os
+
+        os._exit(3)
+
+
+def test_dead_worker_process_is_one_clear_error(tmp_path, monkeypatch):
+    """A worker process that dies ends in one GausstrError naming the fix, and leaves no
+    dataset, staging folder or temporary file behind."""
+    monkeypatch.setattr(synth_writer, "_FrameJob", _DyingJob)
+    out = tmp_path / "ds"
+    with pytest.raises(GausstrError, match="worker process died.*workers=1"):
+        generate_dataset(out, progress=False, workers=2, **TINY)
+    assert list(out.iterdir()) == []  # the staging folder is gone, nothing was committed
+
+
 def test_default_worker_count(monkeypatch):
     """One process per CPU, at most one per 4 frames, and none extra below 4 CPUs."""
     for cpus, frames, want in ((2, 50, 1), (3, 50, 1), (8, 50, 8), (8, 10, 2), (16, 3, 1)):

@@ -356,7 +356,7 @@ def _generate(out, scenes, frames, seed, image_size, patch, val_scenes, progress
         raise GausstrError(f"--patch {patch}: the patch must be a positive number of pixels")
     if H < patch or W < patch:
         raise GausstrError(f"--image-size {H} {W} must be at least --patch {patch} pixels")
-    _frame_workers(scenes * frames, workers)  # a bad count fails before anything is written
+    n_workers = _frame_workers(scenes * frames, workers)  # (a bad count: before any write)
     nval = default_val_scenes(scenes) if val_scenes is None else int(val_scenes)
     if not 0 <= nval <= scenes:
         raise GausstrError(f"--val-scenes {nval} must be between 0 and --scenes {scenes}")
@@ -376,7 +376,7 @@ def _generate(out, scenes, frames, seed, image_size, patch, val_scenes, progress
                            "writable --out") from None
     try:
         index = _render_all(stage, scenes, frames, seed, (H, W), patch, nval, progress,
-                            text_backend, log, workers)
+                            text_backend, log, n_workers)
         _commit(stage, out, index)
     except OSError as e:
         state = ("its index.json still lists complete files" if (out / "index.json").is_file()
@@ -474,7 +474,8 @@ def _frame_workers(n_frames: int, workers: int | None) -> int:
     "The demo's data and hit rates")."""
     if workers is not None:
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-            raise GausstrError(f"workers must be an int >= 1 (processes), got {workers!r}")
+            raise GausstrError(f"workers must be an int >= 1 (processes), got {workers!r}; "
+                               "pass e.g. workers=1 (render in this process) or None (auto)")
         return min(workers, n_frames)
     try:
         cpus = len(os.sched_getaffinity(0))
@@ -555,9 +556,9 @@ class _FrameJob:
 
 
 def _render_all(out: Path, scenes, frames, seed, image_size, patch, nval, progress,
-                text_backend, log, workers: int | None = None) -> dict:
+                text_backend, log, n_workers: int = 1) -> dict:
     """Write every file of the dataset into ``out`` (the staging folder); returns the index.
-    The frames are rendered on ``workers`` processes (:func:`_frame_workers`); each frame is
+    The frames are rendered on ``n_workers`` processes (:func:`_frame_workers`); each frame is
     a deterministic function of ``(seed, scene, frame)``, so the files do not depend on it."""
     from tqdm import tqdm
 
@@ -575,7 +576,6 @@ def _render_all(out: Path, scenes, frames, seed, image_size, patch, nval, progre
     job = _FrameJob(out=out, seed=seed, frames=frames, image_size=(H, W), patch=patch, emb=emb)
     bar = tqdm(total=len(tasks), desc="gausstr synth", unit="frame", disable=not progress,
                file=sys.stderr)
-    n_workers = _frame_workers(len(tasks), workers)
     entries = {}
     if n_workers <= 1:
         for task in tasks:
@@ -584,6 +584,7 @@ def _render_all(out: Path, scenes, frames, seed, image_size, patch, nval, progre
     else:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor, as_completed
+        from concurrent.futures.process import BrokenProcessPool
 
         # spawn, not fork: a forked child of a process whose OpenMP threads have run can hang
         with ProcessPoolExecutor(n_workers, mp_context=multiprocessing.get_context("spawn"),
@@ -593,9 +594,12 @@ def _render_all(out: Path, scenes, frames, seed, image_size, patch, nval, progre
                 for fut in as_completed(futures):
                     entries[futures[fut]] = fut.result()
                     bar.update(1)
-            except BaseException:  # a frame failed or the user interrupted: start no other
+            except BaseException as exc:  # a frame failed or the user stopped: start no other
                 for fut in futures:
                     fut.cancel()
+                if isinstance(exc, BrokenProcessPool):
+                    raise GausstrError(f"a frame-rendering worker process died ({exc}); run "
+                                       "again with workers=1 (or fewer processes)") from None
                 raise
     splits: dict[str, list] = {"train": [], "val": []}
     for si, fi in tasks:
